@@ -1,0 +1,1 @@
+"""Teaching-by-example food assembly appliance: imaging, teaching, matching, planning, the daemon."""

@@ -1,0 +1,57 @@
+# The `appliance` command: built-in subcommands plus those plugged in through the appliance.commands group.
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from importlib.metadata import entry_points
+
+from appliance.errors import ApplianceError
+
+# Built-in subcommand modules; each has register(subparsers) that adds its parser with set_defaults(func=...).
+BUILTIN_COMMANDS = (
+    "appliance.imaging.show_cmd",
+    "appliance.teaching.commands",
+)
+PLUGIN_GROUP = "appliance.commands"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="appliance", description=__doc__ or "food assembly appliance")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in BUILTIN_COMMANDS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue  # a command not built yet
+        module.register(sub)
+    # Commands that drive the simulated cell live in firmware_io.sim and plug in here, so appliance/
+    # itself never imports the simulation.
+    for ep in entry_points(group=PLUGIN_GROUP):
+        try:
+            register = ep.load()
+        except ModuleNotFoundError:
+            continue
+        register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except ApplianceError as exc:
+        print(f"appliance {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"appliance {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Range imaging: encoder-synced acquisition, shadow repair, the isotropic system frame."""

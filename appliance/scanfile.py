@@ -1,0 +1,165 @@
+# Scan files: the public .npz range-image format (read with validation, written atomically).
+"""Scan file format (public, documented in README.md "Scan files").
+
+An ``.npz`` archive written with numpy, holding:
+
+- ``range_mm``: float32, 2-D, rows along the belt (x), columns across the belt (y); height above the belt
+  surface in mm; NaN where there is no data.
+- ``x_pitch_mm``, ``y_pitch_mm``: positive finite float scalars.
+- any further keys: metadata (numeric scalars/arrays or strings). Known ones: ``frame`` ("scanner" or
+  "system"), ``repaired`` (bool), ``belt_x0_mm`` (belt position of row 0), ``format_version``.
+
+Scan frame: the centre of pixel (i, j) is at x_mm = i * x_pitch_mm, y_mm = j * y_pitch_mm.
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from appliance.atomic import atomic_write
+from appliance.errors import ScanFileError
+
+SCAN_FORMAT_VERSION = 1
+MAX_SCAN_PIXELS = 64_000_000  # 256 MB of float32: far beyond any item on a 250 mm belt
+MAX_SCAN_FILE_BYTES = 512 * 1024 * 1024
+MAX_META_ARRAY_ELEMENTS = 1_000_000
+REQUIRED_KEYS = ("range_mm", "x_pitch_mm", "y_pitch_mm")
+
+
+@dataclass
+class Scan:
+    """A range image in a scan frame. ``meta`` holds extra keys as plain Python or numpy values."""
+
+    range_mm: np.ndarray
+    x_pitch_mm: float
+    y_pitch_mm: float
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        problem = _check_arrays(self.range_mm, self.x_pitch_mm, self.y_pitch_mm)
+        if problem:
+            raise ScanFileError(f"invalid scan: {problem}")
+        self.range_mm = np.ascontiguousarray(self.range_mm, dtype=np.float32)
+        self.x_pitch_mm = float(self.x_pitch_mm)
+        self.y_pitch_mm = float(self.y_pitch_mm)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.range_mm.shape  # type: ignore[return-value]
+
+    @property
+    def is_isotropic(self) -> bool:
+        return abs(self.x_pitch_mm - self.y_pitch_mm) <= 1e-6 * max(self.x_pitch_mm, self.y_pitch_mm)
+
+    @property
+    def valid_fraction(self) -> float:
+        return float(np.isfinite(self.range_mm).mean()) if self.range_mm.size else 0.0
+
+
+def _check_arrays(range_mm: Any, x_pitch: Any, y_pitch: Any) -> str | None:
+    if not isinstance(range_mm, np.ndarray):
+        return "range_mm is not an array"
+    if range_mm.ndim != 2:
+        return f"range_mm must be 2-D, got {range_mm.ndim}-D with shape {range_mm.shape}"
+    if range_mm.dtype != np.float32:
+        return f"range_mm must be float32, got {range_mm.dtype}"
+    if range_mm.shape[0] < 1 or range_mm.shape[1] < 1:
+        return f"range_mm is empty (shape {range_mm.shape})"
+    if range_mm.size > MAX_SCAN_PIXELS:
+        return f"range_mm has {range_mm.size} pixels, more than the limit of {MAX_SCAN_PIXELS}"
+    for name, value in (("x_pitch_mm", x_pitch), ("y_pitch_mm", y_pitch)):
+        arr = np.asarray(value)
+        if arr.shape != () or arr.dtype.kind not in "fiu":
+            return f"{name} must be a numeric scalar, got shape {arr.shape} dtype {arr.dtype}"
+        v = float(arr)
+        if not np.isfinite(v) or v <= 0.0:
+            return f"{name} must be a positive finite number, got {v!r}"
+        if v > 1000.0:
+            return f"{name} = {v} mm is not a plausible pixel pitch"
+    return None
+
+
+def read_scan(path: str | os.PathLike[str]) -> Scan:
+    """Read and validate a scan file; any problem raises ScanFileError naming the file."""
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+    except FileNotFoundError:
+        raise ScanFileError(f"{p}: no such scan file") from None
+    except OSError as exc:
+        raise ScanFileError(f"{p}: cannot read scan file: {exc.strerror or exc}") from exc
+    if size > MAX_SCAN_FILE_BYTES:
+        raise ScanFileError(f"{p}: file is {size} bytes, more than the limit of {MAX_SCAN_FILE_BYTES}")
+    try:
+        with np.load(p, allow_pickle=False) as npz:
+            if not isinstance(npz, np.lib.npyio.NpzFile):
+                raise ScanFileError(f"{p}: not an .npz archive (a bare .npy array?)")
+            keys = set(npz.files)
+            missing = [k for k in REQUIRED_KEYS if k not in keys]
+            if missing:
+                raise ScanFileError(f"{p}: missing key(s) {', '.join(missing)}; found {sorted(keys)}")
+            # Check declared sizes before decompressing anything large.
+            for key in npz.files:
+                shape = _member_shape(npz, key)
+                limit = MAX_SCAN_PIXELS if key == "range_mm" else MAX_META_ARRAY_ELEMENTS
+                if shape is not None and int(np.prod(shape, dtype=np.int64)) > limit:
+                    raise ScanFileError(f"{p}: key {key!r} has shape {shape}, more than {limit} elements")
+            range_mm = npz["range_mm"]
+            x_pitch = npz["x_pitch_mm"]
+            y_pitch = npz["y_pitch_mm"]
+            meta: dict[str, Any] = {}
+            for key in npz.files:
+                if key in REQUIRED_KEYS:
+                    continue
+                value = npz[key]
+                meta[key] = value.item() if value.shape == () else value
+    except ScanFileError:
+        raise
+    except ValueError as exc:
+        # numpy raises ValueError for pickled object arrays under allow_pickle=False.
+        raise ScanFileError(f"{p}: refused: {exc}") from exc
+    except (zipfile.BadZipFile, EOFError, OSError, KeyError) as exc:
+        raise ScanFileError(f"{p}: not a readable .npz archive ({type(exc).__name__}: {exc})") from exc
+    problem = _check_arrays(range_mm, x_pitch, y_pitch)
+    if problem:
+        raise ScanFileError(f"{p}: {problem}")
+    return Scan(range_mm, float(x_pitch), float(y_pitch), meta)
+
+
+def _member_shape(npz: np.lib.npyio.NpzFile, key: str) -> tuple[int, ...] | None:
+    """Shape declared in a member's .npy header, read without loading its data."""
+    try:
+        with npz.zip.open(key + ".npy") as fh:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, _, _ = np.lib.format.read_array_header_1_0(fh)
+            else:
+                shape, _, _ = np.lib.format.read_array_header_2_0(fh)
+            return tuple(int(s) for s in shape)
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile):
+        return None
+
+
+def write_scan(path: str | os.PathLike[str], scan: Scan) -> Path:
+    """Write a scan file atomically (see appliance.atomic)."""
+    p = Path(path)
+    arrays: dict[str, Any] = {
+        "range_mm": scan.range_mm.astype(np.float32, copy=False),
+        "x_pitch_mm": np.float64(scan.x_pitch_mm),
+        "y_pitch_mm": np.float64(scan.y_pitch_mm),
+        "format_version": np.int32(SCAN_FORMAT_VERSION),
+    }
+    for key, value in scan.meta.items():
+        if key in arrays:
+            continue
+        arr = np.asarray(value)
+        if arr.dtype.kind == "O":
+            raise ScanFileError(f"{p}: metadata key {key!r} is not a plain number, string or array")
+        arrays[key] = arr
+    return atomic_write(p, lambda fh: np.savez_compressed(fh, **arrays))

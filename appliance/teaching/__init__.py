@@ -1,0 +1,1 @@
+"""Teaching by example: difference surfaces, component learning, morphing, templates."""

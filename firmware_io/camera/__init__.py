@@ -1,0 +1,1 @@
+"""Range camera interface and backends (simulated Ranger, replay)."""

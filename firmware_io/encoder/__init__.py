@@ -1,0 +1,1 @@
+"""CiA 406 conveyor encoder over CANopen: framing, driver."""

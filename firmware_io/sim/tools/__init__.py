@@ -1,0 +1,1 @@
+"""Commands that drive the simulated cell or read its truth (scan, benchmarks)."""

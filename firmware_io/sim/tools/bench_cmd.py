@@ -1,0 +1,26 @@
+# `appliance bench {imaging,match,...}`: benchmarks against the simulated cell's truth, printing figures.
+from __future__ import annotations
+
+import argparse
+import importlib
+
+# name -> module with add_arguments(parser) and run(args) -> int
+BENCHMARKS = {
+    "imaging": ("firmware_io.sim.tools.bench_imaging", "range imaging: geometry, shadow repair, throughput"),
+    "match": ("firmware_io.sim.tools.bench_match", "matching: paper vs improved vs exhaustive vs OpenCV"),
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("bench", help="benchmarks on the simulated cell (print figures)")
+    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
+    for name, (module_name, help_text) in BENCHMARKS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            continue
+        p = sub.add_parser(name, help=help_text)
+        module.add_arguments(p)
+        p.set_defaults(func=module.run)

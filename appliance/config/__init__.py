@@ -1,0 +1,1 @@
+"""Cell and product profiles: strict, typed TOML configuration."""

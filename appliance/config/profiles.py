@@ -1,0 +1,303 @@
+# The cell and product profiles: every key the daemon reads, with its type, range and default (see schema.py).
+#
+# A cell profile (profiles/cell_*.toml) describes one machine: which backend drives each device ("sim" for
+# the simulated cell, a real driver otherwise), the CAN bus and node ids, the encoder scale, the camera, the
+# robot's geometry and limits, the belt, and where state and the Numba cache live. A product profile
+# (profiles/product_*.toml) describes one product the cell can be taught: its label, substrate, component,
+# search method and the tolerances under which a placement or the whole cell is refused.
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+
+from appliance.config.schema import TABLE, Invalid, internal, key, load_toml
+from appliance.errors import ProfileError
+
+# A product label becomes a template file name, so it is restricted to a safe, short file-name alphabet.
+LABEL_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}"
+NAME_PATTERN = LABEL_PATTERN
+
+CAN_INTERFACES = ("virtual", "socketcan")         # python-can interface names we have tested
+CAN_BITRATES = (125_000, 250_000, 500_000, 1_000_000)
+ENCODER_BACKENDS = ("sim", "can")                 # sim: simulated node on the virtual bus + the CAN driver
+PANEL_BACKENDS = ("sim", "can", "none")           # none: no panel; teaching only through the command line
+CAMERA_BACKENDS = ("sim", "replay")               # replay: a recorded profile stream
+ROBOT_BACKENDS = ("sim", "serial")                # sim: simulated controller on a pseudo-terminal
+SERIAL_BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+
+SUBSTRATE_KINDS = ("bread_slice", "lettuce_container", "artificial_plane")
+COMPONENT_TYPES = ("cucumber_slice", "sausage_slice", "chicken_diagonal", "chicken_strip")
+SEARCH_METHODS = ("improved", "paper")
+SYMMETRIES = ("auto", 0, 1, 2)                    # 0 circular, 1 unique orientation, 2 two-fold
+
+CELL_PREFIX = "cell_"
+PRODUCT_PREFIX = "product_"
+
+
+def _expand(path: str) -> Path:
+    return Path(os.path.expanduser(path))
+
+
+# ---------------------------------------------------------------- cell profile
+
+
+@dataclass(frozen=True, kw_only=True)
+class CellSection:
+    name: str = key(pattern=NAME_PATTERN, doc="short name of this cell, shown in logs")
+    state_dir: str = key(doc="templates and calibration; under systemd use /var/lib/appliance")
+    numba_cache_dir: str = key(doc="compiled kernels; $NUMBA_CACHE_DIR, when set, wins")
+    products_dir: str = key(".", doc="product profiles, relative to this file's directory")
+    start_product: str = key("", pattern=f"|{LABEL_PATTERN}", doc="assembled at start; empty = last taught")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CanSection:
+    interface: str = key(choices=CAN_INTERFACES)
+    channel: str = key(pattern=r"\S+")
+    bitrate: int = key(500_000, choices=CAN_BITRATES, doc="informative on socketcan (set with ip link)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EncoderSection:
+    backend: str = key(choices=ENCODER_BACKENDS)
+    node_id: int = key(ge=1, le=127)
+    ticks_per_mm: float = key(40.0, gt=0, le=100_000)
+    count_sign: int = key(1, choices=(1, -1), doc="-1 if the count falls when the belt runs forward")
+    cycle_ms: float = key(5.0, ge=0.5, le=1000)
+    stale_after_ms: float = key(50.0, gt=0, le=10_000, doc="no position for this long is an encoder fault")
+
+    def check(self) -> None:
+        if self.stale_after_ms < 2 * self.cycle_ms:
+            raise Invalid("stale_after_ms", f"must be at least twice cycle_ms ({2 * self.cycle_ms:g})")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PanelSection:
+    backend: str = key(choices=PANEL_BACKENDS)
+    node_id: int = key(ge=1, le=127)
+    debounce_ms: float = key(30.0, ge=1, le=500)
+    long_press_s: float = key(1.5, ge=0.5, le=10)
+    heartbeat_timeout_ms: float = key(1000.0, ge=50, le=60_000)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraSection:
+    backend: str = key(choices=CAMERA_BACKENDS)
+    rate_hz: float = key(1000.0, gt=0, le=100_000)
+    tilt_deg: float = key(35.0, gt=0, lt=90)
+    batch_size: int = key(10, ge=1, le=10_000)
+    n_cols: int = key(179, ge=1, le=8192)
+    y_col0_mm: float = key(-125.0, ge=-5000, le=5000)
+    y_pitch_mm: float = key(1.4, gt=0, le=100)
+    z_mm_per_count: float = key(0.05, gt=0, le=10)
+    replay_path: str = key("", doc="recorded stream, for backend = replay")
+
+    def check(self) -> None:
+        if self.backend == "replay" and not self.replay_path:
+            raise Invalid("replay_path", "must name a recording when backend = \"replay\"")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotSection:
+    backend: str = key(choices=ROBOT_BACKENDS)
+    port: str = key("", doc="serial device; the sim backend opens its own pseudo-terminal")
+    baud: int = key(115200, choices=SERIAL_BAUDS)
+    link1_mm: float = key(425.0, gt=0, le=3000)
+    link2_mm: float = key(375.0, gt=0, le=3000)
+    reach_min_mm: float = key(150.0, ge=0, le=6000)
+    reach_max_mm: float = key(800.0, gt=0, le=6000)
+    joint1_limit_deg: float = key(150.0, gt=0, le=180)
+    joint2_limit_deg: float = key(147.0, gt=0, le=180)
+    max_speed_mm_s: float = key(2000.0, gt=0, le=20_000)
+    max_accel_mm_s2: float = key(10_000.0, gt=0, le=200_000)
+    z_clear_mm: float = key(40.0, gt=0, le=500, doc="travel height above the belt")
+    base_downstream_mm: float = key(700.0, ge=0, le=10_000, doc="nominal: laser plane to robot axis")
+    base_across_mm: float = key(-500.0, ge=-5000, le=5000, doc="nominal: belt centre line to robot axis")
+
+    def check(self) -> None:
+        if self.backend == "serial" and not self.port:
+            raise Invalid("port", "must name the serial device when backend = \"serial\"")
+        if self.reach_min_mm >= self.reach_max_mm:
+            raise Invalid("reach_min_mm", f"must be < reach_max_mm ({self.reach_max_mm:g})")
+        if self.reach_max_mm > self.link1_mm + self.link2_mm:
+            total_mm = self.link1_mm + self.link2_mm
+            raise Invalid("reach_max_mm", f"must be <= link1_mm + link2_mm ({total_mm:g})")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DispenserSection:
+    x_robot_mm: float = key(0.0, ge=-5000, le=5000)
+    y_robot_mm: float = key(450.0, ge=-5000, le=5000)
+    theta_robot_deg: float = key(0.0, ge=-180, le=180)
+
+
+@dataclass(frozen=True, kw_only=True)
+class BeltSection:
+    speed_mm_s: float = key(100.0, gt=0, le=2000, doc="nominal forward speed")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CalibrationSection:
+    targets: int = key(6, ge=3, le=50)
+    max_residual_mm: float = key(1.0, gt=0, le=20)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimSection:
+    seed: int = key(0, ge=0, le=2**32 - 1)
+    belt_variation: float = key(0.0, ge=0, lt=1, doc="+-fraction of random belt speed variation")
+    pick_failure_rate: float = key(0.0, ge=0, le=1)
+    dispenser_jitter_mm: float = key(2.0, ge=0, le=50)
+    dispenser_jitter_deg: float = key(3.0, ge=0, le=45)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CellProfile:
+    cell: CellSection = field(default_factory=CellSection, metadata=TABLE)
+    can: CanSection = field(default_factory=CanSection, metadata=TABLE)
+    encoder: EncoderSection = field(default_factory=EncoderSection, metadata=TABLE)
+    panel: PanelSection = field(default_factory=PanelSection, metadata=TABLE)
+    camera: CameraSection = field(default_factory=CameraSection, metadata=TABLE)
+    robot: RobotSection = field(default_factory=RobotSection, metadata=TABLE)
+    dispenser: DispenserSection = field(default_factory=DispenserSection, metadata=TABLE)
+    belt: BeltSection = field(default_factory=BeltSection, metadata=TABLE)
+    calibration: CalibrationSection = field(default_factory=CalibrationSection, metadata=TABLE)
+    sim: SimSection = field(default_factory=SimSection, metadata=TABLE)  # only sim backends read it
+    source: str = internal()
+
+    def check(self) -> None:
+        if self.panel.backend != "none" and self.panel.node_id == self.encoder.node_id:
+            raise Invalid("node_id", "is already the encoder's node id", table="panel")
+        if self.can.interface == "virtual" and "can" in (self.encoder.backend, self.panel.backend):
+            raise Invalid("interface", "has no real encoder or panel node; use backend = \"sim\" on it",
+                          table="can")
+        if self.can.interface != "virtual" and "sim" in (self.encoder.backend, self.panel.backend):
+            raise Invalid("interface", "cannot host the sim encoder or panel node; they need \"virtual\"",
+                          table="can")
+
+    @property
+    def state_path(self) -> Path:
+        return _expand(self.cell.state_dir)
+
+    @property
+    def numba_cache_path(self) -> Path:
+        return _expand(self.cell.numba_cache_dir)
+
+    @property
+    def products_path(self) -> Path:
+        base = Path(self.source).parent if self.source else Path.cwd()
+        return base / _expand(self.cell.products_dir)
+
+
+# ---------------------------------------------------------------- product profile
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProductSection:
+    label: str = key(pattern=LABEL_PATTERN, doc="template name; one template per label")
+    description: str = key("")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SubstrateSection:
+    kind: str = key(choices=SUBSTRATE_KINDS)
+    built_on: str = key("", pattern=f"|{LABEL_PATTERN}", doc="label of the product this substrate comes from")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ComponentSection:
+    type: str = key(choices=COMPONENT_TYPES)
+    count: int = key(ge=1, le=16)
+    symmetry: int | str = key("auto", choices=SYMMETRIES)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MatchingSection:
+    search: str = key("improved", choices=SEARCH_METHODS)
+    morph_substrate: bool = key(True, doc="register each new substrate to the taught one")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TolerancesSection:
+    max_residual_fraction: float = key(0.25, gt=0, le=1)
+    max_target_practice_error_mm: float = key(3.0, gt=0, le=50)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StageSection:
+    note: str = key("", doc="what the operator adds at this stage, shown while teaching")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProductProfile:
+    product: ProductSection = field(default_factory=ProductSection, metadata=TABLE)
+    substrate: SubstrateSection = field(default_factory=SubstrateSection, metadata=TABLE)
+    component: ComponentSection = field(default_factory=ComponentSection, metadata=TABLE)
+    matching: MatchingSection = field(default_factory=MatchingSection, metadata=TABLE)
+    tolerances: TolerancesSection = field(default_factory=TolerancesSection, metadata=TABLE)
+    stages: tuple[StageSection, ...] = field(default=(), metadata=TABLE)
+    source: str = internal()
+
+    def check(self) -> None:
+        if self.stages and len(self.stages) != self.component.count:
+            raise Invalid("stages", f"has {len(self.stages)} entries but [component] count = "
+                          f"{self.component.count}; give one [[stages]] per component, or none",
+                          show_value=False)
+        if self.substrate.built_on == self.product.label:
+            raise Invalid("substrate", f"built_on names this product itself ({self.product.label!r})",
+                          show_value=False)
+
+    @property
+    def label(self) -> str:
+        return self.product.label
+
+
+# ---------------------------------------------------------------- loading
+
+
+def load_cell_profile(path: str | os.PathLike[str]) -> CellProfile:
+    """Read and validate one cell profile; any problem is a ProfileError naming file, table and key."""
+    return load_toml(Path(path), CellProfile)
+
+
+def load_product_profile(path: str | os.PathLike[str]) -> ProductProfile:
+    """Read and validate one product profile; any problem is a ProfileError naming file, table and key."""
+    return load_toml(Path(path), ProductProfile)
+
+
+@dataclass(frozen=True)
+class ProfileSet:
+    """Every profile of a directory: cells by file stem (cell_sim.toml -> "sim"), products by label."""
+
+    cells: Mapping[str, CellProfile]
+    products: Mapping[str, ProductProfile]
+
+
+def load_all(directory: str | os.PathLike[str]) -> ProfileSet:
+    """Load every *.toml in `directory` (cell_*.toml and product_*.toml; any other name is refused) and check
+    what spans files: product labels are unique and built_on names a known product."""
+    root = Path(directory)
+    if not root.is_dir():
+        raise ProfileError(f"{root}: not a profile directory")
+    cells: dict[str, CellProfile] = {}
+    products: dict[str, ProductProfile] = {}
+    for path in sorted(root.glob("*.toml")):
+        if path.name.startswith(CELL_PREFIX):
+            cells[path.stem[len(CELL_PREFIX):]] = load_cell_profile(path)
+        elif path.name.startswith(PRODUCT_PREFIX):
+            product = load_product_profile(path)
+            if product.label in products:
+                raise ProfileError(f"{path}: [product] label = {product.label!r} is already used by "
+                                   f"{products[product.label].source}")
+            products[product.label] = product
+        else:
+            raise ProfileError(f"{path}: profile names must start with {CELL_PREFIX!r} or {PRODUCT_PREFIX!r}")
+    for product in products.values():
+        base = product.substrate.built_on
+        if base and base not in products:
+            raise ProfileError(f"{product.source}: [substrate] built_on = {base!r} is not a product "
+                               f"in {root}")
+    return ProfileSet(cells=MappingProxyType(cells), products=MappingProxyType(products))

@@ -1,0 +1,222 @@
+# The simulated conveyor belt: commanded speeds with ramps, smooth random speed variation, exact position.
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from firmware_io.errors import DeviceError
+
+# A speed beyond this is almost certainly a unit mix-up (m/s vs mm/s); food conveyors run well below 1 m/s.
+MAX_SPEED_MM_S = 5000.0
+# The variation is a sum of this many sinusoids: few enough that the sum regularly swings to +-75 % of its
+# bound (so a +-20 % setting really shows +-15 % and more within a minute), enough to look irregular.
+DEFAULT_VARIATION_TERMS = 4
+# Periods of the variation components (s): a belt's speed wobbles with load and drive slip on this scale.
+DEFAULT_VARIATION_PERIOD_S = (0.5, 3.0)
+
+
+class BeltError(DeviceError, ValueError):
+    """The simulated belt was configured or commanded with an invalid value."""
+
+
+class Belt:
+    """A conveyor belt whose position p(t) (mm) is the exact integral of its speed.
+
+    Nominal speed is piecewise linear in time: constant, or ramping between commanded speeds. The actual
+    speed is nominal(t) * (1 + variation * noise(t)) with noise a normalised sum of random sinusoids
+    (|noise| <= 1, so the actual speed never leaves +-variation of nominal, and is exactly 0 whenever the
+    nominal speed is 0: a stopped belt does not creep). Because both factors are closed-form, the position
+    is integrated analytically, which keeps it exact and fast for arrays of times.
+
+    Times are host seconds (time.time() base). Position is 0 at t0_s. Before t0_s the belt is extrapolated
+    at its initial nominal speed (with the same smooth variation).
+    """
+
+    def __init__(
+        self,
+        t0_s: float,
+        speed_mm_s: float = 100.0,
+        *,
+        variation: float = 0.0,
+        seed: int = 0,
+        accel_mm_s2: float = 1000.0,
+        variation_terms: int = DEFAULT_VARIATION_TERMS,
+        variation_period_s: tuple[float, float] = DEFAULT_VARIATION_PERIOD_S,
+    ) -> None:
+        if not math.isfinite(t0_s):
+            raise BeltError(f"belt t0_s must be finite, got {t0_s!r}")
+        _check_speed(speed_mm_s, "initial speed_mm_s")
+        if not (math.isfinite(variation) and 0.0 <= variation < 1.0):
+            raise BeltError(f"belt variation must be in [0, 1) (0.2 = +-20 %), got {variation!r}")
+        if not (math.isfinite(accel_mm_s2) and accel_mm_s2 > 0):
+            raise BeltError(f"belt accel_mm_s2 must be positive, got {accel_mm_s2!r}")
+        if variation_terms < 1:
+            raise BeltError(f"belt variation_terms must be >= 1, got {variation_terms!r}")
+        p_lo, p_hi = variation_period_s
+        if not (0 < p_lo <= p_hi and math.isfinite(p_hi)):
+            raise BeltError(f"belt variation_period_s must be 0 < lo <= hi, got {variation_period_s!r}")
+        self.t0_s = float(t0_s)
+        self.initial_speed_mm_s = float(speed_mm_s)
+        self.variation = float(variation)
+        self.seed = int(seed)
+        self.accel_mm_s2 = float(accel_mm_s2)
+
+        rng = np.random.default_rng(np.random.SeedSequence([0xBE17, self.seed]))
+        periods_s = np.exp(rng.uniform(math.log(p_lo), math.log(p_hi), variation_terms))
+        amp = rng.uniform(0.6, 1.0, variation_terms)
+        # Normalised so that |noise| <= sum(amp) = 1 exactly: the configured bound can never be exceeded.
+        self._amp = amp / amp.sum()
+        self._w = 2.0 * math.pi / periods_s
+        self._phi = rng.uniform(0.0, 2.0 * math.pi, variation_terms)
+
+        self._last_cmd_tau_s = -math.inf
+        # Nominal-speed knots (tau = t - t0_s), swapped as one tuple so a reader never sees a half update.
+        self._knots = self._build_knots([0.0], [self.initial_speed_mm_s])
+
+    # ---- commands -------------------------------------------------------------------------------------
+
+    def set_speed(self, t_s: float, speed_mm_s: float, *, ramp_s: float | None = None) -> None:
+        """From t_s on, ramp to a new nominal speed (0 = stop, negative = reverse).
+
+        The ramp runs at accel_mm_s2, or over ramp_s seconds if given (ramp_s=0 is a step). A command that
+        arrives while an earlier ramp is still running starts from the speed reached at t_s. Commands must
+        come in time order.
+        """
+        if not math.isfinite(t_s):
+            raise BeltError(f"set_speed: t_s must be finite, got {t_s!r}")
+        _check_speed(speed_mm_s, "set_speed: speed_mm_s")
+        if ramp_s is not None and not (math.isfinite(ramp_s) and ramp_s >= 0):
+            raise BeltError(f"set_speed: ramp_s must be >= 0 or None, got {ramp_s!r}")
+        tau = float(t_s) - self.t0_s
+        if tau < self._last_cmd_tau_s:
+            raise BeltError(
+                f"set_speed: commands must come in time order; t_s={t_s!r} is before the previous command at "
+                f"{self._last_cmd_tau_s + self.t0_s!r}"
+            )
+        self._last_cmd_tau_s = tau
+        t_k, v_k = self._knots[0], self._knots[1]
+        v_now = float(self._nominal(np.array([tau]))[0])
+        keep = t_k <= tau
+        times = list(t_k[keep])
+        speeds = list(v_k[keep])
+        if not (times[-1] == tau and speeds[-1] == v_now):
+            times.append(tau)
+            speeds.append(v_now)
+        dur_s = abs(speed_mm_s - v_now) / self.accel_mm_s2 if ramp_s is None else float(ramp_s)
+        if speed_mm_s != v_now:
+            times.append(tau + dur_s)
+            speeds.append(float(speed_mm_s))
+        self._knots = self._build_knots(times, speeds)
+
+    @classmethod
+    def scripted(cls, t0_s: float, steps: list[tuple[float, float]], **kw: object) -> Belt:
+        """A belt following a script of (t_rel_s, speed_mm_s): from t0_s + t_rel_s ramp to speed_mm_s.
+
+        A step may carry a third element, its ramp_s. Unless speed_mm_s is given in kw, a first step at
+        t_rel_s <= 0 sets the initial speed directly (the belt is already at that speed at t0_s).
+        """
+        steps = [tuple(s) for s in steps]
+        for k, s in enumerate(steps):
+            if len(s) not in (2, 3):
+                raise BeltError(f"scripted: step {k} must be (t_rel_s, speed_mm_s[, ramp_s]), got {s!r}")
+        if "speed_mm_s" not in kw and steps and steps[0][0] <= 0:
+            kw["speed_mm_s"] = float(steps[0][1])
+            steps = steps[1:] if steps[0][0] == 0 else steps
+        belt = cls(t0_s, **kw)  # type: ignore[arg-type]
+        for s in steps:
+            ramp = float(s[2]) if len(s) == 3 and s[2] is not None else None
+            belt.set_speed(t0_s + float(s[0]), float(s[1]), ramp_s=ramp)
+        return belt
+
+    # ---- queries --------------------------------------------------------------------------------------
+
+    def position_mm(self, t_s: float | np.ndarray) -> float | np.ndarray:
+        """Belt position (mm) at host time(s) t_s: exact integral of speed_mm_s from t0_s."""
+        scalar = np.ndim(t_s) == 0
+        tau = np.atleast_1d(np.asarray(t_s, dtype=np.float64)) - self.t0_s
+        t_k, v_k, s_k, p_k = self._knots
+        idx, slope = self._segment(tau, t_k, s_k)
+        out = p_k[idx] + self._segment_integral(t_k[idx], v_k[idx], slope, tau)
+        return float(out[0]) if scalar else out
+
+    def speed_mm_s(self, t_s: float | np.ndarray) -> float | np.ndarray:
+        """Actual belt speed (mm/s) at host time(s) t_s, variation included."""
+        scalar = np.ndim(t_s) == 0
+        tau = np.atleast_1d(np.asarray(t_s, dtype=np.float64)) - self.t0_s
+        out = self._nominal(tau) * (1.0 + self.variation * self._noise(tau))
+        return float(out[0]) if scalar else out
+
+    def nominal_speed_mm_s(self, t_s: float | np.ndarray) -> float | np.ndarray:
+        """Commanded (ramped) speed without the random variation."""
+        scalar = np.ndim(t_s) == 0
+        tau = np.atleast_1d(np.asarray(t_s, dtype=np.float64)) - self.t0_s
+        out = self._nominal(tau)
+        return float(out[0]) if scalar else out
+
+    def noise(self, t_s: float | np.ndarray) -> float | np.ndarray:
+        """The normalised variation signal in [-1, 1] (speed = nominal * (1 + variation * noise))."""
+        scalar = np.ndim(t_s) == 0
+        tau = np.atleast_1d(np.asarray(t_s, dtype=np.float64)) - self.t0_s
+        out = self._noise(tau)
+        return float(out[0]) if scalar else out
+
+    def knots(self) -> list[tuple[float, float]]:
+        """The nominal speed's knots (host t_s, speed_mm_s); linear between, constant outside."""
+        t_k, v_k = self._knots[0], self._knots[1]
+        return [(float(t) + self.t0_s, float(v)) for t, v in zip(t_k, v_k, strict=True)]
+
+    # ---- internals ------------------------------------------------------------------------------------
+
+    def _build_knots(self, times: list[float], speeds: list[float]) -> tuple[np.ndarray, ...]:
+        t_k = np.asarray(times, dtype=np.float64)
+        v_k = np.asarray(speeds, dtype=np.float64)
+        dt = np.diff(t_k)
+        dv = np.diff(v_k)
+        s_k = np.zeros_like(t_k)
+        # A zero-length segment is a speed step: no slope, no distance.
+        s_k[:-1] = np.divide(dv, dt, out=np.zeros_like(dv), where=dt > 0)
+        seg = self._segment_integral(t_k[:-1], v_k[:-1], s_k[:-1], t_k[1:])
+        p_k = np.concatenate(([0.0], np.cumsum(seg)))
+        return (t_k, v_k, s_k, p_k)
+
+    @staticmethod
+    def _segment(tau: np.ndarray, t_k: np.ndarray, s_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.searchsorted(t_k, tau, side="right") - 1
+        before = idx < 0
+        idx = np.maximum(idx, 0)
+        slope = np.where(before, 0.0, s_k[idx])  # before t0_s: constant initial speed
+        return idx, slope
+
+    def _nominal(self, tau: np.ndarray) -> np.ndarray:
+        t_k, v_k, s_k, _ = self._knots
+        idx, slope = self._segment(tau, t_k, s_k)
+        return v_k[idx] + slope * (tau - t_k[idx])
+
+    def _noise(self, tau: np.ndarray) -> np.ndarray:
+        if self.variation == 0.0:
+            return np.zeros_like(tau)
+        ph = tau[:, None] * self._w[None, :] + self._phi[None, :]
+        return np.sin(ph) @ self._amp
+
+    def _segment_integral(
+        self, t_a: np.ndarray, v_a: np.ndarray, slope: np.ndarray, tau: np.ndarray
+    ) -> np.ndarray:
+        """Integral from t_a to tau of (v_a + slope*(s - t_a)) * (1 + variation*noise(s)) ds, closed form."""
+        d = tau - t_a
+        out = v_a * d + 0.5 * slope * d * d
+        if self.variation == 0.0 or d.size == 0:
+            return out
+        w = self._w[None, :]
+        ph0 = t_a[:, None] * w + self._phi[None, :]
+        ph1 = tau[:, None] * w + self._phi[None, :]
+        c0, c1 = np.cos(ph0), np.cos(ph1)
+        s0, s1 = np.sin(ph0), np.sin(ph1)
+        # int (v + s*u) sin(w(t_a+u)+phi) du from 0 to d
+        term = v_a[:, None] * (c0 - c1) / w + slope[:, None] * (-d[:, None] * c1 / w + (s1 - s0) / (w * w))
+        return out + self.variation * (term @ self._amp)
+
+
+def _check_speed(speed_mm_s: float, what: str) -> None:
+    if not (math.isfinite(speed_mm_s) and abs(speed_mm_s) <= MAX_SPEED_MM_S):
+        raise BeltError(f"{what} must be finite and within +-{MAX_SPEED_MM_S} mm/s, got {speed_mm_s!r}")

@@ -1,0 +1,209 @@
+# Cuts the continuous stream of belt rows into item scans by height above the belt.
+"""Item segmentation.
+
+A row is *occupied* when at least ``min_pixels`` of its pixels stand more than ``height_threshold_mm`` above
+the belt, *blank* when it is not occupied and at least ``min_valid_fraction`` of it has data (we see bare
+belt), and *unknown* otherwise (a dark or transparent item, a shadow, a run of dropped profiles): unknown
+rows neither start an item nor count towards the gap that ends one. The default (90 % valid) assumes the
+bare belt returns nearly everywhere; for a belt that does not, lower it. An item (a substrate and whatever
+lies on it) runs from ``margin_mm`` before its first occupied row to ``margin_mm`` after its last; blank gaps
+up to ``merge_gap_mm`` inside it are kept. Blobs with less than ``min_area_mm2`` above the threshold, or
+shorter than ``min_length_mm``, are not food and are discarded. An item longer than ``max_length_mm`` is cut
+there, flagged ``truncated``, and the rest continues as a new item flagged ``continued``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numba
+import numpy as np
+
+from appliance.errors import AcquisitionError
+from appliance.scanfile import Scan
+
+ROW_BLANK, ROW_OCCUPIED, ROW_UNKNOWN = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class RowBlock:
+    """Consecutive belt rows: row ``first_row + k`` lies at belt position ``(first_row + k) * pitch_mm``."""
+
+    first_row: int
+    range_mm: np.ndarray  # float32 [n, n_cols]
+
+
+@dataclass(frozen=True)
+class SegmenterParams:
+    height_threshold_mm: float = 2.0
+    min_pixels: int = 3
+    min_valid_fraction: float = 0.9
+    margin_mm: float = 5.0
+    merge_gap_mm: float = 6.0
+    min_area_mm2: float = 50.0
+    min_length_mm: float = 4.0
+    max_length_mm: float = 400.0
+
+    def __post_init__(self) -> None:
+        for name in ("height_threshold_mm", "margin_mm", "merge_gap_mm", "min_area_mm2", "min_length_mm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise AcquisitionError(f"segmenter: {name} must be a non-negative number, got {v!r}")
+        if self.min_pixels < 1 or not 0.0 <= self.min_valid_fraction <= 1.0:
+            raise AcquisitionError(
+                f"segmenter: min_pixels must be >= 1 and min_valid_fraction in [0, 1], got "
+                f"{self.min_pixels}, {self.min_valid_fraction}")
+        if not self.max_length_mm > 2 * self.margin_mm:
+            raise AcquisitionError(
+                f"segmenter: max_length_mm ({self.max_length_mm}) must exceed twice margin_mm "
+                f"({self.margin_mm})")
+
+
+@numba.njit(cache=True)
+def _classify_rows(rows, threshold_mm, min_pixels, min_valid):
+    """Per row: class (blank/occupied/unknown) and the number of pixels above the threshold."""
+    n, nc = rows.shape
+    cls = np.empty(n, dtype=np.int8)
+    above = np.empty(n, dtype=np.int32)
+    for i in range(n):
+        a = 0
+        v = 0
+        for j in range(nc):
+            h = rows[i, j]
+            if h == h:
+                v += 1
+                if h > threshold_mm:
+                    a += 1
+        above[i] = a
+        if a >= min_pixels:
+            cls[i] = 1
+        elif v >= min_valid:
+            cls[i] = 0
+        else:
+            cls[i] = 2
+    return cls, above
+
+
+class ItemSegmenter:
+    """Feed RowBlocks in stream order with push(); it returns the finished item scans (scanner frame)."""
+
+    def __init__(self, n_cols: int, pitch_mm: float, y_pitch_mm: float,
+                 params: SegmenterParams | None = None, *, stats: Any = None) -> None:
+        self.params = params or SegmenterParams()
+        self.n_cols = int(n_cols)
+        self.pitch_mm = float(pitch_mm)
+        self.y_pitch_mm = float(y_pitch_mm)
+        self.stats = stats  # an AcquisitionStats (items_discarded / items_truncated are counted there)
+        p = self.params
+        self._margin_rows = round(p.margin_mm / self.pitch_mm)
+        self._merge_rows = round(p.merge_gap_mm / self.pitch_mm)
+        self._max_rows = max(int(p.max_length_mm / self.pitch_mm), 2 * self._margin_rows + 1)
+        self._min_valid = math.ceil(p.min_valid_fraction * self.n_cols)
+        self._idle: deque[np.ndarray] = deque(maxlen=max(self._margin_rows, 1))
+        self._next_row: int | None = None  # index of the next row expected
+        self._active = False
+        self._rows: list[np.ndarray] = []
+        self._start = 0  # row index of _rows[0]
+        self._first_occ = 0
+        self._last_occ = 0
+        self._blank_run = 0
+        self._area_px = 0
+        self._continued = False
+        self.items_seen = 0
+
+    def push(self, block: RowBlock) -> list[Scan]:
+        rows = block.range_mm
+        if rows.ndim != 2 or rows.shape[1] != self.n_cols:
+            raise AcquisitionError(f"segmenter: rows must be [n, {self.n_cols}], got {rows.shape}")
+        # Not contiguous (should not happen with one resampler): close what we have, start afresh.
+        gap = self._next_row is not None and block.first_row != self._next_row
+        items = self.flush() if gap else []
+        cls, above = _classify_rows(rows, self.params.height_threshold_mm, self.params.min_pixels,
+                                    self._min_valid)
+        m = block.first_row
+        for k in range(rows.shape[0]):
+            c = cls[k]
+            row = rows[k]
+            if not self._active:
+                if c == ROW_OCCUPIED:
+                    self._begin(m - len(self._idle) if self._margin_rows else m, list(self._idle), m)
+                    self._idle.clear()
+                    self._add(row, m, c, int(above[k]))
+                elif self._margin_rows:
+                    self._idle.append(row)
+            else:
+                self._add(row, m, c, int(above[k]))
+                if (self._blank_run > self._merge_rows and m >= self._last_occ + self._margin_rows):
+                    items.extend(self._finish(truncated=False))
+                elif m - self._start + 1 >= self._max_rows:
+                    items.extend(self._finish(truncated=True))
+                    # the rest of the item continues right after the cut, without a margin
+                    self._begin(m + 1, [], None)
+                    self._continued = True
+            m += 1
+        self._next_row = m
+        return items
+
+    def flush(self) -> list[Scan]:
+        """End of stream: finish an item in progress (its trailing margin may be short)."""
+        items: list[Scan] = []
+        if self._active:
+            items.extend(self._finish(truncated=False))
+        self._idle.clear()
+        self._next_row = None
+        return items
+
+    def _begin(self, start: int, rows: list[np.ndarray], first_occ: int | None) -> None:
+        self._active = True
+        self._rows = rows
+        self._start = start
+        self._first_occ = first_occ if first_occ is not None else -1
+        self._last_occ = first_occ if first_occ is not None else start - 1
+        self._blank_run = 0
+        self._area_px = 0
+        self._continued = False
+
+    def _add(self, row: np.ndarray, m: int, c: int, above: int) -> None:
+        self._rows.append(row)
+        if c == ROW_OCCUPIED:
+            if self._first_occ < 0:
+                self._first_occ = m
+            self._last_occ = m
+            self._blank_run = 0
+            self._area_px += above
+        elif c == ROW_BLANK:
+            self._blank_run += 1
+
+    def _finish(self, *, truncated: bool) -> list[Scan]:
+        self._active = False
+        if truncated:
+            keep = len(self._rows)
+        else:
+            keep = min(len(self._rows), self._last_occ + self._margin_rows - self._start + 1)
+        rows, rest = self._rows[:keep], self._rows[keep:]
+        self._rows = []
+        if self._margin_rows:
+            for r in rest[-self._margin_rows:]:
+                self._idle.append(r)
+        area_mm2 = self._area_px * self.pitch_mm * self.y_pitch_mm
+        length_mm = (self._last_occ - self._first_occ + 1) * self.pitch_mm if self._first_occ >= 0 else 0.0
+        if not truncated and not self._continued and (
+                area_mm2 < self.params.min_area_mm2 or length_mm < self.params.min_length_mm):
+            if self.stats is not None:
+                self.stats.items_discarded += 1
+            return []
+        if truncated and self.stats is not None:
+            self.stats.items_truncated += 1
+        self.items_seen += 1
+        meta = {
+            "frame": "scanner",
+            "repaired": False,
+            "belt_x0_mm": self._start * self.pitch_mm,
+            "item_index": self.items_seen,
+            "truncated": bool(truncated),
+            "continued": bool(self._continued),
+        }
+        return [Scan(np.stack(rows).astype(np.float32, copy=False), self.pitch_mm, self.y_pitch_mm, meta)]

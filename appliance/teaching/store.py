@@ -1,0 +1,312 @@
+# The template store on local flash: one checksummed, compressed file per product, written atomically.
+"""Template files.
+
+``<state dir>/templates/<product>.template.npz``: a compressed numpy archive (never pickled) holding
+
+- ``kind`` = "appliance-template" (so a foreign .npz is recognised), ``format_version`` (int),
+  ``product`` (the label), ``checksum`` (SHA-256 hex over the canonical bytes of every other member:
+  for each key in sorted order, the key, dtype, shape and C-order bytes);
+- the template's arrays (see ``FIELDS``).
+
+Writes go through appliance.atomic.atomic_write with keep_previous=True, so the version being replaced stays
+as ``<file>.prev`` for rollback. Loading refuses anything unexpected with one TemplateError naming the file
+and the problem; it never falls back to ``.prev`` on its own.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import zipfile
+import zlib
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+
+from appliance.atomic import PREVIOUS_SUFFIX, atomic_write
+from appliance.errors import TemplateError
+from appliance.teaching.template import LearnedComponent, StageTemplate, Template
+
+KIND = "appliance-template"
+FORMAT_VERSION = 1
+SUFFIX = ".template.npz"
+SUBDIR = "templates"
+LABEL_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+MAX_TEMPLATE_FILE_BYTES = 256 * 1024 * 1024
+MAX_PIXELS = 16_000_000          # per image: a 2 m x 2 m substrate at 0.5 mm
+MAX_STAGES = 64
+DEFAULT_STATE_DIR = "state"
+
+# key -> (dtype kind or exact dtype, ndim); shapes are cross-checked in _validate_shapes.
+FIELDS: dict[str, tuple[str, int]] = {
+    "kind": ("U", 0),
+    "format_version": ("i", 0),
+    "product": ("U", 0),
+    "checksum": ("U", 0),
+    "pitch_mm": ("f8", 0),
+    "substrate_mm": ("f4", 2),
+    "substrate_mask": ("b1", 2),
+    "substrate_origin_mm": ("f8", 1),
+    "stage_holes": ("b1", 3),
+    "stage_diff_mm": ("f4", 3),
+    "stage_placements": ("f8", 2),     # [n, 3]: x_mm, y_mm, theta_deg
+    "stage_fit": ("f8", 2),            # [n, 4]: scale, residual_frac, threshold_mm, noise_mm
+    "component_mask": ("b1", 2),
+    "component_origin_mm": ("f8", 1),
+    "component_ref_mm": ("f8", 1),
+    "component_symmetry": ("i", 0),
+    "component_orientation_deg": ("f8", 0),
+    "component_thickness_mm": ("f8", 0),
+    "method": ("U", 0),
+    "created_unix_s": ("f8", 0),
+    "source_json": ("U", 0),
+}
+
+
+def default_state_dir() -> Path:
+    """$STATE_DIRECTORY (systemd's StateDirectory=; the first if several) or ./state."""
+    env = os.environ.get("STATE_DIRECTORY", "")
+    first = env.split(":")[0].strip()
+    return Path(first) if first else Path(DEFAULT_STATE_DIR)
+
+
+def check_label(product: str) -> str:
+    if not isinstance(product, str) or not LABEL_RE.fullmatch(product):
+        raise TemplateError(f"invalid product label {product!r}: use 1 to 64 of A-Z a-z 0-9 _ . -")
+    if product in (".", ".."):
+        raise TemplateError(f"invalid product label {product!r}")
+    return product
+
+
+def checksum(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        if key == "checksum":
+            continue
+        a = np.ascontiguousarray(arrays[key])
+        h.update(key.encode() + b"\0" + a.dtype.str.encode() + b"\0" + repr(a.shape).encode() + b"\0")
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def to_arrays(t: Template) -> dict[str, np.ndarray]:
+    c = t.component
+    arrays: dict[str, np.ndarray] = {
+        "kind": np.str_(KIND),
+        "format_version": np.int64(FORMAT_VERSION),
+        "product": np.str_(t.product),
+        "pitch_mm": np.float64(t.pitch_mm),
+        "substrate_mm": np.ascontiguousarray(t.substrate_mm, np.float32),
+        "substrate_mask": np.ascontiguousarray(t.substrate_mask, np.bool_),
+        "substrate_origin_mm": np.asarray(t.substrate_origin_mm, np.float64),
+        "stage_holes": np.stack([s.hole for s in t.stages]).astype(np.bool_),
+        "stage_diff_mm": np.stack([s.diff_mm for s in t.stages]).astype(np.float32),
+        "stage_placements": np.array([[s.x_mm, s.y_mm, s.theta_deg] for s in t.stages], np.float64),
+        "stage_fit": np.array([[s.scale, s.residual_frac, s.threshold_mm, s.noise_mm] for s in t.stages],
+                              np.float64),
+        "component_mask": np.ascontiguousarray(c.mask, np.bool_),
+        "component_origin_mm": np.asarray(c.origin_mm, np.float64),
+        "component_ref_mm": np.asarray(c.ref_xy_mm, np.float64),
+        "component_symmetry": np.int64(c.symmetry),
+        "component_orientation_deg": np.float64(c.orientation_deg),
+        "component_thickness_mm": np.float64(c.thickness_mm),
+        "method": np.str_(t.method),
+        "created_unix_s": np.float64(t.created_unix_s),
+        "source_json": np.str_(json.dumps(t.source, sort_keys=True, default=str)),
+    }
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    arrays["checksum"] = np.asarray(np.str_(checksum(arrays)))
+    return arrays
+
+
+def write_arrays(fh: BinaryIO, arrays: dict[str, np.ndarray]) -> None:
+    np.savez_compressed(fh, **arrays)
+
+
+def _dtype_ok(a: np.ndarray, spec: str) -> bool:
+    if len(spec) == 1:
+        return a.dtype.kind == spec
+    return a.dtype == np.dtype(spec)
+
+
+def _validate_shapes(a: dict[str, np.ndarray]) -> str | None:
+    shape = a["substrate_mm"].shape
+    n = a["stage_holes"].shape[0]
+    if not 1 <= shape[0] * shape[1] <= MAX_PIXELS:
+        return f"substrate image of shape {shape} is empty or larger than {MAX_PIXELS} pixels"
+    if not 1 <= n <= MAX_STAGES:
+        return f"{n} stages (1 to {MAX_STAGES} allowed)"
+    expected = {
+        "substrate_mask": shape, "substrate_origin_mm": (2,), "stage_holes": (n, *shape),
+        "stage_diff_mm": (n, *shape), "stage_placements": (n, 3), "stage_fit": (n, 4),
+        "component_origin_mm": (2,), "component_ref_mm": (2,),
+    }
+    for key, want in expected.items():
+        if a[key].shape != want:
+            return f"key {key!r} has shape {a[key].shape}, expected {want}"
+    cm = a["component_mask"].shape
+    if not 1 <= cm[0] * cm[1] <= MAX_PIXELS:
+        return f"component mask of shape {cm} is empty or too large"
+    return None
+
+
+def from_arrays(a: dict[str, np.ndarray], where: str) -> Template:
+    """Validated arrays -> Template (raises TemplateError naming ``where``)."""
+    try:
+        source = json.loads(str(a["source_json"]))
+    except json.JSONDecodeError as exc:
+        raise TemplateError(f"{where}: corrupt template: source_json is not JSON ({exc})") from exc
+    pitch = float(a["pitch_mm"])
+    holes, diffs = a["stage_holes"], a["stage_diff_mm"]
+    stages = tuple(
+        StageTemplate(hole=holes[k].copy(), diff_mm=diffs[k].copy(), x_mm=float(p[0]), y_mm=float(p[1]),
+                      theta_deg=float(p[2]), scale=float(f[0]), residual_frac=float(f[1]),
+                      threshold_mm=float(f[2]), noise_mm=float(f[3]))
+        for k, (p, f) in enumerate(zip(a["stage_placements"], a["stage_fit"], strict=True)))
+    comp = LearnedComponent(
+        mask=a["component_mask"].copy(), pitch_mm=pitch,
+        origin_mm=tuple(float(v) for v in a["component_origin_mm"]),  # type: ignore[arg-type]
+        ref_xy_mm=tuple(float(v) for v in a["component_ref_mm"]),  # type: ignore[arg-type]
+        symmetry=int(a["component_symmetry"]), orientation_deg=float(a["component_orientation_deg"]),
+        thickness_mm=float(a["component_thickness_mm"]))
+    try:
+        return Template(product=str(a["product"]), pitch_mm=pitch, substrate_mm=a["substrate_mm"].copy(),
+                        substrate_mask=a["substrate_mask"].copy(),
+                        substrate_origin_mm=tuple(float(v) for v in a["substrate_origin_mm"]),  # type: ignore
+                        stages=stages, component=comp, method=str(a["method"]),
+                        created_unix_s=float(a["created_unix_s"]), source=source)
+    except TemplateError as exc:
+        raise TemplateError(f"{where}: {exc}") from exc
+
+
+def read_template_file(path: Path, product: str | None = None) -> Template:
+    """Read and fully validate one template file."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise TemplateError(f"{path}: no such template file") from None
+    except OSError as exc:
+        raise TemplateError(f"{path}: cannot read template: {exc.strerror or exc}") from exc
+    if size > MAX_TEMPLATE_FILE_BYTES:
+        raise TemplateError(f"{path}: file is {size} bytes, more than the limit of {MAX_TEMPLATE_FILE_BYTES}")
+    try:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise TemplateError(f"{path}: not a template (a bare .npy array, not an .npz archive)")
+        with loaded as npz:
+            keys = set(npz.files)
+            if "kind" not in keys or npz["kind"].dtype.kind != "U" or str(npz["kind"]) != KIND:
+                raise TemplateError(f"{path}: not a template (foreign file: no kind = {KIND!r})")
+            version = npz["format_version"] if "format_version" in keys else None
+            if version is None or version.shape != () or version.dtype.kind not in "iu":
+                raise TemplateError(f"{path}: corrupt template: format_version missing or not an integer")
+            if int(version) > FORMAT_VERSION:
+                raise TemplateError(f"{path}: written by a newer version (template format {int(version)}; "
+                                    f"this software reads up to {FORMAT_VERSION})")
+            if int(version) < 1:
+                raise TemplateError(f"{path}: corrupt template: format_version {int(version)}")
+            missing = sorted(set(FIELDS) - keys)
+            extra = sorted(keys - set(FIELDS))
+            if missing:
+                raise TemplateError(f"{path}: corrupt template: missing key(s) {', '.join(missing)}")
+            if extra:
+                raise TemplateError(f"{path}: corrupt template: unexpected key(s) {', '.join(extra)}")
+            arrays = {k: npz[k] for k in FIELDS}
+    except TemplateError:
+        raise
+    except ValueError as exc:
+        # numpy raises ValueError for object arrays under allow_pickle=False, and for damaged headers.
+        raise TemplateError(f"{path}: corrupt template (refused: {exc})") from exc
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError) as exc:
+        raise TemplateError(f"{path}: corrupt template (not a readable archive: {type(exc).__name__}: "
+                            f"{exc})") from exc
+    for key, (spec, ndim) in FIELDS.items():
+        a = arrays[key]
+        if a.ndim != ndim or not _dtype_ok(a, spec):
+            raise TemplateError(f"{path}: corrupt template: key {key!r} is {a.dtype} with {a.ndim} "
+                                f"dimension(s), expected {spec} with {ndim}")
+    if str(arrays["checksum"]) != checksum(arrays):
+        raise TemplateError(f"{path}: corrupt template: checksum mismatch (the file was damaged or edited)")
+    problem = _validate_shapes(arrays)
+    if problem:
+        raise TemplateError(f"{path}: corrupt template: {problem}")
+    if product is not None and str(arrays["product"]) != product:
+        raise TemplateError(f"{path}: holds product {str(arrays['product'])!r}, not {product!r}")
+    return from_arrays(arrays, str(path))
+
+
+class TemplateStore:
+    """Templates of every taught product in one state directory."""
+
+    def __init__(self, state_dir: str | os.PathLike[str] | None = None):
+        base = Path(state_dir) if state_dir is not None else default_state_dir()
+        self.directory = base / SUBDIR
+
+    def path_for(self, product: str) -> Path:
+        return self.directory / f"{check_label(product)}{SUFFIX}"
+
+    def previous_path_for(self, product: str) -> Path:
+        p = self.path_for(product)
+        return p.with_name(p.name + PREVIOUS_SUFFIX)
+
+    def products(self) -> list[str]:
+        if not self.directory.is_dir():
+            return []
+        names = [p.name[: -len(SUFFIX)] for p in self.directory.iterdir()
+                 if p.name.endswith(SUFFIX) and not p.name.startswith(".")]
+        return sorted(n for n in names if LABEL_RE.fullmatch(n))
+
+    def exists(self, product: str) -> bool:
+        return self.path_for(product).is_file()
+
+    def save(self, template: Template) -> Path:
+        """Write the product's template atomically and durably; the version it replaces becomes .prev."""
+        arrays = to_arrays(template)
+        path = self.path_for(template.product)
+        try:
+            return atomic_write(path, lambda fh: write_arrays(fh, arrays), keep_previous=True)
+        except OSError as exc:
+            raise TemplateError(f"{path}: cannot write template: {exc.strerror or exc}") from exc
+
+    def load(self, product: str, *, allow_previous: bool = False) -> Template:
+        """The product's template. A damaged file is an error even when ``.prev`` exists (the message says
+        so); ``allow_previous=True`` then loads the previous version instead."""
+        return self.load_with_path(product, allow_previous=allow_previous)[0]
+
+    def load_with_path(self, product: str, *, allow_previous: bool = False) -> tuple[Template, Path]:
+        path = self.path_for(product)
+        prev = self.previous_path_for(product)
+        if not path.exists() and not prev.exists():
+            raise TemplateError(f"unknown product {product!r}: no template {path} (teach it first)")
+        try:
+            if not path.exists():
+                raise TemplateError(f"unknown product {product!r}: no template {path}")
+            return read_template_file(path, product), path
+        except TemplateError as exc:
+            if not prev.exists():
+                raise
+            if not allow_previous:
+                raise TemplateError(f"{exc} (the previous version {prev.name} exists and was not used: "
+                                    f"roll back to it, or load it explicitly)") from exc
+            try:
+                return read_template_file(prev, product), prev
+            except TemplateError as exc2:
+                raise TemplateError(f"{exc}; and the previous version is unusable too: {exc2}") from exc2
+
+    def rollback(self, product: str) -> Path:
+        """Make the previous version current (the current one becomes .prev, so this can be undone)."""
+        path = self.path_for(product)
+        prev = self.previous_path_for(product)
+        if not prev.exists():
+            raise TemplateError(f"{product!r}: no previous template {prev} to roll back to")
+        read_template_file(prev, product)  # never roll back to something that does not load
+        data = prev.read_bytes()
+        try:
+            if path.exists():
+                return atomic_write(path, lambda fh: fh.write(data), keep_previous=True)
+            return atomic_write(path, lambda fh: fh.write(data))
+        except OSError as exc:
+            raise TemplateError(f"{path}: cannot roll back: {exc.strerror or exc}") from exc

@@ -1,0 +1,741 @@
+# CiA 406 conveyor encoder driver on python-can (asyncio): node bring-up, unwrapped positions, supervision.
+"""CanEncoder: follows a CANopen CiA 406 encoder's TPDO1 position and hands out continuous EncoderSamples.
+
+Receive path: a can.Notifier reader thread hands each frame to the event loop (call_soon_threadsafe), where
+`_on_frame` decodes it. Nothing else touches the bus from another thread, and nothing here blocks the loop:
+stopping the notifier and closing the bus run in the default executor.
+
+Bring-up: NMT enter pre-operational -> SDO write 1017h (optional) and 6200h cyclic timer -> SDO read 6002h
+total measuring range (unless given) -> NMT start; start() returns once the first position has arrived.
+
+Faults (see `EncoderFault` subclasses below) are delivered in band: each `samples()` stream raises the fault
+at the point of the sample stream where it happened, and can be iterated again afterwards. Samples on both
+sides of a fault are still continuous counts, but the positions across the gap are untrusted (after a node
+reset or a reconnect they are extrapolated at the last speed, see unwrap.py). The same faults are counted in
+`stats`, kept in `recent_faults`, and the conditions still present are in `active_faults`.
+
+- stale:      no position for stale_periods * cycle_ms; cleared by the next position.
+- heartbeat:  no heartbeat for heartbeat_timeout_s; cleared by the next heartbeat.
+- node_reset: boot-up heartbeat, or the node left operational on its own; the driver re-runs the bring-up
+              (retrying every BRINGUP_RETRY_S) and re-bases the unwrapping so the count does not jump.
+- rx:         the notifier's reader thread died (bus raised in recv), or no frame at all arrived for
+              RX_WATCHDOG_TIMEOUT_S (a hung reader cannot be told apart from a silent bus, and reopening
+              a healthy bus is harmless); the bus is re-opened with exponential back-off and the node
+              re-started.
+
+Malformed frames (wrong DLC, bad SDO, unknown state) and frames on unknown COB-IDs are logged and counted in
+`stats`, never fatal.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import structlog
+
+from firmware_io.encoder import cia406
+from firmware_io.encoder.base import EncoderSample
+from firmware_io.encoder.unwrap import Unwrapper
+from firmware_io.errors import (
+    DeviceError,
+    DeviceInitError,
+    DeviceOperationError,
+    DeviceTimeoutError,
+    EncoderFault,
+    FrameError,
+)
+
+log = structlog.get_logger(__name__)
+
+# Log each of the first N malformed frames of a kind, then one in MALFORMED_LOG_EVERY (a babbling node).
+MALFORMED_LOG_FIRST = 10
+MALFORMED_LOG_EVERY = 1000
+
+
+class SdoAbortError(DeviceOperationError):
+    """The encoder aborted an SDO transfer."""
+
+    def __init__(self, message: str, *, abort_code: int) -> None:
+        super().__init__(message)
+        self.abort_code = abort_code
+
+
+class _EncoderFaultBase(EncoderFault):
+    kind = "fault"
+
+    def __init__(self, message: str, *, t_s: float, last_good_t_s: float | None) -> None:
+        super().__init__(message)
+        self.t_s = t_s  # host time the fault was detected
+        self.last_good_t_s = last_good_t_s  # t_s of the last sample before the gap (None: no sample yet)
+
+
+class StaleEncoderFault(_EncoderFaultBase):
+    kind = "stale"
+
+
+class HeartbeatFault(_EncoderFaultBase):
+    kind = "heartbeat"
+
+
+class NodeResetFault(_EncoderFaultBase):
+    kind = "node_reset"
+
+
+class ReceivePathFault(_EncoderFaultBase):
+    kind = "rx"
+
+
+_FAULT_CLASSES: dict[str, type[_EncoderFaultBase]] = {
+    cls.kind: cls for cls in (StaleEncoderFault, HeartbeatFault, NodeResetFault, ReceivePathFault)
+}
+
+
+@dataclass(frozen=True, slots=True)
+class FaultRecord:
+    kind: str
+    message: str
+    t_s: float
+    last_good_t_s: float | None
+
+    def to_exception(self) -> _EncoderFaultBase:
+        return _FAULT_CLASSES[self.kind](self.message, t_s=self.t_s, last_good_t_s=self.last_good_t_s)
+
+
+class SampleStream:
+    """One subscriber's bounded stream of samples, with faults in band.
+
+    Overflow policy: when the consumer falls `maxsize` items behind, the OLDEST item is dropped and counted
+    in `dropped` (and the driver's stats["samples_dropped"]); a fault that would be dropped is kept aside and
+    raised before the remaining samples, so a slow consumer still learns that a gap happened.
+    """
+
+    def __init__(self, driver: CanEncoder, maxsize: int, raise_faults: bool) -> None:
+        if maxsize < 1:
+            raise ValueError(f"sample stream maxsize must be >= 1, got {maxsize}")
+        self._driver = driver
+        self._queue: asyncio.Queue[EncoderSample | FaultRecord | None] = asyncio.Queue(maxsize)
+        self._raise_faults = raise_faults
+        self._kept_fault: FaultRecord | None = None
+        self._closed = False
+        self.dropped = 0
+
+    def _put(self, item: EncoderSample | FaultRecord | None) -> None:
+        if isinstance(item, FaultRecord) and not self._raise_faults:
+            return
+        while True:
+            try:
+                self._queue.put_nowait(item)
+                return
+            except asyncio.QueueFull:
+                oldest = self._queue.get_nowait()
+                if isinstance(oldest, FaultRecord):
+                    self._kept_fault = self._kept_fault or oldest
+                else:
+                    self.dropped += 1
+                    self._driver._stats["samples_dropped"] += 1
+
+    def close(self) -> None:
+        """Unsubscribe; iteration ends after what is already queued."""
+        if not self._closed:
+            self._closed = True
+            self._driver._unsubscribe(self)
+            self._put(None)
+
+    def __aiter__(self) -> SampleStream:
+        return self
+
+    async def __anext__(self) -> EncoderSample:
+        if self._kept_fault is not None:
+            fault, self._kept_fault = self._kept_fault, None
+            raise fault.to_exception()
+        item = await self._queue.get()
+        if item is None:
+            self._queue.put_nowait(None)  # stay ended for later calls
+            raise StopAsyncIteration
+        if isinstance(item, FaultRecord):
+            raise item.to_exception()
+        return item
+
+    async def __aenter__(self) -> SampleStream:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _RxListener(can.Listener):
+    """Runs in the event loop (the Notifier was given the loop); tagged with a generation so frames from a
+    replaced notifier are ignored."""
+
+    def __init__(self, driver: CanEncoder, generation: int) -> None:
+        self._driver = driver
+        self._generation = generation
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._driver._on_frame(msg, self._generation)
+
+    def on_error(self, exc: Exception) -> None:
+        self._driver._on_rx_error(exc, self._generation)
+
+    def stop(self) -> None:
+        pass
+
+
+class CanEncoder:
+    # Timeouts, retries and back-off (s unless noted); class attributes so tests can shrink them.
+    SDO_TIMEOUT_S = 0.3  # per SDO request
+    SDO_RETRIES = 2  # extra attempts after the first
+    FIRST_POSITION_TIMEOUT_S = 1.0  # start(): from NMT start to the first TPDO1
+    BRINGUP_RETRY_S = 0.2  # between failed node re-starts after a reset or reconnect
+    NOTIFIER_POLL_S = 0.05  # reader thread's recv timeout; bounds how long stopping it takes
+    NOTIFIER_STOP_TIMEOUT_S = 1.0
+    SEND_TIMEOUT_S = 0.005
+    RX_WATCHDOG_TIMEOUT_S = 1.0  # no frame of any kind for this long: receive path presumed dead
+    RECONNECT_BACKOFF_INITIAL_S = 0.1
+    RECONNECT_BACKOFF_MAX_S = 5.0
+    RECONNECT_BACKOFF_FACTOR = 2.0
+    SUPERVISION_MAX_SLEEP_S = 0.05  # the supervisor checks the reader thread at least this often
+    DEFAULT_HEARTBEAT_TIMEOUT_S = 0.5
+    SAMPLE_STREAM_MAXSIZE = 4096  # per subscriber: about 8 s at the default 2 ms cycle
+    RECENT_FAULTS_KEPT = 100
+
+    def __init__(
+        self,
+        channel: str,
+        interface: str = "virtual",
+        *,
+        node_id: int,
+        ticks_per_mm: float,
+        cycle_ms: int = 2,
+        stale_periods: int = 5,
+        heartbeat_timeout_s: float | None = DEFAULT_HEARTBEAT_TIMEOUT_S,
+        heartbeat_producer_ms: int | None = None,
+        measuring_range: int | None = None,
+        bus_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        """heartbeat_timeout_s None disables heartbeat supervision; heartbeat_producer_ms, if given, is
+        written to the node's 1017h at bring-up; measuring_range None reads 6002h from the node."""
+        self.node_id = cia406.check_node_id(node_id)
+        if not (isinstance(ticks_per_mm, (int, float)) and math.isfinite(ticks_per_mm) and ticks_per_mm > 0):
+            raise ValueError(f"ticks_per_mm must be a finite number > 0, got {ticks_per_mm!r}")
+        if not (isinstance(cycle_ms, int) and 1 <= cycle_ms <= 0xFFFF):
+            raise ValueError(f"cycle_ms (6200h, UNSIGNED16) must be an integer 1..65535, got {cycle_ms!r}")
+        if not (isinstance(stale_periods, int) and stale_periods >= 1):
+            raise ValueError(f"stale_periods must be an integer >= 1, got {stale_periods!r}")
+        if heartbeat_timeout_s is not None and not heartbeat_timeout_s > 0:
+            raise ValueError(f"heartbeat_timeout_s must be > 0 or None, got {heartbeat_timeout_s!r}")
+        if heartbeat_producer_ms is not None and not (
+            isinstance(heartbeat_producer_ms, int) and 0 <= heartbeat_producer_ms <= 0xFFFF
+        ):
+            raise ValueError(
+                f"heartbeat_producer_ms (1017h) must be 0..65535 or None, got {heartbeat_producer_ms!r}"
+            )
+        if measuring_range is not None and not (
+            isinstance(measuring_range, int) and 2 <= measuring_range <= 1 << 32
+        ):
+            raise ValueError(f"measuring_range must be an integer 2..2**32 or None, got {measuring_range!r}")
+        self.channel = channel
+        self.interface = interface
+        self.ticks_per_mm = float(ticks_per_mm)
+        self.cycle_ms = cycle_ms
+        self.stale_timeout_s = stale_periods * cycle_ms / 1000.0
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.heartbeat_producer_ms = heartbeat_producer_ms
+        self.measuring_range = measuring_range
+        self._bus_kwargs = dict(bus_kwargs or {})
+
+        self._cob_tpdo1 = cia406.tpdo1_cob_id(node_id)
+        self._cob_heartbeat = cia406.heartbeat_cob_id(node_id)
+        self._cob_sdo_response = cia406.sdo_response_cob_id(node_id)
+        self._cob_sdo_request = cia406.sdo_request_cob_id(node_id)
+
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._generation = 0
+        self._rx_error: Exception | None = None
+        self._running = False
+        self._stopped = False
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._recovery_task: asyncio.Task[None] | None = None
+        self._sdo_lock = asyncio.Lock()
+        self._sdo_pending: tuple[cia406.SdoKind, int, int, asyncio.Future[cia406.SdoFrame]] | None = None
+
+        self._unwrapper: Unwrapper | None = None
+        self._latest: EncoderSample | None = None
+        self._first_position = asyncio.Event()
+        self._subs: list[SampleStream] = []
+        self._node_state: cia406.NmtState | None = None
+        self._expect_operational = False  # set once NMT start is sent
+        self._operational_confirmed = False  # a position or operational heartbeat seen since NMT start
+        self._bringup_invalidated = False  # boot-up seen while a bring-up was running: run it again
+        self._initial_bringup_done = False
+        self._last_frame_mono = 0.0
+        self._last_position_mono = 0.0
+        self._last_heartbeat_mono = 0.0
+        self._reconnect_backoff_s = self.RECONNECT_BACKOFF_INITIAL_S
+        self._active_faults: set[str] = set()
+        self.recent_faults: deque[FaultRecord] = deque(maxlen=self.RECENT_FAULTS_KEPT)
+        self._stats: dict[str, int] = dict.fromkeys(
+            (
+                "frames", "positions", "heartbeats", "sdo_responses", "unknown_cob_id", "error_frames",
+                "malformed_position", "malformed_heartbeat", "malformed_sdo", "unexpected_sdo",
+                "position_out_of_range", "positions_before_range", "handler_errors", "sdo_timeouts",
+                "samples_dropped", "faults_stale", "faults_heartbeat", "faults_node_reset", "faults_rx",
+                "reconnects", "reconnect_failures", "bringups", "bringup_failures",
+            ),
+            0,
+        )  # fmt: skip
+
+    # ----------------------------------------------------------------------------------------- public API
+
+    @property
+    def latest(self) -> EncoderSample | None:
+        return self._latest
+
+    @property
+    def position_mm(self) -> float | None:
+        return None if self._latest is None else self._latest.count / self.ticks_per_mm
+
+    @property
+    def node_state(self) -> cia406.NmtState | None:
+        """State from the last heartbeat (None before the first)."""
+        return self._node_state
+
+    @property
+    def active_faults(self) -> frozenset[str]:
+        return frozenset(self._active_faults)
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters (a copy); wraps and re-bases of the unwrapping included."""
+        out = dict(self._stats)
+        if self._unwrapper is not None:
+            out["wraps_forward"] = self._unwrapper.wraps_forward
+            out["wraps_backward"] = self._unwrapper.wraps_backward
+            out["rebases"] = self._unwrapper.rebases
+        return out
+
+    def samples(self, maxsize: int | None = None, *, raise_faults: bool = True) -> SampleStream:
+        """A new subscription to the samples from now on (see SampleStream for the overflow policy)."""
+        stream = SampleStream(self, maxsize or self.SAMPLE_STREAM_MAXSIZE, raise_faults)
+        if self._stopped:
+            stream._put(None)
+        else:
+            self._subs.append(stream)
+        return stream
+
+    async def start(self) -> None:
+        if self._running or self._stopped:
+            raise DeviceInitError(f"encoder node {self.node_id}: start() called twice (or after stop())")
+        self._loop = asyncio.get_running_loop()
+        self._running = True
+        try:
+            self._open_rx()
+            await self._bring_up()
+            try:
+                await asyncio.wait_for(self._first_position.wait(), self.FIRST_POSITION_TIMEOUT_S)
+            except TimeoutError as exc:
+                raise DeviceInitError(
+                    f"encoder node {self.node_id} on {self.interface}:{self.channel}: no TPDO1 position "
+                    f"(COB-ID 0x{self._cob_tpdo1:03X}) within {self.FIRST_POSITION_TIMEOUT_S} s of NMT start"
+                ) from exc
+        except DeviceInitError:
+            await self.stop()
+            raise
+        except DeviceError as exc:
+            await self.stop()
+            raise DeviceInitError(f"encoder node {self.node_id}: bring-up failed: {exc}") from exc
+        except BaseException:
+            await self.stop()
+            raise
+        self._initial_bringup_done = True
+        now = self._loop.time()
+        self._last_heartbeat_mono = max(self._last_heartbeat_mono, now)
+        self._spawn(self._supervise())
+        log.info("encoder.started", node_id=self.node_id, channel=self.channel, range=self.measuring_range,
+                 cycle_ms=self.cycle_ms)
+
+    async def stop(self) -> None:
+        """Stop supervision, close the bus, end every sample stream. Idempotent. The node is left running."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self._running = False
+        current = asyncio.current_task()
+        tasks = [t for t in self._tasks if t is not current]
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        await self._close_rx()
+        for stream in list(self._subs):
+            stream.close()
+
+    async def sdo_read(self, index: int, subindex: int = 0) -> int:
+        """Expedited SDO upload of an unsigned value (<= 4 bytes)."""
+        frame = await self._sdo_transfer(
+            cia406.SdoKind.UPLOAD_RESPONSE, index, subindex, cia406.encode_sdo_upload_request(index, subindex)
+        )
+        return frame.value
+
+    async def sdo_write(self, index: int, subindex: int, value: int, size: int) -> None:
+        """Expedited SDO download of an unsigned value of `size` bytes."""
+        request = cia406.encode_sdo_download_request(index, subindex, value, size)
+        await self._sdo_transfer(cia406.SdoKind.DOWNLOAD_RESPONSE, index, subindex, request)
+
+    # ------------------------------------------------------------------------------------- bus and reader
+
+    def _open_bus(self) -> can.BusABC:
+        """Open the python-can bus (overridden by tests to inject a failing bus)."""
+        return can.Bus(channel=self.channel, interface=self.interface, **self._bus_kwargs)
+
+    def _open_rx(self) -> None:
+        assert self._loop is not None
+        try:
+            bus = self._open_bus()
+        except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+            raise DeviceInitError(
+                f"encoder node {self.node_id}: cannot open CAN bus {self.interface}:{self.channel}: {exc}"
+            ) from exc
+        self._generation += 1
+        self._rx_error = None
+        try:
+            notifier = can.Notifier(bus, [_RxListener(self, self._generation)], self.NOTIFIER_POLL_S,
+                                    loop=self._loop)
+        except Exception as exc:
+            bus.shutdown()
+            raise DeviceInitError(f"encoder node {self.node_id}: cannot start the CAN reader: {exc}") from exc
+        self._bus, self._notifier = bus, notifier
+        self._last_frame_mono = self._loop.time()
+
+    async def _close_rx(self) -> None:
+        bus, notifier = self._bus, self._notifier
+        self._bus = self._notifier = None
+        self._generation += 1  # frames still queued by the old reader are ignored
+        if bus is None and notifier is None:
+            return
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(None, self._close_rx_blocking, bus, notifier, self.NOTIFIER_STOP_TIMEOUT_S)
+
+    @staticmethod
+    def _close_rx_blocking(bus: can.BusABC | None, notifier: can.Notifier | None, timeout_s: float) -> None:
+        if notifier is not None:
+            try:
+                notifier.stop(timeout_s)
+            except Exception as exc:
+                log.warning("encoder.notifier_stop_failed", error=repr(exc))
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception as exc:
+                log.warning("encoder.bus_shutdown_failed", error=repr(exc))
+
+    def _reader_dead(self) -> str | None:
+        """Why the receive path is dead, or None if it looks alive."""
+        notifier = self._notifier
+        if notifier is None:
+            return "bus closed"
+        exc = self._rx_error or notifier.exception
+        if exc is not None:
+            return f"reader raised {exc!r}"
+        # python-can keeps its reader threads in a private list; there is no public liveness check.
+        for reader in getattr(notifier, "_readers", ()):
+            if isinstance(reader, threading.Thread) and not reader.is_alive():
+                return "reader thread ended"
+        return None
+
+    def _on_rx_error(self, exc: Exception, generation: int) -> None:
+        if generation == self._generation:
+            self._rx_error = exc
+            log.error("encoder.reader_error", node_id=self.node_id, error=repr(exc))
+
+    def _send(self, cob_id: int, data: bytes) -> None:
+        bus = self._bus
+        if bus is None:
+            raise DeviceOperationError(f"encoder node {self.node_id}: bus is not open")
+        try:
+            bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False), self.SEND_TIMEOUT_S)
+        except can.CanError as exc:
+            raise DeviceOperationError(
+                f"encoder node {self.node_id}: sending COB-ID 0x{cob_id:03X} failed: {exc}"
+            ) from exc
+
+    def _send_nmt(self, command: cia406.NmtCommand) -> None:
+        self._send(cia406.NMT_COB_ID, cia406.encode_nmt(command, self.node_id))
+
+    # ------------------------------------------------------------------------------------------------ SDO
+
+    async def _sdo_transfer(self, expect: cia406.SdoKind, index: int, subindex: int,
+                            request: bytes) -> cia406.SdoFrame:
+        loop = asyncio.get_running_loop()
+        attempts = 1 + self.SDO_RETRIES
+        async with self._sdo_lock:
+            for _ in range(attempts):
+                future: asyncio.Future[cia406.SdoFrame] = loop.create_future()
+                self._sdo_pending = (expect, index, subindex, future)
+                try:
+                    self._send(self._cob_sdo_request, request)
+                    return await asyncio.wait_for(future, self.SDO_TIMEOUT_S)
+                except TimeoutError:
+                    self._stats["sdo_timeouts"] += 1
+                finally:
+                    self._sdo_pending = None
+        raise DeviceTimeoutError(
+            f"encoder node {self.node_id}: no SDO answer for {index:04X}h:{subindex} after {attempts} "
+            f"attempt(s) of {self.SDO_TIMEOUT_S} s"
+        )
+
+    def _on_sdo_response(self, msg: can.Message) -> None:
+        frame = cia406.decode_sdo_response(msg.data)
+        self._stats["sdo_responses"] += 1
+        pending = self._sdo_pending
+        if pending is None or pending[3].done() or (frame.index, frame.subindex) != pending[1:3]:
+            self._stats["unexpected_sdo"] += 1
+            log.warning("encoder.unexpected_sdo", node_id=self.node_id, data=bytes(msg.data).hex())
+            return
+        expect, index, subindex, future = pending
+        if frame.kind is cia406.SdoKind.ABORT:
+            assert frame.abort_code is not None
+            future.set_exception(SdoAbortError(
+                f"encoder node {self.node_id} aborted SDO {index:04X}h:{subindex} with code "
+                f"0x{frame.abort_code:08X}", abort_code=frame.abort_code))
+        elif frame.kind is expect:
+            future.set_result(frame)
+        else:
+            self._stats["unexpected_sdo"] += 1
+            log.warning("encoder.unexpected_sdo", node_id=self.node_id, kind=frame.kind.value,
+                        expected=expect.value)
+
+    # ------------------------------------------------------------------------------------------- bring-up
+
+    async def _bring_up(self) -> None:
+        self._expect_operational = False
+        self._operational_confirmed = False
+        self._stats["bringups"] += 1
+        self._send_nmt(cia406.NmtCommand.ENTER_PRE_OPERATIONAL)
+        if self.heartbeat_producer_ms is not None:
+            await self.sdo_write(cia406.OD_PRODUCER_HEARTBEAT_TIME, 0, self.heartbeat_producer_ms, 2)
+        await self.sdo_write(cia406.OD_CYCLIC_TIMER, 0, self.cycle_ms, 2)
+        if self.measuring_range is None:
+            measuring_range = await self.sdo_read(cia406.OD_TOTAL_MEASURING_RANGE, 0)
+            if measuring_range < 2:
+                raise DeviceInitError(
+                    f"encoder node {self.node_id}: total measuring range 6002h is {measuring_range}, "
+                    "need >= 2"
+                )
+            self.measuring_range = measuring_range
+        if self._unwrapper is None:
+            self._unwrapper = Unwrapper(self.measuring_range)
+        self._expect_operational = True
+        self._send_nmt(cia406.NmtCommand.START)
+
+    async def _recover_node(self) -> None:
+        """Re-run the bring-up until it succeeds (after a node reset or a reconnect)."""
+        while self._running:
+            self._bringup_invalidated = False
+            try:
+                await self._bring_up()
+            except DeviceError as exc:
+                self._stats["bringup_failures"] += 1
+                log.warning("encoder.restart_failed", node_id=self.node_id, error=str(exc))
+                await asyncio.sleep(self.BRINGUP_RETRY_S)
+                continue
+            if not self._bringup_invalidated:
+                log.info("encoder.node_restarted", node_id=self.node_id)
+                return
+
+    def _start_recovery(self) -> None:
+        if self._running and (self._recovery_task is None or self._recovery_task.done()):
+            self._recovery_task = self._spawn(self._recover_node())
+
+    def _spawn(self, coro: Any) -> asyncio.Task[None]:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+        return task
+
+    def _task_done(self, task: asyncio.Task[None]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("encoder.task_failed", node_id=self.node_id, error=repr(task.exception()))
+
+    # ------------------------------------------------------------------------------------ frame handling
+
+    def _on_frame(self, msg: can.Message, generation: int) -> None:
+        """Called in the event loop for every received frame; never raises."""
+        if generation != self._generation or self._loop is None:
+            return
+        now = self._loop.time()
+        self._last_frame_mono = now
+        self._reconnect_backoff_s = self.RECONNECT_BACKOFF_INITIAL_S
+        self._stats["frames"] += 1
+        if "rx" in self._active_faults:
+            self._clear_fault("rx")
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self._stats["error_frames" if msg.is_error_frame else "unknown_cob_id"] += 1
+            return
+        cob_id = msg.arbitration_id
+        kind = "frame"
+        try:
+            if cob_id == self._cob_tpdo1:
+                kind = "position"
+                self._on_position(msg, now)
+            elif cob_id == self._cob_heartbeat:
+                kind = "heartbeat"
+                self._on_heartbeat(msg, now)
+            elif cob_id == self._cob_sdo_response:
+                kind = "sdo"
+                self._on_sdo_response(msg)
+            else:
+                self._stats["unknown_cob_id"] += 1
+                log.debug("encoder.unknown_cob_id", cob_id=f"0x{cob_id:03X}", data=bytes(msg.data).hex())
+        except FrameError as exc:
+            key = f"malformed_{kind}"
+            self._stats[key] += 1
+            n = self._stats[key]
+            if n <= MALFORMED_LOG_FIRST or n % MALFORMED_LOG_EVERY == 0:
+                log.warning("encoder.malformed_frame", node_id=self.node_id, cob_id=f"0x{cob_id:03X}",
+                            error=str(exc), count=n)
+        except Exception as exc:
+            self._stats["handler_errors"] += 1
+            log.exception("encoder.frame_handler_failed", cob_id=f"0x{cob_id:03X}", error=repr(exc))
+
+    def _on_position(self, msg: can.Message, now: float) -> None:
+        raw = cia406.decode_position(msg.data)
+        unwrapper = self._unwrapper
+        if unwrapper is None:
+            self._stats["positions_before_range"] += 1
+            return
+        if raw >= unwrapper.measuring_range:
+            self._stats["position_out_of_range"] += 1
+            raise FrameError(
+                f"TPDO1 position {raw} outside the measuring range 0..{unwrapper.measuring_range - 1}"
+            )
+        sample = EncoderSample(t_s=msg.timestamp, count=unwrapper.feed(msg.timestamp, raw))
+        self._stats["positions"] += 1
+        self._latest = sample
+        self._last_position_mono = now
+        if self._expect_operational:
+            self._operational_confirmed = True
+        if "stale" in self._active_faults:
+            self._clear_fault("stale")
+        self._first_position.set()
+        for stream in self._subs:
+            stream._put(sample)
+
+    def _on_heartbeat(self, msg: can.Message, now: float) -> None:
+        state = cia406.decode_heartbeat(msg.data)
+        self._stats["heartbeats"] += 1
+        self._last_heartbeat_mono = now
+        if "heartbeat" in self._active_faults:
+            self._clear_fault("heartbeat")
+        previous, self._node_state = self._node_state, state
+        if state is cia406.NmtState.BOOT_UP:
+            if not self._initial_bringup_done:
+                self._bringup_invalidated = True  # our configuration was lost; start() sees no position
+            elif self._recovery_task is not None and not self._recovery_task.done():
+                self._bringup_invalidated = True
+                if self._unwrapper is not None:
+                    self._unwrapper.rebase()
+            else:
+                self._node_reset("boot-up heartbeat (node reset)")
+        elif state is cia406.NmtState.OPERATIONAL:
+            if self._expect_operational:
+                self._operational_confirmed = True
+        elif self._expect_operational and self._operational_confirmed and self._initial_bringup_done:
+            was = previous.name if previous is not None else "unknown"
+            self._node_reset(f"node left OPERATIONAL on its own ({was} -> {state.name})")
+
+    def _node_reset(self, reason: str) -> None:
+        self._expect_operational = False
+        self._operational_confirmed = False
+        if self._unwrapper is not None:
+            self._unwrapper.rebase()
+        self._raise_fault("node_reset", f"encoder node {self.node_id}: {reason}; re-starting it")
+        self._start_recovery()
+
+    # --------------------------------------------------------------------------------------------- faults
+
+    def _raise_fault(self, kind: str, message: str) -> None:
+        record = FaultRecord(kind, message, time.time(), None if self._latest is None else self._latest.t_s)
+        self._stats[f"faults_{kind}"] += 1
+        self._active_faults.add(kind)
+        self.recent_faults.append(record)
+        log.warning("encoder.fault", node_id=self.node_id, kind=kind, message=message)
+        for stream in self._subs:
+            stream._put(record)
+
+    def _clear_fault(self, kind: str) -> None:
+        self._active_faults.discard(kind)
+        log.info("encoder.fault_cleared", node_id=self.node_id, kind=kind)
+
+    def _unsubscribe(self, stream: SampleStream) -> None:
+        with contextlib.suppress(ValueError):
+            self._subs.remove(stream)
+
+    async def _supervise(self) -> None:
+        loop = asyncio.get_running_loop()
+        while self._running:
+            now = loop.time()
+            dead = self._reader_dead()
+            rx_deadline = self._last_frame_mono + self.RX_WATCHDOG_TIMEOUT_S + self._reconnect_backoff_s
+            if dead is None and now >= rx_deadline:
+                dead = f"no frame for {now - self._last_frame_mono:.3f} s (watchdog)"
+            if dead is not None:
+                await self._reconnect(dead)
+                continue
+            wake = now + self.SUPERVISION_MAX_SLEEP_S
+            stale_deadline = self._last_position_mono + self.stale_timeout_s
+            if "stale" not in self._active_faults:
+                if now >= stale_deadline:
+                    gap_s = now - self._last_position_mono
+                    self._raise_fault("stale", f"encoder node {self.node_id}: no position for {gap_s:.3f} s "
+                                      f"(limit {self.stale_timeout_s} s)")
+                else:
+                    wake = min(wake, stale_deadline)
+            if self.heartbeat_timeout_s is not None and "heartbeat" not in self._active_faults:
+                hb_deadline = self._last_heartbeat_mono + self.heartbeat_timeout_s
+                if now >= hb_deadline:
+                    gap_s = now - self._last_heartbeat_mono
+                    self._raise_fault("heartbeat", f"encoder node {self.node_id}: no heartbeat for "
+                                      f"{gap_s:.3f} s (limit {self.heartbeat_timeout_s} s)")
+                else:
+                    wake = min(wake, hb_deadline)
+            await asyncio.sleep(max(0.0, wake - loop.time()))
+
+    async def _reconnect(self, reason: str) -> None:
+        self._raise_fault("rx", f"encoder node {self.node_id}: receive path dead ({reason}); reconnecting")
+        if self._recovery_task is not None and not self._recovery_task.done():
+            self._recovery_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._recovery_task
+        self._expect_operational = False
+        self._operational_confirmed = False
+        if self._unwrapper is not None:
+            self._unwrapper.rebase()  # a node reset may have gone unseen while we were deaf
+        await self._close_rx()
+        while self._running:
+            await asyncio.sleep(self._reconnect_backoff_s)
+            self._reconnect_backoff_s = min(self._reconnect_backoff_s * self.RECONNECT_BACKOFF_FACTOR,
+                                            self.RECONNECT_BACKOFF_MAX_S)
+            try:
+                self._open_rx()
+            except DeviceInitError as exc:
+                self._stats["reconnect_failures"] += 1
+                log.warning("encoder.reconnect_failed", node_id=self.node_id, error=str(exc),
+                            next_try_s=self._reconnect_backoff_s)
+                continue
+            self._stats["reconnects"] += 1
+            log.info("encoder.reconnected", node_id=self.node_id)
+            self._start_recovery()
+            return

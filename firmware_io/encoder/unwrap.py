@@ -1,0 +1,92 @@
+# Turns the encoder's wrapping raw position into a continuous count, across wraps, gaps and node resets.
+"""Position unwrapping for a CiA 406 encoder whose position value wraps at the total measuring range (6002h).
+
+Between consecutive frames the belt moves far less than half the range, so the step from one raw value to
+the next is taken modulo the range and folded into (-range/2, +range/2]: a jump of more than half the range
+is a wrap. Across a gap (lost frames, stale encoder) the fold is centred on the step predicted from the
+recent speed instead of on zero, so a long gap at speed still unwraps to the right turn as long as the speed
+was roughly steady.
+
+After a node reset (or anything else that makes the raw position untrustworthy, e.g. a bus reconnect during
+which a reset may have been missed) the raw value may restart anywhere. `rebase()` then makes the next raw
+value continue from the count extrapolated at the last measured speed over the gap, so the count never
+jumps. The positions across such a gap are an estimate; the driver flags the gap with a fault.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+VELOCITY_WINDOW_S = 0.05  # s of history used for the speed estimate that predicts steps across gaps
+
+
+class Unwrapper:
+    def __init__(self, measuring_range: int) -> None:
+        if not isinstance(measuring_range, int) or measuring_range < 2:
+            raise ValueError(f"total measuring range must be an integer >= 2 ticks, got {measuring_range!r}")
+        self.measuring_range = measuring_range
+        self._last_raw: int | None = None
+        self._count = 0
+        self._rebase_pending = False
+        self._history: deque[tuple[float, int]] = deque()
+        self.wraps_forward = 0
+        self.wraps_backward = 0
+        self.rebases = 0
+
+    @property
+    def count(self) -> int | None:
+        return None if self._last_raw is None else self._count
+
+    def velocity_ticks_s(self) -> float:
+        """Speed over the last VELOCITY_WINDOW_S, 0 without enough history."""
+        if len(self._history) < 2:
+            return 0.0
+        (t0, c0), (t1, c1) = self._history[0], self._history[-1]
+        return (c1 - c0) / (t1 - t0) if t1 > t0 else 0.0
+
+    def rebase(self) -> None:
+        """Make the next raw value continue the count instead of being unwrapped against the last one."""
+        if self._last_raw is not None:
+            self._rebase_pending = True
+
+    def feed(self, t_s: float, raw: int) -> int:
+        """Continuous count for raw position `raw` received at t_s."""
+        if not 0 <= raw < self.measuring_range:
+            raise ValueError(f"raw position {raw} outside the measuring range 0..{self.measuring_range - 1}")
+        if self._last_raw is None:
+            self._count = raw
+        else:
+            dt_s = t_s - self._history[-1][0]
+            predicted = round(self.velocity_ticks_s() * dt_s) if dt_s > 0 else 0
+            if self._rebase_pending:
+                self._count += predicted
+                self._history.clear()
+                self._rebase_pending = False
+                self.rebases += 1
+            else:
+                self._count += self._step(raw - self._last_raw, predicted)
+        self._last_raw = raw
+        self._remember(t_s)
+        return self._count
+
+    def _step(self, raw_delta: int, predicted: int) -> int:
+        rng = self.measuring_range
+        # Fold the residual against the prediction into (-rng/2, rng/2]: more than half a range is a wrap.
+        residual = (raw_delta - predicted) % rng
+        if residual > rng // 2:
+            residual -= rng
+        step = predicted + residual
+        if raw_delta - step > 0:
+            self.wraps_backward += (raw_delta - step) // rng
+        elif step - raw_delta > 0:
+            self.wraps_forward += (step - raw_delta) // rng
+        return step
+
+    def _remember(self, t_s: float) -> None:
+        history = self._history
+        if history and t_s < history[-1][0]:
+            # Timestamps out of order (clock step): restart the speed estimate rather than use a negative dt.
+            history.clear()
+        history.append((t_s, self._count))
+        while len(history) > 2 and t_s - history[0][0] > VELOCITY_WINDOW_S:
+            history.popleft()

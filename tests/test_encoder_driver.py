@@ -1,0 +1,351 @@
+# Device-level tests: CanEncoder against SimEncoderNode on python-can's virtual bus, with injected faults.
+from __future__ import annotations
+
+import asyncio
+import itertools
+import time
+import uuid
+
+import can
+import pytest
+from can.interfaces.virtual import VirtualBus
+
+from firmware_io.encoder import cia406
+from firmware_io.encoder.base import EncoderSample
+from firmware_io.encoder.driver import (
+    CanEncoder,
+    HeartbeatFault,
+    NodeResetFault,
+    ReceivePathFault,
+    SdoAbortError,
+    StaleEncoderFault,
+)
+from firmware_io.errors import DeviceInitError, DeviceTimeoutError, EncoderFault
+from firmware_io.sim.encoder_node import SimEncoderNode
+
+TICKS_PER_MM = 40.0
+NODE_ID = 7
+
+
+class StepBelt:
+    """Stand-in for firmware_io.sim.belt.Belt: piecewise constant speed, exact integral."""
+
+    def __init__(self, t0_s: float, speed_mm_s: float) -> None:
+        self._segments = [(t0_s, 0.0, speed_mm_s)]  # (t_start_s, p_start_mm, speed_mm_s)
+
+    def set_speed(self, t_s: float, speed_mm_s: float) -> None:
+        self._segments.append((t_s, self.position_mm(t_s), speed_mm_s))
+
+    def position_mm(self, t_s: float) -> float:
+        for t_start, p_start, v in reversed(self._segments):
+            if t_s >= t_start:
+                return p_start + v * (t_s - t_start)
+        t_start, p_start, v = self._segments[0]
+        return p_start + v * (t_s - t_start)
+
+
+class FastEncoder(CanEncoder):
+    SDO_TIMEOUT_S = 0.1
+    SDO_RETRIES = 1
+    FIRST_POSITION_TIMEOUT_S = 0.5
+    BRINGUP_RETRY_S = 0.05
+    RX_WATCHDOG_TIMEOUT_S = 0.3
+    RECONNECT_BACKOFF_INITIAL_S = 0.02
+    RECONNECT_BACKOFF_MAX_S = 0.1
+    NOTIFIER_POLL_S = 0.02
+
+
+def channel() -> str:
+    return f"enc-{uuid.uuid4().hex[:8]}"
+
+
+async def make_pair(*, speed_mm_s: float = 100.0, encoder_cls: type[CanEncoder] = FastEncoder,
+                    node_kw: dict | None = None, **enc_kw) -> tuple[StepBelt, SimEncoderNode, CanEncoder]:
+    ch = channel()
+    belt = StepBelt(time.time(), speed_mm_s)
+    node = SimEncoderNode(belt, ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, **(node_kw or {}))
+    await node.start()
+    enc = encoder_cls(ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, **enc_kw)
+    await enc.start()
+    return belt, node, enc
+
+
+async def close(node: SimEncoderNode, enc: CanEncoder) -> None:
+    await enc.stop()
+    await node.stop()
+
+
+async def collect(stream, duration_s: float) -> tuple[list[EncoderSample], list[EncoderFault]]:
+    """Samples and faults (in stream order) for duration_s; the stream is re-entered after each fault."""
+    samples: list[EncoderSample] = []
+    faults: list[EncoderFault] = []
+    deadline = time.monotonic() + duration_s
+    while (remaining := deadline - time.monotonic()) > 0:
+        try:
+            samples.append(await asyncio.wait_for(stream.__anext__(), remaining))
+        except TimeoutError:
+            break
+        except EncoderFault as fault:
+            faults.append(fault)
+    return samples, faults
+
+
+def offsets_to_truth(node: SimEncoderNode, samples: list[EncoderSample]) -> set[int]:
+    return {s.count - node.true_count_at(s.t_s) for s in samples}
+
+
+@pytest.mark.asyncio
+async def test_follows_belt_position_and_reads_range() -> None:
+    belt, node, enc = await make_pair(node_kw={"measuring_range": 2**20})
+    try:
+        assert enc.measuring_range == 2**20  # read from 6002h
+        async with enc.samples() as stream:
+            samples, faults = await collect(stream, 0.3)
+        assert not faults
+        assert len(samples) > 50
+        # Every sample is exactly the belt position at its timestamp (one constant offset: the unwrapper's
+        # origin is the first raw value).
+        assert len(offsets_to_truth(node, samples)) == 1
+        assert all(b.count >= a.count and b.t_s > a.t_s for a, b in itertools.pairwise(samples))
+        assert enc.position_mm == pytest.approx(belt.position_mm(enc.latest.t_s), abs=1 / TICKS_PER_MM)
+        assert enc.active_faults == frozenset()
+        assert enc.stats["positions"] >= len(samples)
+    finally:
+        await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_wraps_forward_and_backward_into_continuous_count() -> None:
+    # 400 ticks = 10 mm of range: at 200 mm/s the position wraps 20 times a second.
+    belt, node, enc = await make_pair(speed_mm_s=200.0, node_kw={"measuring_range": 400})
+    try:
+        async with enc.samples() as stream:
+            forward, f1 = await collect(stream, 0.25)
+            belt.set_speed(time.time(), -200.0)
+            backward, f2 = await collect(stream, 0.35)
+        assert not f1 and not f2
+        samples = forward + backward
+        assert len(offsets_to_truth(node, samples)) == 1
+        assert backward[-1].count < forward[-1].count - 40 * TICKS_PER_MM  # went back more than 40 mm
+        stats = enc.stats
+        assert stats["wraps_forward"] >= 4 and stats["wraps_backward"] >= 6
+    finally:
+        await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_lost_frames_and_long_burst_across_wraps() -> None:
+    _belt, node, enc = await make_pair(node_kw={"measuring_range": 400, "loss_probability": 0.3, "seed": 3},
+                                      stale_periods=200)
+    try:
+        async with enc.samples() as stream:
+            before, _ = await collect(stream, 0.1)
+            node.lose_next(60)  # 120 ms at 100 mm/s = 12 mm = more than a whole range
+            after, faults = await collect(stream, 0.3)
+        assert not faults
+        assert node.stats["tpdo_lost"] > 60
+        # The gap is bridged by the speed prediction, so no turn is lost: still one offset to the truth.
+        assert len(offsets_to_truth(node, before + after)) == 1
+    finally:
+        await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_silent_period_gives_stale_fault_then_recovers() -> None:
+    _belt, node, enc = await make_pair(stale_periods=5, heartbeat_timeout_s=0.12,
+                                      node_kw={"heartbeat_ms": 50, "measuring_range": 400})
+    try:
+        async with enc.samples() as stream:
+            before, _ = await collect(stream, 0.05)
+            node.silence(0.1, heartbeats=True)  # TPDO1 stops, heartbeats go on
+            after, faults = await collect(stream, 0.25)
+            assert [type(f) for f in faults] == [StaleEncoderFault]
+            assert faults[0].last_good_t_s == pytest.approx(before[-1].t_s, abs=0.01)
+            assert "stale" not in enc.active_faults  # cleared by the positions after the silence
+            node.silence(0.2)  # everything stops: stale and heartbeat faults (below the rx watchdog)
+            after2, faults2 = await collect(stream, 0.5)
+        assert {type(f) for f in faults2} == {StaleEncoderFault, HeartbeatFault}
+        assert len(after) > 20 and len(after2) > 20
+        assert enc.active_faults == frozenset()
+        assert len(offsets_to_truth(node, before + after + after2)) == 1  # no jump across the gaps
+        assert enc.stats["faults_stale"] == 2 and enc.stats["faults_heartbeat"] == 1
+    finally:
+        await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_malformed_and_unknown_frames_are_counted_not_fatal() -> None:
+    _belt, node, enc = await make_pair(stale_periods=100)
+    try:
+        async with enc.samples() as stream:
+            node.send_wrong_dlc(3, dlc=3)
+            node.send_wrong_dlc(2, dlc=8)
+            node.send_garbage(25)
+            node.send_frame(cia406.heartbeat_cob_id(NODE_ID), b"\x05\x00")  # heartbeat DLC 2
+            node.send_frame(cia406.heartbeat_cob_id(NODE_ID), b"\x42")  # no such NMT state
+            node.send_frame(cia406.sdo_response_cob_id(NODE_ID), b"\x60\x00\x62\x00")  # SDO DLC 4
+            unsolicited = cia406.encode_sdo_download_response(0x6200, 0)
+            node.send_frame(cia406.sdo_response_cob_id(NODE_ID), unsolicited)
+            samples, faults = await collect(stream, 0.2)
+        stats = enc.stats
+        assert not faults
+        assert len(samples) > 30
+        assert stats["malformed_position"] == 5
+        assert stats["unknown_cob_id"] == 25
+        assert stats["malformed_heartbeat"] == 2
+        assert stats["malformed_sdo"] == 1
+        assert stats["unexpected_sdo"] == 1  # well-formed but nobody asked
+        assert len(offsets_to_truth(node, samples)) == 1
+    finally:
+        await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_node_reset_faults_restarts_and_keeps_count_continuous() -> None:
+    _belt, node, enc = await make_pair(node_kw={"measuring_range": 2**16, "heartbeat_ms": 20})
+    try:
+        async with enc.samples() as stream:
+            samples, _ = await collect(stream, 0.1)
+            t_reset_s = time.time()
+            node.reset()  # position value restarts at 0
+            more, faults = await collect(stream, 0.3)
+        before = [s for s in samples + more if s.t_s < t_reset_s]  # frames in flight arrive late
+        after = [s for s in samples + more if s.t_s >= t_reset_s]
+        assert any(isinstance(f, NodeResetFault) for f in faults)
+        assert node.state is cia406.NmtState.OPERATIONAL
+        assert node.raw_count_at(time.time()) < 0.5 * 100 * TICKS_PER_MM  # it really restarted near 0
+        assert len(after) > 50
+        # No jump: the first count after the gap is the extrapolation of the last one before it.
+        first, last = after[0], before[-1]
+        expected = last.count + 100 * TICKS_PER_MM * (first.t_s - last.t_s)
+        assert abs(first.count - expected) < 0.5 * TICKS_PER_MM
+        # After the re-base the count follows the belt exactly again.
+        assert len(offsets_to_truth(node, after)) == 1
+        assert enc.stats["faults_node_reset"] == 1 and enc.stats["rebases"] == 1
+        assert enc.stats["bringups"] == 2
+    finally:
+        await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_node_leaving_operational_is_restarted() -> None:
+    _belt, node, enc = await make_pair(node_kw={"heartbeat_ms": 20})
+    other = can.Bus(channel=enc.channel, interface="virtual")  # a second master on the bus
+    try:
+        async with enc.samples() as stream:
+            await collect(stream, 0.05)
+            other.send(can.Message(arbitration_id=0, data=cia406.encode_nmt(cia406.NmtCommand.STOP, NODE_ID),
+                                   is_extended_id=False))
+            after, faults = await collect(stream, 0.3)
+        assert any(isinstance(f, NodeResetFault) and "STOPPED" in str(f) for f in faults)
+        assert node.state is cia406.NmtState.OPERATIONAL
+        assert len(after) > 30
+    finally:
+        other.shutdown()
+        await close(node, enc)
+
+
+class FlakyBus(VirtualBus):
+    """A virtual bus whose reader can be made to raise (dead Notifier thread) or to hang (swallow frames)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.fail_recv = False
+        self.hang = False
+
+    def _recv_internal(self, timeout):
+        if self.fail_recv:
+            raise can.CanOperationError("simulated bus failure in recv")
+        msg, filtered = super()._recv_internal(timeout)
+        return (None, False) if self.hang else (msg, filtered)
+
+
+class FlakyEncoder(FastEncoder):
+    def __init__(self, *args, open_failures: int = 0, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.buses: list[FlakyBus] = []
+        self.open_failures = open_failures
+
+    def _open_bus(self) -> can.BusABC:
+        if self.buses and self.open_failures > 0:
+            self.open_failures -= 1
+            raise can.CanInitializationError("simulated: interface not up yet")
+        bus = FlakyBus(channel=self.channel)
+        self.buses.append(bus)
+        return bus
+
+
+@pytest.mark.asyncio
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # python-can re-raises
+async def test_dead_notifier_becomes_fault_and_reconnect() -> None:
+    _belt, node, enc = await make_pair(encoder_cls=FlakyEncoder, open_failures=2,
+                                      node_kw={"measuring_range": 2**16})
+    assert isinstance(enc, FlakyEncoder)
+    try:
+        async with enc.samples() as stream:
+            before, _ = await collect(stream, 0.05)
+            enc.buses[0].fail_recv = True  # the Notifier thread dies on this
+            after, faults = await collect(stream, 0.6)
+        rx_faults = [f for f in faults if isinstance(f, ReceivePathFault)]
+        assert len(rx_faults) == 1 and "reader raised" in str(rx_faults[0])
+        assert len(enc.buses) == 2 and enc.stats["reconnect_failures"] == 2 and enc.stats["reconnects"] == 1
+        reconnected = [s for s in after if s.t_s > rx_faults[0].t_s]
+        assert len(reconnected) > 30
+        # Continuous and forward across the gap (re-based at the last speed), then exact again.
+        gap_s = reconnected[0].t_s - before[-1].t_s
+        expected = before[-1].count + 100 * TICKS_PER_MM * gap_s
+        assert abs(reconnected[0].count - expected) < 0.5 * TICKS_PER_MM
+        assert len(offsets_to_truth(node, reconnected)) == 1
+    finally:
+        await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_hung_reader_is_caught_by_the_watchdog() -> None:
+    _belt, node, enc = await make_pair(encoder_cls=FlakyEncoder)
+    assert isinstance(enc, FlakyEncoder)
+    try:
+        async with enc.samples() as stream:
+            await collect(stream, 0.05)
+            enc.buses[0].hang = True  # thread alive, no exception, but nothing arrives
+            after, faults = await collect(stream, 0.8)
+        assert any(isinstance(f, ReceivePathFault) and "watchdog" in str(f) for f in faults)
+        assert len(enc.buses) == 2 and len(after) > 30
+    finally:
+        await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_start_errors_are_device_init_errors() -> None:
+    enc = FastEncoder(channel(), node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM)  # nobody on this channel
+    with pytest.raises(DeviceInitError, match="no SDO answer") as info:
+        await enc.start()
+    assert isinstance(info.value.__cause__, DeviceTimeoutError)
+    bad = FastEncoder("x", interface="no-such-interface", node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM)
+    with pytest.raises(DeviceInitError, match="cannot open CAN bus") as info:
+        await bad.start()
+    assert isinstance(info.value.__cause__, can.CanError)
+    with pytest.raises(ValueError, match="node id"):
+        CanEncoder("x", node_id=200, ticks_per_mm=TICKS_PER_MM)
+    with pytest.raises(ValueError, match="cycle_ms"):
+        CanEncoder("x", node_id=1, ticks_per_mm=TICKS_PER_MM, cycle_ms=0)
+
+
+@pytest.mark.asyncio
+async def test_sdo_abort_overflow_policy_and_idempotent_stop() -> None:
+    _belt, node, enc = await make_pair(stale_periods=100)
+    try:
+        with pytest.raises(SdoAbortError) as info:
+            await enc.sdo_write(cia406.OD_TOTAL_MEASURING_RANGE, 0, 1234, 4)
+        assert info.value.abort_code == cia406.SDO_ABORT_READ_ONLY
+        assert await enc.sdo_read(cia406.OD_CYCLIC_TIMER) == 2
+        stream = enc.samples(maxsize=5)
+        await asyncio.sleep(0.1)  # about 50 positions arrive, the consumer reads none
+        got = [await stream.__anext__() for _ in range(5)]
+        assert stream.dropped > 30 and enc.stats["samples_dropped"] == stream.dropped
+        assert enc.latest is not None and enc.latest.t_s - got[-1].t_s < 0.02  # the newest were kept
+    finally:
+        await close(node, enc)
+    await enc.stop()  # again: no error
+    with pytest.raises(StopAsyncIteration):
+        await stream.__anext__()

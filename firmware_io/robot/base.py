@@ -1,0 +1,148 @@
+# The robot interface the appliance uses: typed commands, results and a handle per submitted command.
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class RobotPose:
+    """Tool pose in the robot frame (mm, tool yaw in degrees ccw from +x_robot)."""
+
+    x_mm: float
+    y_mm: float
+    z_mm: float
+    theta_deg: float
+
+
+@dataclass(frozen=True, slots=True)
+class RobotStatus:
+    pose: RobotPose
+    vacuum: bool  # vacuum sensed at the gripper
+    holding: bool
+    homed: bool
+    free_slots: int  # controller queue credits
+    slots: int  # controller queue capacity
+    boot_id: str
+    t_s: float  # host time the status arrived
+
+
+@dataclass(frozen=True, slots=True)
+class MotionResult:
+    seq: int
+    pose: RobotPose  # where the arm ended
+
+
+@dataclass(frozen=True, slots=True)
+class PickResult(MotionResult):
+    vacuum: bool
+
+
+@dataclass(frozen=True, slots=True)
+class PlaceResult(MotionResult):
+    count: int  # controller encoder count when the component was released
+
+
+# ---- commands ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class Home:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class Move:
+    x_mm: float
+    y_mm: float
+    z_mm: float
+    theta_deg: float
+
+
+@dataclass(frozen=True, slots=True)
+class Pick:
+    """From the dispenser (supply station): go there, lower, vacuum on, lift."""
+
+
+@dataclass(frozen=True, slots=True)
+class PlaceTrack:
+    """Place on the moving belt: the robot-frame pose the target point had when the encoder read `count`."""
+
+    x_mm: float
+    y_mm: float
+    theta_deg: float
+    count: int
+
+
+@dataclass(frozen=True, slots=True)
+class Release:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class SetBelt:
+    """Conveyor tracking set-up: belt forward direction in the robot frame, encoder ticks per mm."""
+
+    dir_deg: float
+    ticks_per_mm: float
+
+
+RobotCommand = Home | Move | Pick | PlaceTrack | Release | SetBelt
+
+
+class MotionHandle(abc.ABC):
+    """A submitted command. `accepted()` returns once the controller has queued it (ACK); `result()` once it
+    finished, raising a RobotCommandError subclass for ERR, DeviceTimeoutError, or DeviceOperationError."""
+
+    seq: int
+    command: RobotCommand
+
+    @abc.abstractmethod
+    async def accepted(self) -> None: ...
+
+    @abc.abstractmethod
+    async def result(self) -> MotionResult: ...
+
+    @abc.abstractmethod
+    def done(self) -> bool: ...
+
+    @property
+    @abc.abstractmethod
+    def ahead_s(self) -> float | None:
+        """The controller's estimate at ACK of the time until this command finishes (None before the ACK)."""
+
+
+class Robot(abc.ABC):
+    """A robot arm with a suction gripper, a dispenser and belt tracking. Commands run in submission order;
+    several may be outstanding (the controller queues them), which `submit` exposes for pipelining."""
+
+    @abc.abstractmethod
+    def submit(self, command: RobotCommand) -> MotionHandle:
+        """Queue `command` for sending (in order, respecting the window and the controller's credits)."""
+
+    @abc.abstractmethod
+    async def status(self) -> RobotStatus: ...
+
+    @abc.abstractmethod
+    async def close(self) -> None: ...
+
+    async def home(self) -> MotionResult:
+        return await self.submit(Home()).result()
+
+    async def move(self, x_mm: float, y_mm: float, z_mm: float, theta_deg: float) -> MotionResult:
+        return await self.submit(Move(x_mm, y_mm, z_mm, theta_deg)).result()
+
+    async def pick(self) -> PickResult:
+        result = await self.submit(Pick()).result()
+        assert isinstance(result, PickResult)
+        return result
+
+    async def place(self, x_mm: float, y_mm: float, theta_deg: float, count: int) -> PlaceResult:
+        result = await self.submit(PlaceTrack(x_mm, y_mm, theta_deg, count)).result()
+        assert isinstance(result, PlaceResult)
+        return result
+
+    async def release(self) -> MotionResult:
+        return await self.submit(Release()).result()
+
+    async def set_belt(self, dir_deg: float, ticks_per_mm: float) -> None:
+        await self.submit(SetBelt(dir_deg, ticks_per_mm)).result()

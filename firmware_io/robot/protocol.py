@@ -1,0 +1,267 @@
+# Framing of the robot controller's serial line protocol: constants, CRC, encode/decode. No I/O here.
+"""Robot controller line protocol (host <-> controller, both directions the same framing).
+
+Frame
+    One ASCII line: ``<SEQ> <VERB> <ARG>... *<CRC>\\n``, e.g. ``17 MOVE 350.000 -120.000 80.000 90.000 *..``.
+    SEQ is decimal 0..255 (modulo SEQ_MODULO = 256); VERB is upper-case letters and ``_``; an ARG is 1..32
+    printable ASCII characters without space or ``*``. A single space separates tokens. CRC is four upper-case
+    hex digits of CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no input/output reflection, xorout 0x0000,
+    check value 0x29B1 for b"123456789") computed over the bytes before `` *`` (the body, without the space
+    that precedes ``*``). ``\\r`` before ``\\n`` is tolerated. A line longer than MAX_LINE_BYTES (newline
+    included) is refused; the receiver skips to the next newline.
+
+Garbage and resynchronisation
+    The receiver splits the byte stream at ``\\n``. A line that is not a frame (no `` *<CRC>`` trailer, bytes
+    outside printable ASCII) is garbage: its bytes are counted and skipped. A line with a trailer but a wrong
+    CRC is a CRC error. Either way the next newline resynchronises. Empty lines are ignored.
+
+Host -> controller (SEQ chosen by the host, consecutive modulo 256)
+    ``HOME``                                 home the arm (required once before any motion)
+    ``MOVE x_mm y_mm z_mm theta_deg``         joint-interpolated move, robot frame, tool yaw theta_deg
+    ``PICK``                                 at the supply station: go there, lower, vacuum on, lift
+    ``PLACE_TRACK x_mm y_mm theta_deg count`` place on the moving belt at the robot-frame pose the belt point
+                                             had when the controller's encoder read ``count``; the arm
+                                             intercepts the point and tracks it while lowering and releasing
+    ``RELEASE``                              vacuum off where the arm is
+    ``BELT dir_deg ticks_per_mm``             conveyor tracking set-up: belt forward direction in the robot
+                                             frame, encoder ticks per mm (calibrated by the host)
+    ``STATUS``                               status, answered at once (not queued behind motions)
+    ``PING``                                 heartbeat, answered at once with PONG (no window slot, no ACK)
+
+Controller -> host (SEQ = the SEQ of the host frame answered)
+    ``ACK free ahead_ms``     frame accepted; ``free`` queue slots left after it (credits); ``ahead_ms`` the
+                              controller's estimate of the time until its queue, this command included, ends
+    ``NAK reason``            frame refused, nothing done: BAD_CRC, QUEUE_FULL (transient: resend),
+                              BAD_ARGS, UNKNOWN_VERB (permanent: a host bug)
+    ``DONE key=value...``     command finished (fields below)
+    ``ERR code [detail]``     command finished without doing its job: OUT_OF_REACH, NO_VACUUM (pick found no
+                              vacuum; the component stays at the dispenser), DROPPED (vacuum lost in transit),
+                              NOT_HOLDING, NOT_HOMED, HOLDING (PICK while holding)
+    ``PONG key=value...``     heartbeat answer with the status fields
+
+    Status fields (PONG, DONE of STATUS; the pose fields in every DONE): ``x``, ``y``, ``z`` (mm), ``th``
+    (deg) tool pose in the robot frame; ``vac`` 0/1 vacuum sensed; ``hold`` 0/1; ``free`` and ``slots`` queue
+    credits and capacity; ``homed`` 0/1; ``boot`` controller boot id (changes when the controller restarts).
+    DONE of PICK has ``vac=1``; DONE of PLACE_TRACK has ``count`` = encoder count at release.
+
+Reliability
+    A window of at most WINDOW frames is unacknowledged at any time; a frame is resent with the same SEQ when
+    its ACK does not come in time, and an ACKed frame is resent when its DONE/ERR does not come in time. The
+    controller remembers the last DUPLICATE_MEMORY frames (SEQ and body): a duplicate is never executed again;
+    it is re-ACKed while queued or running and its final DONE/ERR is re-sent once finished. So a resend never
+    moves the arm twice, including resends after a reconnect. Flow control: the host never has more queued
+    commands outstanding than the credits advertised in ACK/PONG allow. Lines with a seq the host does not
+    expect are ignored.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from firmware_io.robot.errors import RobotFrameError
+
+SEQ_MODULO = 256
+WINDOW = 4  # frames unacknowledged at once
+DUPLICATE_MEMORY = 64  # frames the controller remembers; < SEQ_MODULO / 2 so a wrapped seq is never confused
+MAX_LINE_BYTES = 160  # including the newline
+MAX_ARG_CHARS = 32
+
+CRC_NAME = "CRC-16/CCITT-FALSE"
+CRC_POLY = 0x1021
+CRC_INIT = 0xFFFF
+CRC_CHECK = 0x29B1  # crc16(b"123456789")
+
+# Host commands and their argument counts.
+COMMAND_ARITY: dict[str, int] = {
+    "HOME": 0, "MOVE": 4, "PICK": 0, "PLACE_TRACK": 4, "RELEASE": 0, "BELT": 2, "STATUS": 0, "PING": 0,
+}
+# Commands that take a queue slot (the others are answered at once).
+QUEUED_COMMANDS = frozenset({"HOME", "MOVE", "PICK", "PLACE_TRACK", "RELEASE", "BELT"})
+REPLY_VERBS = frozenset({"ACK", "NAK", "DONE", "ERR", "PONG"})
+
+NAK_BAD_CRC = "BAD_CRC"
+NAK_QUEUE_FULL = "QUEUE_FULL"
+NAK_BAD_ARGS = "BAD_ARGS"
+NAK_UNKNOWN_VERB = "UNKNOWN_VERB"
+TRANSIENT_NAKS = frozenset({NAK_BAD_CRC, NAK_QUEUE_FULL})
+
+_VERB_RE = re.compile(rb"[A-Z][A-Z_]{0,15}")
+_SEQ_RE = re.compile(rb"[0-9]{1,3}")
+_CRC_RE = re.compile(rb"[0-9A-F]{4}")
+
+
+def crc16(data: bytes, crc: int = CRC_INIT) -> int:
+    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, MSB first (no reflection), xorout 0."""
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ CRC_POLY) if crc & 0x8000 else (crc << 1)
+            crc &= 0xFFFF
+    return crc
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    seq: int
+    verb: str
+    args: tuple[str, ...] = ()
+
+    def body(self) -> bytes:
+        return " ".join((str(self.seq), self.verb, *self.args)).encode("ascii")
+
+
+def _check_arg(arg: str) -> None:
+    if not (1 <= len(arg) <= MAX_ARG_CHARS) or not arg.isascii() or not arg.isprintable() or " " in arg \
+            or "*" in arg:
+        raise RobotFrameError(NAK_BAD_ARGS, f"frame argument {arg!r} must be 1..{MAX_ARG_CHARS} printable "
+                                            "ASCII characters without space or '*'")
+
+
+def encode(frame: Frame) -> bytes:
+    """The wire line for `frame`, newline included."""
+    if not 0 <= frame.seq < SEQ_MODULO:
+        raise RobotFrameError(NAK_BAD_ARGS, f"sequence number {frame.seq} outside 0..{SEQ_MODULO - 1}")
+    if not _VERB_RE.fullmatch(frame.verb.encode("ascii", "replace")):
+        raise RobotFrameError(NAK_UNKNOWN_VERB, f"verb {frame.verb!r} must be 1..16 of A-Z and '_'")
+    for arg in frame.args:
+        _check_arg(arg)
+    body = frame.body()
+    line = body + b" *" + b"%04X" % crc16(body) + b"\n"
+    if len(line) > MAX_LINE_BYTES:
+        raise RobotFrameError(NAK_BAD_ARGS, f"frame {frame.verb} would be {len(line)} bytes, over "
+                                            f"MAX_LINE_BYTES={MAX_LINE_BYTES}")
+    return line
+
+
+def decode(line: bytes) -> Frame:
+    """One line (with or without its newline) -> Frame. Raises RobotFrameError with reason GARBAGE, TOO_LONG,
+    BAD_CRC (seq set when readable) or BAD_SYNTAX; it never checks the verb against a direction's verb set."""
+    if len(line) > MAX_LINE_BYTES:
+        raise RobotFrameError("TOO_LONG", f"line of {len(line)} bytes over MAX_LINE_BYTES={MAX_LINE_BYTES}")
+    line = line.removesuffix(b"\n").removesuffix(b"\r")
+    star = line.rfind(b" *")
+    if star < 0 or not _CRC_RE.fullmatch(line[star + 2:]) or any(b < 0x20 or b > 0x7E for b in line):
+        raise RobotFrameError("GARBAGE", f"not a frame (no ' *CRC' trailer, or non-printable bytes): "
+                                         f"{line[:40]!r}")
+    body = line[:star]
+    tokens = body.split(b" ")
+    seq = int(tokens[0]) if _SEQ_RE.fullmatch(tokens[0]) else None
+    got_crc, want_crc = int(line[star + 2:], 16), crc16(body)
+    if got_crc != want_crc:
+        raise RobotFrameError(NAK_BAD_CRC, f"CRC {got_crc:04X} does not match {want_crc:04X} of "
+                                           f"{body[:40]!r}", seq=seq)
+    if seq is None or seq >= SEQ_MODULO or len(tokens) < 2 or not _VERB_RE.fullmatch(tokens[1]) \
+            or any(not t for t in tokens):
+        raise RobotFrameError("BAD_SYNTAX", f"frame body {body[:40]!r} is not '<seq 0..255> <VERB> <args>'",
+                              seq=seq if seq is not None and seq < SEQ_MODULO else None)
+    args = tuple(t.decode("ascii") for t in tokens[2:])
+    return Frame(seq, tokens[1].decode("ascii"), args)
+
+
+class LineDecoder:
+    """Splits a byte stream into frames; garbage and bad lines come back as counted RobotFrameError items."""
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self._discarding = False  # inside an over-long line: drop bytes up to the next newline
+        self.frames = 0
+        self.garbage_lines = 0
+        self.garbage_bytes = 0
+        self.crc_errors = 0
+        self.long_lines = 0
+
+    def feed(self, data: bytes) -> list[Frame | RobotFrameError]:
+        out: list[Frame | RobotFrameError] = []
+        start = 0
+        while True:
+            nl = data.find(b"\n", start)
+            chunk = data[start:] if nl < 0 else data[start:nl + 1]
+            if self._discarding:
+                self.garbage_bytes += len(chunk)
+                if nl >= 0:
+                    self._discarding = False
+            else:
+                self._buf += chunk
+                if len(self._buf) > MAX_LINE_BYTES:
+                    self.long_lines += 1
+                    self.garbage_bytes += len(self._buf)
+                    out.append(RobotFrameError("TOO_LONG",
+                                               f"line over MAX_LINE_BYTES={MAX_LINE_BYTES} refused"))
+                    self._buf.clear()
+                    self._discarding = nl < 0
+                elif nl >= 0:
+                    line = bytes(self._buf)
+                    self._buf.clear()
+                    if line.strip(b"\r\n"):
+                        out.append(self._decode(line))
+            if nl < 0:
+                return out
+            start = nl + 1
+
+    def _decode(self, line: bytes) -> Frame | RobotFrameError:
+        try:
+            frame = decode(line)
+        except RobotFrameError as exc:
+            if exc.reason == NAK_BAD_CRC:
+                self.crc_errors += 1
+            else:
+                self.garbage_lines += 1
+            self.garbage_bytes += len(line)
+            return exc
+        self.frames += 1
+        return frame
+
+
+# ---- argument helpers shared by both ends ------------------------------------------------------------------
+
+def fmt_num(value: float, digits: int = 3) -> str:
+    """A finite number as a frame argument."""
+    if value != value or value in (float("inf"), float("-inf")):
+        raise RobotFrameError(NAK_BAD_ARGS, f"frame number {value!r} must be finite")
+    return f"{value:.{digits}f}"
+
+
+def parse_nums(frame: Frame, n: int) -> tuple[float, ...]:
+    """Exactly n finite numeric arguments of `frame`."""
+    if len(frame.args) != n:
+        raise RobotFrameError(NAK_BAD_ARGS, f"{frame.verb} takes {n} arguments, got {len(frame.args)}",
+                              seq=frame.seq)
+    try:
+        values = tuple(float(a) for a in frame.args)
+    except ValueError as exc:
+        raise RobotFrameError(NAK_BAD_ARGS, f"{frame.verb} arguments {frame.args} must be numbers",
+                              seq=frame.seq) from exc
+    if any(v != v or abs(v) == float("inf") for v in values):
+        raise RobotFrameError(NAK_BAD_ARGS, f"{frame.verb} arguments {frame.args} must be finite",
+                              seq=frame.seq)
+    return values
+
+
+def fmt_fields(fields: dict[str, object]) -> tuple[str, ...]:
+    """key=value arguments (floats with 3 decimals, bools as 0/1)."""
+    out = []
+    for key, value in fields.items():
+        if isinstance(value, bool):
+            text = "1" if value else "0"
+        elif isinstance(value, float):
+            text = fmt_num(value)
+        else:
+            text = str(value)
+        out.append(f"{key}={text}")
+    return tuple(out)
+
+
+def parse_fields(args: tuple[str, ...]) -> dict[str, str]:
+    """key=value arguments -> dict; a token without '=' is a syntax error."""
+    fields: dict[str, str] = {}
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if not sep or not key:
+            raise RobotFrameError("BAD_SYNTAX", f"reply field {arg!r} is not key=value")
+        fields[key] = value
+    return fields
+
+
+def seq_next(seq: int) -> int:
+    return (seq + 1) % SEQ_MODULO

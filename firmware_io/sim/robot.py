@@ -1,0 +1,657 @@
+# The simulated robot controller: a SCARA arm with suction gripper and dispenser, served on a real pty.
+"""Simulated robot controller speaking firmware_io.robot.protocol on a pseudo-terminal.
+
+The controller owns a pty (os.openpty, raw mode) and reads the master side with loop.add_reader; the host
+opens `port_path`, a symlink in a temporary directory pointing at the current slave device, the way a udev
+rule names a USB serial adapter. `vanish()` closes the pty (the adapter is unplugged) and `reappear()` opens
+a new one and re-points the symlink (it re-enumerates); the controller itself keeps running, with its queue
+and its memory of recent frames, so a host that resends after reconnecting never moves the arm twice.
+
+Cell geometry. Robot frame: origin on the shoulder axis, z = 0 at the belt surface plane. The ground frame G
+is the belt frame frozen at belt position 0 (gx upstream, gy across): a ground point (gx, gy) is at belt
+coordinates x_b = gx + p(t), y_b = gy. `RobotMount` maps robot -> ground; the default puts the base 700 mm
+downstream of the laser plane and 450 mm beside the belt centre line, robot +x pointing downstream. The host
+never learns the mount from the controller; it calibrates it.
+
+Outcomes: a pick that does not reach vacuum (probability `pick_fail_rate`) ends with ERR NO_VACUUM and the
+component stays at the dispenser; a component lost in transit (probability `drop_rate`, drawn per PLACE_TRACK)
+falls into the reject bin and the place ends with ERR DROPPED. A placed component is put into the world at the
+pose the arm actually reached (tracking by its own encoder, repeatability noise, the grasp offset from the
+dispenser's presentation variation).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import tempfile
+import time
+import tty
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_io.robot import protocol as P
+from firmware_io.robot.errors import RobotFrameError
+from firmware_io.sim.robot_arm import (
+    ArmGeometry,
+    JointMove,
+    Joints,
+    Pose,
+    ReachError,
+    forward,
+    inverse,
+    trapezoid_time_s,
+    wrap_deg,
+)
+
+Z_TRAVEL_MM = 100.0  # travel height between stations
+Z_PICK_MM = 60.0  # suction cup on the presented component (the dispenser stands above the belt plane)
+Z_PLACE_MM = 12.0  # component released just above what it lands on
+Z_APPROACH_MM = 40.0  # tracking intercept height above the place height
+VACUUM_SETTLE_S = 0.15  # vacuum build-up before the sensor is read
+VACUUM_RELEASE_S = 0.08  # blow-off before lifting
+HOME_JOINTS = Joints(0.0, 90.0, 200.0, 0.0)
+READ_CHUNK = 4096
+
+
+@dataclass(frozen=True, slots=True)
+class RobotMount:
+    """Robot frame -> ground frame (see module docstring): ground = R(yaw) * robot + (gx, gy)."""
+
+    gx_mm: float = -700.0
+    gy_mm: float = 450.0
+    yaw_deg: float = 180.0
+
+    def to_belt(self, x_mm: float, y_mm: float, theta_deg: float, p_mm: float) -> tuple[float, float, float]:
+        c, s = math.cos(math.radians(self.yaw_deg)), math.sin(math.radians(self.yaw_deg))
+        gx = c * x_mm - s * y_mm + self.gx_mm
+        gy = s * x_mm + c * y_mm + self.gy_mm
+        return gx + p_mm, gy, wrap_deg(theta_deg + self.yaw_deg)
+
+    def belt_forward_robot_deg(self) -> float:
+        """Direction of belt travel (-gx) in the robot frame: what the host should calibrate into BELT."""
+        return wrap_deg(180.0 - self.yaw_deg)
+
+
+@dataclass(frozen=True, slots=True)
+class SupplyStation:
+    """Where the dispenser presents components (robot frame) and how much that varies (1 sigma)."""
+
+    x_mm: float = 150.0
+    y_mm: float = -420.0
+    theta_deg: float = 0.0
+    sigma_xy_mm: float = 1.5
+    sigma_theta_deg: float = 2.0
+
+
+@dataclass(slots=True)
+class _Held:
+    item: Any
+    du_mm: float  # component origin in the tool frame
+    dv_mm: float
+    dtheta_deg: float
+
+
+@dataclass(slots=True)
+class _Entry:
+    seq: int
+    body: bytes
+    frame: P.Frame
+    estimate_s: float = 0.0
+    final: P.Frame | None = None
+
+
+class _Failed(Exception):
+    def __init__(self, code: str, detail: str = "") -> None:
+        super().__init__(code)
+        self.code = code
+        self.detail = detail
+
+
+def _token(text: str) -> str:
+    """Free text squeezed into one frame argument."""
+    cleaned = "".join(c if c.isascii() and c.isprintable() and c not in " *" else "_" for c in text)
+    return cleaned[: P.MAX_ARG_CHARS] or "_"
+
+
+class SimRobot:
+    """The controller. Construct, `await start()`, hand `port_path` to the host link, `await close()`."""
+
+    def __init__(
+        self,
+        world: Any,
+        make_component: Callable[[np.random.Generator], Any],
+        *,
+        geometry: ArmGeometry | None = None,
+        mount: RobotMount | None = None,
+        supply: SupplyStation | None = None,
+        speed_factor: float = 1.0,
+        pick_fail_rate: float = 0.0,
+        drop_rate: float = 0.0,
+        repeatability_mm: float = 0.1,
+        repeatability_deg: float = 0.05,
+        encoder_ticks_per_mm: float = 40.0,
+        belt_half_width_mm: float = 150.0,
+        queue_slots: int = 4,
+        seed: int = 0,
+        link_dir: str | os.PathLike[str] | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        for name, rate in (("pick_fail_rate", pick_fail_rate), ("drop_rate", drop_rate)):
+            if not 0.0 <= rate <= 1.0:
+                raise ValueError(f"SimRobot {name}={rate} must be within 0..1")
+        if speed_factor <= 0.0 or queue_slots < 1:
+            raise ValueError(f"SimRobot speed_factor={speed_factor} must be > 0 and "
+                             f"queue_slots={queue_slots} >= 1")
+        self.world = world
+        self.make_component = make_component
+        self.geom = geometry or ArmGeometry()
+        self.mount = mount or RobotMount()
+        self.supply = supply or SupplyStation()
+        self.speed_factor = speed_factor
+        self.pick_fail_rate = pick_fail_rate
+        self.drop_rate = drop_rate
+        self.repeatability_mm = repeatability_mm
+        self.repeatability_deg = repeatability_deg
+        self.encoder_ticks_per_mm = encoder_ticks_per_mm
+        self.belt_half_width_mm = belt_half_width_mm
+        self.queue_slots = queue_slots
+        self.clock = clock
+        self.rng = np.random.default_rng(seed)
+        self.boot_id = f"{int(self.rng.integers(0, 2**32)):08x}"
+        self._link_dir = Path(link_dir if link_dir is not None else tempfile.mkdtemp(prefix="simrobot-"))
+        self.port_path = str(self._link_dir / "robot0")
+        # conveyor tracking set-up (what the host's BELT command changes)
+        self.track_dir_deg = 0.0
+        self.track_ticks_per_mm = 40.0
+        # arm state
+        self._joints = HOME_JOINTS
+        self._move: JointMove | None = None
+        self._tracking: tuple[Pose, float] | None = None  # (pose at track start count, z) while tracking
+        self.homed = False
+        self.vacuum = False
+        self.held: _Held | None = None
+        self._presented: tuple[Any, float, float, float] | None = None  # item, dx, dy, dtheta
+        # protocol state
+        self._decoder = P.LineDecoder()
+        self._queue: deque[_Entry] = deque()
+        self._running: _Entry | None = None
+        self._running_end_s = 0.0
+        self._memory: OrderedDict[int, _Entry] = OrderedDict()
+        self._newest_seq: int | None = None
+        self._wake = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._master: int | None = None
+        self._slave: int | None = None
+        self.device_path: str | None = None
+        self._out = bytearray()
+        self._writer_on = False
+        self._stall_until_s = 0.0
+        self._stall_handle: asyncio.TimerHandle | None = None
+        self._drop: dict[str, int] = {}
+        # what happened, for tests and benchmarks
+        self.executed: list[tuple[int, str, tuple[str, ...]]] = []
+        self.duplicates = 0
+        self.naks: list[tuple[int, str]] = []
+        self.placed: list[Any] = []
+        self.dropped_in_transit = 0
+        self.rejected_lines = 0
+
+    # ---- life cycle ----------------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        self._open_pty()
+        self._task = asyncio.get_running_loop().create_task(self._executor(), name="simrobot-executor")
+
+    async def close(self) -> None:
+        self._close_pty()
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.port_path)
+
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        # The controller keeps its own slave fd open: without it the master would report hang-up (and spin the
+        # reader) whenever the host has the port closed.
+        self._master, self._slave = master, slave
+        self.device_path = os.ttyname(slave)
+        tmp = self.port_path + ".new"
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        os.symlink(self.device_path, tmp)
+        os.replace(tmp, self.port_path)
+        asyncio.get_running_loop().add_reader(master, self._on_readable)
+
+    def _close_pty(self) -> None:
+        loop = asyncio.get_running_loop()
+        if self._master is not None:
+            loop.remove_reader(self._master)
+            if self._writer_on:
+                loop.remove_writer(self._master)
+                self._writer_on = False
+            os.close(self._master)
+            self._master = None
+        if self._slave is not None:
+            os.close(self._slave)
+            self._slave = None
+        self._out.clear()
+
+    # ---- fault injection -----------------------------------------------------------------------------------
+
+    def vanish(self) -> None:
+        """The USB adapter is unplugged: the pty closes (the host sees an I/O error); the arm carries on."""
+        self._close_pty()
+
+    def reappear(self) -> None:
+        """The adapter re-enumerates: a new pty, `port_path` re-pointed at it."""
+        if self._master is None:
+            self._open_pty()
+
+    def inject_garbage(self, data: bytes = b"\x00\xff#noise@@\x7f garbage\n") -> None:
+        """Bytes that are no frame, sent to the host in line with the replies."""
+        self._emit(data)
+
+    def drop_replies(self, verb: str, count: int = 1) -> None:
+        """The next `count` replies with this verb (ACK, DONE, ERR, PONG, NAK) are never sent."""
+        self._drop[verb] = self._drop.get(verb, 0) + count
+
+    def stall(self, seconds: float) -> None:
+        """Hold every outgoing byte for `seconds` (then send them in order), as a busy controller would."""
+        self._stall_until_s = max(self._stall_until_s, self.clock() + seconds)
+        if self._stall_handle is not None:
+            self._stall_handle.cancel()
+        self._stall_handle = asyncio.get_running_loop().call_later(seconds, self._flush)
+
+    def power_cycle(self) -> None:
+        """The controller restarts: queue and frame memory lost, new boot id, arm not homed, gripper off."""
+        self._queue.clear()
+        self._memory.clear()
+        self._newest_seq = None
+        self.homed = False
+        self.vacuum = False
+        self.held = None
+        self.boot_id = f"{int(self.rng.integers(0, 2**32)):08x}"
+        if self._task is not None:
+            self._task.cancel()
+            self._task = asyncio.get_running_loop().create_task(self._executor(), name="simrobot-executor")
+        self._running = None
+
+    # ---- line I/O ------------------------------------------------------------------------------------------
+
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self._master, READ_CHUNK) if self._master is not None else b""
+        except BlockingIOError:
+            return
+        except OSError:
+            return  # EIO while the host side is in transition; the controller keeps its slave open
+        for item in self._decoder.feed(data):
+            if isinstance(item, RobotFrameError):
+                self.rejected_lines += 1
+                if item.reason == P.NAK_BAD_CRC and item.seq is not None:
+                    self._nak(item.seq, P.NAK_BAD_CRC)
+            else:
+                self._on_frame(item)
+
+    def _send(self, frame: P.Frame) -> None:
+        if self._drop.get(frame.verb, 0) > 0:
+            self._drop[frame.verb] -= 1
+            return
+        self._emit(P.encode(frame))
+
+    def _emit(self, data: bytes) -> None:
+        if self._master is None:
+            return  # unplugged: the bytes go nowhere
+        self._out += data
+        self._flush()
+
+    def _flush(self) -> None:
+        if self._master is None or not self._out or self.clock() < self._stall_until_s:
+            return
+        try:
+            n = os.write(self._master, self._out)
+        except BlockingIOError:
+            n = 0
+        except OSError:
+            self._out.clear()
+            return
+        del self._out[:n]
+        loop = asyncio.get_running_loop()
+        if self._out and not self._writer_on:
+            loop.add_writer(self._master, self._flush)
+            self._writer_on = True
+        elif not self._out and self._writer_on:
+            loop.remove_writer(self._master)
+            self._writer_on = False
+
+    def _nak(self, seq: int, reason: str) -> None:
+        self.naks.append((seq, reason))
+        self._send(P.Frame(seq, "NAK", (reason,)))
+
+    # ---- frame handling ------------------------------------------------------------------------------------
+
+    def _on_frame(self, frame: P.Frame) -> None:
+        verb = frame.verb
+        if verb not in P.COMMAND_ARITY:
+            self._nak(frame.seq, P.NAK_UNKNOWN_VERB)
+            return
+        if verb == "PING":
+            self._send(P.Frame(frame.seq, "PONG", P.fmt_fields(self.status_fields())))
+            return
+        try:
+            self._check_args(frame)
+        except RobotFrameError:
+            self._nak(frame.seq, P.NAK_BAD_ARGS)
+            return
+        if verb == "STATUS":
+            self._send(P.Frame(frame.seq, "ACK", (str(self._free()), str(round(self._ahead_s() * 1000)))))
+            self._send(P.Frame(frame.seq, "DONE", P.fmt_fields(self.status_fields())))
+            return
+        body = frame.body()
+        old = self._memory.get(frame.seq)
+        if old is not None and old.body == body and self._behind(frame.seq) < P.DUPLICATE_MEMORY:
+            self.duplicates += 1
+            if old.final is not None:
+                self._send(old.final)
+            else:
+                self._ack(old)
+            return
+        if len(self._queue) + (self._running is not None) >= self.queue_slots:
+            self._nak(frame.seq, P.NAK_QUEUE_FULL)
+            return
+        entry = _Entry(frame.seq, body, frame)
+        entry.estimate_s = self._estimate_s(frame)
+        self._remember(entry)
+        self._queue.append(entry)
+        self._ack(entry)
+        self._wake.set()
+
+    def _check_args(self, frame: P.Frame) -> None:
+        n = P.COMMAND_ARITY[frame.verb]
+        if n == 0:
+            if frame.args:
+                raise RobotFrameError(P.NAK_BAD_ARGS, f"{frame.verb} takes no arguments", seq=frame.seq)
+            return
+        values = P.parse_nums(frame, n)
+        if frame.verb == "BELT" and not 1.0 <= values[1] <= 1e5:
+            raise RobotFrameError(P.NAK_BAD_ARGS, "BELT ticks_per_mm must be 1..1e5", seq=frame.seq)
+
+    def _behind(self, seq: int) -> int:
+        return 0 if self._newest_seq is None else (self._newest_seq - seq) % P.SEQ_MODULO
+
+    def _remember(self, entry: _Entry) -> None:
+        if self._newest_seq is None or (entry.seq - self._newest_seq) % P.SEQ_MODULO < P.SEQ_MODULO // 2:
+            self._newest_seq = entry.seq
+        self._memory.pop(entry.seq, None)
+        self._memory[entry.seq] = entry
+        for seq in [s for s, e in self._memory.items() if e.final is not None
+                    and self._behind(s) >= P.DUPLICATE_MEMORY]:
+            del self._memory[seq]
+
+    def _free(self) -> int:
+        return self.queue_slots - len(self._queue) - (self._running is not None)
+
+    def _ahead_s(self, upto: _Entry | None = None) -> float:
+        total = max(0.0, self._running_end_s - self.clock()) if self._running is not None else 0.0
+        for e in self._queue:
+            total += e.estimate_s
+            if e is upto:
+                break
+        return total
+
+    def _ack(self, entry: _Entry) -> None:
+        ahead_ms = round(self._ahead_s(entry) * 1000)
+        self._send(P.Frame(entry.seq, "ACK", (str(self._free()), str(ahead_ms))))
+
+    def status_fields(self) -> dict[str, object]:
+        pose = self.pose_now()
+        return {"x": pose.x_mm, "y": pose.y_mm, "z": pose.z_mm, "th": pose.theta_deg, "vac": self.vacuum,
+                "hold": self.held is not None, "free": self._free(), "slots": self.queue_slots,
+                "homed": self.homed, "last": -1 if self._newest_seq is None else self._newest_seq,
+                "boot": self.boot_id}
+
+    # ---- arm state -----------------------------------------------------------------------------------------
+
+    def encoder_count(self, t_s: float) -> int:
+        return round(float(self.world.belt.position_mm(t_s)) * self.encoder_ticks_per_mm)
+
+    def _track_target(self, pose: Pose, count: int, count_now: int) -> Pose:
+        d_mm = (count_now - count) / self.track_ticks_per_mm
+        a = math.radians(self.track_dir_deg)
+        return Pose(pose.x_mm + d_mm * math.cos(a), pose.y_mm + d_mm * math.sin(a), pose.z_mm, pose.theta_deg)
+
+    def joints_now(self) -> Joints:
+        t = self.clock()
+        if self._tracking is not None:
+            base, count = self._tracking
+            with contextlib.suppress(ReachError):
+                return inverse(self.geom, self._track_target(base, round(count), self.encoder_count(t)),
+                               self._joints)
+        if self._move is not None and t < self._move.t_end_s:
+            return self._move.at(t)
+        return self._joints
+
+    def pose_now(self) -> Pose:
+        return forward(self.geom, self.joints_now())
+
+    async def _go(self, pose: Pose) -> None:
+        try:
+            target = inverse(self.geom, pose, self._joints)
+        except ReachError as exc:
+            raise _Failed("OUT_OF_REACH", str(exc)) from exc
+        await self._go_joints(target)
+
+    async def _go_joints(self, target: Joints) -> None:
+        move = JointMove.plan(self.geom, self._joints, target, self.clock(), self.speed_factor)
+        self._move = move
+        await self._sleep_until(move.t_end_s)
+        self._joints, self._move = target, None
+
+    async def _sleep_until(self, t_s: float) -> None:
+        delay = t_s - self.clock()
+        if delay > 0:
+            await asyncio.sleep(delay)
+
+    async def _dwell(self, seconds: float) -> None:
+        await asyncio.sleep(seconds / self.speed_factor)
+
+    def _estimate_s(self, frame: P.Frame) -> float:
+        """Rough duration, for ACK's ahead_ms (joint moves from the current pose, tracking ignored)."""
+        try:
+            here = self._joints
+            if frame.verb == "MOVE":
+                x, y, z, th = P.parse_nums(frame, 4)
+                return JointMove.plan(self.geom, here, inverse(self.geom, Pose(x, y, z, th), here), 0.0,
+                                      self.speed_factor).duration_s
+            if frame.verb in ("PICK", "PLACE_TRACK"):
+                return (1.2 + VACUUM_SETTLE_S) / self.speed_factor
+            if frame.verb == "HOME":
+                return JointMove.plan(self.geom, here, HOME_JOINTS, 0.0, self.speed_factor).duration_s
+        except (ReachError, RobotFrameError):
+            return 0.0
+        return 0.05 / self.speed_factor
+
+    # ---- execution -----------------------------------------------------------------------------------------
+
+    async def _executor(self) -> None:
+        while True:
+            while not self._queue:
+                self._wake.clear()
+                await self._wake.wait()
+            entry = self._queue.popleft()
+            self._running = entry
+            self._running_end_s = self.clock() + entry.estimate_s
+            frame = entry.frame
+            self.executed.append((frame.seq, frame.verb, frame.args))
+            try:
+                fields = await self._execute(frame)
+                entry.final = P.Frame(frame.seq, "DONE", P.fmt_fields(fields))
+            except _Failed as failed:
+                args = (failed.code, _token(failed.detail)) if failed.detail else (failed.code,)
+                entry.final = P.Frame(frame.seq, "ERR", args)
+            finally:
+                self._running = None
+                self._move = None
+                self._tracking = None
+            self._send(entry.final)
+
+    def _pose_fields(self) -> dict[str, object]:
+        pose = self.pose_now()
+        return {"x": pose.x_mm, "y": pose.y_mm, "z": pose.z_mm, "th": pose.theta_deg}
+
+    async def _execute(self, frame: P.Frame) -> dict[str, object]:
+        verb = frame.verb
+        if verb == "BELT":
+            self.track_dir_deg, self.track_ticks_per_mm = P.parse_nums(frame, 2)
+            return {}
+        if verb == "HOME":
+            await self._go_joints(Joints(self._joints.q1_deg, self._joints.q2_deg, HOME_JOINTS.z_mm,
+                                         self._joints.q4_deg))
+            await self._go_joints(HOME_JOINTS)
+            self.homed = True
+            return self._pose_fields()
+        if not self.homed:
+            raise _Failed("NOT_HOMED")
+        if verb == "MOVE":
+            await self._go(Pose(*P.parse_nums(frame, 4)))
+            return self._pose_fields()
+        if verb == "RELEASE":
+            await self._release_here()
+            return self._pose_fields()
+        if verb == "PICK":
+            return await self._pick()
+        if verb == "PLACE_TRACK":
+            x, y, th, count = P.parse_nums(frame, 4)
+            return await self._place_track(Pose(x, y, Z_PLACE_MM, th), round(count))
+        raise AssertionError(f"unhandled verb {verb}")
+
+    def _noisy(self, pose: Pose) -> Pose:
+        n = self.rng.normal(0.0, 1.0, 3)
+        rep = self.repeatability_mm
+        return Pose(pose.x_mm + rep * n[0], pose.y_mm + rep * n[1], pose.z_mm,
+                    pose.theta_deg + self.repeatability_deg * n[2])
+
+    def _present(self) -> tuple[Any, float, float, float]:
+        if self._presented is None:
+            s = self.supply
+            self._presented = (self.make_component(self.rng), float(self.rng.normal(0.0, s.sigma_xy_mm)),
+                               float(self.rng.normal(0.0, s.sigma_xy_mm)),
+                               float(self.rng.normal(0.0, s.sigma_theta_deg)))
+        return self._presented
+
+    async def _pick(self) -> dict[str, object]:
+        if self.held is not None:
+            raise _Failed("HOLDING")
+        s = self.supply
+        here = self.pose_now()
+        await self._go(Pose(here.x_mm, here.y_mm, Z_TRAVEL_MM, here.theta_deg))
+        await self._go(Pose(s.x_mm, s.y_mm, Z_TRAVEL_MM, s.theta_deg))
+        await self._go(Pose(s.x_mm, s.y_mm, Z_PICK_MM, s.theta_deg))
+        self.vacuum = False
+        await self._dwell(VACUUM_SETTLE_S)
+        item, dx, dy, dth = self._present()
+        if self.rng.random() < self.pick_fail_rate:
+            await self._go(Pose(s.x_mm, s.y_mm, Z_TRAVEL_MM, s.theta_deg))
+            raise _Failed("NO_VACUUM", "vacuum_not_reached")
+        tool = self._noisy(Pose(s.x_mm, s.y_mm, Z_PICK_MM, s.theta_deg))
+        # The component sits where the dispenser presented it; express it in the tool frame (the grasp).
+        ex, ey = s.x_mm + dx - tool.x_mm, s.y_mm + dy - tool.y_mm
+        c, sn = math.cos(math.radians(tool.theta_deg)), math.sin(math.radians(tool.theta_deg))
+        self.held = _Held(item, c * ex + sn * ey, -sn * ex + c * ey, s.theta_deg + dth - tool.theta_deg)
+        self.vacuum = True
+        self._presented = None  # the dispenser pushes the next one
+        await self._go(Pose(s.x_mm, s.y_mm, Z_TRAVEL_MM, s.theta_deg))
+        return {**self._pose_fields(), "vac": True}
+
+    def _item_pose_robot(self, tool: Pose) -> tuple[float, float, float]:
+        h = self.held
+        c, s = math.cos(math.radians(tool.theta_deg)), math.sin(math.radians(tool.theta_deg))
+        return tool.x_mm + c * h.du_mm - s * h.dv_mm, tool.y_mm + s * h.du_mm + c * h.dv_mm, \
+            tool.theta_deg + h.dtheta_deg
+
+    def _drop_into_world(self, tool: Pose, t_s: float) -> Any | None:
+        """The held component leaves the gripper at `tool`: onto the belt if over it, else into the bin."""
+        x, y, th = self._item_pose_robot(tool)
+        x_b, y_b, th_b = self.mount.to_belt(x, y, th, float(self.world.belt.position_mm(t_s)))
+        item = self.held.item
+        self.held, self.vacuum = None, False
+        if abs(y_b) > self.belt_half_width_mm:
+            return None
+        placed = self.world.place(item, x_b, y_b, th_b)
+        self.placed.append(placed)
+        return placed
+
+    async def _release_here(self) -> None:
+        if self.held is not None:
+            self._drop_into_world(self._noisy(self.pose_now()), self.clock())
+        self.vacuum = False
+        await self._dwell(VACUUM_RELEASE_S)
+
+    async def _place_track(self, pose_at_count: Pose, count: int) -> dict[str, object]:
+        if self.held is None:
+            raise _Failed("NOT_HOLDING")
+        geom = self.geom
+        t0 = self.clock()
+        here = self._joints
+        # Interception: where the belt point will be when the arm gets there, from the encoder's speed now.
+        v_mm_s = float(self.world.belt.speed_mm_s(t0))
+        count0 = self.encoder_count(t0)
+        lead_s = 0.5 / self.speed_factor
+        approach = Pose(pose_at_count.x_mm, pose_at_count.y_mm, Z_PLACE_MM + Z_APPROACH_MM,
+                        pose_at_count.theta_deg)
+        track_s = (2 * _z_time_s(geom, Z_APPROACH_MM) + VACUUM_RELEASE_S) / self.speed_factor
+        try:
+            for _ in range(6):
+                c_arrive = count0 + v_mm_s * lead_s * self.encoder_ticks_per_mm
+                target = inverse(geom, self._track_target(approach, count, round(c_arrive)), here)
+                lead_s = JointMove.plan(geom, here, target, 0.0, self.speed_factor).duration_s
+            c_end = count0 + v_mm_s * (lead_s + track_s) * self.encoder_ticks_per_mm
+            inverse(geom, self._track_target(approach, count, round(c_end)), target)
+        except ReachError as exc:
+            raise _Failed("OUT_OF_REACH", f"tracked point: {exc}") from exc
+        drop = self.rng.random() < self.drop_rate
+        move = JointMove.plan(geom, here, target, t0, self.speed_factor)
+        self._move = move
+        if drop:
+            await self._sleep_until(t0 + move.duration_s * float(self.rng.uniform(0.2, 0.8)))
+            self.held, self.vacuum = None, False
+            self.dropped_in_transit += 1
+        await self._sleep_until(move.t_end_s)
+        self._joints, self._move = target, None
+        if drop:
+            raise _Failed("DROPPED", "vacuum_lost_in_transit")
+        # From here on the arm follows the belt by its own encoder while it lowers, releases and lifts.
+        self._tracking = (pose_at_count, count)
+        await self._dwell(_z_time_s(geom, Z_APPROACH_MM))
+        t_release = self.clock()
+        count_release = self.encoder_count(t_release)
+        tool = self._noisy(self._track_target(pose_at_count, count, count_release))
+        try:
+            inverse(geom, tool, self._joints)
+        except ReachError as exc:
+            self._tracking = None
+            raise _Failed("OUT_OF_REACH", f"belt ran away: {exc}") from exc
+        self._drop_into_world(tool, t_release)
+        await self._dwell(VACUUM_RELEASE_S + _z_time_s(geom, Z_APPROACH_MM))
+        lifted = self._track_target(approach, count, self.encoder_count(self.clock()))
+        self._tracking = None
+        with contextlib.suppress(ReachError):
+            self._joints = inverse(geom, lifted, self._joints)
+        return {**self._pose_fields(), "count": count_release}
+
+
+def _z_time_s(geom: ArmGeometry, dz_mm: float) -> float:
+    return trapezoid_time_s(dz_mm, geom.v_max[2], geom.a_max[2])

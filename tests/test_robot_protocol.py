@@ -1,0 +1,136 @@
+# Byte-level tests of the robot line protocol: CRC, encode/decode, garbage resynchronisation, long lines.
+from __future__ import annotations
+
+import binascii
+
+import pytest
+
+from firmware_io.errors import FrameError
+from firmware_io.robot import protocol as P
+from firmware_io.robot.errors import RobotFrameError
+
+
+def test_crc_is_ccitt_false_with_its_check_value():
+    assert P.crc16(b"123456789") == 0x29B1 == P.CRC_CHECK
+    assert P.crc16(b"") == 0xFFFF  # init, no xorout
+    # binascii.crc_hqx is the same polynomial, unreflected; with init 0xFFFF it is CCITT-FALSE.
+    for data in (b"A", b"17 MOVE 1.000 2.000 3.000 4.000", bytes(range(256))):
+        assert P.crc16(data) == binascii.crc_hqx(data, 0xFFFF)
+
+
+def test_encode_is_exact_bytes():
+    line = P.encode(P.Frame(17, "MOVE", ("350.000", "-120.000", "80.000", "90.000")))
+    body = b"17 MOVE 350.000 -120.000 80.000 90.000"
+    assert line == body + b" *" + b"%04X" % binascii.crc_hqx(body, 0xFFFF) + b"\n"
+    assert P.encode(P.Frame(0, "PING")) == b"0 PING *" + b"%04X" % P.crc16(b"0 PING") + b"\n"
+
+
+def test_decode_round_trip_and_crlf():
+    frame = P.Frame(255, "PLACE_TRACK", ("-1.500", "450.000", "12.250", "123456"))
+    assert P.decode(P.encode(frame)) == frame
+    assert P.decode(P.encode(frame).replace(b"\n", b"\r\n")) == frame
+    assert P.decode(P.encode(P.Frame(3, "DONE", ("x=1.000", "vac=1")))).args == ("x=1.000", "vac=1")
+
+
+def test_bad_crc_is_refused_with_the_seq_it_read():
+    line = bytearray(P.encode(P.Frame(42, "MOVE", ("1.000", "2.000", "3.000", "4.000"))))
+    line[10] ^= 0x01  # one flipped bit in the body
+    with pytest.raises(RobotFrameError) as info:
+        P.decode(bytes(line))
+    assert info.value.reason == "BAD_CRC" and info.value.seq == 42
+    assert isinstance(info.value, FrameError)
+    good = P.encode(P.Frame(42, "HOME"))
+    wrong_crc = good[:-5] + (b"0000" if good[-5:-1] != b"0000" else b"0001") + b"\n"
+    with pytest.raises(RobotFrameError, match="does not match"):
+        P.decode(wrong_crc)
+
+
+@pytest.mark.parametrize("line, reason", [
+    (b"hello world\n", "GARBAGE"),  # no trailer
+    (b"12 HOME *12G4\n", "GARBAGE"),  # trailer not hex
+    (b"12 HOME *ab12\n", "GARBAGE"),  # lower-case hex refused
+    (b"1\x002 HOME *0000\n", "GARBAGE"),  # non-printable byte
+])
+def test_garbage_lines(line, reason):
+    with pytest.raises(RobotFrameError) as info:
+        P.decode(line)
+    assert info.value.reason == reason
+
+
+@pytest.mark.parametrize("body", [b"300 HOME", b"12 home", b"12  HOME", b"x HOME", b"12"])
+def test_bad_syntax_with_valid_crc(body):
+    line = body + b" *" + b"%04X" % P.crc16(body) + b"\n"
+    with pytest.raises(RobotFrameError) as info:
+        P.decode(line)
+    assert info.value.reason == "BAD_SYNTAX"
+
+
+def test_encode_refuses_bad_frames():
+    with pytest.raises(RobotFrameError, match="sequence number 256"):
+        P.encode(P.Frame(256, "HOME"))
+    with pytest.raises(RobotFrameError, match="verb"):
+        P.encode(P.Frame(1, "home"))
+    with pytest.raises(RobotFrameError, match="without space"):
+        P.encode(P.Frame(1, "ERR", ("two words",)))
+    with pytest.raises(RobotFrameError, match="MAX_LINE_BYTES"):
+        P.encode(P.Frame(1, "DONE", tuple("k=" + "9" * 28 for _ in range(6))))
+    with pytest.raises(RobotFrameError, match="finite"):
+        P.fmt_num(float("nan"))
+
+
+def test_decoder_byte_by_byte_with_garbage_between_frames():
+    a = P.encode(P.Frame(1, "HOME"))
+    b = P.encode(P.Frame(2, "MOVE", ("1.000", "2.000", "3.000", "4.000")))
+    junk = b"\xff\xfe garbage @@\n"
+    dec = P.LineDecoder()
+    out = []
+    for byte in a + junk + b"\n\r\n" + b:
+        out.extend(dec.feed(bytes([byte])))
+    assert [type(o) for o in out] == [P.Frame, RobotFrameError, P.Frame]
+    assert out[0] == P.Frame(1, "HOME") and out[2].seq == 2 and out[2].args[3] == "4.000"
+    assert (dec.frames, dec.garbage_lines, dec.garbage_bytes, dec.crc_errors) == (2, 1, len(junk), 0)
+
+
+def test_decoder_resyncs_after_a_partial_frame_and_counts_crc_errors():
+    good = P.encode(P.Frame(7, "PICK"))
+    corrupted = good.replace(b"PICK", b"PACK")
+    dec = P.LineDecoder()
+    out = dec.feed(b"7 MO" + b"\n" + corrupted + good)  # torn line, then a CRC error, then a frame
+    assert [getattr(o, "reason", "frame") for o in out] == ["GARBAGE", "BAD_CRC", "frame"]
+    assert dec.crc_errors == 1 and dec.garbage_lines == 1 and out[2] == P.Frame(7, "PICK")
+
+
+def test_over_long_line_is_refused_then_next_frame_decodes():
+    good = P.encode(P.Frame(9, "RELEASE"))
+    dec = P.LineDecoder()
+    out = []
+    for _ in range(5):  # 500 bytes of a line that never ends in time, fed in chunks
+        out.extend(dec.feed(b"A" * 100))
+    out.extend(dec.feed(b"AAAA\n" + good))
+    assert [getattr(o, "reason", "frame") for o in out] == ["TOO_LONG", "frame"]
+    assert dec.long_lines == 1 and dec.garbage_bytes == 505 and out[1] == P.Frame(9, "RELEASE")
+    # exactly at the limit is fine, one byte more is refused (newline included)
+    body = b"1 DONE k=" + b"x" * (P.MAX_LINE_BYTES - 9 - 7)
+    line = body + b" *" + b"%04X" % P.crc16(body) + b"\n"
+    assert len(line) == P.MAX_LINE_BYTES
+    assert dec.feed(line)[0].verb == "DONE"
+    body += b"x"
+    out = dec.feed(body + b" *" + b"%04X" % P.crc16(body) + b"\n" + good)
+    assert [getattr(o, "reason", "frame") for o in out] == ["TOO_LONG", "frame"]
+
+
+def test_argument_helpers():
+    frame = P.Frame(5, "MOVE", ("1.5", "-2", "3e1", "0"))
+    assert P.parse_nums(frame, 4) == (1.5, -2.0, 30.0, 0.0)
+    with pytest.raises(RobotFrameError, match="takes 3 arguments"):
+        P.parse_nums(frame, 3)
+    with pytest.raises(RobotFrameError, match="must be numbers"):
+        P.parse_nums(P.Frame(5, "MOVE", ("a", "1", "2", "3")), 4)
+    with pytest.raises(RobotFrameError, match="finite"):
+        P.parse_nums(P.Frame(5, "MOVE", ("inf", "1", "2", "3")), 4)
+    args = P.fmt_fields({"x": 1.23456, "vac": True, "free": 3, "boot": "ab12"})
+    assert args == ("x=1.235", "vac=1", "free=3", "boot=ab12")
+    assert P.parse_fields(args) == {"x": "1.235", "vac": "1", "free": "3", "boot": "ab12"}
+    with pytest.raises(RobotFrameError, match="key=value"):
+        P.parse_fields(("novalue",))
+    assert P.seq_next(255) == 0 and P.seq_next(3) == 4

@@ -1,0 +1,246 @@
+# Substrate segmentation and rigid registration of two scans of one substrate put back on the belt by hand.
+"""Segmentation and rigid registration in the system frame.
+
+The operator lifts the substrate off the belt to add a component and puts it back by hand, so two scans differ
+by a translation and a rotation of any angle (even near 180 degrees for a near-square slice of bread), and the
+later one has an extra component on top. Registration therefore works in three steps:
+
+1. coarse: centroids of the footprints and a full circle of candidate rotations (the principal axis of a
+   near-square slice is meaningless), scored by footprint xor on a coarse grid;
+2. the few best candidates are refined by ECC (Euclidean motion) on the heights, with missing data masked;
+3. the region that changed (the new component, and whatever moved) is found from the residual and excluded,
+   and the registration is repeated, so the new component does not pull the substrate's alignment.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from appliance.errors import ImagingError
+from appliance.teaching.geometry import (
+    Affine2D,
+    bbox_slices,
+    disc_kernel,
+    downsample,
+    downsample_shift,
+    fill_holes,
+    largest_blobs,
+    mask_moments_mm,
+    warp_heights,
+    warp_mask,
+    wrap_deg,
+)
+
+SUBSTRATE_THRESHOLD_MM = 2.0     # heights above this (over the belt) belong to an item
+MIN_SUBSTRATE_AREA_MM2 = 400.0   # smaller blobs are crumbs or noise, not a substrate
+CLOSE_RADIUS_MM = 1.0            # bridges single missing pixels at the outline
+COARSE_PITCH_MM = 2.0            # grid of the coarse rotation search
+COARSE_STEP_DEG = 5.0
+N_REFINED_CANDIDATES = 4
+CROP_MARGIN_MM = 12.0
+ECC_MAX_ITER = 80
+ECC_EPS = 1e-6
+ECC_GAUSS_PX = 5
+CHANGE_MIN_MM = 1.0              # residuals above this (or NOISE_K sigma) count as a change, not noise
+NOISE_K = 4.0
+CHANGE_DILATE_MM = 3.0           # exclusion margin around a change: its outline blurs the heights nearby
+N_EXCLUSION_ROUNDS = 2
+OUTLINE_MARGIN_MM = 3.0          # changes are looked for this far inside the outline only
+
+
+@dataclass(frozen=True)
+class Registration:
+    """``moving_to_fixed`` maps mm in the moving scan's frame to mm in the fixed scan's frame."""
+
+    moving_to_fixed: Affine2D
+    ecc: float                 # correlation of heights over the compared pixels (1 = identical)
+    residual_mm: float         # robust sigma of the height difference outside the changes
+    changed_fixed: np.ndarray  # bool, fixed frame: where the scans differ (excluded from the final fit)
+
+    @property
+    def theta_deg(self) -> float:
+        return self.moving_to_fixed.rotation_deg
+
+
+def substrate_footprint(height_mm: np.ndarray, pitch_mm: float, *,
+                        threshold_mm: float = SUBSTRATE_THRESHOLD_MM,
+                        min_area_mm2: float = MIN_SUBSTRATE_AREA_MM2, what: str = "scan",
+                        noun: str = "substrate") -> np.ndarray:
+    """The largest connected blob above ``threshold_mm``, interior gaps filled (boolean, same shape)."""
+    above = np.isfinite(height_mm) & (height_mm > threshold_mm)
+    r = max(1, round(CLOSE_RADIUS_MM / pitch_mm))
+    above = cv2.morphologyEx(above.astype(np.uint8), cv2.MORPH_CLOSE, disc_kernel(r)).astype(bool)
+    labels, areas = largest_blobs(above)
+    if len(areas) <= 1:
+        raise ImagingError(f"{what}: no {noun} found (nothing higher than {threshold_mm} mm above the belt)")
+    k = int(np.argmax(areas))
+    area_mm2 = areas[k] * pitch_mm**2
+    if area_mm2 < min_area_mm2:
+        raise ImagingError(f"{what}: no {noun} found (largest item is {area_mm2:.0f} mm^2, less than "
+                           f"{min_area_mm2:.0f} mm^2)")
+    return fill_holes(labels == k)
+
+
+def filled_heights(height_mm: np.ndarray, footprint: np.ndarray, pitch_mm: float) -> np.ndarray:
+    """Heights with missing pixels replaced: belt level (0) outside the footprint, local mean inside."""
+    valid = np.isfinite(height_mm)
+    values = np.where(valid, height_mm, 0.0).astype(np.float32)
+    sigma_px = max(1.0, 2.0 / pitch_mm)
+    num = cv2.GaussianBlur(values * valid, (0, 0), sigma_px)
+    den = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma_px)
+    local = np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0)
+    out = np.where(valid, values, np.where(footprint, local, 0.0))
+    return out.astype(np.float32)
+
+
+@dataclass
+class _Prepared:
+    heights: np.ndarray    # filled, cropped
+    valid: np.ndarray      # cropped validity (measured pixels, or belt outside the footprint)
+    footprint: np.ndarray  # cropped
+    offset_mm: np.ndarray  # mm of crop pixel (0, 0) in the full frame
+    full_shape: tuple[int, int]
+
+
+def _prepare(height_mm: np.ndarray, footprint: np.ndarray, pitch_mm: float) -> _Prepared:
+    rows, cols = bbox_slices(footprint, round(CROP_MARGIN_MM / pitch_mm))
+    h = height_mm[rows, cols]
+    fp = footprint[rows, cols]
+    # Missing pixels on the belt are belt (shadows behind the substrate); inside they are unknown.
+    valid = np.isfinite(h) | ~cv2.dilate(fp.astype(np.uint8), disc_kernel(2)).astype(bool)
+    return _Prepared(filled_heights(h, fp, pitch_mm), valid, fp,
+                     np.array([rows.start * pitch_mm, cols.start * pitch_mm]), height_mm.shape)
+
+
+def _coarse_candidates(fixed: _Prepared, moving: _Prepared, pitch_mm: float, n_best: int) -> list[Affine2D]:
+    """Centroid-aligned rotations over the full circle, best footprint xor first (crop frames)."""
+    c_f, _ = mask_moments_mm(fixed.footprint, pitch_mm)
+    c_m, _ = mask_moments_mm(moving.footprint, pitch_mm)
+    scale = max(1, round(COARSE_PITCH_MM / pitch_mm))
+    coarse_pitch = pitch_mm * scale
+    f_small = downsample(fixed.footprint, scale) >= 0.5
+    m_small = downsample(moving.footprint, scale) >= 0.5
+    # Downsampling moves pixel centres by (scale - 1) / 2 fine pixels: keep the mm frame exact.
+    shift = downsample_shift(pitch_mm, scale)
+    scored = []
+    for theta in np.arange(0.0, 360.0, COARSE_STEP_DEG):
+        t = Affine2D.rigid(float(theta), c_m, c_f)
+        t_small = shift.inverse().compose(t).compose(shift)
+        warped = warp_mask(m_small, t_small, f_small.shape, coarse_pitch)
+        scored.append((int(np.count_nonzero(warped ^ f_small)), float(theta), t))
+    scored.sort(key=lambda s: s[0])
+    picked: list[tuple[int, float, Affine2D]] = []
+    for s in scored:
+        # Distinct local minima only: neighbours of a picked angle are the same basin.
+        if all(abs(wrap_deg(s[1] - p[1])) > 2.5 * COARSE_STEP_DEG for p in picked):
+            picked.append(s)
+        if len(picked) == n_best:
+            break
+    return [p[2] for p in picked]
+
+
+def _ecc_refine(fixed: _Prepared, moving: _Prepared, init: Affine2D, pitch_mm: float,
+                fixed_mask: np.ndarray, moving_mask: np.ndarray) -> tuple[Affine2D, float]:
+    """ECC Euclidean refinement of a crop-frame moving->fixed transform; returns (transform, ecc).
+
+    OpenCV's Euclidean ECC recovers the angle from its sine, so it cannot hold a rotation beyond 90 degrees:
+    the moving image is first warped by ``init`` and ECC only finds the small remaining correction.
+    """
+    shape = fixed.heights.shape
+    pre = warp_heights(moving.heights, init, shape, pitch_mm)
+    pre_mask = warp_mask(moving_mask, init, shape, pitch_mm) & np.isfinite(pre)
+    pre = np.where(np.isfinite(pre), pre, 0.0).astype(np.float32)
+    warp = np.eye(2, 3, dtype=np.float32)
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, ECC_MAX_ITER, ECC_EPS)
+    try:
+        ecc, warp = cv2.findTransformECCWithMask(
+            fixed.heights, pre, fixed_mask.astype(np.uint8), pre_mask.astype(np.uint8),
+            warp, cv2.MOTION_EUCLIDEAN, criteria, ECC_GAUSS_PX)
+    except cv2.error:
+        return init, -1.0  # did not converge: keep the coarse estimate and let the score decide
+    # ECC's warp maps template (fixed) pixels to input (pre-warped moving) pixels.
+    return Affine2D.from_cv(warp, pitch_mm).inverse().compose(init), float(ecc)
+
+
+def _residual(fixed: _Prepared, moving: _Prepared, t: Affine2D, pitch_mm: float,
+              exclude: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Height difference fixed - warped moving (fixed crop frame), robust sigma, and mean |d| on the union."""
+    warped = warp_heights(moving.heights, t, fixed.heights.shape, pitch_mm)
+    m_valid = warp_mask(moving.valid, t, fixed.heights.shape, pitch_mm)
+    diff = np.where(fixed.valid & m_valid, fixed.heights - warped, np.nan)
+    region = (fixed.footprint | warp_mask(moving.footprint, t, fixed.heights.shape, pitch_mm)) & ~exclude
+    d = diff[region & np.isfinite(diff)]
+    if d.size == 0:
+        return diff, math.inf, math.inf
+    med = float(np.median(d))
+    sigma = 1.4826 * float(np.median(np.abs(d - med)))
+    return diff, sigma, float(np.mean(np.minimum(np.abs(d), 10.0)))
+
+
+def _changed(diff: np.ndarray, sigma: float, pitch_mm: float, interior: np.ndarray) -> np.ndarray:
+    """Where the substrate's surface changed, inside ``interior`` only: a misregistered outline is not a
+    change, and excluding it would lock the misregistration in."""
+    thr = max(CHANGE_MIN_MM, NOISE_K * sigma)
+    ch = np.isfinite(diff) & (np.abs(diff) > thr) & interior
+    ch = cv2.morphologyEx(ch.astype(np.uint8), cv2.MORPH_OPEN, disc_kernel(1))
+    return cv2.dilate(ch, disc_kernel(round(CHANGE_DILATE_MM / pitch_mm))).astype(bool)
+
+
+def register_rigid(fixed_mm: np.ndarray, moving_mm: np.ndarray, pitch_mm: float, *,
+                   init: Affine2D | None = None, moving_exclude: np.ndarray | None = None,
+                   what: str = "registration") -> Registration:
+    """Rigid transform taking the moving scan's frame onto the fixed scan's frame (both system frame).
+
+    ``init``: a known approximate answer (skips the full-circle search); ``moving_exclude``: pixels of the
+    moving scan known to have changed (for instance earlier components).
+    """
+    fp_f = substrate_footprint(fixed_mm, pitch_mm, what=f"{what}: fixed scan")
+    fp_m = substrate_footprint(moving_mm, pitch_mm, what=f"{what}: moving scan")
+    fixed = _prepare(fixed_mm, fp_f, pitch_mm)
+    moving = _prepare(moving_mm, fp_m, pitch_mm)
+    to_crop_f = Affine2D.translation(*(-fixed.offset_mm))
+    from_crop_m = Affine2D.translation(*moving.offset_mm)
+
+    m_excl = np.zeros(moving.heights.shape, bool)
+    if moving_exclude is not None:
+        m_excl = moving_exclude[bbox_slices(fp_m, round(CROP_MARGIN_MM / pitch_mm))]
+    if init is not None:
+        candidates = [to_crop_f.compose(init).compose(from_crop_m)]
+    else:
+        candidates = _coarse_candidates(fixed, moving, pitch_mm, N_REFINED_CANDIDATES)
+
+    best: tuple[float, Affine2D, float] | None = None
+    for cand in candidates:
+        f_excl = warp_mask(m_excl, cand, fixed.heights.shape, pitch_mm)
+        t, ecc = _ecc_refine(fixed, moving, cand, pitch_mm, fixed.valid & ~f_excl, moving.valid & ~m_excl)
+        _, _, score = _residual(fixed, moving, t, pitch_mm, f_excl)
+        if best is None or score < best[0]:
+            best = (score, t, ecc)
+    assert best is not None
+    _, t, ecc = best
+
+    changed = warp_mask(m_excl, t, fixed.heights.shape, pitch_mm)
+    sigma = math.inf
+    for _ in range(N_EXCLUSION_ROUNDS):
+        diff, sigma, _ = _residual(fixed, moving, t, pitch_mm, changed)
+        interior = cv2.erode((fixed.footprint & warp_mask(moving.footprint, t, fixed.heights.shape, pitch_mm))
+                             .astype(np.uint8), disc_kernel(round(OUTLINE_MARGIN_MM / pitch_mm))).astype(bool)
+        changed = changed | _changed(diff, sigma, pitch_mm, interior)
+        # The moving scan's own view of the change, so neither side's copy of it is compared.
+        m_changed = warp_mask(changed, t.inverse(), moving.heights.shape, pitch_mm) | m_excl
+        t_new, ecc_new = _ecc_refine(fixed, moving, t, pitch_mm, fixed.valid & ~changed,
+                                     moving.valid & ~m_changed)
+        if ecc_new > 0.0:
+            t, ecc = t_new, ecc_new
+    diff, sigma, _ = _residual(fixed, moving, t, pitch_mm, changed)
+
+    full = (Affine2D.translation(*fixed.offset_mm).compose(t)
+            .compose(Affine2D.translation(*(-moving.offset_mm))))
+    changed_full = np.zeros(fixed.full_shape, bool)
+    rows, cols = bbox_slices(fp_f, round(CROP_MARGIN_MM / pitch_mm))
+    changed_full[rows, cols] = changed
+    return Registration(full, ecc, sigma, changed_full)

@@ -1,0 +1,96 @@
+# Difference surfaces on noisy, shadowed, misregistered scan pairs: the hole is the added component.
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from teaching_synth import Component, Pose, Substrate, render
+
+from appliance.teaching.difference import MIN_RISE_MM, NOISE_K, DifferenceError, stage_difference
+from appliance.teaching.geometry import mask_centroid_mm, rotation_matrix
+
+PITCH = 0.5
+DISC = Component("disc", 17.0, 17.0, 5.0)
+
+
+def _scans(theta0, theta1, added, *, earlier=(), noise=0.15, shadows=False, speckle=0.0, seed=0,
+           extra_after=()):
+    """Before/after scans of one substrate re-seated by hand. Components are (component, (u, v, angle)) in
+    substrate-local coordinates; extra_after are loose items in scan coordinates (changes elsewhere)."""
+    sub = Substrate(seed=5 + seed)
+    p0, p1 = Pose(100.0, 100.0, theta0), Pose(95.0, 104.0, theta1)
+
+    def placed(pose, items):
+        out = []
+        for c, (u, v, a) in items:
+            xy = np.array([pose.x_mm, pose.y_mm]) + rotation_matrix(pose.theta_deg) @ np.array([u, v])
+            out.append((c, Pose(xy[0], xy[1], pose.theta_deg + a)))
+        return out
+
+    kw = dict(noise_mm=noise, shadows=shadows, speckle_frac=speckle)
+    before = render((200, 200), PITCH, PITCH, substrate=sub, substrate_pose=p0,
+                    components=placed(p0, list(earlier)), seed=2 * seed + 1, **kw)
+    after_items = placed(p1, [*earlier, added])
+    after = render((200, 200), PITCH, PITCH, substrate=sub, substrate_pose=p1,
+                   components=after_items + list(extra_after), seed=2 * seed + 2, **kw)
+    truth = render((200, 200), PITCH, PITCH, substrate=None, substrate_pose=None,
+                   components=[after_items[-1]]).range_mm > 0.5 * added[0].thickness_mm
+    return before.range_mm, after.range_mm, truth
+
+
+def _iou(a, b):
+    return np.count_nonzero(a & b) / np.count_nonzero(a | b)
+
+
+@pytest.mark.parametrize(("theta0", "theta1", "shadows", "speckle"), [
+    (0.0, 4.0, False, 0.0),
+    (10.0, 185.0, True, 0.0),
+    (-20.0, 75.0, True, 0.003),
+])
+def test_hole_is_the_added_component(theta0, theta1, shadows, speckle):
+    before, after, truth = _scans(theta0, theta1, (DISC, (18.0, -12.0, 0.0)), shadows=shadows,
+                                  speckle=speckle)
+    d = stage_difference(before, after, PITCH, expected_area_mm2=np.pi * 17.0**2)
+    assert _iou(d.hole, truth) > 0.93
+    err = np.linalg.norm(mask_centroid_mm(d.hole, PITCH) - mask_centroid_mm(truth, PITCH))
+    assert err < 0.3
+    assert d.threshold_mm == pytest.approx(max(MIN_RISE_MM, NOISE_K * d.noise_mm))
+    assert d.ignored_area_mm2 < 50.0
+
+
+def test_oriented_component_on_top_of_an_earlier_one():
+    sausage = Component("ellipse", 20.0, 12.0, 4.5)
+    before, after, truth = _scans(0.0, 100.0, (sausage, (5.0, 5.0, 30.0)),
+                                  earlier=[(DISC, (0.0, 0.0, 0.0)), (DISC, (-30.0, 25.0, 0.0))], seed=1)
+    d = stage_difference(before, after, PITCH, expected_area_mm2=np.pi * 20 * 12)
+    assert _iou(d.hole, truth) > 0.9  # the part lying on the earlier disc counts too
+
+
+def test_noise_sets_the_threshold():
+    before, after, truth = _scans(0.0, 30.0, (Component("disc", 17, 17, 8.0), (10.0, 0.0, 0.0)), noise=0.5,
+                                  seed=2)
+    d = stage_difference(before, after, PITCH)
+    assert d.noise_mm > 0.5  # two noisy scans: sqrt(2) * 0.5 before the median filter a repair would do
+    assert d.threshold_mm == pytest.approx(NOISE_K * d.noise_mm) and d.threshold_mm > MIN_RISE_MM
+    assert _iou(d.hole, truth) > 0.85
+
+
+def test_small_change_elsewhere_is_not_the_hole():
+    crumb = (Component("disc", 3.0, 3.0, 3.0), Pose(20.0, 20.0, 0.0))  # on the belt, off the substrate
+    before, after, truth = _scans(0.0, -40.0, (DISC, (-15.0, 10.0, 0.0)), extra_after=[crumb], seed=3)
+    d = stage_difference(before, after, PITCH, expected_area_mm2=np.pi * 17.0**2)
+    assert _iou(d.hole, truth) > 0.93
+    assert not d.hole[:60, :60].any()
+
+
+def test_nothing_added_is_refused():
+    flat = Component("disc", 17.0, 17.0, 0.5)  # below MIN_RISE_MM: indistinguishable from re-seating
+    before, after, _ = _scans(0.0, 50.0, (flat, (0.0, 0.0, 0.0)), seed=4)
+    with pytest.raises(DifferenceError, match="stage 2: nothing was added"):
+        stage_difference(before, after, PITCH, what="stage 2")
+
+
+def test_change_unlike_the_component_is_refused():
+    big = Component("ellipse", 40.0, 30.0, 5.0)
+    before, after, _ = _scans(0.0, 20.0, (big, (0.0, 0.0, 0.0)), seed=5)
+    with pytest.raises(DifferenceError, match="not the size of the component"):
+        stage_difference(before, after, PITCH, expected_area_mm2=100.0, what="stage 1")

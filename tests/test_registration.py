@@ -1,0 +1,145 @@
+# Frames, warping, substrate segmentation and rigid registration of re-seated substrates.
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from teaching_synth import Component, Pose, Substrate, render
+
+from appliance.errors import ImagingError
+from appliance.teaching.geometry import (
+    Affine2D,
+    downsample,
+    downsample_shift,
+    mask_centroid_mm,
+    rotation_matrix,
+    warp_heights,
+    warp_mask,
+    wrap_deg,
+)
+from appliance.teaching.registration import register_rigid, substrate_footprint
+
+PITCH = 0.5
+
+
+def test_transform_algebra_and_opencv_conversion():
+    t = Affine2D.about(rotation_matrix(30.0) @ np.diag([1.1, 0.9]), [10.0, 20.0], [40.0, -5.0])
+    p = np.array([[1.0, 2.0], [30.0, -7.0]])
+    np.testing.assert_allclose(t.inverse().apply(t.apply(p)), p, atol=1e-12)
+    np.testing.assert_allclose(t.compose(t.inverse()).matrix, Affine2D.identity().matrix, atol=1e-12)
+    np.testing.assert_allclose(Affine2D.from_cv(t.to_cv(PITCH), PITCH).matrix, t.matrix, atol=1e-12)
+    # OpenCV's (col, row) pixel point of mm (x, y) is (y, x) / pitch.
+    cv = t.to_cv(PITCH)
+    for x, y in p:
+        col, row = cv @ np.array([y / PITCH, x / PITCH, 1.0])
+        np.testing.assert_allclose([row * PITCH, col * PITCH], t.apply([x, y]), atol=1e-9)
+    assert Affine2D.rigid(170.0, [0, 0], [0, 0]).rotation_deg == pytest.approx(170.0)
+    assert wrap_deg(190.0) == pytest.approx(-170.0) and wrap_deg(-180.0) == pytest.approx(180.0)
+
+
+def test_warp_moves_mask_in_the_scan_frame_convention():
+    mask = np.zeros((80, 60), bool)
+    mask[10:20, 30:36] = True  # centre at rows 14.5, cols 32.5 -> x 7.25 mm, y 16.25 mm
+    np.testing.assert_allclose(mask_centroid_mm(mask, PITCH), [7.25, 16.25])
+    t = Affine2D.rigid(90.0, [7.25, 16.25], [20.25, 10.25])  # half-pixel centres, like the source
+    out = warp_mask(mask, t, mask.shape, PITCH)
+    np.testing.assert_allclose(mask_centroid_mm(out, PITCH), [20.25, 10.25], atol=0.01)
+    # 10 rows x 6 columns turned by 90 degrees: 6 rows x 10 columns.
+    rows, cols = np.nonzero(out)
+    assert (rows.max() - rows.min() + 1, cols.max() - cols.min() + 1) == (6, 10)
+
+
+def test_warp_heights_keeps_missing_data_missing():
+    h = np.full((50, 50), 10.0, np.float32)
+    h[20:30, 20:30] = np.nan
+    out = warp_heights(h, Affine2D.translation(2.0, 0.0), h.shape, PITCH)
+    assert np.isnan(out[25:34, 25]).all() and np.isfinite(out[20, 5])
+    assert np.nanmax(np.abs(out - 10.0)) < 1e-5  # no blending of NaN into neighbours
+
+
+def test_downsample_keeps_mm_frame():
+    mask = np.zeros((41, 43), bool)
+    mask[10:18, 20:26] = True
+    small = downsample(mask, 4)
+    c_small = mask_centroid_mm(small >= 0.5, PITCH * 4)
+    np.testing.assert_allclose(downsample_shift(PITCH, 4).apply(c_small), mask_centroid_mm(mask, PITCH),
+                               atol=1e-9)
+
+
+def test_no_substrate_found_is_a_clear_error():
+    belt = np.random.default_rng(0).normal(0.0, 0.2, (200, 200)).astype(np.float32)
+    with pytest.raises(ImagingError, match="no substrate found"):
+        substrate_footprint(belt, PITCH, what="SUB.npz")
+    belt[50:55, 50:55] = 8.0  # a crumb is not a substrate
+    with pytest.raises(ImagingError, match=r"SUB.npz: no substrate found .*less than"):
+        substrate_footprint(belt, PITCH, what="SUB.npz")
+    belt[:] = np.nan
+    with pytest.raises(ImagingError, match="no substrate found"):
+        substrate_footprint(belt, PITCH)
+
+
+def test_footprint_fills_shadows_and_picks_largest():
+    sub = Substrate(seed=2)
+    scan = render((180, 180), PITCH, PITCH, substrate=sub, substrate_pose=Pose(90, 90, 20),
+                  components=[(Component("disc", 17, 17, 5), Pose(90, 100, 0)),
+                              (Component("disc", 8, 8, 5), Pose(10, 10, 0))], shadows=True)
+    assert np.isnan(scan.range_mm).any()
+    fp = substrate_footprint(scan.range_mm, PITCH)
+    truth = render((180, 180), PITCH, PITCH, substrate=sub, substrate_pose=Pose(90, 90, 20)).range_mm > 2.0
+    iou = np.count_nonzero(fp & truth) / np.count_nonzero(fp | truth)
+    assert iou > 0.98
+    assert not fp[:30, :30].any(), "the small item is not part of the substrate"
+
+
+def _pair(theta0, theta1, comp_local=(20.0, -15.0), comp=None, *, noise=0.15, shadows=False, seed=0,
+          earlier=()):
+    """Before/after scans of one substrate re-seated at another pose; components given in substrate-local
+    coordinates (u, v, angle) so they move with it. Returns scans and the true before->after transform."""
+    sub = Substrate(seed=3 + seed)
+    p0, p1 = Pose(100.0, 100.0, theta0), Pose(93.0 + seed, 108.0, theta1)
+    comp = comp or Component("disc", 17, 17, 5)
+
+    def placed(pose, items):
+        out = []
+        for c, (u, v, a) in items:
+            xy = np.array([pose.x_mm, pose.y_mm]) + rotation_matrix(pose.theta_deg) @ np.array([u, v])
+            out.append((c, Pose(xy[0], xy[1], pose.theta_deg + a)))
+        return out
+
+    before_items = list(earlier)
+    after_items = [*before_items, (comp, (*comp_local, 0.0))]
+    before = render((200, 200), PITCH, PITCH, substrate=sub, substrate_pose=p0,
+                    components=placed(p0, before_items), noise_mm=noise, shadows=shadows, seed=seed * 2 + 1)
+    after = render((200, 200), PITCH, PITCH, substrate=sub, substrate_pose=p1,
+                   components=placed(p1, after_items), noise_mm=noise, shadows=shadows, seed=seed * 2 + 2)
+    truth = Affine2D.rigid(theta1 - theta0, [p0.x_mm, p0.y_mm], [p1.x_mm, p1.y_mm])
+    return before, after, truth, placed(p1, after_items)[-1]
+
+
+def _max_error_mm(found: Affine2D, truth: Affine2D) -> float:
+    corners = np.array([[55.0, 55.0], [145.0, 55.0], [55.0, 145.0], [145.0, 145.0]])
+    return float(np.linalg.norm(found.apply(corners) - truth.apply(corners), axis=1).max())
+
+
+@pytest.mark.parametrize("turn_deg", [3.0, 37.0, 91.0, 178.0, -150.0])
+def test_rigid_registration_any_angle_with_a_new_component(turn_deg):
+    before, after, truth, _ = _pair(10.0, 10.0 + turn_deg)
+    reg = register_rigid(after.range_mm, before.range_mm, PITCH)
+    assert _max_error_mm(reg.moving_to_fixed, truth) < 0.1
+    assert reg.residual_mm < 0.3
+    assert reg.changed_fixed.any()
+
+
+def test_registration_with_shadows_and_a_large_component():
+    strip = Component("ellipse", 40.0, 13.0, 12.0)  # a chicken strip: a large, tall change
+    before, after, truth, _ = _pair(-5.0, 120.0, comp_local=(5.0, 10.0), comp=strip, shadows=True, seed=1)
+    assert np.isnan(after.range_mm).sum() > 500
+    reg = register_rigid(after.range_mm, before.range_mm, PITCH)
+    assert _max_error_mm(reg.moving_to_fixed, truth) < 0.2
+
+
+def test_registration_with_initial_guess_and_known_changes():
+    before, after, truth, _ = _pair(0.0, 60.0, seed=2)
+    turn = Affine2D.rigid(2.0, [100, 100], [100, 100])
+    rough = Affine2D.translation(1.5, -1.0).compose(truth).compose(turn)
+    reg = register_rigid(after.range_mm, before.range_mm, PITCH, init=rough)
+    assert _max_error_mm(reg.moving_to_fixed, truth) < 0.1

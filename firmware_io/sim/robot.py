@@ -115,10 +115,17 @@ class _Failed(Exception):
         self.detail = detail
 
 
-def _token(text: str) -> str:
-    """Free text squeezed into one frame argument."""
-    cleaned = "".join(c if c.isascii() and c.isprintable() and c not in " *" else "_" for c in text)
-    return cleaned[: P.MAX_ARG_CHARS] or "_"
+def _detail_tokens(text: str, budget_chars: int = 100) -> tuple[str, ...]:
+    """Free text as frame arguments (one per word), short enough for a line."""
+    out: list[str] = []
+    for word in text.split():
+        token = "".join(c if c.isascii() and c.isprintable() and c != "*" else "_" for c in word)
+        token = token[: P.MAX_ARG_CHARS]
+        budget_chars -= len(token) + 1
+        if budget_chars < 0:
+            break
+        out.append(token)
+    return tuple(out)
 
 
 class SimRobot:
@@ -500,7 +507,7 @@ class SimRobot:
                 fields = await self._execute(frame)
                 entry.final = P.Frame(frame.seq, "DONE", P.fmt_fields(fields))
             except _Failed as failed:
-                args = (failed.code, _token(failed.detail)) if failed.detail else (failed.code,)
+                args = (failed.code, *_detail_tokens(failed.detail))
                 entry.final = P.Frame(frame.seq, "ERR", args)
             finally:
                 self._running = None
@@ -565,7 +572,7 @@ class SimRobot:
         item, dx, dy, dth = self._present()
         if self.rng.random() < self.pick_fail_rate:
             await self._go(Pose(s.x_mm, s.y_mm, Z_TRAVEL_MM, s.theta_deg))
-            raise _Failed("NO_VACUUM", "vacuum_not_reached")
+            raise _Failed("NO_VACUUM", "vacuum not reached")
         tool = self._noisy(Pose(s.x_mm, s.y_mm, Z_PICK_MM, s.theta_deg))
         # The component sits where the dispenser presented it; express it in the tool frame (the grasp).
         ex, ey = s.x_mm + dx - tool.x_mm, s.y_mm + dy - tool.y_mm
@@ -632,7 +639,7 @@ class SimRobot:
         await self._sleep_until(move.t_end_s)
         self._joints, self._move = target, None
         if drop:
-            raise _Failed("DROPPED", "vacuum_lost_in_transit")
+            raise _Failed("DROPPED", "vacuum lost in transit")
         # From here on the arm follows the belt by its own encoder while it lowers, releases and lifts.
         self._tracking = (pose_at_count, count)
         await self._dwell(_z_time_s(geom, Z_APPROACH_MM))

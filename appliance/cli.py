@@ -3,10 +3,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 from collections.abc import Sequence
 from importlib.metadata import entry_points
 
+from appliance import logs
 from appliance.errors import ApplianceError
 
 # Built-in subcommand modules; each has register(subparsers) that adds its parser with set_defaults(func=...).
@@ -41,7 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug events too")
     args = parser.parse_args(argv)
+    # Interactive commands log readable text on stderr, so stdout stays clean for --json output; the
+    # daemon command reconfigures for JSON on stdout.
+    logs.configure(level=logging.DEBUG if args.verbose else logging.WARNING)
     try:
         result = args.func(args)
     except ApplianceError as exc:

@@ -9,9 +9,10 @@ from firmware_io.errors import DeviceError
 
 # A speed beyond this is almost certainly a unit mix-up (m/s vs mm/s); food conveyors run well below 1 m/s.
 MAX_SPEED_MM_S = 5000.0
-# The variation is a sum of this many sinusoids: few enough that the sum regularly swings to +-75 % of its
-# bound (so a +-20 % setting really shows +-15 % and more within a minute), enough to look irregular.
-DEFAULT_VARIATION_TERMS = 4
+# The variation is a sum of this many sinusoids with incommensurate periods: it looks irregular, yet few terms
+# line up often, so the sum swings past +-75 % of its bound within two minutes for every seed tried (500):
+# a +-20 % setting really shows +-15 %. With 4 terms a few seeds in 500 stayed inside +-70 % for 2 minutes.
+DEFAULT_VARIATION_TERMS = 3
 # Periods of the variation components (s): a belt's speed wobbles with load and drive slip on this scale.
 DEFAULT_VARIATION_PERIOD_S = (0.5, 3.0)
 
@@ -63,8 +64,11 @@ class Belt:
         self.accel_mm_s2 = float(accel_mm_s2)
 
         rng = np.random.default_rng(np.random.SeedSequence([0xBE17, self.seed]))
-        periods_s = np.exp(rng.uniform(math.log(p_lo), math.log(p_hi), variation_terms))
-        amp = rng.uniform(0.6, 1.0, variation_terms)
+        # One period per log-spaced band: two nearly equal periods would beat so slowly that the components
+        # could take minutes to line up, and the speed would then stay well inside its bound for that long.
+        edges = np.linspace(math.log(p_lo), math.log(p_hi), variation_terms + 1)
+        periods_s = np.exp(rng.uniform(edges[:-1], edges[1:]))
+        amp = rng.uniform(0.7, 1.0, variation_terms)
         # Normalised so that |noise| <= sum(amp) = 1 exactly: the configured bound can never be exceeded.
         self._amp = amp / amp.sum()
         self._w = 2.0 * math.pi / periods_s

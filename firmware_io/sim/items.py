@@ -19,6 +19,9 @@ MIN_THICKNESS_MM = 0.05
 MIN_PITCH_MM = 0.05
 MAX_PITCH_MM = 2.0
 _OUTLINE_TABLE_N = 4097
+# The outline distance field is kept to this many pixels either side: enough that bilinear interpolation
+# between the four pixels around any point near the outline never meets a clipped value.
+EDGE_CLIP_PITCHES = 2.0
 
 
 class Material(IntEnum):
@@ -43,9 +46,12 @@ class Item:
     centroid of the footprint's pixel centres (exact for this raster). height_mm is the item's thickness
     (0 outside its footprint); opaque_mm, when given, is the thickness up to the top of the first opaque
     layer seen from above (0 where the item is transparent all the way down, e.g. container walls); None
-    means the item is opaque everywhere (opaque_mm == height_mm). symmetry is the rotational symmetry order of
-    the ideal shape: 0 circular, 1 unique orientation, 2 two-fold. params holds the drawn nominal dimensions
-    (truth for tests). Arrays are made read-only: an item never changes after it is made.
+    means the item is opaque everywhere (opaque_mm == height_mm). edge_mm, when given, is the signed distance
+    to the true outline (mm, >= 0 exactly on the footprint, clipped to +-EDGE_CLIP_PITCHES pixels): rendering
+    interpolates it to place the outline with sub-pixel accuracy; None derives a pixel-exact one. symmetry
+    is the rotational symmetry order of the ideal shape: 0 circular, 1 unique orientation, 2 two-fold. params
+    holds the drawn nominal dimensions (truth for tests). Arrays are made read-only: an item never changes
+    after it is made.
     """
 
     kind: str
@@ -56,6 +62,7 @@ class Item:
     symmetry: int
     artificial: bool
     opaque_mm: np.ndarray | None = None
+    edge_mm: np.ndarray | None = None
     params: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -82,7 +89,13 @@ class Item:
             raise ItemError(f"{where}: symmetry must be 0, 1 or 2, got {self.symmetry!r}")
         if len(self.origin_uv_mm) != 2 or not all(math.isfinite(x) for x in self.origin_uv_mm):
             raise ItemError(f"{where}: origin_uv_mm must be two finite numbers, got {self.origin_uv_mm!r}")
-        for arr in (self.height_mm, self.material, self.opaque_mm):
+        if self.edge_mm is not None:
+            e = np.asarray(self.edge_mm)
+            if e.shape != h.shape or e.dtype != np.float32 or np.any((e >= 0) != (h > 0)):
+                raise ItemError(
+                    f"{where}: edge_mm must be float32 {h.shape}, >= 0 exactly where height_mm > 0"
+                )
+        for arr in (self.height_mm, self.material, self.opaque_mm, self.edge_mm):
             if arr is not None:
                 arr.flags.writeable = False
 
@@ -97,6 +110,15 @@ class Item:
     def opaque(self) -> np.ndarray:
         """The opaque thickness field (height_mm itself for an opaque item)."""
         return self.height_mm if self.opaque_mm is None else self.opaque_mm
+
+    @functools.cached_property
+    def edge(self) -> np.ndarray:
+        """Signed outline distance field (edge_mm, or +-half a pixel from the footprint when not given)."""
+        if self.edge_mm is not None:
+            return self.edge_mm
+        e = np.where(self.footprint, 0.5 * self.pitch_mm, -0.5 * self.pitch_mm).astype(np.float32)
+        e.flags.writeable = False
+        return e
 
     @property
     def u_mm(self) -> np.ndarray:
@@ -199,11 +221,16 @@ def _grid(half_u_mm: float, half_v_mm: float, pitch_mm: float) -> tuple[np.ndarr
     """Provisional local grid centred on 0 with a margin; (u[:, None], v[None, :]) for broadcasting."""
     nu = math.ceil(half_u_mm / pitch_mm) + 2
     nv = math.ceil(half_v_mm / pitch_mm) + 2
-    # Half-pixel offset: a nominal outline at a round size (e.g. +-50 mm) then falls between pixel centres,
-    # so an artificial item's raster has exactly its nominal extent and area.
-    u = ((np.arange(-nu, nu) + 0.5) * pitch_mm).astype(np.float32)
-    v = ((np.arange(-nv, nv) + 0.5) * pitch_mm).astype(np.float32)
+    # Pixel centres either on 0 or half a pixel off, whichever puts a nominal outline at +-half size between
+    # pixel centres: an artificial item's raster then has exactly its nominal extent.
+    u = ((np.arange(-nu, nu + 1) + _grid_offset(half_u_mm, pitch_mm)) * pitch_mm).astype(np.float32)
+    v = ((np.arange(-nv, nv + 1) + _grid_offset(half_v_mm, pitch_mm)) * pitch_mm).astype(np.float32)
     return u[:, None], v[None, :]
+
+
+def _grid_offset(half_mm: float, pitch_mm: float) -> float:
+    frac = (half_mm / pitch_mm) % 1.0
+    return 0.0 if abs(frac - 0.5) < 0.25 else 0.5
 
 
 def _rounded_rect_sdf(u: np.ndarray, v: np.ndarray, hu: float, hv: float, r: float) -> np.ndarray:
@@ -284,7 +311,7 @@ def _edge_round(d_mm: np.ndarray, width_mm: float, floor: float) -> np.ndarray:
 def _finish(
     kind: str,
     pitch_mm: float,
-    inside: np.ndarray,
+    edge: np.ndarray,
     height: np.ndarray,
     material: np.ndarray,
     *,
@@ -293,7 +320,8 @@ def _finish(
     params: dict[str, Any],
     opaque: np.ndarray | None = None,
 ) -> Item:
-    """Crop to the footprint, zero outside it, and put the local origin on the footprint centroid."""
+    """Crop to the footprint (edge >= 0), zero outside it, put the local origin on the footprint centroid."""
+    inside = edge >= 0
     a, b = np.nonzero(inside)
     if a.size == 0:
         raise ItemError(f"item {kind!r}: empty footprint (pitch {pitch_mm} mm too coarse?)")
@@ -306,8 +334,10 @@ def _finish(
     if opaque is not None:
         o = np.where(ins, np.clip(opaque[a0:a1, b0:b1], 0, None), 0).astype(np.float32)
         o = np.minimum(o, h)
+    clip = EDGE_CLIP_PITCHES * pitch_mm
+    e = np.clip(edge[a0:a1, b0:b1], -clip, clip).astype(np.float32)
     origin = (-pitch_mm * float((a - a0).mean()), -pitch_mm * float((b - b0).mean()))
-    return Item(kind, pitch_mm, h, m, origin, symmetry, artificial, opaque_mm=o, params=params)
+    return Item(kind, pitch_mm, h, m, origin, symmetry, artificial, opaque_mm=o, edge_mm=e, params=params)
 
 
 def _check_pitch(pitch_mm: float) -> float:
@@ -340,11 +370,11 @@ def bread_slice(
         r = 12.0
         u, v = _grid(su / 2, sv / 2, p)
         sdf = _rounded_rect_sdf(u, v, su / 2, sv / 2, r)
-        inside = sdf <= 0
-        height = np.full(inside.shape, 12.0, np.float32)
-        mat = np.full(inside.shape, Material.MATTE, np.uint8)
+        edge = -sdf
+        height = np.full(edge.shape, 12.0, np.float32)
+        mat = np.full(edge.shape, Material.MATTE, np.uint8)
         params = {"size_u_mm": su, "size_v_mm": sv, "corner_mm": r, "thickness_mm": 12.0}
-        return _finish("bread_slice", p, inside, height, mat, symmetry=1, artificial=True, params=params)
+        return _finish("bread_slice", p, edge, height, mat, symmetry=1, artificial=True, params=params)
     scale = rng.uniform(0.96, 1.04)
     aspect = rng.uniform(-0.01, 0.01)
     su, sv = 100.0 * scale * (1 + aspect), 100.0 * scale * (1 - aspect)
@@ -377,7 +407,7 @@ def bread_slice(
         "crust_dh_mm": crust_dh,
     }
     # Symmetry 1: an irregular slice has no exact symmetry; the ideal square's 4-fold is not coded (0/1/2).
-    return _finish("bread_slice", p, inside, height, mat, symmetry=1, artificial=False, params=params)
+    return _finish("bread_slice", p, d_edge, height, mat, symmetry=1, artificial=False, params=params)
 
 
 def cucumber_slice(
@@ -393,11 +423,11 @@ def cucumber_slice(
     if artificial:
         d = 35.0
         u, v = _grid(d / 2, d / 2, p)
-        inside = u * u + v * v <= (d / 2) ** 2
-        height = np.full(inside.shape, 5.0, np.float32)
-        mat = np.full(inside.shape, Material.MATTE, np.uint8)
+        edge = d / 2 - np.sqrt(u * u + v * v)
+        height = np.full(edge.shape, 5.0, np.float32)
+        mat = np.full(edge.shape, Material.MATTE, np.uint8)
         params = {"diameter_mm": d, "major_mm": d, "minor_mm": d, "thickness_mm": 5.0}
-        return _finish("cucumber_slice", p, inside, height, mat, symmetry=0, artificial=True, params=params)
+        return _finish("cucumber_slice", p, edge, height, mat, symmetry=0, artificial=True, params=params)
     d = rng.uniform(32.0, 38.0)
     e = rng.uniform(0.0, 0.03)
     a, b = d / 2 * (1 + e), d / 2 * (1 - e)
@@ -415,7 +445,7 @@ def cucumber_slice(
     skin = (d_edge < 1.0) & (_smooth_noise(rng, shape, p, 6.0) > 0.5)
     mat[skin] = Material.DARK
     params = {"diameter_mm": d, "major_mm": 2 * a, "minor_mm": 2 * b, "thickness_mm": t, "wedge_mm": tilt}
-    return _finish("cucumber_slice", p, inside, height, mat, symmetry=0, artificial=False, params=params)
+    return _finish("cucumber_slice", p, d_edge, height, mat, symmetry=0, artificial=False, params=params)
 
 
 def sausage_slice(
@@ -430,11 +460,11 @@ def sausage_slice(
     if artificial:
         a, b, t = 20.0, 12.5, 5.0
         u, v = _grid(a, b, p)
-        inside = (u / a) ** 2 + (v / b) ** 2 <= 1.0
-        height = np.full(inside.shape, t, np.float32)
-        mat = np.full(inside.shape, Material.MATTE, np.uint8)
+        edge = -_ellipse_sdf(u, v, a, b)
+        height = np.full(edge.shape, t, np.float32)
+        mat = np.full(edge.shape, Material.MATTE, np.uint8)
         params = {"major_mm": 2 * a, "minor_mm": 2 * b, "thickness_mm": t}
-        return _finish("sausage_slice", p, inside, height, mat, symmetry=2, artificial=True, params=params)
+        return _finish("sausage_slice", p, edge, height, mat, symmetry=2, artificial=True, params=params)
     a = 20.0 * rng.uniform(0.94, 1.06)
     b = 12.5 * rng.uniform(0.94, 1.06)
     coeffs = _fourier_outline(rng, rng.uniform(0.05, 0.2), 3, 6)
@@ -448,7 +478,7 @@ def sausage_slice(
     mat = np.full(shape, Material.MATTE, np.uint8)
     mat[_glossy_spots(rng, shape, p, 2.0, 1.3)] = Material.GLOSSY
     params = {"major_mm": 2 * a, "minor_mm": 2 * b, "thickness_mm": t, "wedge_mm": tilt}
-    return _finish("sausage_slice", p, inside, height, mat, symmetry=2, artificial=False, params=params)
+    return _finish("sausage_slice", p, d_edge, height, mat, symmetry=2, artificial=False, params=params)
 
 
 def _chicken_surface(rng, shape, p, d_edge, t_field) -> tuple[np.ndarray, np.ndarray]:
@@ -488,11 +518,11 @@ def chicken_diagonal(
     sdf = _convex_polygon_sdf(u, v, verts) - r
     params: dict[str, Any] = {"length_mm": length, "width_mm": width, "slant_mm": slant, "corner_mm": r}
     if artificial:
-        inside = sdf <= 0
-        height = np.full(inside.shape, 12.0, np.float32)
-        mat = np.full(inside.shape, Material.MATTE, np.uint8)
+        edge = -sdf
+        height = np.full(edge.shape, 12.0, np.float32)
+        mat = np.full(edge.shape, Material.MATTE, np.uint8)
         params["thickness_mm"] = 12.0
-        return _finish("chicken_diagonal", p, inside, height, mat, symmetry=1, artificial=True, params=params)
+        return _finish("chicken_diagonal", p, edge, height, mat, symmetry=1, artificial=True, params=params)
     coeffs = _fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 6)
     d_edge = _outline_offset(u, v, coeffs) - sdf
     inside = d_edge >= 0
@@ -500,7 +530,7 @@ def chicken_diagonal(
     t_field = t_thick + (t_thin - t_thick) * np.clip((u + hl) / length, 0, 1)
     height, mat = _chicken_surface(rng, inside.shape, p, d_edge, t_field)
     params.update(thickness_max_mm=t_thick, thickness_min_mm=t_thin)
-    return _finish("chicken_diagonal", p, inside, height, mat, symmetry=1, artificial=False, params=params)
+    return _finish("chicken_diagonal", p, d_edge, height, mat, symmetry=1, artificial=False, params=params)
 
 
 def _inset_convex_polygon(verts: np.ndarray, r_mm: float) -> np.ndarray:
@@ -543,11 +573,11 @@ def chicken_strip(
     sdf = _rounded_rect_sdf(u, v, hl, hw, r)
     params: dict[str, Any] = {"length_mm": length, "width_mm": width, "corner_mm": r}
     if artificial:
-        inside = sdf <= 0
-        height = np.full(inside.shape, 12.0, np.float32)
-        mat = np.full(inside.shape, Material.MATTE, np.uint8)
+        edge = -sdf
+        height = np.full(edge.shape, 12.0, np.float32)
+        mat = np.full(edge.shape, Material.MATTE, np.uint8)
         params["thickness_mm"] = 12.0
-        return _finish("chicken_strip", p, inside, height, mat, symmetry=2, artificial=True, params=params)
+        return _finish("chicken_strip", p, edge, height, mat, symmetry=2, artificial=True, params=params)
     coeffs = _fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 6)
     d_edge = _outline_offset(u, v, coeffs) - sdf
     inside = d_edge >= 0
@@ -555,7 +585,7 @@ def chicken_strip(
     t_field = t * (0.8 + 0.2 * (1 - np.clip((v / hw) ** 2, 0, 1)))
     height, mat = _chicken_surface(rng, inside.shape, p, d_edge, t_field)
     params["thickness_mm"] = t
-    return _finish("chicken_strip", p, inside, height, mat, symmetry=2, artificial=False, params=params)
+    return _finish("chicken_strip", p, d_edge, height, mat, symmetry=2, artificial=False, params=params)
 
 
 def container_geometry(container_seed: int) -> dict[str, float]:
@@ -630,7 +660,7 @@ def lettuce_container(
     return _finish(
         "lettuce_container",
         p,
-        inside,
+        -sdf,
         height,
         mat,
         symmetry=2,

@@ -10,15 +10,15 @@ import numpy as np
 
 from firmware_io.errors import DeviceError
 from firmware_io.sim.belt import Belt
-from firmware_io.sim.items import Item, Material
+from firmware_io.sim.items import EDGE_CLIP_PITCHES, Item, Material
 
 __all__ = ["Material", "PlacedItem", "SurfaceRaster", "World", "WorldError"]
 
 # A render larger than this many pixels is refused: it would be a unit mistake (e.g. pitch in m), not a need.
 MAX_RENDER_PIXELS = 60_000_000
-# Bilinear coverage at or above this is inside an item: puts the resampled edge halfway between pixel centres,
-# where the local raster has it, so footprint areas are preserved.
-COVERAGE_INSIDE = 0.5
+# Neighbouring item pixels whose heights differ by more than this are a step (a wall, a crust edge), not a
+# slope: the render does not blend across it. Natural slopes change < 1 mm per 0.2 mm pixel.
+MAX_BLEND_STEP_MM = 3.0
 
 
 class WorldError(DeviceError, ValueError):
@@ -119,14 +119,16 @@ class SurfaceRaster:
 @numba.njit(cache=True)
 def _compose_kernel(
     height, opaque, material, mask, x0, y0, pitch, i_lo, i_hi, j_lo, j_hi,
-    h_loc, o_loc, m_loc, u0, v0, pitch_loc, xb, yb, cos_t, sin_t, write_surface,
+    h_loc, o_loc, m_loc, e_loc, e_out, u0, v0, pitch_loc, xb, yb, cos_t, sin_t, write_surface,
 ):  # fmt: skip
     """Add one item onto the surface (write_surface) or only mark its footprint in mask.
 
     Inverse mapping: each output pixel centre is taken into the item's local raster and sampled bilinearly.
-    Coverage (the bilinear weight of inside neighbours) >= COVERAGE_INSIDE decides membership; height is the
-    coverage-normalised average of inside neighbours, so edges stay cliffs rather than ramps. Material and
-    transparency come from the inside neighbour with the largest weight.
+    The pixel is inside when the interpolated outline distance e_loc is >= 0 (e_out beyond the raster), which
+    puts the outline where the generator drew it, to a fraction of a pixel. Material and transparency come
+    from the inside neighbour with the largest weight; height and opaque height are the weight-normalised
+    average of the inside neighbours like it (same transparency, height within MAX_BLEND_STEP_MM), so outer
+    edges and inner steps such as a container wall stay cliffs rather than ramps.
     """
     nu, nv = h_loc.shape
     inv = 1.0 / pitch_loc
@@ -142,13 +144,34 @@ def _compose_kernel(
             b = math.floor(fv)
             wa = fu - a
             wb = fv - b
-            cov = 0.0
+            esum = 0.0
+            best_w = -1.0
+            best_a = -1
+            best_b = -1
+            for da in range(2):
+                aa = a + da
+                w1 = wa if da == 1 else 1.0 - wa
+                for db in range(2):
+                    bb = b + db
+                    w = w1 * (wb if db == 1 else 1.0 - wb)
+                    if aa < 0 or aa >= nu or bb < 0 or bb >= nv:
+                        esum += w * e_out
+                        continue
+                    esum += w * e_loc[aa, bb]
+                    if h_loc[aa, bb] > 0.0 and w > best_w:
+                        best_w = w
+                        best_a = aa
+                        best_b = bb
+            if esum < 0.0 or best_a < 0:
+                continue
+            if not write_surface:
+                mask[i, j] = True
+                continue
+            h_best = h_loc[best_a, best_b]
+            see_through = o_loc[best_a, best_b] <= 0.0
+            wsum = 0.0
             hsum = 0.0
             osum = 0.0
-            ow = 0.0
-            best_w = -1.0
-            best_a = 0
-            best_b = 0
             for da in range(2):
                 aa = a + da
                 if aa < 0 or aa >= nu:
@@ -159,28 +182,18 @@ def _compose_kernel(
                     if bb < 0 or bb >= nv:
                         continue
                     hv = h_loc[aa, bb]
-                    if hv <= 0.0:
+                    if hv <= 0.0 or abs(hv - h_best) > MAX_BLEND_STEP_MM:
+                        continue
+                    if (o_loc[aa, bb] <= 0.0) != see_through:
                         continue
                     w = w1 * (wb if db == 1 else 1.0 - wb)
-                    cov += w
+                    wsum += w
                     hsum += w * hv
-                    ov = o_loc[aa, bb]
-                    if ov > 0.0:
-                        osum += w * ov
-                        ow += w
-                    if w > best_w:
-                        best_w = w
-                        best_a = aa
-                        best_b = bb
-            if cov < COVERAGE_INSIDE:
-                continue
-            if not write_surface:
-                mask[i, j] = True
-                continue
+                    osum += w * o_loc[aa, bb]
             base = height[i, j]
-            height[i, j] = base + hsum / cov
-            if o_loc[best_a, best_b] > 0.0 and ow > 0.0:
-                opaque[i, j] = base + osum / ow
+            height[i, j] = base + hsum / wsum
+            if not see_through:
+                opaque[i, j] = base + osum / wsum
             material[i, j] = m_loc[best_a, best_b]
 
 
@@ -328,7 +341,8 @@ class World:
         th = math.radians(placed.theta_deg)
         _compose_kernel(
             height, opaque, material, mask, float(x0), float(y0), float(pitch_mm), i_lo, i_hi, j_lo, j_hi,
-            it.height_mm, it.opaque, it.material, float(it.origin_uv_mm[0]), float(it.origin_uv_mm[1]),
+            it.height_mm, it.opaque, it.material, it.edge, -EDGE_CLIP_PITCHES * it.pitch_mm,
+            float(it.origin_uv_mm[0]), float(it.origin_uv_mm[1]),
             float(it.pitch_mm), placed.x_b_mm, placed.y_b_mm, math.cos(th), math.sin(th), write_surface,
         )  # fmt: skip
 

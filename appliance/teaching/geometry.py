@@ -215,3 +215,4 @@ def downsample(image: np.ndarray, factor: int) -> np.ndarray:
 def downsample_shift(pitch_mm: float, factor: int) -> Affine2D:
     d = 0.5 * (int(factor) - 1) * pitch_mm
     return Affine2D.translation(d, d)
+

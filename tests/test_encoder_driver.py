@@ -347,5 +347,7 @@ async def test_sdo_abort_overflow_policy_and_idempotent_stop() -> None:
     finally:
         await close(node, enc)
     await enc.stop()  # again: no error
+    rest = [s async for s in stream]  # what was queued, then the stream ends
+    assert len(rest) <= 5
     with pytest.raises(StopAsyncIteration):
         await stream.__anext__()

@@ -2,8 +2,8 @@
 """CanEncoder: follows a CANopen CiA 406 encoder's TPDO1 position and hands out continuous EncoderSamples.
 
 Receive path: a can.Notifier reader thread hands each frame to the event loop (call_soon_threadsafe), where
-`_on_frame` decodes it. Nothing else touches the bus from another thread, and nothing here blocks the loop:
-stopping the notifier and closing the bus run in the default executor.
+`_on_frame` decodes it; frames are sent from the loop thread (python-can buses allow send and recv from two
+threads). Nothing here blocks the loop: stopping the notifier and closing the bus run in the default executor.
 
 Bring-up: NMT enter pre-operational -> SDO write 1017h (optional) and 6200h cyclic timer -> SDO read 6002h
 total measuring range (unless given) -> NMT start; start() returns once the first position has arrived.
@@ -172,18 +172,29 @@ class SampleStream:
 
 
 class _RxListener(can.Listener):
-    """Runs in the event loop (the Notifier was given the loop); tagged with a generation so frames from a
-    replaced notifier are ignored."""
+    """Runs in the Notifier's reader thread and hands everything to the event loop.
 
-    def __init__(self, driver: CanEncoder, generation: int) -> None:
+    The Notifier is deliberately given no loop: python-can would then watch a bus that has a file descriptor
+    (socketcan) with loop.add_reader, where a raising recv() only reaches asyncio's exception handler, again
+    on every readable event. A reader thread on every backend keeps the failure mode uniform and supervised.
+    Tagged with a generation so frames from a replaced notifier are ignored.
+    """
+
+    def __init__(self, driver: CanEncoder, loop: asyncio.AbstractEventLoop, generation: int) -> None:
         self._driver = driver
+        self._loop = loop
         self._generation = generation
 
     def on_message_received(self, msg: can.Message) -> None:
-        self._driver._on_frame(msg, self._generation)
+        with contextlib.suppress(RuntimeError):  # loop already closed at shutdown
+            self._loop.call_soon_threadsafe(self._driver._on_frame, msg, self._generation)
 
     def on_error(self, exc: Exception) -> None:
-        self._driver._on_rx_error(exc, self._generation)
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._driver._on_rx_error, exc, self._generation)
+        # Listener contract: NotImplementedError = not handled, so the Notifier re-raises and its thread
+        # ends instead of spinning on a broken bus; the supervisor then reconnects.
+        raise NotImplementedError
 
     def stop(self) -> None:
         pass
@@ -194,6 +205,7 @@ class CanEncoder:
     SDO_TIMEOUT_S = 0.3  # per SDO request
     SDO_RETRIES = 2  # extra attempts after the first
     FIRST_POSITION_TIMEOUT_S = 1.0  # start(): from NMT start to the first TPDO1
+    START_BRINGUP_ATTEMPTS = 2  # start(): bring-ups tried if the node reboots during the first one
     BRINGUP_RETRY_S = 0.2  # between failed node re-starts after a reset or reconnect
     NOTIFIER_POLL_S = 0.05  # reader thread's recv timeout; bounds how long stopping it takes
     NOTIFIER_STOP_TIMEOUT_S = 1.0
@@ -340,14 +352,20 @@ class CanEncoder:
         self._running = True
         try:
             self._open_rx()
-            await self._bring_up()
-            try:
-                await asyncio.wait_for(self._first_position.wait(), self.FIRST_POSITION_TIMEOUT_S)
-            except TimeoutError as exc:
-                raise DeviceInitError(
-                    f"encoder node {self.node_id} on {self.interface}:{self.channel}: no TPDO1 position "
-                    f"(COB-ID 0x{self._cob_tpdo1:03X}) within {self.FIRST_POSITION_TIMEOUT_S} s of NMT start"
-                ) from exc
+            for attempt in range(1, self.START_BRINGUP_ATTEMPTS + 1):
+                self._bringup_invalidated = False
+                await self._bring_up()
+                try:
+                    await asyncio.wait_for(self._first_position.wait(), self.FIRST_POSITION_TIMEOUT_S)
+                    break
+                except TimeoutError as exc:
+                    if self._bringup_invalidated and attempt < self.START_BRINGUP_ATTEMPTS:
+                        continue  # the node rebooted under us and lost the configuration: again
+                    raise DeviceInitError(
+                        f"encoder node {self.node_id} on {self.interface}:{self.channel}: no TPDO1 "
+                        f"position (COB-ID 0x{self._cob_tpdo1:03X}) within {self.FIRST_POSITION_TIMEOUT_S} s "
+                        "of NMT start"
+                    ) from exc
         except DeviceInitError:
             await self.stop()
             raise
@@ -410,8 +428,8 @@ class CanEncoder:
         self._generation += 1
         self._rx_error = None
         try:
-            notifier = can.Notifier(bus, [_RxListener(self, self._generation)], self.NOTIFIER_POLL_S,
-                                    loop=self._loop)
+            notifier = can.Notifier(bus, [_RxListener(self, self._loop, self._generation)],
+                                    self.NOTIFIER_POLL_S)
         except Exception as exc:
             bus.shutdown()
             raise DeviceInitError(f"encoder node {self.node_id}: cannot start the CAN reader: {exc}") from exc

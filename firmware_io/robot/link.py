@@ -173,6 +173,7 @@ class RobotLink(Robot):
         self.resends = 0
         self.polls = 0
         self.reconnects = 0
+        self.reconnect_attempts = 0
         self.naks = 0
         self.stray_replies = 0
 
@@ -297,6 +298,7 @@ class RobotLink(Robot):
             if self._down_since_s is not None and self.clock() - self._down_since_s > self.OUTAGE_LIMIT_S:
                 self._fail_all(DeviceOperationError(f"robot link down for more than {self.OUTAGE_LIMIT_S} s; "
                                                     "the command may or may not have run"))
+            self.reconnect_attempts += 1
             try:
                 rx = await self._connect_once()
             except DeviceInitError as exc:

@@ -1,0 +1,104 @@
+# The `appliance teach` and `appliance plan` commands (a public contract: keep names, options and output).
+"""Command-line teaching and planning.
+
+    appliance teach PRODUCT --substrate SUB.npz --stage S1.npz [--stage S2.npz ...] --component COMP.npz
+                    [--store DIR] [--method paper|improved|exhaustive] [--symmetry N]
+    appliance plan PRODUCT --scan NEW.npz [--store DIR] --json [--method paper|improved|exhaustive]
+
+`plan --json` prints one JSON object on stdout:
+{"product": ..., "placements": [{"stage": 1, "x_mm": ..., "y_mm": ..., "theta_deg": ..., ...}, ...]}
+with x_mm, y_mm in NEW.npz's scan frame and theta_deg the rotation to apply to the component as it lies in
+COMP.npz. Errors raise ApplianceError subclasses; appliance.cli prints them as one line and exits non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from appliance.errors import ApplianceError
+from appliance.matching.api import METHODS
+from appliance.scanfile import read_scan
+from appliance.teaching.planner import plan
+from appliance.teaching.store import TemplateStore, check_label
+from appliance.teaching.teach import teach
+
+
+class UsageError(ApplianceError):
+    """A command-line argument is wrong in a way argparse cannot see."""
+
+
+def _store(args: argparse.Namespace) -> TemplateStore:
+    return TemplateStore(args.store)  # None -> $STATE_DIRECTORY or ./state
+
+
+def run_teach(args: argparse.Namespace) -> int:
+    product = check_label(args.product)
+    if args.symmetry is not None and args.symmetry < 0:
+        raise UsageError(f"--symmetry must be >= 0 (0 circular, 1 unique, 2 two-fold), got {args.symmetry}")
+    substrate = read_scan(args.substrate)
+    stages = [read_scan(p) for p in args.stage]
+    component = read_scan(args.component)
+    names = {"substrate": str(args.substrate), "stages": [str(p) for p in args.stage],
+             "component": str(args.component)}
+    template = teach(product, substrate, stages, component, method=args.method, symmetry=args.symmetry,
+                     names=names)
+    path = _store(args).save(template)
+    c = template.component
+    print(f"taught {product}: {len(template.stages)} stage(s), component {c.area_mm2:.0f} mm^2, "
+          f"symmetry {c.symmetry}, method {template.method} -> {path}")
+    for k, st in enumerate(template.stages, 1):
+        print(f"  stage {k}: x {st.x_mm:.2f} mm, y {st.y_mm:.2f} mm, theta {st.theta_deg:.2f} deg "
+              f"(substrate frame), residual {st.residual_frac:.3f}")
+    return 0
+
+
+def run_plan(args: argparse.Namespace) -> int:
+    product = check_label(args.product)
+    template = _store(args).load(product)
+    scan = read_scan(args.scan)
+    result = plan(template, scan, method=args.method, what=str(args.scan))
+    if args.json:
+        sys.stdout.write(json.dumps(result.to_json()) + "\n")
+        sys.stdout.flush()
+        return 0
+    m = result.morph
+    print(f"{product} on {args.scan}: substrate turned {m.theta_deg:.2f} deg, scaled {m.scale_x:.3f} x "
+          f"{m.scale_y:.3f}")
+    for p in result.placements:
+        print(f"  stage {p.stage}: x {p.x_mm:.2f} mm, y {p.y_mm:.2f} mm, theta {p.theta_deg:.2f} deg, "
+              f"residual {p.residual_frac:.3f}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    t = subparsers.add_parser("teach", help="teach a product from example scans",
+                              description="Teach PRODUCT from a bare-substrate scan, one scan after each "
+                                          "component was added by hand, and one component scan.")
+    t.add_argument("product", metavar="PRODUCT", help="product label: 1-64 of A-Z a-z 0-9 _ . -")
+    t.add_argument("--substrate", required=True, type=Path, metavar="SUB.npz", help="the bare substrate")
+    t.add_argument("--stage", required=True, type=Path, action="append", metavar="S.npz",
+                   help="the substrate after the next component was added (repeat, in order)")
+    t.add_argument("--component", required=True, type=Path, metavar="COMP.npz",
+                   help="one component lying as the dispenser presents it")
+    t.add_argument("--store", type=Path, default=None, metavar="DIR",
+                   help="state directory (default: $STATE_DIRECTORY, else ./state)")
+    t.add_argument("--method", choices=METHODS, default="improved",
+                   help="default search for planning this product (default: improved)")
+    t.add_argument("--symmetry", type=int, default=None, metavar="N",
+                   help="override the detected symmetry of the component (0 circular, 1 unique, 2 two-fold)")
+    t.set_defaults(func=run_teach)
+
+    p = subparsers.add_parser("plan", help="plan placements on a new substrate",
+                              description="Print where and at what angle each taught component goes on the "
+                                          "substrate in NEW.npz (its scan frame).")
+    p.add_argument("product", metavar="PRODUCT")
+    p.add_argument("--scan", required=True, type=Path, metavar="NEW.npz", help="scan of the new substrate")
+    p.add_argument("--store", type=Path, default=None, metavar="DIR",
+                   help="state directory (default: $STATE_DIRECTORY, else ./state)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="search to use (default: the one the product was taught with)")
+    p.set_defaults(func=run_plan)

@@ -93,6 +93,8 @@ class Belt:
         if ramp_s is not None and not (math.isfinite(ramp_s) and ramp_s >= 0):
             raise BeltError(f"set_speed: ramp_s must be >= 0 or None, got {ramp_s!r}")
         tau = float(t_s) - self.t0_s
+        if tau < 0:
+            raise BeltError(f"set_speed: t_s={t_s!r} is before the belt's t0_s={self.t0_s!r}")
         if tau < self._last_cmd_tau_s:
             raise BeltError(
                 f"set_speed: commands must come in time order; t_s={t_s!r} is before the previous command at "
@@ -126,7 +128,7 @@ class Belt:
                 raise BeltError(f"scripted: step {k} must be (t_rel_s, speed_mm_s[, ramp_s]), got {s!r}")
         if "speed_mm_s" not in kw and steps and steps[0][0] <= 0:
             kw["speed_mm_s"] = float(steps[0][1])
-            steps = steps[1:] if steps[0][0] == 0 else steps
+            steps = steps[1:]
         belt = cls(t0_s, **kw)  # type: ignore[arg-type]
         for s in steps:
             ramp = float(s[2]) if len(s) == 3 and s[2] is not None else None

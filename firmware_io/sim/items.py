@@ -18,7 +18,7 @@ MIN_THICKNESS_MM = 0.05
 # Finer than this and a 180 mm container raster no longer fits the < 50 ms generation budget.
 MIN_PITCH_MM = 0.05
 MAX_PITCH_MM = 2.0
-_OUTLINE_TABLE_N = 4097
+_OUTLINE_TABLE_N = 8193
 # The outline distance field is kept to this many pixels either side: enough that bilinear interpolation
 # between the four pixels around any point near the outline never meets a clipped value.
 EDGE_CLIP_PITCHES = 2.0
@@ -278,12 +278,15 @@ def _fourier_outline(rng: np.random.Generator, amp_mm: float, k_lo: int = 2, k_h
 def _outline_offset(u: np.ndarray, v: np.ndarray, coeffs: tuple) -> np.ndarray:
     """Outline offset (mm) at each pixel's polar angle about the local centre."""
     ks, c, ph = coeffs
-    # The offset depends on the angle alone: a fine table plus linear interpolation is ~10x faster than
-    # evaluating the series per pixel and differs by < 0.01 mm.
+    # The offset depends on the angle alone: a fine table, looked up by nearest angle, is ~10x faster than
+    # evaluating the series per pixel and differs by < 0.005 mm.
     table_phi = np.linspace(-math.pi, math.pi, _OUTLINE_TABLE_N)
     table = (c[None, :] * np.cos(ks[None, :] * table_phi[:, None] + ph[None, :])).sum(axis=1)
-    phi = np.arctan2(v, u)
-    return np.interp(phi, table_phi, table).astype(np.float32)
+    idx = np.arctan2(v, u)
+    idx += math.pi
+    idx *= (_OUTLINE_TABLE_N - 1) / (2 * math.pi)
+    idx += 0.5
+    return table.astype(np.float32)[idx.astype(np.int32)]
 
 
 def _smooth_noise(
@@ -322,21 +325,31 @@ def _finish(
 ) -> Item:
     """Crop to the footprint (edge >= 0), zero outside it, put the local origin on the footprint centroid."""
     inside = edge >= 0
-    a, b = np.nonzero(inside)
-    if a.size == 0:
+    rows = np.count_nonzero(inside, axis=1)
+    cols = np.count_nonzero(inside, axis=0)
+    n_in = int(rows.sum())
+    if n_in == 0:
         raise ItemError(f"item {kind!r}: empty footprint (pitch {pitch_mm} mm too coarse?)")
-    a0, a1, b0, b1 = a.min() - 1, a.max() + 2, b.min() - 1, b.max() + 2
+    ra, cb = np.nonzero(rows)[0], np.nonzero(cols)[0]
+    # One pixel of margin keeps the outline distance ramp on both sides of the outline.
+    a0, a1 = max(int(ra[0]) - 1, 0), min(int(ra[-1]) + 2, inside.shape[0])
+    b0, b1 = max(int(cb[0]) - 1, 0), min(int(cb[-1]) + 2, inside.shape[1])
     ins = inside[a0:a1, b0:b1]
+    out = ~ins
     height = np.broadcast_to(height, inside.shape)
-    h = np.where(ins, np.maximum(height[a0:a1, b0:b1], MIN_THICKNESS_MM), 0).astype(np.float32)
-    m = np.where(ins, material[a0:a1, b0:b1], Material.BELT).astype(np.uint8)
+    h = np.maximum(height[a0:a1, b0:b1], np.float32(MIN_THICKNESS_MM), dtype=np.float32)
+    h[out] = 0.0
+    m = np.array(material[a0:a1, b0:b1], dtype=np.uint8)
+    m[out] = Material.BELT
     o = None
     if opaque is not None:
-        o = np.where(ins, np.clip(opaque[a0:a1, b0:b1], 0, None), 0).astype(np.float32)
-        o = np.minimum(o, h)
+        o = np.clip(opaque[a0:a1, b0:b1], 0.0, h, dtype=np.float32)
+        o[out] = 0.0
     clip = EDGE_CLIP_PITCHES * pitch_mm
-    e = np.clip(edge[a0:a1, b0:b1], -clip, clip).astype(np.float32)
-    origin = (-pitch_mm * float((a - a0).mean()), -pitch_mm * float((b - b0).mean()))
+    e = np.clip(edge[a0:a1, b0:b1], -clip, clip, dtype=np.float32)
+    mean_a = float(rows[a0:a1] @ np.arange(a1 - a0)) / n_in
+    mean_b = float(cols[b0:b1] @ np.arange(b1 - b0)) / n_in
+    origin = (-pitch_mm * mean_a, -pitch_mm * mean_b)
     return Item(kind, pitch_mm, h, m, origin, symmetry, artificial, opaque_mm=o, edge_mm=e, params=params)
 
 
@@ -363,6 +376,8 @@ def bread_slice(
     Fourier terms (<= 1.2 mm), so the bounding box stays within 92-108 mm. Crumb 10.8-12.4 mm thick plus a
     dome of 0.4-1.2 mm; a crust ring 3-5 mm wide, 0.5 mm lower to 0.2 mm higher than the crumb, DARK in
     patches. Artificial: 100 x 100 mm, corner radius 12 mm, flat 12 mm, MATTE.
+    symmetry is coded 1: the codes are 0/1/2 only, and a natural slice has no exact symmetry; the artificial
+    square is ideally four-fold, which params["symmetry_ideal"] = 4 records for registration code that cares.
     """
     p = _check_pitch(pitch_mm)
     if artificial:
@@ -373,7 +388,7 @@ def bread_slice(
         edge = -sdf
         height = np.full(edge.shape, 12.0, np.float32)
         mat = np.full(edge.shape, Material.MATTE, np.uint8)
-        params = {"size_u_mm": su, "size_v_mm": sv, "corner_mm": r, "thickness_mm": 12.0}
+        params = {"size_u_mm": su, "size_v_mm": sv, "corner_mm": r, "thickness_mm": 12.0, "symmetry_ideal": 4}
         return _finish("bread_slice", p, edge, height, mat, symmetry=1, artificial=True, params=params)
     scale = rng.uniform(0.96, 1.04)
     aspect = rng.uniform(-0.01, 0.01)
@@ -406,7 +421,6 @@ def bread_slice(
         "crust_width_mm": crust_w,
         "crust_dh_mm": crust_dh,
     }
-    # Symmetry 1: an irregular slice has no exact symmetry; the ideal square's 4-fold is not coded (0/1/2).
     return _finish("bread_slice", p, d_edge, height, mat, symmetry=1, artificial=False, params=params)
 
 
@@ -610,6 +624,7 @@ NOMINAL_CONTAINER = {
     "floor_mm": 1.0,
 }
 FLAT_BED_MM = 15.0
+LETTUCE_COARSE = 3
 
 
 def lettuce_container(
@@ -638,7 +653,8 @@ def lettuce_container(
     inside = sdf <= 0
     interior = sdf <= -geo["wall_mm"]
     shape = inside.shape
-    height = np.where(interior, geo["floor_mm"], geo["wall_height_mm"]).astype(np.float32)
+    height = np.full(shape, geo["wall_height_mm"], np.float32)
+    height[interior] = geo["floor_mm"]
     opaque = np.zeros(shape, np.float32)
     mat = np.full(shape, Material.TRANSPARENT, np.uint8)
     params: dict[str, Any] = dict(geo, container_seed=int(container_seed), flat=flat)
@@ -647,20 +663,30 @@ def lettuce_container(
         top = np.full(shape, FLAT_BED_MM, np.float32)
         mat[bed] = Material.MATTE
     else:
-        gap = 1.5 + 1.5 * np.clip(_smooth_noise(rng, shape, p, 20.0), -1, 1)
-        bed = sdf <= -(geo["wall_mm"] + gap)
-        n = 0.75 * _smooth_noise(rng, shape, p, 30.0) + 0.5 * _smooth_noise(rng, shape, p, 9.0)
-        n += 0.25 * _smooth_noise(rng, shape, p, 3.0)
+        # The lettuce fields are drawn on a 3x coarser grid and upsampled together in one pass: their
+        # features are >= 3 mm, and full-resolution noise would blow the generation time budget.
+        cp = LETTUCE_COARSE * p
+        cshape = (-(-shape[0] // LETTUCE_COARSE), -(-shape[1] // LETTUCE_COARSE))
+        n = 0.75 * _smooth_noise(rng, cshape, cp, 30.0) + 0.5 * _smooth_noise(rng, cshape, cp, 9.0)
+        n += 0.25 * _smooth_noise(rng, cshape, cp, 3.0)
         # tanh keeps every leaf within 10.5-29.5 mm while most of the bed sits near the middle.
-        top = (20.0 + 9.5 * np.tanh(n * (7.0 / 9.5))).astype(np.float32)
+        top_c = 20.0 + 9.5 * np.tanh(n * (7.0 / 9.5))
+        gap_c = 1.5 + 1.5 * np.clip(_smooth_noise(rng, cshape, cp, 20.0), -1, 1)
+        wet_c = _smooth_noise(rng, cshape, cp, 6.0)
+        fields = cv2.resize(
+            np.dstack((top_c, gap_c, wet_c)), (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR
+        )
+        top, gap, wet = fields[..., 0], fields[..., 1], fields[..., 2]
+        bed = sdf <= -(geo["wall_mm"] + gap)
         mat[bed] = Material.MATTE
-        mat[bed & _glossy_spots(rng, shape, p, 6.0, 1.1)] = Material.GLOSSY
-    height[bed] = top[bed]
-    opaque[bed] = top[bed]
+        mat[bed & (wet > 1.1)] = Material.GLOSSY
+    np.copyto(height, top, where=bed)
+    np.copyto(opaque, top, where=bed)
+    np.negative(sdf, out=sdf)  # the outline distance, > 0 inside
     return _finish(
         "lettuce_container",
         p,
-        -sdf,
+        sdf,
         height,
         mat,
         symmetry=2,

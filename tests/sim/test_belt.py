@@ -134,6 +134,8 @@ def test_scripted_initial_speed_and_ramp_element() -> None:
     assert belt.speed_mm_s(T0 + 0.5) == 0.0
     assert belt.speed_mm_s(T0 + 1.25) == pytest.approx(50.0)
     assert belt.position_mm(T0 + 2.5) == pytest.approx(25.0 + 100.0)
+    early = Belt.scripted(T0, [(-1.0, 70), (1, 0, 0.0)])
+    assert early.position_mm(T0 + 2.0) == pytest.approx(70.0)
     explicit = Belt.scripted(T0, [(0, 0)], speed_mm_s=100.0)  # ramps down from 100 at 1000 mm/s^2
     assert explicit.position_mm(T0 + 1.0) == pytest.approx(0.5 * 100.0 * 0.1)
 
@@ -151,6 +153,8 @@ def test_bad_commands_are_refused() -> None:
         Belt(T0, variation=1.5)
     with pytest.raises(BeltError, match="accel"):
         Belt(T0, accel_mm_s2=0.0)
+    with pytest.raises(BeltError, match="before the belt's t0_s"):
+        Belt(T0).set_speed(T0 - 1.0, 10.0)
     with pytest.raises(BeltError, match="step 0"):
         Belt.scripted(T0, [(0.0,)])  # type: ignore[list-item]
 

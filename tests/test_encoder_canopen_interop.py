@@ -10,6 +10,7 @@ into 6004h.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import contextlib
 import time
 import uuid
@@ -24,10 +25,13 @@ from firmware_io.errors import EncoderFault
 
 NODE_ID = 9
 TICKS_PER_MM = 40.0
-RANGE = 400  # 10 mm: the position wraps many times during the test
+# 2000 ticks = 50 mm: wraps a few times in the test. The firmware loop below is an asyncio task that a loaded
+# machine can stall for tens of ms while canopen's cyclic thread keeps sending the old value; the range must
+# keep the step after such a stall below half a range (166 ms at 150 mm/s), as a real encoder's would.
+RANGE = 2000
 SPEED_MM_S = 150.0
 POSITION_UPDATE_S = 0.001  # how often the firmware loop copies the belt position into 6004h
-TOLERANCE_MM = 1.5  # the PDO carries the position of the last update, a few ms old on a loaded machine
+RESET_JUMP_TOLERANCE_MM = 10.0  # re-basing extrapolates across the reset gap at the last measured speed
 
 
 class FastEncoder(CanEncoder):
@@ -81,6 +85,8 @@ class LocalNodeEncoder:
         self.node.add_write_callback(self._on_write)
         self.network.subscribe(0, self._on_nmt)  # after the NmtSlave's own callback: state is already new
         self.transmitting = False
+        self.updates_t_s: list[float] = []  # when 6004h was updated ...
+        self.updates_count: list[int] = []  # ... to the belt position in (unwrapped, offset-free) ticks
         self.update_position()
         self.power_on()
 
@@ -97,10 +103,23 @@ class LocalNodeEncoder:
         self.offset_ticks = self.true_count_at(time.time())
         self.power_on()
 
+    def raw_now(self) -> int:
+        return (self.true_count_at(time.time()) - self.offset_ticks) % RANGE
+
     def update_position(self) -> None:
-        raw = (self.true_count_at(time.time()) - self.offset_ticks) % RANGE
+        t_s = time.time()
+        true_count = self.true_count_at(t_s)
+        raw = (true_count - self.offset_ticks) % RANGE
         self.node.sdo["Position value"].raw = raw  # what an SDO read of 6004h returns
         self.tpdo["Position value"].raw = raw  # the cyclic TPDO task sends this from now on
+        self.updates_t_s.append(t_s)
+        self.updates_count.append(true_count)
+
+    def sent_candidates(self, t_s: float) -> tuple[int, ...]:
+        """Belt counts a PDO sent at t_s can carry: the last update before t_s, or the one before it (the
+        cyclic thread may have copied the data just before that update landed)."""
+        i = bisect.bisect_right(self.updates_t_s, t_s)
+        return tuple(self.updates_count[max(0, i - 2):i])
 
     def _cycle_s(self) -> float:
         return self.node.sdo["Cyclic timer"].raw / 1000.0
@@ -151,8 +170,13 @@ async def collect(stream, duration_s: float) -> tuple[list, list]:
     return samples, faults
 
 
-def max_error_mm(peer: LocalNodeEncoder, samples: list, offset_ticks: int) -> float:
-    return max(abs(s.count - offset_ticks - peer.true_count_at(s.t_s)) for s in samples) / TICKS_PER_MM
+def mismatches(peer: LocalNodeEncoder, samples: list, offset_ticks: int) -> list:
+    """Samples whose count is not what the peer sent (up to the driver's constant origin offset)."""
+    return [s for s in samples if s.count - offset_ticks not in peer.sent_candidates(s.t_s)]
+
+
+def origin_offset(peer: LocalNodeEncoder, sample) -> int:
+    return sample.count - peer.sent_candidates(sample.t_s)[-1]
 
 
 @pytest.mark.asyncio
@@ -174,10 +198,14 @@ async def test_driver_follows_canopen_local_node_across_wraps_and_a_reset() -> N
             assert not faults
             assert len(samples) > 60
             assert enc.node_state is cia406.NmtState.OPERATIONAL  # canopen's heartbeat producer
-            assert enc.stats["wraps_forward"] >= 8  # 0.6 s * 150 mm/s = 90 mm = 9 ranges
-            offset = samples[0].count - peer.true_count_at(samples[0].t_s)
-            assert max_error_mm(peer, samples, offset) < TOLERANCE_MM
+            assert enc.stats["wraps_forward"] >= 1  # 0.6 s * 150 mm/s = 90 mm = 1.8 ranges
+            offset = origin_offset(peer, samples[-1])
+            assert mismatches(peer, samples, offset) == []
+            assert samples[-1].count - samples[0].count > 60 * TICKS_PER_MM  # not the wrapped raw value
 
+            # Reset mid-range, where a missing re-base would show as a jump of about half a range.
+            while not 0.4 * RANGE < peer.raw_now() < 0.6 * RANGE:
+                await asyncio.sleep(0.001)
             t_reset_s = time.time()
             peer.reset()
             more, faults = await collect(stream, 0.6)
@@ -185,10 +213,11 @@ async def test_driver_follows_canopen_local_node_across_wraps_and_a_reset() -> N
         assert peer.node.nmt.state == "OPERATIONAL"  # the driver re-started it
         after = [s for s in more if s.t_s > t_reset_s + 0.01]
         assert len(after) > 50
-        # The count continued across the reset (re-based at the last speed) and then follows the belt.
-        offset_after = after[-1].count - peer.true_count_at(after[-1].t_s)
-        assert max_error_mm(peer, after, offset_after) < TOLERANCE_MM
-        assert abs(offset_after - offset) / TICKS_PER_MM < 3 * TOLERANCE_MM
+        # The count continued across the reset (re-based at the last speed) and then follows the peer exactly.
+        offset_after = origin_offset(peer, after[-1])
+        assert mismatches(peer, after, offset_after) == []
+        assert abs(offset_after - offset) / TICKS_PER_MM < RESET_JUMP_TOLERANCE_MM
+        assert enc.stats["rebases"] == 1
         assert enc.stats["malformed_position"] == 0 and enc.stats["handler_errors"] == 0
     finally:
         await enc.stop()

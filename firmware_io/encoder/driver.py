@@ -300,7 +300,8 @@ class CanEncoder:
             (
                 "frames", "positions", "heartbeats", "sdo_responses", "unknown_cob_id", "error_frames",
                 "malformed_position", "malformed_heartbeat", "malformed_sdo", "unexpected_sdo",
-                "position_out_of_range", "positions_before_range", "handler_errors", "sdo_timeouts",
+                "position_out_of_range", "positions_before_range", "positions_before_start", "handler_errors",
+                "sdo_timeouts",
                 "samples_dropped", "faults_stale", "faults_heartbeat", "faults_node_reset", "faults_rx",
                 "reconnects", "reconnect_failures", "bringups", "bringup_failures",
             ),
@@ -634,6 +635,11 @@ class CanEncoder:
         if unwrapper is None:
             self._stats["positions_before_range"] += 1
             return
+        if not self._expect_operational:
+            # Between a detected reset (or a reconnect) and our NMT start, a position can only be a frame sent
+            # before the reset that arrived late; using it would spend the re-base on the old position.
+            self._stats["positions_before_start"] += 1
+            return
         if raw >= unwrapper.measuring_range:
             self._stats["position_out_of_range"] += 1
             raise FrameError(
@@ -643,8 +649,7 @@ class CanEncoder:
         self._stats["positions"] += 1
         self._latest = sample
         self._last_position_mono = now
-        if self._expect_operational:
-            self._operational_confirmed = True
+        self._operational_confirmed = True
         if "stale" in self._active_faults:
             self._clear_fault("stale")
         self._first_position.set()

@@ -103,17 +103,18 @@ class Belt:
         self._last_cmd_tau_s = tau
         t_k, v_k = self._knots[0], self._knots[1]
         v_now = float(self._nominal(np.array([tau]))[0])
-        keep = t_k <= tau
-        times = list(t_k[keep])
-        speeds = list(v_k[keep])
-        if not (times[-1] == tau and speeds[-1] == v_now):
+        # Knots up to tau stay (the past does not change); a ramp still running at tau is cut there.
+        n_keep = int(np.searchsorted(t_k, tau, side="right"))
+        times: list[float] = []
+        speeds: list[float] = []
+        if not (t_k[n_keep - 1] == tau and v_k[n_keep - 1] == v_now):
             times.append(tau)
             speeds.append(v_now)
         dur_s = abs(speed_mm_s - v_now) / self.accel_mm_s2 if ramp_s is None else float(ramp_s)
         if speed_mm_s != v_now:
             times.append(tau + dur_s)
             speeds.append(float(speed_mm_s))
-        self._knots = self._build_knots(times, speeds)
+        self._knots = self._extend_knots(n_keep, times, speeds)
 
     @classmethod
     def scripted(cls, t0_s: float, steps: list[tuple[float, float]], **kw: object) -> Belt:
@@ -177,13 +178,28 @@ class Belt:
     def _build_knots(self, times: list[float], speeds: list[float]) -> tuple[np.ndarray, ...]:
         t_k = np.asarray(times, dtype=np.float64)
         v_k = np.asarray(speeds, dtype=np.float64)
-        dt = np.diff(t_k)
-        dv = np.diff(v_k)
-        s_k = np.zeros_like(t_k)
+        return self._finish_knots(t_k, v_k, np.zeros(0), np.zeros(0), 1)
+
+    def _extend_knots(self, n_keep: int, times: list[float], speeds: list[float]) -> tuple[np.ndarray, ...]:
+        """Keep the first n_keep knots and their positions, append new ones: O(new) work, not O(history)."""
+        t_old, v_old, s_old, p_old = self._knots
+        t_k = np.concatenate((t_old[:n_keep], times))
+        v_k = np.concatenate((v_old[:n_keep], speeds))
+        return self._finish_knots(t_k, v_k, s_old[: n_keep - 1], p_old[:n_keep], n_keep)
+
+    def _finish_knots(
+        self, t_k: np.ndarray, v_k: np.ndarray, s_known: np.ndarray, p_known: np.ndarray, n_known: int
+    ) -> tuple[np.ndarray, ...]:
+        # Slopes are valid for the segments between the first n_known knots; positions for those knots.
+        first = n_known - 1
+        dt = np.diff(t_k[first:])
+        dv = np.diff(v_k[first:])
         # A zero-length segment is a speed step: no slope, no distance.
-        s_k[:-1] = np.divide(dv, dt, out=np.zeros_like(dv), where=dt > 0)
-        seg = self._segment_integral(t_k[:-1], v_k[:-1], s_k[:-1], t_k[1:])
-        p_k = np.concatenate(([0.0], np.cumsum(seg)))
+        s_new = np.divide(dv, dt, out=np.zeros_like(dv), where=dt > 0)
+        s_k = np.concatenate((s_known, s_new, [0.0]))
+        seg = self._segment_integral(t_k[first:-1], v_k[first:-1], s_new, t_k[first + 1 :])
+        p_start = p_known[-1] if p_known.size else 0.0
+        p_k = np.concatenate((p_known if p_known.size else [0.0], p_start + np.cumsum(seg)))
         return (t_k, v_k, s_k, p_k)
 
     @staticmethod

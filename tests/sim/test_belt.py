@@ -174,3 +174,14 @@ def _timed(fn) -> float:
     t = time.perf_counter()
     fn()
     return time.perf_counter() - t
+
+
+def test_long_command_history_stays_exact_and_cheap() -> None:
+    rng = np.random.default_rng(0)
+    belt = Belt(T0, 100.0, variation=0.2, seed=3)
+    t = time.perf_counter()
+    for k in range(2000):  # a daemon toggling the belt for hours: commands must not cost O(history)
+        belt.set_speed(T0 + 0.05 * k, float(rng.uniform(-150, 150)))
+    assert time.perf_counter() - t < 2.0
+    grid = T0 + np.linspace(0.0, 101.0, 400_001)
+    assert np.max(np.abs(_numeric_position(belt, grid) - belt.position_mm(grid))) < 1e-3

@@ -37,12 +37,22 @@ COARSE_WINDOW_MIN_PX = 2
 N_STARTS = 3
 # Refinement levels: angle bracket (deg) and scale bracket per level. All starts run the first
 # SHARED_LEVELS levels, the best start runs the rest.
-ANGLE_BRACKETS_DEG = (3.0, 1.0, 0.3, 0.1)
-SCALE_BRACKETS = (0.0, 0.015, 0.005, 0.0)
+ANGLE_BRACKETS_DEG = (3.0, 1.0, 0.3)
+SCALE_BRACKETS = (0.0, 0.015, 0.005)
 SHARED_LEVELS = 1
+# Finest levels re-run on the turned copies of an n-fold component.
+SYMMETRIC_COPY_LEVELS = 1
+# Weight (pixel area per squared pixel) of a weak pull of the reference point toward the hole's centroid:
+# negligible against the cost's curvature when the hole is a copy of the component, but it breaks the
+# near-tie along the long axis of a hole longer than the component (the natural case), where the
+# centroid is the better estimate. The paper registered centroids too.
+CENTROID_PULL = 1.0
 # Integer moves allowed per translation refinement before giving up (guards against a drifting start).
 MAX_TRANSLATION_MOVES = 8
 SUBPIXEL_ITERATIONS = 2
+
+
+_NO_PULL = (0.0, 0.0, 0.0)
 
 
 class _Level:
@@ -51,15 +61,20 @@ class _Level:
     Level pixel coordinates relate to full-resolution ones by t_full = k * t_level + (k - 1) / 2.
     """
 
-    def __init__(self, field: np.ndarray, fref_i: float, fref_j: float, hole: np.ndarray, k: int) -> None:
+    def __init__(self, field: np.ndarray, fref_i: float, fref_j: float, hole: np.ndarray, k: int,
+                 prob: Problem) -> None:
         self.field, self.fref_i, self.fref_j, self.hole, self.k = field, fref_i, fref_j, hole, k
-        self.hole_sq = float(np.dot(hole.ravel().astype(np.float64), hole.ravel()))
+        flat = hole.ravel()
+        self.hole_sq = float(np.dot(flat, flat))  # same dtype on both sides keeps numpy on its fast path
         self.buf = np.zeros((3, 3), dtype=np.float64)
         self.n = 0
+        # Centroid pull: lam * |t - hole centroid|^2, in level units (cost and distance both scale by k).
+        self.c_i, self.c_j = self.to_level(prob.hole_ci), self.to_level(prob.hole_cj)
+        self.pull = (float(CENTROID_PULL), float(self.c_i), float(self.c_j))
 
     @classmethod
     def full(cls, prob: Problem) -> _Level:
-        return cls(prob.field, prob.fref_i, prob.fref_j, prob.hole_f, 1)
+        return cls(prob.field, prob.fref_i, prob.fref_j, prob.hole_f, 1, prob)
 
     @classmethod
     def reduced(cls, prob: Problem, k: int) -> _Level:
@@ -69,7 +84,7 @@ class _Level:
         comp = _reduce(prob.comp.astype(np.float32), k)
         pad = kernels.FIELD_PAD_PX
         return cls(kernels.pad_field(comp), (prob.cref_i - half) / k + pad, (prob.cref_j - half) / k + pad,
-                   hole, k)
+                   hole, k, prob)
 
     def to_level(self, t_full: float) -> float:
         return (t_full - (self.k - 1) / 2.0) / self.k
@@ -79,14 +94,15 @@ class _Level:
 
     def cost(self, theta_deg: float, scale: float, ti: float, tj: float) -> float:
         self.n += 1
-        return float(kernels.soft_cost(self.field, self.fref_i, self.fref_j, math.radians(theta_deg),
-                                       float(scale), float(ti), float(tj), self.hole, self.hole_sq))
+        c = kernels.soft_cost(self.field, self.fref_i, self.fref_j, math.radians(theta_deg), float(scale),
+                              float(ti), float(tj), self.hole, self.hole_sq, self.pull)
+        return float(c)
 
     def shifts(self, theta_deg: float, scale: float, ti: float, tj: float, radius: int,
                cross: bool = False) -> np.ndarray:
         out = self.buf if radius == 1 else np.zeros((2 * radius + 1, 2 * radius + 1), dtype=np.float64)
         kernels.soft_cost_shifts(self.field, self.fref_i, self.fref_j, math.radians(theta_deg), float(scale),
-                                 float(ti), float(tj), self.hole, self.hole_sq, radius, cross, out)
+                                 float(ti), float(tj), self.hole, self.hole_sq, radius, cross, self.pull, out)
         self.n += 4 * radius + 1 if cross else out.size
         return out
 
@@ -179,7 +195,7 @@ def _coarse_stage(prob: Problem, scale0: float, angles_deg: np.ndarray) -> tuple
     t_fine = np.empty((angles_deg.size, 2))
     for n, theta in enumerate(angles_deg):
         kernels.soft_cost_shifts(fc, cref_i, cref_j, math.radians(float(theta)), scale0, t0_i, t0_j, hc,
-                                 hc_sq, radius, False, out)
+                                 hc_sq, radius, False, _NO_PULL, out)
         a = int(np.argmin(out))
         costs[n] = out.flat[a]
         t_fine[n, 0] = (t0_i + a // out.shape[1] - radius) * k + half
@@ -215,6 +231,8 @@ def _refine(lev: _Level, st: _Start, levels: range, s_lo: float, s_hi: float, or
     for n in levels:
         st.cost, ti, tj = lev.refine_translation(st.theta, st.scale, ti, tj)
         if oriented:
+            # Angle at a fixed translation: the reference point is the centroid, so turning about it
+            # hardly moves the best translation, which the next level re-fits.
             f_theta = functools.partial(_cost_theta, lev, st.scale, ti, tj)
             st.theta, st.cost = _line_search(f_theta, st.theta, st.cost, ANGLE_BRACKETS_DEG[n], -math.inf,
                                              math.inf)
@@ -247,11 +265,21 @@ def search(prob: Problem, theta0_deg: float | None = None) -> MatchResult:
     k_mid = max(1, round(prob.comp_size_px * scale0 / MID_TARGET_PX))
     mid = full if k_mid == 1 else _Level.reduced(prob, k_mid)
     n_levels = len(ANGLE_BRACKETS_DEG)
-    shared = range(min(SHARED_LEVELS, n_levels))
+    # On a reduced mid level, starts run all but the finest level there; at full resolution only the first.
+    shared = range(n_levels - 1 if mid is not full else min(SHARED_LEVELS, n_levels))
     for st in starts:
         _refine(mid, st, shared, s_lo, s_hi, oriented)
     best = min(starts, key=lambda s: s.cost)
     _refine(full, best, range(shared.stop, n_levels), s_lo, s_hi, oriented)
+    # An n-fold component's raster is only nearly symmetric: its turned copies fit a little differently,
+    # and a turned copy can fit better by a few tenths of a degree. Polish each copy and keep the best.
+    fold = prob.symmetry if prob.symmetry >= 2 else 1
+    finest = range(max(shared.stop, n_levels - SYMMETRIC_COPY_LEVELS), n_levels)
+    for m in range(1, fold):
+        copy = _Start(math.inf, best.theta + m * period, best.scale, best.ti, best.tj)
+        _refine(full, copy, finest, s_lo, s_hi, oriented)
+        if copy.cost < best.cost:
+            best = copy
     residual = int(kernels.mismatch_count(prob.comp, prob.cref_i, prob.cref_j, math.radians(best.theta),
                                           best.scale, best.ti, best.tj, prob.hole, prob.hole_area))
     theta = best.theta if oriented else 0.0

@@ -91,13 +91,23 @@ def render_nearest(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i, o
 
 # The soft kernels take the component field padded by FIELD_PAD_PX zero pixels on every side (see
 # pad_field), so a sample needs no bounds checks once its row interval is clipped to the padded array.
-FIELD_PAD_PX = 2
+FIELD_PAD_PX = 3
 
 
-def pad_field(comp: np.ndarray) -> np.ndarray:
-    """float32 copy of a mask with FIELD_PAD_PX zero pixels around it (reference shifts by FIELD_PAD_PX)."""
-    out = np.zeros((comp.shape[0] + 2 * FIELD_PAD_PX, comp.shape[1] + 2 * FIELD_PAD_PX), dtype=np.float32)
-    out[FIELD_PAD_PX:-FIELD_PAD_PX, FIELD_PAD_PX:-FIELD_PAD_PX] = comp
+def pad_field(comp: np.ndarray, smooth: bool = True) -> np.ndarray:
+    """float32 copy of a mask with FIELD_PAD_PX zero pixels around it (reference shifts by FIELD_PAD_PX).
+
+    smooth applies a separable [1, 2, 1] / 4 blur (sigma about 0.7 px). Bilinear sampling of a binary mask
+    turns back into a step wherever the rotation lines the samples up with the mask's grid (near 0 and 90
+    degrees), which leaves sub-degree ripples in the cost; the blur removes them. It is symmetric, so it
+    does not move the minimum; the blurred edge stays inside the pad (one pixel wide).
+    """
+    p = FIELD_PAD_PX
+    out = np.zeros((comp.shape[0] + 2 * p, comp.shape[1] + 2 * p), dtype=np.float32)
+    out[p:-p, p:-p] = comp
+    if smooth:
+        out[1:-1, :] = 0.25 * out[:-2, :] + 0.5 * out[1:-1, :] + 0.25 * out[2:, :]
+        out[:, 1:-1] = 0.25 * out[:, :-2] + 0.5 * out[:, 1:-1] + 0.25 * out[:, 2:]
     return out
 
 
@@ -169,11 +179,12 @@ def render_bilinear(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i,
 
 @numba.njit(cache=True)
 def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, radius, cross,
-                     out):
+                     pull, out):
     """Soft cost sum (H - T)^2 for the pose and every integer shift (di, dj) in [-radius, radius]^2.
 
     With cross set only the shifts on the two axes are computed (the others get +inf): enough for
-    separable parabolic sub-pixel fits at a little over half the price.
+    separable parabolic sub-pixel fits at a little over half the price. pull = (lam, c_i, c_j) adds
+    lam * |t - c|^2 to every cost (lam 0 for none).
 
     field is padded (pad_field) and cref in its coordinates. out[di + radius, dj + radius] receives the
     cost of translation (t_i + di, t_j + dj). The component is rendered once; each shift is a dot product
@@ -217,13 +228,14 @@ def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, ho
                 off = j0 + dj
                 for b in range(b0, b1):
                     dot += tmpl[a, b] * hole[row, off + b]
-            out[di + radius, dj + radius] = hole_sq_sum + s2 - 2.0 * dot
+            penalty = pull[0] * ((t_i + di - pull[1]) ** 2 + (t_j + dj - pull[2]) ** 2)
+            out[di + radius, dj + radius] = hole_sq_sum + s2 - 2.0 * dot + penalty
     return s2
 
 
 @numba.njit(cache=True)
-def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum):
-    """Soft cost sum (H - T)^2 at one pose (padded field, no template buffer)."""
+def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, pull):
+    """Soft cost sum (H - T)^2 at one pose (padded field, no template buffer), plus the pull penalty."""
     hp, wp = field.shape
     nh, nw = hole.shape
     i0, i1, j0, j1 = transformed_box(hp, wp, cref_i, cref_j, theta_rad, scale, t_i, t_j, 0.0)
@@ -238,14 +250,25 @@ def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_s
         q0i = cref_i + ci * dx + si * dy0
         q0j = cref_j - si * dx + ci * dy0
         k0, k1 = _row_span(q0i, q0j, si, ci, hp, wp, tw)
-        inside_i = 0 <= ii < nh
-        for b in range(k0, k1):
+        # Split the span where it leaves the hole array, so the inner loop has no bounds test.
+        if 0 <= ii < nh:
+            ka = min(k1, max(k0, -j0))
+            kb = max(ka, min(k1, nw - j0))
+        else:
+            ka = k1
+            kb = k1
+        for b in range(k0, ka):
             v = _bilinear_unchecked(field, q0i + si * b, q0j + ci * b)
             s2 += v * v
-            jj = j0 + b
-            if inside_i and 0 <= jj < nw:
-                dot += v * hole[ii, jj]
-    return hole_sq_sum + s2 - 2.0 * dot
+        for b in range(ka, kb):
+            v = _bilinear_unchecked(field, q0i + si * b, q0j + ci * b)
+            s2 += v * v
+            dot += v * hole[ii, j0 + b]
+        for b in range(kb, k1):
+            v = _bilinear_unchecked(field, q0i + si * b, q0j + ci * b)
+            s2 += v * v
+    penalty = pull[0] * ((t_i - pull[1]) ** 2 + (t_j - pull[2]) ** 2)
+    return hole_sq_sum + s2 - 2.0 * dot + penalty
 
 
 @numba.njit(cache=True)
@@ -278,7 +301,8 @@ def warm_up() -> None:
     render_nearest(comp, 2.0, 2.0, 0.1, 1.0, 3.0, 3.0, 0, 0, np.zeros((8, 8), dtype=np.bool_))
     render_bilinear(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, 0, 0, np.zeros((8, 8), dtype=np.float32))
     shifts = np.zeros((3, 3), dtype=np.float64)
-    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, True, shifts)
-    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, False, shifts)
-    soft_cost(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0)
+    pull = (0.0, 0.0, 0.0)
+    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, True, pull, shifts)
+    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, False, pull, shifts)
+    soft_cost(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, pull)
     block_mean(hole_f, 2, 0, 0, np.zeros((4, 4), dtype=np.float32))

@@ -134,6 +134,22 @@ class Problem:
         )
 
 
+def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(i0, i1, j0, j1), half-open, of the set pixels of a non-empty mask."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def _area_centroid(mask: np.ndarray) -> tuple[int, float, float]:
+    row_counts = mask.sum(axis=1, dtype=np.int64)
+    col_counts = mask.sum(axis=0, dtype=np.int64)
+    area = int(row_counts.sum())
+    ci = float(np.dot(row_counts, np.arange(mask.shape[0]))) / area
+    cj = float(np.dot(col_counts, np.arange(mask.shape[1]))) / area
+    return area, ci, cj
+
+
 def build_problem(component: ComponentModel, hole: np.ndarray, hole_pitch_mm: float | None,
                   max_scale_change: float) -> Problem:
     """Validate the inputs and crop both to their footprints; raises MatchError saying what is wrong."""
@@ -163,14 +179,14 @@ def build_problem(component: ComponentModel, hole: np.ndarray, hole_pitch_mm: fl
     if not (math.isfinite(rx) and math.isfinite(ry)):
         raise MatchError(f"component ref_xy_mm must be finite, got {component.ref_xy_mm!r}")
 
-    ii, jj = np.nonzero(mask)
-    ci0, ci1, cj0, cj1 = ii.min(), ii.max() + 1, jj.min(), jj.max() + 1
+    ci0, ci1, cj0, cj1 = _bbox(mask)
     comp = np.ascontiguousarray(mask[ci0:ci1, cj0:cj1])
-    hi, hj = np.nonzero(h_arr)
     m = HOLE_CROP_MARGIN_PX
-    hi0, hj0 = max(0, hi.min() - m), max(0, hj.min() - m)
-    hi1, hj1 = min(h_arr.shape[0], hi.max() + 1 + m), min(h_arr.shape[1], hj.max() + 1 + m)
+    hi0, hi1, hj0, hj1 = _bbox(h_arr)
+    hi0, hj0 = max(0, hi0 - m), max(0, hj0 - m)
+    hi1, hj1 = min(h_arr.shape[0], hi1 + m), min(h_arr.shape[1], hj1 + m)
     hole_c = np.ascontiguousarray(h_arr[hi0:hi1, hj0:hj1])
+    hole_area, hole_ci, hole_cj = _area_centroid(hole_c)
     return Problem(
         comp=comp,
         field=kernels.pad_field(comp),
@@ -182,9 +198,9 @@ def build_problem(component: ComponentModel, hole: np.ndarray, hole_pitch_mm: fl
         comp_size_px=float(max(comp.shape)),
         hole=hole_c,
         hole_f=hole_c.astype(np.float32),
-        hole_area=int(hi.size),
-        hole_ci=float(hi.mean()) - hi0,
-        hole_cj=float(hj.mean()) - hj0,
+        hole_area=hole_area,
+        hole_ci=hole_ci,
+        hole_cj=hole_cj,
         off_i=int(hi0),
         off_j=int(hj0),
         pitch_mm=pitch,

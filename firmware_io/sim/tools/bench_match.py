@@ -177,13 +177,12 @@ def run(args: argparse.Namespace) -> int:
     for condition in ("control", "natural"):
         cases = [make_case(kinds[n % len(kinds)], condition, rng) for n in range(args.cases)]
         sym_wrong += sum(c.component.symmetry != c.true_symmetry for c in cases)
-        per_method = {}
-        for method in METHOD_NAMES:
-            subset = cases[: args.exhaustive_cases] if method == "exhaustive" else cases
-            if not subset:
-                continue
-            rows = []
-            for case in subset:
+        rows: dict[str, list] = {m: [] for m in METHOD_NAMES}
+        # Methods interleaved case by case, so that load from other processes hits them alike.
+        for n_case, case in enumerate(cases):
+            for method in METHOD_NAMES:
+                if method == "exhaustive" and n_case >= args.exhaustive_cases:
+                    continue
                 try:
                     x, y, th, dt = _run_method(method, case, 1 if method == "exhaustive" else args.repeats)
                 except MatchError as exc:
@@ -191,9 +190,8 @@ def run(args: argparse.Namespace) -> int:
                 pos = math.hypot(x - case.true_xy_mm[0], y - case.true_xy_mm[1])
                 rot = (api.angle_error_deg(th, case.true_theta_deg, case.true_symmetry)
                        if case.true_symmetry != 0 else None)
-                rows.append((pos, rot, dt))
-            per_method[method] = _stats(rows)
-        results["conditions"][condition] = per_method
+                rows[method].append((pos, rot, dt))
+        results["conditions"][condition] = {m: _stats(r) for m, r in rows.items() if r}
     results["symmetry_detection_errors"] = sym_wrong
     if args.json:
         print(json.dumps(results))

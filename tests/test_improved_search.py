@@ -1,0 +1,202 @@
+# The improved search against known poses: sub-pixel accuracy, symmetry, unlike and noisy holes, scale.
+from __future__ import annotations
+
+import math
+import statistics
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from appliance.matching import api
+
+PITCH_MM = 0.5
+
+
+def _inside(kind: str, u: np.ndarray, v: np.ndarray, aspect: float = 1.0) -> np.ndarray:
+    """Analytic shapes in local mm (origin near the centre); aspect stretches u."""
+    u = u / aspect
+    if kind == "disc":
+        return u**2 + v**2 <= 16.0**2
+    if kind == "ellipse":
+        return (u / 20.0) ** 2 + (v / 12.0) ** 2 <= 1.0
+    if kind == "unique":
+        # An ellipse cut diagonally at one end with a notch on one side: no rotational symmetry.
+        ell = (u / 22.0) ** 2 + (v / 12.0) ** 2 <= 1.0
+        cut = u * math.cos(math.radians(35.0)) + v * math.sin(math.radians(35.0)) <= 13.0
+        notch = (u + 6.0) ** 2 + (v - 12.0) ** 2 >= 5.0**2
+        return ell & cut & notch
+    raise ValueError(kind)
+
+
+def draw(kind: str, x_mm: float, y_mm: float, theta_deg: float, shape=(110, 110), scale: float = 1.0,
+         aspect: float = 1.0) -> np.ndarray:
+    """The shape placed with its local origin at (x, y) mm, turned by theta, sampled at pixel centres."""
+    di = np.arange(shape[0])[:, None] * PITCH_MM - x_mm
+    dj = np.arange(shape[1])[None, :] * PITCH_MM - y_mm
+    c, s = math.cos(math.radians(theta_deg)), math.sin(math.radians(theta_deg))
+    return _inside(kind, (c * di + s * dj) / scale, (-s * di + c * dj) / scale, aspect)
+
+
+def component(kind: str, symmetry: int, rng: np.random.Generator):
+    """A component model drawn at a sub-pixel offset; returns (model, (x, y) of its local origin)."""
+    xc, yc = 28.0 + rng.uniform(0, PITCH_MM), 28.0 + rng.uniform(0, PITCH_MM)
+    mask = draw(kind, xc, yc, 0.0, shape=(112, 112))
+    return api.ComponentModel.from_mask(mask, PITCH_MM, symmetry=symmetry), (xc, yc)
+
+
+def true_ref_xy(comp: api.ComponentModel, origin_c, x_mm, y_mm, theta_deg, scale=1.0):
+    """Where the component's reference point lands when its shape is placed at the pose."""
+    du, dv = comp.ref_xy_mm[0] - origin_c[0], comp.ref_xy_mm[1] - origin_c[1]
+    c, s = math.cos(math.radians(theta_deg)), math.sin(math.radians(theta_deg))
+    return x_mm + scale * (c * du - s * dv), y_mm + scale * (s * du + c * dv)
+
+
+def _errors(r, truth_xy, truth_theta, symmetry):
+    pos = math.hypot(r.x_mm - truth_xy[0], r.y_mm - truth_xy[1])
+    return pos, api.angle_error_deg(r.theta_deg, truth_theta, symmetry)
+
+
+def test_unique_shape_at_many_angles_and_subpixel_offsets_is_found_to_sub_pixel():
+    rng = np.random.default_rng(11)
+    comp, origin = component("unique", 1, rng)
+    pos_err, rot_err = [], []
+    for theta in np.linspace(-175.0, 175.0, 15):
+        x, y = 27.0 + rng.uniform(-2, 2), 27.5 + rng.uniform(-2, 2)
+        hole = draw("unique", x, y, theta)
+        r = api.match(comp, hole)
+        assert r.method == "improved"
+        assert -180.0 < r.theta_deg <= 180.0
+        pos, rot = _errors(r, true_ref_xy(comp, origin, x, y, theta), theta, 1)
+        pos_err.append(pos)
+        rot_err.append(rot)
+    # Targets from the brief: 0.5 mm pixels, mean position <= 0.25 mm, mean rotation <= 0.5 deg.
+    assert statistics.mean(pos_err) <= 0.25
+    assert max(pos_err) <= 0.5
+    assert statistics.mean(rot_err) <= 0.5
+    assert max(rot_err) <= 1.5
+
+
+def test_ellipse_two_fold_angles_compared_modulo_180_and_reported_in_fundamental_range():
+    rng = np.random.default_rng(12)
+    comp, origin = component("ellipse", 2, rng)
+    for theta in (-170.0, -95.0, -20.0, 44.0, 91.0, 160.0):
+        x, y = 27.0 + rng.uniform(-1, 1), 27.0 + rng.uniform(-1, 1)
+        r = api.match(comp, draw("ellipse", x, y, theta))
+        assert -90.0 < r.theta_deg <= 90.0
+        pos, rot = _errors(r, true_ref_xy(comp, origin, x, y, theta), theta, 2)
+        # An ellipse tells its angle only through its ends: a degree is the raster's limit here.
+        assert pos <= 0.35
+        assert rot <= 1.5
+
+
+def test_disc_has_no_orientation_and_is_centred():
+    rng = np.random.default_rng(13)
+    comp, _origin = component("disc", 0, rng)
+    for _ in range(4):
+        x, y = 27.0 + rng.uniform(-3, 3), 27.0 + rng.uniform(-3, 3)
+        r = api.match(comp, draw("disc", x, y, rng.uniform(-180, 180)))
+        assert r.theta_deg == 0.0
+        assert math.hypot(r.x_mm - x, r.y_mm - y) <= 0.25
+
+
+def test_hole_shaped_unlike_the_component_is_matched_to_its_pose():
+    # Another "item" of the same kind, 12 % longer. Truth: that item's pose, i.e. its footprint centroid
+    # and the angle it was drawn at.
+    rng = np.random.default_rng(14)
+    comp, _ = component("unique", 1, rng)
+    for theta in (-120.0, -30.0, 65.0, 150.0):
+        x, y = 27.0 + rng.uniform(-1, 1), 27.0 + rng.uniform(-1, 1)
+        hole = draw("unique", x, y, theta, aspect=1.12)
+        ii, jj = np.nonzero(hole)
+        r = api.match(comp, hole)
+        pos, rot = _errors(r, (ii.mean() * PITCH_MM, jj.mean() * PITCH_MM), theta, 1)
+        assert pos <= 1.0
+        assert rot <= 3.0
+        assert r.residual_frac < 0.25
+
+
+def test_noisy_hole_with_speckle_and_eroded_edges():
+    rng = np.random.default_rng(15)
+    comp, origin = component("unique", 1, rng)
+    pos_err, rot_err = [], []
+    for theta in (-150.0, -60.0, 10.0, 80.0, 135.0):
+        x, y = 27.0 + rng.uniform(-1, 1), 27.0 + rng.uniform(-1, 1)
+        clean = draw("unique", x, y, theta)
+        hole = cv2.erode(clean.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        # Erosion of one pixel on a ragged part of the rim only, and speckle everywhere.
+        ragged = rng.random(hole.shape) < 0.5
+        hole = np.where(ragged, hole, clean)
+        speckle = rng.random(hole.shape) < 0.02
+        hole ^= speckle
+        r = api.match(comp, hole)
+        pos, rot = _errors(r, true_ref_xy(comp, origin, x, y, theta), theta, 1)
+        pos_err.append(pos)
+        rot_err.append(rot)
+    assert statistics.mean(pos_err) <= 0.35
+    assert max(pos_err) <= 0.75
+    assert statistics.mean(rot_err) <= 1.0
+
+
+@pytest.mark.parametrize("scale", [0.92, 1.08])
+def test_scale_differences_are_recovered(scale):
+    rng = np.random.default_rng(16)
+    comp, origin = component("unique", 1, rng)
+    for theta in (-100.0, 35.0):
+        x, y = 27.0, 27.5
+        hole = draw("unique", x, y, theta, scale=scale)
+        r = api.match(comp, hole)
+        pos, rot = _errors(r, true_ref_xy(comp, origin, x, y, theta, scale), theta, 1)
+        assert r.scale == pytest.approx(scale, abs=0.012)
+        assert pos <= 0.3
+        assert rot <= 1.0
+
+
+def test_prior_orientation_centres_the_search_and_does_not_bias_it():
+    rng = np.random.default_rng(17)
+    comp, origin = component("unique", 1, rng)
+    hole = draw("unique", 27.2, 26.8, 120.0)
+    truth = true_ref_xy(comp, origin, 27.2, 26.8, 120.0)
+    for prior in (None, 115.0, -60.0):
+        r = api.match(comp, hole, theta0_deg=prior)
+        pos, rot = _errors(r, truth, 120.0, 1)
+        assert pos <= 0.3 and rot <= 1.0
+
+
+def test_improved_is_more_accurate_than_the_paper_and_exhaustive_bounds_the_grid():
+    # Angles inside the paper's reach (its global stage spans -90..90), holes with speckle so that
+    # centroid registration alone is not exact.
+    rng = np.random.default_rng(18)
+    comp, origin = component("unique", 1, rng)
+    paper, improved = [], []
+    for theta in (-80.0, -47.0, -25.0, 12.0, 30.0, 70.0):
+        x, y = 27.0 + rng.uniform(-1, 1), 27.0 + rng.uniform(-1, 1)
+        hole = draw("unique", x, y, theta) ^ (rng.random((110, 110)) < 0.01)
+        truth = true_ref_xy(comp, origin, x, y, theta)
+        paper.append(_errors(api.match(comp, hole, method="paper"), truth, theta, 1))
+        improved.append(_errors(api.match(comp, hole, method="improved"), truth, theta, 1))
+    assert statistics.mean(p for p, _ in improved) < statistics.mean(p for p, _ in paper)
+    assert statistics.mean(r for _, r in improved) < statistics.mean(r for _, r in paper)
+    comp, origin = component("ellipse", 2, rng)
+    # Exhaustive: integer translations and whole degrees, so within half a pixel diagonal and a degree.
+    x, y, theta = 27.3, 26.6, 37.4
+    r = api.match(comp, draw("ellipse", x, y, theta), method="exhaustive")
+    pos, rot = _errors(r, true_ref_xy(comp, origin, x, y, theta), theta, 2)
+    assert r.method == "exhaustive"
+    assert pos <= 0.75 * PITCH_MM
+    assert rot <= 1.0
+
+
+def test_default_search_is_fast_enough_for_a_70_px_component():
+    # Generous bound (shared CI machine); the benchmark measures the 5 ms target properly.
+    rng = np.random.default_rng(19)
+    comp, _ = component("disc", 1, rng)
+    api.warm_up()
+    times = []
+    for theta in (-150.0, -50.0, 0.0, 60.0, 170.0):
+        hole = draw("disc", 27.0, 27.0, theta) & ~draw("disc", 40.0, 27.0, 0.0)
+        t0 = time.perf_counter()
+        api.match(comp, hole)
+        times.append(time.perf_counter() - t0)
+    assert statistics.median(times) < 0.05

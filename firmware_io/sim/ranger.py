@@ -8,7 +8,7 @@ t_ref_s + k / (rate_hz * (1 + drift)). Profiles are not triggered by the encoder
 2**32; a dropped profile leaves a gap in seq. Profiles k in [b * batch_size, (b + 1) * batch_size) form
 batch b, delivered at t_rx_s = true time of its last delivered profile + a random transfer latency.
 
-Determinism. Every random draw of batch b comes from its own generator seeded by (seed, b), so the same
+Determinism. Every random draw of batch b comes from its own stream seeded by (seed, b), so the same
 seed gives the same profiles however the time span is cut into calls (only the in-order clamp of t_rx, which
 matters when latency exceeds the batch period, is carried within one call or one realtime stream).
 
@@ -33,7 +33,7 @@ import numpy as np
 
 from firmware_io.camera.base import CameraGeometry, ProfileBatch, RangeCamera, decode_counts, encode_heights
 from firmware_io.errors import CameraError
-from firmware_io.sim.ranger_optics import RangerOptics, SensorModel
+from firmware_io.sim.ranger_optics import RangerOptics, SensorModel, uniforms_kernel
 
 DEFAULT_N_COLS = 179
 DEFAULT_Y_PITCH_MM = 1.4  # the paper's resolution across the belt
@@ -47,6 +47,15 @@ MAX_OFFLINE_PROFILES = 5_000_000  # one profiles_between call; about 80 min at 1
 SEQ_MODULUS = 2**32
 _SEED_TAG = 0x52414E47  # "RANG": keeps these streams apart from other simulators using the same seed
 _SEED_BATCH_BIAS = 2**62  # batch indices may be negative; seed words must not
+_MASK64 = 2**64 - 1
+
+
+@dataclasses.dataclass
+class _Plan:
+    b: int
+    ks: np.ndarray  # profile indices on the camera's grid that were not dropped
+    t_true_s: np.ndarray
+    t_rx_s: float
 
 
 class _Failure:
@@ -172,36 +181,43 @@ class SimRanger(RangeCamera):
             hit |= (ks >= k0) & (ks < k0 + n)
         return hit
 
-    def _batch(self, b: int, k_lo: int, k_hi: int, last_rx_s: float) -> ProfileBatch | None:
-        """Profiles k_lo..k_hi-1 of batch b (all of them inside it), or None if every one was dropped."""
-        n_b, n_cols, model = self.batch_size, self.geometry.n_cols, self.model
-        rng = np.random.default_rng([self.seed, _SEED_TAG, b + _SEED_BATCH_BIAS])
-        u_drop = rng.random(n_b)
-        u_latency = rng.random()
-        noise = rng.standard_normal((n_b, n_cols), dtype=np.float32)
-        u_return, u_spurious, u_speckle = (rng.random((n_b, n_cols), dtype=np.float32) for _ in range(3))
+    def _seed32(self, b: int, stream: int) -> int:
+        """A 32-bit seed for one random stream of batch b (splitmix64 finaliser over seed, b, stream)."""
+        x = 0
+        for word in (self.seed, _SEED_TAG, b + _SEED_BATCH_BIAS, stream):
+            x = (x ^ (word & _MASK64)) + 0x9E3779B97F4A7C15 & _MASK64
+            x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9 & _MASK64
+            x = (x ^ (x >> 27)) * 0x94D049BB133111EB & _MASK64
+            x ^= x >> 31
+        return x & 0xFFFFFFFF
+
+    def _plan(self, b: int, k_lo: int, k_hi: int, last_rx_s: float) -> _Plan | None:
+        """Which profiles k_lo..k_hi-1 of batch b survive and when the batch arrives (None: all dropped)."""
+        model = self.model
+        u = uniforms_kernel(self._seed32(b, 0), self.batch_size + 1)  # drop per profile, then latency
         ks = np.arange(k_lo, k_hi, dtype=np.int64)
-        rel = ks - b * n_b
-        keep = (u_drop[rel] >= model.drop_prob) & ~self._burst_mask(ks)
+        keep = (u[ks - b * self.batch_size] >= model.drop_prob) & ~self._burst_mask(ks)
         self.dropped_profiles += int(ks.size - keep.sum())
         if not keep.any():
             return None
-        ks, rel = ks[keep], rel[keep]
+        ks = ks[keep]
         t_true = self._true_time_s(ks)
-        p_mm = np.asarray(self.world.belt.position_mm(t_true), np.float64)
-        h_mm = self.optics.measure(p_mm, model, (noise[rel], u_return[rel], u_spurious[rel], u_speckle[rel]))
-        # The sensor window starts at the belt surface (count z_offset_count = 0 mm): a return below it
-        # reads as the window's floor rather than vanishing.
-        h_mm = np.maximum(h_mm, np.float32(0.0))
-        counts = encode_heights(h_mm, self.geometry)
-        latency_s = model.latency_min_s + u_latency * (model.latency_max_s - model.latency_min_s)
+        latency_s = model.latency_min_s + float(u[-1]) * (model.latency_max_s - model.latency_min_s)
         t_rx = float(t_true[-1]) + latency_s
         for s0, s1 in self._stalls:
             if s0 <= t_rx < s1:
                 t_rx = s1 + latency_s
-        t_cam = np.rint((self.clock_offset_s + ks / self.rate_hz) / CAMERA_TICK_S) * CAMERA_TICK_S
-        return ProfileBatch(seq=((self.seq_start + ks) % SEQ_MODULUS).astype(np.uint32), t_cam_s=t_cam,
-                            range_mm=decode_counts(counts, self.geometry), t_rx_s=max(t_rx, last_rx_s))
+        return _Plan(b, ks, t_true, max(t_rx, last_rx_s))
+
+    def _measure(self, plan: _Plan) -> ProfileBatch:
+        """The planned batch's profiles: the world sampled at each profile's exposure time."""
+        p_mm = self.world.belt.position_mm(plan.t_true_s)
+        h_mm = self.optics.measure(p_mm, self.model, plan.ks - plan.b * self.batch_size, self.batch_size,
+                                   self._seed32(plan.b, 1))
+        counts = encode_heights(h_mm, self.geometry)
+        t_cam = np.rint((self.clock_offset_s + plan.ks / self.rate_hz) / CAMERA_TICK_S) * CAMERA_TICK_S
+        return ProfileBatch(seq=((self.seq_start + plan.ks) % SEQ_MODULUS).astype(np.uint32), t_cam_s=t_cam,
+                            range_mm=decode_counts(counts, self.geometry), t_rx_s=plan.t_rx_s)
 
     def profiles_between(self, t_start_s: float, t_end_s: float) -> list[ProfileBatch]:
         """Offline: the batches of all profiles exposed at true times in [t_start_s, t_end_s), in order.
@@ -220,10 +236,10 @@ class SimRanger(RangeCamera):
         last_rx_s = -math.inf
         n_b = self.batch_size
         for b in range(k_lo // n_b, (k_hi - 1) // n_b + 1) if k_hi > k_lo else ():
-            batch = self._batch(b, max(k_lo, b * n_b), min(k_hi, (b + 1) * n_b), last_rx_s)
-            if batch is not None:
-                last_rx_s = batch.t_rx_s
-                out.append(batch)
+            plan = self._plan(b, max(k_lo, b * n_b), min(k_hi, (b + 1) * n_b), last_rx_s)
+            if plan is not None:
+                last_rx_s = plan.t_rx_s
+                out.append(self._measure(plan))
         self.delivered_batches += len(out)
         return out
 
@@ -266,19 +282,15 @@ class SimRanger(RangeCamera):
             last_rx_s = -math.inf
             while True:
                 k_end = (b + 1) * n_b
-                # Wait until the last profile of the batch has been exposed, so the world is sampled at
-                # (not before) the moment of exposure; items placed meanwhile are seen.
-                delay_s = float(self._true_time_s(k_end - 1)) - time.time()
-                await asyncio.sleep(max(delay_s, 0.0))
-                batch = self._batch(b, k, k_end, last_rx_s)
+                plan = self._plan(b, k, k_end, last_rx_s)
                 k, b = k_end, b + 1
-                if batch is None:
+                if plan is None:
                     continue
-                last_rx_s = batch.t_rx_s
-                delay_s = batch.t_rx_s - time.time()
-                if delay_s > 0:
-                    await asyncio.sleep(delay_s)
-                self._put(batch)
+                last_rx_s = plan.t_rx_s
+                # One wake-up per batch, at its arrival: the world is sampled then, 0.3-3 ms after the
+                # exposures, so an item placed meanwhile is seen as a real camera would see it.
+                await asyncio.sleep(max(plan.t_rx_s - time.time(), 0.0))
+                self._put(self._measure(plan))
                 self.delivered_batches += 1
         except asyncio.CancelledError:
             raise

@@ -98,20 +98,32 @@ def shadow_horizon_kernel(opaque_mm, pitch_mm, tilt_deg, occluders_at_low_x):
 
 
 @numba.njit(cache=True)
-def measure_kernel(rows, height_mm, opaque_mm, material, horizon_mm, noise, u_return, u_spurious, u_speckle,
-                   sigma_mm, p_glossy, p_dark, p_t_missing, p_t_spurious, p_speckle, speckle_min, speckle_max,
-                   tol_mm):
+def uniforms_kernel(seed32, n):
+    """n uniforms in [0, 1) from Numba's generator seeded with seed32 (a per-batch stream)."""
+    np.random.seed(seed32)
+    return np.random.random(n)
+
+
+@numba.njit(cache=True)
+def measure_kernel(rows, batch_row, n_batch, seed32, height_mm, opaque_mm, material, horizon_mm, sigma_mm,
+                   p_glossy, p_dark, p_t_missing, p_t_spurious, p_speckle, speckle_min, speckle_max, tol_mm):
     """Heights [n, ncol] (NaN = no return) seen at fractional raster rows ``rows`` (outside = bare belt).
 
-    The random inputs are uniform in [0, 1) except ``noise`` (standard normal), all [n, ncol]; u_speckle
-    doubles as the outlier's size and sign once below p_speckle, so no extra draws are needed.
+    Profile k is row batch_row[k] (increasing) of a batch of n_batch rows. The random draws come from
+    Numba's generator seeded with seed32 and are made for every row of the batch, kept or not, so a
+    profile's noise does not depend on which other profiles of its batch were dropped or asked for.
+    Heights below 0 are clamped to 0: the sensor's measuring window starts at the belt surface.
     """
-    n, nc = noise.shape
+    np.random.seed(seed32)
+    n = rows.shape[0]
+    nc = height_mm.shape[1]
     nx = height_mm.shape[0]
     out = np.empty((n, nc), np.float32)
-    for k in range(n):
-        r = rows[k]
-        inside = nx > 0 and r >= 0.0 and r <= nx - 1
+    k = 0
+    for br in range(n_batch):
+        wanted = k < n and batch_row[k] == br
+        r = rows[k] if wanted else 0.0
+        inside = wanted and nx > 0 and r >= 0.0 and r <= nx - 1
         i0 = 0
         i1 = 0
         f = 0.0
@@ -122,36 +134,41 @@ def measure_kernel(rows, height_mm, opaque_mm, material, horizon_mm, noise, u_re
             f = r - i0
             inear = i1 if f >= 0.5 else i0
         for j in range(nc):
+            z = np.random.standard_normal()
+            u_return = np.random.random()
+            u_spurious = np.random.random()
+            u_speckle = np.random.random()
+            if not wanted:
+                continue
             h = 0.0
             hz = -np.inf
-            m = MATERIAL_BELT
             if inside:
                 m = material[inear, j]
                 hz = horizon_mm[inear, j]
                 floor_mm = opaque_mm[i0, j] * (1.0 - f) + opaque_mm[i1, j] * f
                 h = floor_mm
                 if m == MATERIAL_TRANSPARENT:
-                    top_mm = height_mm[i0, j] * (1.0 - f) + height_mm[i1, j] * f
-                    u = u_return[k, j]
-                    if u < p_t_missing:
+                    if u_return < p_t_missing:
                         out[k, j] = np.nan
                         continue
-                    if u < p_t_missing + p_t_spurious:
-                        h = floor_mm + u_spurious[k, j] * max(top_mm - floor_mm, 0.0)
-                elif (m == MATERIAL_GLOSSY and u_return[k, j] < p_glossy) or (
-                        m == MATERIAL_DARK and u_return[k, j] < p_dark):
+                    if u_return < p_t_missing + p_t_spurious:
+                        top_mm = height_mm[i0, j] * (1.0 - f) + height_mm[i1, j] * f
+                        h = floor_mm + u_spurious * max(top_mm - floor_mm, 0.0)
+                elif (m == MATERIAL_GLOSSY and u_return < p_glossy) or (
+                        m == MATERIAL_DARK and u_return < p_dark):
                     out[k, j] = np.nan
                     continue
             if h < hz - tol_mm:
                 out[k, j] = np.nan
                 continue
-            h += sigma_mm * noise[k, j]
-            us = u_speckle[k, j]
-            if us < p_speckle:
-                frac = us / p_speckle  # uniform in [0, 1): lower half negative, upper half positive
+            h += sigma_mm * z
+            if u_speckle < p_speckle:
+                frac = u_speckle / p_speckle  # uniform in [0, 1): lower half negative, upper half positive
                 size = speckle_min + (speckle_max - speckle_min) * abs(2.0 * frac - 1.0)
                 h += size if frac >= 0.5 else -size
-            out[k, j] = h
+            out[k, j] = max(h, 0.0)
+        if wanted:
+            k += 1
     return out
 
 
@@ -257,17 +274,21 @@ class RangerOptics:
                                  height, opaque, material, horizon)
         raise ValueError(f"world surface reaches {self._assumed_height_mm:.0f} mm: not a plausible food item")
 
-    def measure(self, p_mm: np.ndarray, model: SensorModel, rng_arrays: tuple[np.ndarray, ...]) -> np.ndarray:
-        """Heights float32 [n, n_cols] (NaN = no return) for profiles taken at belt positions p_mm."""
+    def measure(self, p_mm: np.ndarray, model: SensorModel, batch_row: np.ndarray, n_batch: int,
+                seed32: int) -> np.ndarray:
+        """Heights float32 [n, n_cols] (NaN = no return) for profiles taken at belt positions p_mm.
+
+        batch_row: each profile's row in its batch of n_batch; seed32 seeds the batch's random stream.
+        """
         p = np.asarray(p_mm, np.float64)
-        noise, u_return, u_spurious, u_speckle = rng_arrays
         if p.size == 0:
             return np.zeros((0, self.y_cols_mm.size), np.float32)
         forward = bool(p[-1] >= p[0])
         w = self.window(float(p.min()), float(p.max()), forward)
         rows = (p - w.x0_mm) / w.pitch_mm
-        return measure_kernel(rows, w.height_mm, w.opaque_mm, w.material, w.horizon_mm, noise, u_return,
-                              u_spurious, u_speckle, model.noise_sigma_mm, model.glossy_missing_prob,
-                              model.dark_missing_prob, model.transparent_missing_prob,
+        return measure_kernel(rows, np.asarray(batch_row, np.int64), int(n_batch), int(seed32), w.height_mm,
+                              w.opaque_mm, w.material, w.horizon_mm, model.noise_sigma_mm,
+                              model.glossy_missing_prob, model.dark_missing_prob,
+                              model.transparent_missing_prob,
                               model.transparent_spurious_prob, model.speckle_prob, model.speckle_min_mm,
                               model.speckle_max_mm, HORIZON_TOLERANCE_MM)

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from firmware_io.errors import DeviceError
+from firmware_io.sim import item_shapes as S
 
 DEFAULT_PITCH_MM = 0.2
 # Inside the footprint every pixel has at least this thickness, so "height > 0" is the footprint exactly.
@@ -18,7 +19,6 @@ MIN_THICKNESS_MM = 0.05
 # Finer than this and a 180 mm container raster no longer fits the < 50 ms generation budget.
 MIN_PITCH_MM = 0.05
 MAX_PITCH_MM = 2.0
-_OUTLINE_TABLE_N = 8193
 # The outline distance field is kept to this many pixels either side: enough that bilinear interpolation
 # between the four pixels around any point near the outline never meets a clipped value.
 EDGE_CLIP_PITCHES = 2.0
@@ -214,101 +214,7 @@ class Item:
         )
 
 
-# ---- raster helpers ---------------------------------------------------------------------------------
-
-
-def _grid(half_u_mm: float, half_v_mm: float, pitch_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Provisional local grid centred on 0 with a margin; (u[:, None], v[None, :]) for broadcasting."""
-    nu = math.ceil(half_u_mm / pitch_mm) + 2
-    nv = math.ceil(half_v_mm / pitch_mm) + 2
-    # Pixel centres either on 0 or half a pixel off, whichever puts a nominal outline at +-half size between
-    # pixel centres: an artificial item's raster then has exactly its nominal extent.
-    u = ((np.arange(-nu, nu + 1) + _grid_offset(half_u_mm, pitch_mm)) * pitch_mm).astype(np.float32)
-    v = ((np.arange(-nv, nv + 1) + _grid_offset(half_v_mm, pitch_mm)) * pitch_mm).astype(np.float32)
-    return u[:, None], v[None, :]
-
-
-def _grid_offset(half_mm: float, pitch_mm: float) -> float:
-    frac = (half_mm / pitch_mm) % 1.0
-    return 0.0 if abs(frac - 0.5) < 0.25 else 0.5
-
-
-def _rounded_rect_sdf(u: np.ndarray, v: np.ndarray, hu: float, hv: float, r: float) -> np.ndarray:
-    """Exact signed distance (mm, negative inside) to a rectangle, half sizes hu, hv, corner radius r."""
-    qu = np.abs(u) - (hu - r)
-    qv = np.abs(v) - (hv - r)
-    outside = np.sqrt(np.maximum(qu, 0) ** 2 + np.maximum(qv, 0) ** 2)
-    return outside + np.minimum(np.maximum(qu, qv), 0) - r
-
-
-def _ellipse_sdf(u: np.ndarray, v: np.ndarray, a: float, b: float) -> np.ndarray:
-    """Signed distance-like field (mm) of an ellipse: exact sign, first-order distance near the outline."""
-    rho = np.sqrt((u / a) ** 2 + (v / b) ** 2)
-    # |grad rho| turns the normalised radius into mm near the boundary.
-    grad = np.sqrt((u / (a * a)) ** 2 + (v / (b * b)) ** 2) / np.maximum(rho, 1e-6)
-    return (rho - 1.0) / np.maximum(grad, 1e-6)
-
-
-def _convex_polygon_sdf(u: np.ndarray, v: np.ndarray, verts: np.ndarray) -> np.ndarray:
-    """Exact signed distance (mm, negative inside) to a convex polygon with counter-clockwise vertices."""
-    n = len(verts)
-    dist = np.full(np.broadcast(u, v).shape, np.inf, dtype=np.float32)
-    inside_max = np.full(dist.shape, -np.inf, dtype=np.float32)
-    for k in range(n):
-        pu, pv = verts[k]
-        qu, qv = verts[(k + 1) % n]
-        eu, ev = qu - pu, qv - pv
-        length = math.hypot(eu, ev)
-        wu, wv = u - pu, v - pv
-        t = np.clip((wu * eu + wv * ev) / (length * length), 0.0, 1.0)
-        dist = np.minimum(dist, np.sqrt((wu - t * eu) ** 2 + (wv - t * ev) ** 2))
-        # Outward normal of a ccw edge is (ev, -eu).
-        inside_max = np.maximum(inside_max, (wu * ev - wv * eu) / length)
-    return np.where(inside_max > 0, dist, -dist)
-
-
-def _fourier_outline(rng: np.random.Generator, amp_mm: float, k_lo: int = 2, k_hi: int = 6) -> tuple:
-    """Random low-order Fourier perturbation of an outline, sum of |coefficients| == amp_mm."""
-    ks = np.arange(k_lo, k_hi + 1)
-    c = rng.uniform(0.3, 1.0, ks.size) / ks  # low orders dominate: an outline is irregular, not jagged
-    c *= amp_mm / c.sum()
-    return ks, c, rng.uniform(0, 2 * math.pi, ks.size)
-
-
-def _outline_offset(u: np.ndarray, v: np.ndarray, coeffs: tuple) -> np.ndarray:
-    """Outline offset (mm) at each pixel's polar angle about the local centre."""
-    ks, c, ph = coeffs
-    # The offset depends on the angle alone: a fine table, looked up by nearest angle, is ~10x faster than
-    # evaluating the series per pixel and differs by < 0.005 mm.
-    table_phi = np.linspace(-math.pi, math.pi, _OUTLINE_TABLE_N)
-    table = (c[None, :] * np.cos(ks[None, :] * table_phi[:, None] + ph[None, :])).sum(axis=1)
-    idx = np.arctan2(v, u)
-    idx += math.pi
-    idx *= (_OUTLINE_TABLE_N - 1) / (2 * math.pi)
-    idx += 0.5
-    return table.astype(np.float32)[idx.astype(np.int32)]
-
-
-def _smooth_noise(
-    rng: np.random.Generator, shape: tuple[int, int], pitch_mm: float, feature_mm: float
-) -> np.ndarray:
-    """Band-limited random field, roughly unit variance, features about feature_mm across, clipped to +-3."""
-    nu = max(math.ceil(shape[0] * pitch_mm / feature_mm) + 3, 4)
-    nv = max(math.ceil(shape[1] * pitch_mm / feature_mm) + 3, 4)
-    coarse = rng.standard_normal((nu, nv)).astype(np.float32)
-    fine = cv2.resize(coarse, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
-    return np.clip(fine, -3.0, 3.0)
-
-
-def _smoothstep(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-def _edge_round(d_mm: np.ndarray, width_mm: float, floor: float) -> np.ndarray:
-    """Thickness factor that rounds a soft item's top edge down over width_mm (floor at the very edge)."""
-    x = np.clip(d_mm / width_mm, 0.0, 1.0)
-    return floor + (1.0 - floor) * np.sqrt(x * (2.0 - x))
+# ---- finishing an item raster --------------------------------------------------------------------------
 
 
 def _finish(
@@ -361,7 +267,7 @@ def _check_pitch(pitch_mm: float) -> float:
 
 def _glossy_spots(rng, shape, pitch_mm, feature_mm, fraction_sigma: float) -> np.ndarray:
     """Random wet patches: where a smooth field exceeds fraction_sigma standard deviations."""
-    return _smooth_noise(rng, shape, pitch_mm, feature_mm) > fraction_sigma
+    return S.smooth_noise(rng, shape, pitch_mm, feature_mm) > fraction_sigma
 
 
 # ---- generators ---------------------------------------------------------------------------------------
@@ -383,8 +289,8 @@ def bread_slice(
     if artificial:
         su = sv = 100.0
         r = 12.0
-        u, v = _grid(su / 2, sv / 2, p)
-        sdf = _rounded_rect_sdf(u, v, su / 2, sv / 2, r)
+        u, v = S.grid(su / 2, sv / 2, p)
+        sdf = S.rounded_rect_sdf(u, v, su / 2, sv / 2, r)
         edge = -sdf
         height = np.full(edge.shape, 12.0, np.float32)
         mat = np.full(edge.shape, Material.MATTE, np.uint8)
@@ -394,23 +300,23 @@ def bread_slice(
     aspect = rng.uniform(-0.01, 0.01)
     su, sv = 100.0 * scale * (1 + aspect), 100.0 * scale * (1 - aspect)
     r = rng.uniform(12.0, 20.0)
-    coeffs = _fourier_outline(rng, rng.uniform(0.5, 1.2))
-    u, v = _grid(su / 2 + 2, sv / 2 + 2, p)
-    d_edge = _outline_offset(u, v, coeffs) - _rounded_rect_sdf(u, v, su / 2, sv / 2, r)  # > 0 inside
+    coeffs = S.fourier_outline(rng, rng.uniform(0.5, 1.2))
+    u, v = S.grid(su / 2 + 2, sv / 2 + 2, p)
+    d_edge = S.outline_offset(u, v, coeffs) - S.rounded_rect_sdf(u, v, su / 2, sv / 2, r)  # > 0 inside
     inside = d_edge >= 0
     t_base = rng.uniform(10.8, 12.4)
     dome = rng.uniform(0.4, 1.2)
     crust_w = rng.uniform(3.0, 5.0)
     crust_dh = rng.uniform(-0.5, 0.2)
     shape = inside.shape
-    pores = 0.15 * np.clip(_smooth_noise(rng, shape, p, 1.5), -1, 1)
+    pores = 0.15 * np.clip(S.smooth_noise(rng, shape, p, 1.5), -1, 1)
     crust = d_edge < crust_w
     # Crust height blends into the crumb over 1 mm so the ring is a step, not a cliff.
-    blend = _smoothstep((d_edge - crust_w + 1.0) / 1.0)
-    height = t_base + dome * _smoothstep(d_edge / (0.5 * min(su, sv))) + crust_dh * (1 - blend)
+    blend = S.smoothstep((d_edge - crust_w + 1.0) / 1.0)
+    height = t_base + dome * S.smoothstep(d_edge / (0.5 * min(su, sv))) + crust_dh * (1 - blend)
     height = (height + np.where(crust, 0.0, pores)).astype(np.float32)
     mat = np.full(shape, Material.MATTE, np.uint8)
-    dark = _smooth_noise(rng, shape, p, 8.0) > 0.0
+    dark = S.smooth_noise(rng, shape, p, 8.0) > 0.0
     mat[crust & dark] = Material.DARK
     params = {
         "size_u_mm": su,
@@ -436,7 +342,7 @@ def cucumber_slice(
     p = _check_pitch(pitch_mm)
     if artificial:
         d = 35.0
-        u, v = _grid(d / 2, d / 2, p)
+        u, v = S.grid(d / 2, d / 2, p)
         edge = d / 2 - np.sqrt(u * u + v * v)
         height = np.full(edge.shape, 5.0, np.float32)
         mat = np.full(edge.shape, Material.MATTE, np.uint8)
@@ -445,9 +351,9 @@ def cucumber_slice(
     d = rng.uniform(32.0, 38.0)
     e = rng.uniform(0.0, 0.03)
     a, b = d / 2 * (1 + e), d / 2 * (1 - e)
-    coeffs = _fourier_outline(rng, rng.uniform(0.05, 0.25), 3, 6)
-    u, v = _grid(a + 1, b + 1, p)
-    d_edge = _outline_offset(u, v, coeffs) - _ellipse_sdf(u, v, a, b)
+    coeffs = S.fourier_outline(rng, rng.uniform(0.05, 0.25), 3, 6)
+    u, v = S.grid(a + 1, b + 1, p)
+    d_edge = S.outline_offset(u, v, coeffs) - S.ellipse_sdf(u, v, a, b)
     inside = d_edge >= 0
     t = rng.uniform(4.4, 5.6)
     tilt = rng.uniform(-0.3, 0.3)
@@ -456,7 +362,7 @@ def cucumber_slice(
     shape = inside.shape
     mat = np.full(shape, Material.MATTE, np.uint8)
     mat[_glossy_spots(rng, shape, p, 4.0, 1.0)] = Material.GLOSSY
-    skin = (d_edge < 1.0) & (_smooth_noise(rng, shape, p, 6.0) > 0.5)
+    skin = (d_edge < 1.0) & (S.smooth_noise(rng, shape, p, 6.0) > 0.5)
     mat[skin] = Material.DARK
     params = {"diameter_mm": d, "major_mm": 2 * a, "minor_mm": 2 * b, "thickness_mm": t, "wedge_mm": tilt}
     return _finish("cucumber_slice", p, d_edge, height, mat, symmetry=0, artificial=False, params=params)
@@ -473,17 +379,17 @@ def sausage_slice(
     p = _check_pitch(pitch_mm)
     if artificial:
         a, b, t = 20.0, 12.5, 5.0
-        u, v = _grid(a, b, p)
-        edge = -_ellipse_sdf(u, v, a, b)
+        u, v = S.grid(a, b, p)
+        edge = -S.ellipse_sdf(u, v, a, b)
         height = np.full(edge.shape, t, np.float32)
         mat = np.full(edge.shape, Material.MATTE, np.uint8)
         params = {"major_mm": 2 * a, "minor_mm": 2 * b, "thickness_mm": t}
         return _finish("sausage_slice", p, edge, height, mat, symmetry=2, artificial=True, params=params)
     a = 20.0 * rng.uniform(0.94, 1.06)
     b = 12.5 * rng.uniform(0.94, 1.06)
-    coeffs = _fourier_outline(rng, rng.uniform(0.05, 0.2), 3, 6)
-    u, v = _grid(a + 1, b + 1, p)
-    d_edge = _outline_offset(u, v, coeffs) - _ellipse_sdf(u, v, a, b)
+    coeffs = S.fourier_outline(rng, rng.uniform(0.05, 0.2), 3, 6)
+    u, v = S.grid(a + 1, b + 1, p)
+    d_edge = S.outline_offset(u, v, coeffs) - S.ellipse_sdf(u, v, a, b)
     inside = d_edge >= 0
     t = rng.uniform(4.15, 4.85)
     tilt = rng.uniform(-0.1, 0.1)
@@ -497,8 +403,8 @@ def sausage_slice(
 
 def _chicken_surface(rng, shape, p, d_edge, t_field) -> tuple[np.ndarray, np.ndarray]:
     """Raw chicken: rounded top edges, slight lumps, wet GLOSSY patches."""
-    height = t_field * _edge_round(d_edge, 3.0, 0.35)
-    height = height + 0.3 * np.clip(_smooth_noise(rng, shape, p, 6.0), -1, 1)
+    height = t_field * S.edge_round(d_edge, 3.0, 0.35)
+    height = height + 0.3 * np.clip(S.smooth_noise(rng, shape, p, 6.0), -1, 1)
     mat = np.full(shape, Material.MATTE, np.uint8)
     mat[_glossy_spots(rng, shape, p, 5.0, 0.8)] = Material.GLOSSY
     return height.astype(np.float32), mat
@@ -527,9 +433,9 @@ def chicken_diagonal(
     hl, hw = length / 2, width / 2
     # Inset the polygon by r and grow it back by r: exact rounded corners of radius r.
     outline = np.array([[-hl, -hw], [hl, -hw], [hl - slant, hw], [-hl, hw]])
-    verts = _inset_convex_polygon(outline, r)
-    u, v = _grid(hl + 1, hw + 1, p)
-    sdf = _convex_polygon_sdf(u, v, verts) - r
+    verts = S.inset_convex_polygon(outline, r)
+    u, v = S.grid(hl + 1, hw + 1, p)
+    sdf = S.convex_polygon_sdf(u, v, verts) - r
     params: dict[str, Any] = {"length_mm": length, "width_mm": width, "slant_mm": slant, "corner_mm": r}
     if artificial:
         edge = -sdf
@@ -537,35 +443,14 @@ def chicken_diagonal(
         mat = np.full(edge.shape, Material.MATTE, np.uint8)
         params["thickness_mm"] = 12.0
         return _finish("chicken_diagonal", p, edge, height, mat, symmetry=1, artificial=True, params=params)
-    coeffs = _fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 6)
-    d_edge = _outline_offset(u, v, coeffs) - sdf
+    coeffs = S.fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 6)
+    d_edge = S.outline_offset(u, v, coeffs) - sdf
     inside = d_edge >= 0
     t_thick, t_thin = rng.uniform(13.0, 14.5), rng.uniform(10.5, 12.0)
     t_field = t_thick + (t_thin - t_thick) * np.clip((u + hl) / length, 0, 1)
     height, mat = _chicken_surface(rng, inside.shape, p, d_edge, t_field)
     params.update(thickness_max_mm=t_thick, thickness_min_mm=t_thin)
     return _finish("chicken_diagonal", p, d_edge, height, mat, symmetry=1, artificial=False, params=params)
-
-
-def _inset_convex_polygon(verts: np.ndarray, r_mm: float) -> np.ndarray:
-    """A convex ccw polygon with every edge moved inward by r_mm (vertices where shifted edges meet)."""
-    n = len(verts)
-    lines = []
-    for k in range(n):
-        pu, pv = verts[k]
-        qu, qv = verts[(k + 1) % n]
-        eu, ev = qu - pu, qv - pv
-        length = math.hypot(eu, ev)
-        nu, nv = -ev / length, eu / length  # inward normal of a ccw edge
-        lines.append((pu + r_mm * nu, pv + r_mm * nv, eu, ev))
-    out = []
-    for k in range(n):
-        au, av, du, dv = lines[k - 1]
-        bu, bv, fu, fv = lines[k]
-        den = du * fv - dv * fu
-        t = ((bu - au) * fv - (bv - av) * fu) / den
-        out.append((au + t * du, av + t * dv))
-    return np.array(out)
 
 
 def chicken_strip(
@@ -583,8 +468,8 @@ def chicken_strip(
     else:
         length, width, r = rng.uniform(74.0, 86.0), rng.uniform(22.0, 28.0), rng.uniform(6.0, 10.0)
     hl, hw = length / 2, width / 2
-    u, v = _grid(hl + 1, hw + 1, p)
-    sdf = _rounded_rect_sdf(u, v, hl, hw, r)
+    u, v = S.grid(hl + 1, hw + 1, p)
+    sdf = S.rounded_rect_sdf(u, v, hl, hw, r)
     params: dict[str, Any] = {"length_mm": length, "width_mm": width, "corner_mm": r}
     if artificial:
         edge = -sdf
@@ -592,8 +477,8 @@ def chicken_strip(
         mat = np.full(edge.shape, Material.MATTE, np.uint8)
         params["thickness_mm"] = 12.0
         return _finish("chicken_strip", p, edge, height, mat, symmetry=2, artificial=True, params=params)
-    coeffs = _fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 6)
-    d_edge = _outline_offset(u, v, coeffs) - sdf
+    coeffs = S.fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 6)
+    d_edge = S.outline_offset(u, v, coeffs) - sdf
     inside = d_edge >= 0
     t = rng.uniform(10.5, 14.5)
     t_field = t * (0.8 + 0.2 * (1 - np.clip((v / hw) ** 2, 0, 1)))
@@ -648,8 +533,8 @@ def lettuce_container(
     geo = dict(NOMINAL_CONTAINER) if artificial else container_geometry(container_seed)
     flat = flat or artificial
     hu, hv = geo["size_u_mm"] / 2, geo["size_v_mm"] / 2
-    u, v = _grid(hu, hv, p)
-    sdf = _rounded_rect_sdf(u, v, hu, hv, geo["corner_mm"])
+    u, v = S.grid(hu, hv, p)
+    sdf = S.rounded_rect_sdf(u, v, hu, hv, geo["corner_mm"])
     inside = sdf <= 0
     interior = sdf <= -geo["wall_mm"]
     shape = inside.shape
@@ -667,12 +552,12 @@ def lettuce_container(
         # features are >= 3 mm, and full-resolution noise would blow the generation time budget.
         cp = LETTUCE_COARSE * p
         cshape = (-(-shape[0] // LETTUCE_COARSE), -(-shape[1] // LETTUCE_COARSE))
-        n = 0.75 * _smooth_noise(rng, cshape, cp, 30.0) + 0.5 * _smooth_noise(rng, cshape, cp, 9.0)
-        n += 0.25 * _smooth_noise(rng, cshape, cp, 3.0)
+        n = 0.75 * S.smooth_noise(rng, cshape, cp, 30.0) + 0.5 * S.smooth_noise(rng, cshape, cp, 9.0)
+        n += 0.25 * S.smooth_noise(rng, cshape, cp, 3.0)
         # tanh keeps every leaf within 10.5-29.5 mm while most of the bed sits near the middle.
         top_c = 20.0 + 9.5 * np.tanh(n * (7.0 / 9.5))
-        gap_c = 1.5 + 1.5 * np.clip(_smooth_noise(rng, cshape, cp, 20.0), -1, 1)
-        wet_c = _smooth_noise(rng, cshape, cp, 6.0)
+        gap_c = 1.5 + 1.5 * np.clip(S.smooth_noise(rng, cshape, cp, 20.0), -1, 1)
+        wet_c = S.smooth_noise(rng, cshape, cp, 6.0)
         fields = cv2.resize(
             np.dstack((top_c, gap_c, wet_c)), (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR
         )

@@ -21,6 +21,7 @@ from firmware_io.encoder.driver import (
     StaleEncoderFault,
 )
 from firmware_io.errors import DeviceInitError, DeviceTimeoutError, EncoderFault
+from firmware_io.sim.belt import Belt
 from firmware_io.sim.encoder_node import SimEncoderNode
 
 TICKS_PER_MM = 40.0
@@ -352,3 +353,26 @@ async def test_sdo_abort_overflow_policy_and_idempotent_stop() -> None:
     assert len(rest) <= 5
     with pytest.raises(StopAsyncIteration):
         await stream.__anext__()
+
+
+@pytest.mark.asyncio
+async def test_follows_the_world_belt_through_variation_stop_and_reversal() -> None:
+    t0_s = time.time()
+    # +-20 % variation; run, stop, reverse, within 0.7 s (accel high so the script fits the test).
+    belt = Belt.scripted(t0_s, [(0.0, 150.0), (0.2, 0.0), (0.35, -150.0)], variation=0.2, seed=4,
+                         accel_mm_s2=5000.0)
+    ch = channel()
+    node = SimEncoderNode(belt, ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, measuring_range=800)
+    await node.start()
+    enc = FastEncoder(ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, stale_periods=25)
+    await enc.start()
+    try:
+        async with enc.samples() as stream:
+            samples, faults = await collect(stream, 0.7)
+        assert not faults
+        assert len(offsets_to_truth(node, samples)) == 1
+        counts = [s.count for s in samples]
+        assert max(counts) - counts[0] > 15 * TICKS_PER_MM and counts[-1] < max(counts) - 15 * TICKS_PER_MM
+        assert enc.stats["wraps_forward"] >= 1 and enc.stats["wraps_backward"] >= 1
+    finally:
+        await close(node, enc)

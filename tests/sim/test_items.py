@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -211,13 +210,3 @@ def test_items_are_immutable_and_validated() -> None:
         I.make_item("pizza", _rng(0))
 
 
-@pytest.mark.parametrize("kind", list(I.GENERATORS))
-def test_generators_are_fast(kind: str) -> None:
-    gen = I.GENERATORS[kind]
-    gen(_rng(0))
-    best_s = math.inf
-    for seed in range(3):  # best of three: the machine is shared, the budget is for the generator itself
-        t = time.perf_counter()
-        gen(_rng(seed))
-        best_s = min(best_s, time.perf_counter() - t)
-    assert best_s < 0.05

@@ -25,7 +25,7 @@ GENERIC_ANGLES_DEG = (25.0, 50.0, 80.0, 110.0, 140.0, 165.0)
 # Circular: every generic rotation changes at most this fraction of the area.
 DISC_MAX_SPREAD = 0.09
 # Order n: its score must be at most this fraction of the area and at most this fraction of the spread.
-ORDER_MAX_SCORE = 0.09
+ORDER_MAX_SCORE = 0.06
 ORDER_MAX_REL = 0.4
 
 

@@ -224,6 +224,7 @@ async def test_node_reset_faults_restarts_and_keeps_count_continuous() -> None:
         # After the re-base the count follows the belt exactly again.
         assert len(offsets_to_truth(node, after)) == 1
         assert enc.stats["faults_node_reset"] == 1 and enc.stats["rebases"] == 1
+        assert enc.active_faults == frozenset()
         assert enc.stats["bringups"] == 2
     finally:
         await close(node, enc)

@@ -331,10 +331,10 @@ class CanEncoder:
     def stats(self) -> dict[str, int]:
         """Counters (a copy); wraps and re-bases of the unwrapping included."""
         out = dict(self._stats)
-        if self._unwrapper is not None:
-            out["wraps_forward"] = self._unwrapper.wraps_forward
-            out["wraps_backward"] = self._unwrapper.wraps_backward
-            out["rebases"] = self._unwrapper.rebases
+        u = self._unwrapper
+        out["wraps_forward"] = 0 if u is None else u.wraps_forward
+        out["wraps_backward"] = 0 if u is None else u.wraps_backward
+        out["rebases"] = 0 if u is None else u.rebases
         return out
 
     def samples(self, maxsize: int | None = None, *, raise_faults: bool = True) -> SampleStream:
@@ -650,8 +650,9 @@ class CanEncoder:
         self._latest = sample
         self._last_position_mono = now
         self._operational_confirmed = True
-        if "stale" in self._active_faults:
-            self._clear_fault("stale")
+        for kind in ("stale", "node_reset"):  # positions flow again: the node is back
+            if kind in self._active_faults:
+                self._clear_fault(kind)
         self._first_position.set()
         for stream in self._subs:
             stream._put(sample)

@@ -209,9 +209,10 @@ class SimRanger(RangeCamera):
                 t_rx = s1 + latency_s
         return _Plan(b, ks, t_true, max(t_rx, last_rx_s))
 
-    def _measure(self, plan: _Plan) -> ProfileBatch:
+    def _measure(self, plan: _Plan, p_mm: np.ndarray | None = None) -> ProfileBatch:
         """The planned batch's profiles: the world sampled at each profile's exposure time."""
-        p_mm = self.world.belt.position_mm(plan.t_true_s)
+        if p_mm is None:
+            p_mm = self.world.belt.position_mm(plan.t_true_s)
         h_mm = self.optics.measure(p_mm, self.model, plan.ks - plan.b * self.batch_size, self.batch_size,
                                    self._seed32(plan.b, 1))
         counts = encode_heights(h_mm, self.geometry)
@@ -290,7 +291,11 @@ class SimRanger(RangeCamera):
                 # One wake-up per batch, at its arrival: the world is sampled then, 0.3-3 ms after the
                 # exposures, so an item placed meanwhile is seen as a real camera would see it.
                 await asyncio.sleep(max(plan.t_rx_s - time.time(), 0.0))
-                self._put(self._measure(plan))
+                p_mm = self.world.belt.position_mm(plan.t_true_s)
+                if self.optics.needs_render(p_mm):
+                    # A render takes tens of ms: keep it off the event loop (World is thread-safe).
+                    await asyncio.to_thread(self.optics.prepare, p_mm)
+                self._put(self._measure(plan, p_mm))
                 self.delivered_batches += 1
         except asyncio.CancelledError:
             raise

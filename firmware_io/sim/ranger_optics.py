@@ -77,7 +77,7 @@ class SensorModel:
             raise ValueError("SensorModel.latency_min_s must be > 0 (a transfer takes time)")
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # runs in a worker thread during realtime streaming
 def shadow_horizon_kernel(opaque_mm, pitch_mm, tilt_deg, occluders_at_low_x):
     """Lowest visible height per pixel of a [nx, ncol] opaque surface (rows along x_b, from x0 upward).
 
@@ -211,6 +211,18 @@ class RangerOptics:
     def shadow_length_mm(self, height_mm: float) -> float:
         """Length of belt hidden behind an opaque step of this height."""
         return height_mm * math.tan(math.radians(self.tilt_deg))
+
+    def needs_render(self, p_mm: np.ndarray) -> bool:
+        """Whether measuring at these belt positions would render the world first."""
+        w, p = self._window, np.asarray(p_mm)
+        return p.size > 0 and (w is None or not w.covers(int(self.world.version), float(p.min()),
+                                                           float(p.max())))
+
+    def prepare(self, p_mm: np.ndarray) -> None:
+        """Render the window for these positions now (so that a caller can do it off its event loop)."""
+        p = np.asarray(p_mm, np.float64)
+        if p.size:
+            self.window(float(p.min()), float(p.max()), bool(p[-1] >= p[0]))
 
     def window(self, x_lo_mm: float, x_hi_mm: float, forward: bool) -> SurfaceWindow:
         """A window covering belt positions [x_lo_mm, x_hi_mm], re-rendered only when needed."""

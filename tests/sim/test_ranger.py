@@ -211,6 +211,26 @@ def test_transparent_wall_returns_and_does_not_occlude():
     assert np.isfinite(behind).all()
 
 
+def test_reversal_sees_the_same_surface_and_shadow_in_the_belt_frame():
+    # Forward at 100 mm/s, then reverse from t = 1 s: p rises to ~105 mm and comes back.
+    world = World(Belt.scripted(T0_S, [(0.0, 100.0), (1.0, -100.0)]))
+    belt = world.belt
+    _box(world, 40.0, 60.0, -20.0, 20.0, 8.0)
+    cam = _ranger(world, model=_quiet())
+    _, t_cam, r = _stack(cam.profiles_between(T0_S, T0_S + 2.2))
+    p = _positions(cam, belt, t_cam)
+    col = r[:, _column(cam, 0.0)]
+    t_rel = cam.true_time_of(t_cam) - T0_S
+    fwd, back = t_rel < 1.0, t_rel > 1.2
+    assert p[back].min() < 30.0  # really came back past the box
+    for sel in (fwd, back):
+        shadow = np.isnan(col) & sel
+        assert p[shadow].min() == pytest.approx(60.0, abs=0.3)
+        assert p[shadow].max() == pytest.approx(60.0 + 8.0 * math.tan(math.radians(35.0)), abs=0.3)
+        on_top = sel & (p > 41.0) & (p < 59.0)
+        assert on_top.sum() > 100 and np.all(col[on_top] == pytest.approx(8.0, abs=0.03))
+
+
 def test_clock_offset_drift_and_rate():
     belt = Belt(T0_S, SPEED_MM_S)
     cam = _ranger(World(belt), clock_offset_s=-4.5, drift_ppm=1000.0, rate_hz=2000.0, model=_quiet())
@@ -340,6 +360,30 @@ async def test_realtime_rate_and_clean_stop():
     span = cam.true_time_of(t_cam[-1]) - cam.true_time_of(t_cam[0])
     assert (seq.size - 1) / span == pytest.approx(1000.0 * (1 + 30e-6), rel=1e-6)
     await cam.stop()  # twice is fine
+
+
+@pytest.mark.asyncio
+async def test_realtime_stall_then_burst_delivery():
+    cam = SimRanger(World(Belt(time.time())), rate_hz=1000.0, batch_size=10, model=_quiet())
+    await cam.start()
+    cam.stall(0.15, t_s=time.time() + 0.1)
+    got, arrivals = [], []
+
+    async def reader():
+        async for b in cam.batches():
+            got.append(b)
+            arrivals.append(time.time())
+
+    task = asyncio.create_task(reader())
+    await asyncio.sleep(0.4)
+    await cam.stop()
+    await asyncio.wait_for(task, timeout=2.0)
+    gaps = np.diff(arrivals)
+    assert gaps.max() > 0.12  # nothing arrived during the stall
+    burst = int(np.argmax(gaps)) + 1
+    assert np.sum(np.diff(arrivals[burst:burst + 12]) < 0.003) >= 8  # then the held batches came at once
+    seq = np.concatenate([b.seq for b in got]).astype(np.int64)
+    assert np.all(np.diff(seq) == 1)  # a stall delays, it does not lose
 
 
 @pytest.mark.asyncio

@@ -3,21 +3,25 @@
 
 Receive path: a can.Notifier reader thread hands each frame to the event loop (call_soon_threadsafe), where
 `_on_frame` decodes it; frames are sent from the loop thread (python-can buses allow send and recv from two
-threads). Nothing here blocks the loop: stopping the notifier and closing the bus run in the default executor.
+threads). Nothing here blocks the loop: stopping the notifier and closing the bus run in the default
+executor.
 
 Bring-up: NMT enter pre-operational -> SDO write 1017h (optional) and 6200h cyclic timer -> SDO read 6002h
 total measuring range (unless given) -> NMT start; start() returns once the first position has arrived.
 
-Faults (see `EncoderFault` subclasses below) are delivered in band: each `samples()` stream raises the fault
-at the point of the sample stream where it happened, and can be iterated again afterwards. Samples on both
-sides of a fault are still continuous counts, but the positions across the gap are untrusted (after a node
-reset or a reconnect they are extrapolated at the last speed, see unwrap.py). The same faults are counted in
-`stats`, kept in `recent_faults`, and the conditions still present are in `active_faults`.
+Faults (EncoderFault subclasses in stream.py, re-exported here) are delivered in band: each `samples()`
+stream raises the fault at the point of the sample stream where it happened, and can be iterated again
+afterwards. Samples on both sides of a fault are still continuous counts, but the positions across the gap
+are untrusted (after a node reset or a reconnect they are extrapolated at the last speed, see unwrap.py).
+The same faults are counted in `stats`, kept in `recent_faults`, and the conditions still present are in
+`active_faults`.
 
 - stale:      no position for stale_periods * cycle_ms; cleared by the next position.
 - heartbeat:  no heartbeat for heartbeat_timeout_s; cleared by the next heartbeat.
 - node_reset: boot-up heartbeat, or the node left operational on its own; the driver re-runs the bring-up
-              (retrying every BRINGUP_RETRY_S) and re-bases the unwrapping so the count does not jump.
+              (retrying every BRINGUP_RETRY_S) and re-bases the unwrapping so the count does not jump;
+              positions arriving before its NMT start are discarded (stats["positions_before_start"]).
+              Cleared by the first position after the restart.
 - rx:         the notifier's reader thread died (bus raised in recv), or no frame at all arrived for
               RX_WATCHDOG_TIMEOUT_S (a hung reader cannot be told apart from a silent bus, and reopening
               a healthy bus is harmless); the bus is re-opened with exponential back-off and the node
@@ -35,7 +39,6 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import can
@@ -43,15 +46,28 @@ import structlog
 
 from firmware_io.encoder import cia406
 from firmware_io.encoder.base import EncoderSample
+from firmware_io.encoder.stream import (
+    EncoderFaultEvent,
+    FaultRecord,
+    HeartbeatFault,
+    NodeResetFault,
+    ReceivePathFault,
+    SampleStream,
+    StaleEncoderFault,
+)
 from firmware_io.encoder.unwrap import Unwrapper
 from firmware_io.errors import (
     DeviceError,
     DeviceInitError,
     DeviceOperationError,
     DeviceTimeoutError,
-    EncoderFault,
     FrameError,
 )
+
+__all__ = [
+    "CanEncoder", "EncoderFaultEvent", "FaultRecord", "HeartbeatFault", "NodeResetFault", "ReceivePathFault",
+    "SampleStream", "SdoAbortError", "StaleEncoderFault",
+]
 
 log = structlog.get_logger(__name__)
 
@@ -66,109 +82,6 @@ class SdoAbortError(DeviceOperationError):
     def __init__(self, message: str, *, abort_code: int) -> None:
         super().__init__(message)
         self.abort_code = abort_code
-
-
-class _EncoderFaultBase(EncoderFault):
-    kind = "fault"
-
-    def __init__(self, message: str, *, t_s: float, last_good_t_s: float | None) -> None:
-        super().__init__(message)
-        self.t_s = t_s  # host time the fault was detected
-        self.last_good_t_s = last_good_t_s  # t_s of the last sample before the gap (None: no sample yet)
-
-
-class StaleEncoderFault(_EncoderFaultBase):
-    kind = "stale"
-
-
-class HeartbeatFault(_EncoderFaultBase):
-    kind = "heartbeat"
-
-
-class NodeResetFault(_EncoderFaultBase):
-    kind = "node_reset"
-
-
-class ReceivePathFault(_EncoderFaultBase):
-    kind = "rx"
-
-
-_FAULT_CLASSES: dict[str, type[_EncoderFaultBase]] = {
-    cls.kind: cls for cls in (StaleEncoderFault, HeartbeatFault, NodeResetFault, ReceivePathFault)
-}
-
-
-@dataclass(frozen=True, slots=True)
-class FaultRecord:
-    kind: str
-    message: str
-    t_s: float
-    last_good_t_s: float | None
-
-    def to_exception(self) -> _EncoderFaultBase:
-        return _FAULT_CLASSES[self.kind](self.message, t_s=self.t_s, last_good_t_s=self.last_good_t_s)
-
-
-class SampleStream:
-    """One subscriber's bounded stream of samples, with faults in band.
-
-    Overflow policy: when the consumer falls `maxsize` items behind, the OLDEST item is dropped and counted
-    in `dropped` (and the driver's stats["samples_dropped"]); a fault that would be dropped is kept aside and
-    raised before the remaining samples, so a slow consumer still learns that a gap happened.
-    """
-
-    def __init__(self, driver: CanEncoder, maxsize: int, raise_faults: bool) -> None:
-        if maxsize < 1:
-            raise ValueError(f"sample stream maxsize must be >= 1, got {maxsize}")
-        self._driver = driver
-        self._queue: asyncio.Queue[EncoderSample | FaultRecord | None] = asyncio.Queue(maxsize)
-        self._raise_faults = raise_faults
-        self._kept_fault: FaultRecord | None = None
-        self._closed = False
-        self.dropped = 0
-
-    def _put(self, item: EncoderSample | FaultRecord | None) -> None:
-        if isinstance(item, FaultRecord) and not self._raise_faults:
-            return
-        while True:
-            try:
-                self._queue.put_nowait(item)
-                return
-            except asyncio.QueueFull:
-                oldest = self._queue.get_nowait()
-                if isinstance(oldest, FaultRecord):
-                    self._kept_fault = self._kept_fault or oldest
-                else:
-                    self.dropped += 1
-                    self._driver._stats["samples_dropped"] += 1
-
-    def close(self) -> None:
-        """Unsubscribe; iteration ends after what is already queued."""
-        if not self._closed:
-            self._closed = True
-            self._driver._unsubscribe(self)
-            self._put(None)
-
-    def __aiter__(self) -> SampleStream:
-        return self
-
-    async def __anext__(self) -> EncoderSample:
-        if self._kept_fault is not None:
-            fault, self._kept_fault = self._kept_fault, None
-            raise fault.to_exception()
-        item = await self._queue.get()
-        if item is None:
-            self._queue.put_nowait(None)  # stay ended for later calls
-            raise StopAsyncIteration
-        if isinstance(item, FaultRecord):
-            raise item.to_exception()
-        return item
-
-    async def __aenter__(self) -> SampleStream:
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        self.close()
 
 
 class _RxListener(can.Listener):
@@ -339,7 +252,8 @@ class CanEncoder:
 
     def samples(self, maxsize: int | None = None, *, raise_faults: bool = True) -> SampleStream:
         """A new subscription to the samples from now on (see SampleStream for the overflow policy)."""
-        stream = SampleStream(self, maxsize or self.SAMPLE_STREAM_MAXSIZE, raise_faults)
+        stream = SampleStream(maxsize or self.SAMPLE_STREAM_MAXSIZE, raise_faults, on_drop=self._count_drop,
+                              on_close=self._unsubscribe)
         if self._stopped:
             stream._put(None)
         else:
@@ -702,6 +616,9 @@ class CanEncoder:
     def _clear_fault(self, kind: str) -> None:
         self._active_faults.discard(kind)
         log.info("encoder.fault_cleared", node_id=self.node_id, kind=kind)
+
+    def _count_drop(self) -> None:
+        self._stats["samples_dropped"] += 1
 
     def _unsubscribe(self, stream: SampleStream) -> None:
         with contextlib.suppress(ValueError):

@@ -341,6 +341,11 @@ async def test_sdo_abort_overflow_policy_and_idempotent_stop() -> None:
         with pytest.raises(SdoAbortError) as info:
             await enc.sdo_write(cia406.OD_TOTAL_MEASURING_RANGE, 0, 1234, 4)
         assert info.value.abort_code == cia406.SDO_ABORT_READ_ONLY
+        with pytest.raises(SdoAbortError, match="1234h:0 with code 0x06020000"):
+            await enc.sdo_read(0x1234)
+        with pytest.raises(SdoAbortError) as info:
+            await enc.sdo_write(cia406.OD_CYCLIC_TIMER, 0, 2, 4)  # UNSIGNED16 written with 4 bytes
+        assert info.value.abort_code == cia406.SDO_ABORT_LENGTH_MISMATCH
         assert await enc.sdo_read(cia406.OD_CYCLIC_TIMER) == 2
         stream = enc.samples(maxsize=5)
         await asyncio.sleep(0.1)  # about 50 positions arrive, the consumer reads none

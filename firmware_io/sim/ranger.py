@@ -196,7 +196,10 @@ class SimRanger(RangeCamera):
         model = self.model
         u = uniforms_kernel(self._seed32(b, 0), self.batch_size + 1)  # drop per profile, then latency
         ks = np.arange(k_lo, k_hi, dtype=np.int64)
-        keep = (u[ks - b * self.batch_size] >= model.drop_prob) & ~self._burst_mask(ks)
+        first = k_lo - b * self.batch_size
+        keep = u[first:first + ks.size] >= model.drop_prob
+        if self._drop_bursts:
+            keep &= ~self._burst_mask(ks)
         self.dropped_profiles += int(ks.size - keep.sum())
         if not keep.any():
             return None

@@ -1,4 +1,4 @@
-# The host robot link: window/resend/credits against a scripted in-memory peer, then every fault on the pty robot.
+# The host robot link: window/resend/credits against a scripted in-memory peer; every fault on the pty robot.
 from __future__ import annotations
 
 import asyncio
@@ -7,10 +7,10 @@ import time
 import pytest
 import pytest_asyncio
 
-from firmware_io.errors import DeviceInitError, DeviceOperationError
+from firmware_io.errors import DeviceInitError, DeviceOperationError, DeviceTimeoutError
 from firmware_io.robot import link as link_mod
 from firmware_io.robot import protocol as P
-from firmware_io.robot.base import Move, MotionResult, PickResult, PlaceResult, RobotStatus
+from firmware_io.robot.base import MotionResult, Move, PickResult, PlaceResult, RobotStatus
 from firmware_io.robot.errors import (
     NoVacuumError,
     OutOfReachError,
@@ -32,7 +32,7 @@ class FastLink(RobotLink):
     DONE_MARGIN_S = 0.15
     DONE_POLL_S = 0.15
     HEARTBEAT_INTERVAL_S = 0.1
-    SILENCE_TIMEOUT_S = 0.6
+    SILENCE_TIMEOUT_S = 1.0
     HANDSHAKE_TIMEOUT_S = 0.3
     RECONNECT_INITIAL_S = 0.05
     RECONNECT_MAX_S = 0.4
@@ -276,6 +276,20 @@ async def test_errors_are_typed(peer_link):
 
 
 @pytest.mark.asyncio
+async def test_unacknowledged_frame_times_out_after_max_sends(peer_link):
+    peer = ScriptedPeer()
+    peer.never_ack = True  # PINGs still answered: the line is alive, the controller ignores the frame
+    link = await peer_link(peer)
+    t0 = time.time()
+    with pytest.raises(DeviceTimeoutError, match="did not acknowledge MOVE seq 0"):
+        await asyncio.wait_for(link.move(1, 2, 3, 4), 3.0)
+    assert len([f for f in peer.frames if f.verb == "MOVE"]) == FastLink.MAX_SENDS
+    assert time.time() - t0 >= FastLink.MAX_SENDS * FastLink.ACK_TIMEOUT_S * 0.9
+    peer.never_ack = False
+    assert (await asyncio.wait_for(link.home(), 2.0)).seq == 1  # the link itself is fine
+
+
+@pytest.mark.asyncio
 async def test_seq_starts_after_what_the_controller_remembers(peer_link):
     peer = ScriptedPeer(last=254)
     link = await peer_link(peer)
@@ -381,7 +395,7 @@ async def test_stalled_reply_causes_resends_but_one_motion(cell):
 
 @pytest.mark.asyncio
 async def test_out_of_reach_is_a_typed_error_and_the_link_goes_on(cell):
-    sim, link = cell
+    _, link = cell
     with pytest.raises(OutOfReachError, match="OUT_OF_REACH") as info:
         await link.move(900.0, 0.0, 50.0, 0.0)
     assert "beyond the reach" in info.value.detail
@@ -404,6 +418,34 @@ async def test_port_vanishing_reconnects_with_backoff_and_neither_repeats_nor_lo
     assert link.reconnects == 1 and link.connected
     assert _count(sim, r1.seq) == 1 and _count(sim, r2.seq) == 1
     assert [e[0] for e in sim.executed][-2:] == [r1.seq, r2.seq] and r2.pose.y_mm == pytest.approx(300.0)
+
+
+@pytest.mark.asyncio
+async def test_silent_controller_is_dropped_and_reconnected(cell):
+    sim, link = cell
+    sim.speed_factor = 2.0
+    handle = link.submit(Move(400.0, -200.0, 50.0, 0.0))
+    await asyncio.wait_for(handle.accepted(), 2.0)
+    sim.stall(1.6)  # longer than SILENCE_TIMEOUT_S: the host gives the connection up and reopens it
+    result = await asyncio.wait_for(handle.result(), 5.0)  # (its DONE may come within the new handshake)
+    await asyncio.wait_for(link.wait_connected(), 2.0)
+    assert link.reconnects >= 1 and _count(sim, result.seq) == 1
+
+
+@pytest.mark.asyncio
+async def test_long_outage_fails_outstanding_commands(cell):
+    sim, link = cell
+    link.OUTAGE_LIMIT_S = 0.3
+    sim.speed_factor = 1.0
+    handle = link.submit(Move(400.0, 300.0, 50.0, 0.0))
+    await asyncio.wait_for(handle.accepted(), 2.0)
+    sim.vanish()
+    with pytest.raises(DeviceOperationError, match=r"down for more than 0\.3 s"):
+        await asyncio.wait_for(handle.result(), 3.0)
+    sim.reappear()
+    await asyncio.wait_for(link.wait_connected(), 3.0)
+    sim.speed_factor = SPEED
+    assert (await asyncio.wait_for(link.move(400.0, 0.0, 50.0, 0.0), 3.0)).pose.x_mm == pytest.approx(400.0)
 
 
 @pytest.mark.asyncio

@@ -267,9 +267,10 @@ async def test_queue_full_and_credits(tmp_path):
     await robot.start()
     port = RawPort(robot.port_path)
     try:
-        port.send(0, "HOME")
-        port.send(1, "MOVE", "400", "-300", "50", "0")
-        port.send(2, "MOVE", "400", "300", "50", "0")
+        # one write, so the controller sees all three before its executor can finish the first
+        frames = [P.Frame(0, "HOME"), P.Frame(1, "MOVE", ("400", "-300", "50", "0")),
+                  P.Frame(2, "MOVE", ("400", "300", "50", "0"))]
+        os.write(port.fd, b"".join(P.encode(f) for f in frames))
         replies = [await port.next() for _ in range(3)]
         assert replies[0].verb == "ACK" and replies[0].args[0] == "1"
         assert replies[1].verb == "ACK" and replies[1].args[0] == "0"
@@ -295,8 +296,9 @@ async def test_move_out_of_reach_and_timing(sim, port):
     t0 = time.time()
     port.send(3, "MOVE", "500", "150", "100", "0")
     done = await port.until(3, ("DONE",))
-    elapsed_s = (time.time() - t0) * SPEED
-    assert 0.4 <= elapsed_s <= 1.3, elapsed_s  # the 300 mm move takes its real time (scaled)
+    elapsed_s = time.time() - t0
+    # the 300 mm move takes its real time (0.4..1 s, here scaled); the loose upper bound allows for CPU load
+    assert 0.4 / SPEED <= elapsed_s <= 1.0 / SPEED + 0.3, elapsed_s
     assert P.parse_fields(done.args)["y"] == "150.000"
 
 

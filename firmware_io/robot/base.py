@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from typing import TypeVar
+
+from firmware_io.errors import DeviceOperationError
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,7 +96,7 @@ class MotionHandle(abc.ABC):
     """A submitted command. `accepted()` returns once the controller has queued it (ACK); `result()` once it
     finished, raising a RobotCommandError subclass for ERR, DeviceTimeoutError, or DeviceOperationError."""
 
-    seq: int
+    seq: int | None  # None until the link has sent it
     command: RobotCommand
 
     @abc.abstractmethod
@@ -132,17 +135,23 @@ class Robot(abc.ABC):
         return await self.submit(Move(x_mm, y_mm, z_mm, theta_deg)).result()
 
     async def pick(self) -> PickResult:
-        result = await self.submit(Pick()).result()
-        assert isinstance(result, PickResult)
-        return result
+        return _expect(await self.submit(Pick()).result(), PickResult)
 
     async def place(self, x_mm: float, y_mm: float, theta_deg: float, count: int) -> PlaceResult:
-        result = await self.submit(PlaceTrack(x_mm, y_mm, theta_deg, count)).result()
-        assert isinstance(result, PlaceResult)
-        return result
+        return _expect(await self.submit(PlaceTrack(x_mm, y_mm, theta_deg, count)).result(), PlaceResult)
 
     async def release(self) -> MotionResult:
         return await self.submit(Release()).result()
 
     async def set_belt(self, dir_deg: float, ticks_per_mm: float) -> None:
         await self.submit(SetBelt(dir_deg, ticks_per_mm)).result()
+
+
+_R = TypeVar("_R", bound=MotionResult)
+
+
+def _expect(result: MotionResult, kind: type[_R]) -> _R:
+    if not isinstance(result, kind):
+        raise DeviceOperationError(f"robot backend returned {type(result).__name__}, "
+                                   f"expected {kind.__name__}")
+    return result

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import structlog
 
 from firmware_io.robot import protocol as P
 from firmware_io.robot.errors import RobotFrameError
@@ -50,6 +51,8 @@ from firmware_io.sim.robot_arm import (
     trapezoid_time_s,
     wrap_deg,
 )
+
+log = structlog.get_logger(__name__)
 
 Z_TRAVEL_MM = 100.0  # travel height between stations
 Z_PICK_MM = 60.0  # suction cup on the presented component (the dispenser stands above the belt plane)
@@ -172,6 +175,9 @@ class SimRobot:
         self.queue_slots = queue_slots
         self.clock = clock
         self.rng = np.random.default_rng(seed)
+        # Components are generated in a worker thread (some take ~50 ms) with an rng of their own.
+        self._component_rng = np.random.default_rng([seed, 7])
+        self._next_component: asyncio.Future[Any] | None = None
         self.boot_id = f"{int(self.rng.integers(0, 2**32)):08x}"
         self._link_dir = Path(link_dir if link_dir is not None else tempfile.mkdtemp(prefix="simrobot-"))
         self.port_path = str(self._link_dir / "robot0")
@@ -216,9 +222,13 @@ class SimRobot:
     async def start(self) -> None:
         self._open_pty()
         self._task = asyncio.get_running_loop().create_task(self._executor(), name="simrobot-executor")
+        self._prepare_next_component()
 
     async def close(self) -> None:
         self._close_pty()
+        if self._next_component is not None:
+            with contextlib.suppress(Exception):
+                await self._next_component
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -509,6 +519,9 @@ class SimRobot:
             except _Failed as failed:
                 args = (failed.code, *_detail_tokens(failed.detail))
                 entry.final = P.Frame(frame.seq, "ERR", args)
+            except Exception as exc:  # a simulator bug or a failing make_component: report it, keep serving
+                log.exception("simrobot_command_failed", seq=frame.seq, verb=frame.verb)
+                entry.final = P.Frame(frame.seq, "ERR", ("INTERNAL", *_detail_tokens(repr(exc))))
             finally:
                 self._running = None
                 self._move = None
@@ -551,10 +564,19 @@ class SimRobot:
         return Pose(pose.x_mm + rep * n[0], pose.y_mm + rep * n[1], pose.z_mm,
                     pose.theta_deg + self.repeatability_deg * n[2])
 
-    def _present(self) -> tuple[Any, float, float, float]:
+    def _prepare_next_component(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._next_component = loop.run_in_executor(None, self.make_component, self._component_rng)
+
+    async def _present(self) -> tuple[Any, float, float, float]:
+        """The component at the dispenser and its offset (dx, dy, dtheta) from the nominal pose."""
         if self._presented is None:
+            if self._next_component is None:
+                self._prepare_next_component()
+            item = await self._next_component
+            self._prepare_next_component()  # the dispenser readies the one after
             s = self.supply
-            self._presented = (self.make_component(self.rng), float(self.rng.normal(0.0, s.sigma_xy_mm)),
+            self._presented = (item, float(self.rng.normal(0.0, s.sigma_xy_mm)),
                                float(self.rng.normal(0.0, s.sigma_xy_mm)),
                                float(self.rng.normal(0.0, s.sigma_theta_deg)))
         return self._presented
@@ -569,7 +591,7 @@ class SimRobot:
         await self._go(Pose(s.x_mm, s.y_mm, Z_PICK_MM, s.theta_deg))
         self.vacuum = False
         await self._dwell(VACUUM_SETTLE_S)
-        item, dx, dy, dth = self._present()
+        item, dx, dy, dth = await self._present()
         if self.rng.random() < self.pick_fail_rate:
             await self._go(Pose(s.x_mm, s.y_mm, Z_TRAVEL_MM, s.theta_deg))
             raise _Failed("NO_VACUUM", "vacuum not reached")

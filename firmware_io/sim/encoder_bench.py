@@ -84,7 +84,7 @@ def _handler_cost_s(enc: CanEncoder) -> float:
     return (time.perf_counter() - t0) / len(frames)
 
 
-async def run(seconds: float, cycle_ms: int) -> dict[str, float]:
+async def measure(seconds: float, cycle_ms: int) -> dict[str, float]:
     channel = f"bench-{uuid.uuid4().hex[:8]}"
     belt = Belt(time.time(), 100.0, variation=0.2, seed=1)
     node = SimEncoderNode(belt, channel, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, measuring_range=RANGE,
@@ -126,16 +126,25 @@ async def run(seconds: float, cycle_ms: int) -> dict[str, float]:
     return figures
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m firmware_io.sim.encoder_bench", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The bench_cmd convention: `appliance bench encoder` can dispatch here."""
     parser.add_argument("--seconds", type=float, default=3.0, help="tracking run length (s)")
     parser.add_argument("--cycle-ms", type=int, default=2, help="TPDO1 cyclic timer 6200h (ms)")
-    args = parser.parse_args(argv)
-    figures = asyncio.run(run(args.seconds, args.cycle_ms))
+
+
+def run(args: argparse.Namespace) -> int:
+    figures = asyncio.run(measure(args.seconds, args.cycle_ms))
     for key, value in figures.items():
         print(f"{key:32s} {value:12.4g}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m firmware_io.sim.encoder_bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -28,7 +28,7 @@ from appliance.matching.model import MatchResult, Problem, fundamental_period_de
 COARSE_TARGET_PX = 16.0
 # The starts are compared on images reduced so the component is about this many pixels across (full
 # resolution for components up to about 1.5 times this); only the best start is refined at full resolution.
-MID_TARGET_PX = 60.0
+MID_TARGET_PX = 40.0
 # Coarse angle grid step; the finest level of refinement.
 COARSE_STEP_DEG = 10.0
 # Translation window (coarse pixels, each side) around centroid registration, as a fraction of the size.
@@ -229,7 +229,7 @@ def _refine(lev: _Level, st: _Start, levels: range, s_lo: float, s_hi: float, or
     """Refinement levels on one resolution level; st holds full-resolution coordinates in and out."""
     ti, tj = lev.to_level(st.ti), lev.to_level(st.tj)
     for n in levels:
-        st.cost, ti, tj = lev.refine_translation(st.theta, st.scale, ti, tj)
+        st.cost, ti, tj = lev.refine_translation(st.theta, st.scale, ti, tj, n_sub=1)
         if oriented:
             # Angle at a fixed translation: the reference point is the centroid, so turning about it
             # hardly moves the best translation, which the next level re-fits.

@@ -89,6 +89,10 @@ def render_nearest(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i, o
     return n
 
 
+# Reassociation lets the soft kernels' float reductions vectorise; no-NaN/no-Inf assumptions are left out
+# (the shift kernel stores +inf for the shifts it skips).
+_FAST = {"reassoc", "contract", "nsz", "arcp"}
+
 # The soft kernels take the component field padded by FIELD_PAD_PX zero pixels on every side (see
 # pad_field), so a sample needs no bounds checks once its row interval is clipped to the padded array.
 FIELD_PAD_PX = 3
@@ -138,7 +142,7 @@ def _row_span(q0i, q0j, si, ci, hp, wp, n):
     return k0, max(k0, k1)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FAST)
 def _bilinear_unchecked(field, qi, qj):
     fi = math.floor(qi)
     fj = math.floor(qj)
@@ -151,7 +155,7 @@ def _bilinear_unchecked(field, qi, qj):
     return top + ai * (bot - top)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FAST)
 def render_bilinear(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i, origin_j, out):
     """Render the transformed padded field into out (bilinear); returns the sum of squares.
 
@@ -177,7 +181,7 @@ def render_bilinear(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i,
     return s2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FAST)
 def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, radius, cross,
                      pull, out):
     """Soft cost sum (H - T)^2 for the pose and every integer shift (di, dj) in [-radius, radius]^2.
@@ -226,14 +230,19 @@ def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, ho
                 b0 = max(span0[a], -(j0 + dj))
                 b1 = min(span1[a], nw - (j0 + dj))
                 off = j0 + dj
+                trow = tmpl[a]
+                hrow = hole[row]
+                # float32 row sums vectorise; a row is short enough for float32 to be exact to ~1e-6.
+                acc = np.float32(0.0)
                 for b in range(b0, b1):
-                    dot += tmpl[a, b] * hole[row, off + b]
+                    acc += trow[b] * hrow[off + b]
+                dot += acc
             penalty = pull[0] * ((t_i + di - pull[1]) ** 2 + (t_j + dj - pull[2]) ** 2)
             out[di + radius, dj + radius] = hole_sq_sum + s2 - 2.0 * dot + penalty
     return s2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FAST)
 def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, pull):
     """Soft cost sum (H - T)^2 at one pose (padded field, no template buffer), plus the pull penalty."""
     hp, wp = field.shape

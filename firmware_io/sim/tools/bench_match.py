@@ -6,6 +6,8 @@ Cases (system pitch 0.5 mm, poses at any angle with sub-pixel offsets):
   a few flipped pixels, is the hole. Truth: the component's reference point mapped through both poses.
 - natural: the component is one natural item; the hole is ANOTHER natural item of the same kind. Truth:
   the other item's pose (its footprint centroid and the relative rotation).
+- noisy (extra): as natural, and the hole has lost a pixel of rim on a ragged half of its outline and
+  carries speckle (SPECKLE_FRACTION of the image), as a poorly cleaned difference surface would.
 The component's symmetry is detected from its mask (as the appliance does); rotation errors are taken
 modulo the item's true symmetry and only for oriented items. Timing is single-threaded (Numba and OpenCV
 set to one thread), counts the match call only, and keeps the fastest of --repeats runs per case because
@@ -31,6 +33,8 @@ PITCH_MM = 0.5
 # Margin (mm) between the item's extent and the hole image border.
 HOLE_MARGIN_MM = 12.0
 NOISE_PIXELS = 6
+SPECKLE_FRACTION = 0.004
+CONDITIONS = ("control", "natural", "noisy")
 KINDS = ("cucumber_slice", "sausage_slice", "chicken_diagonal", "chicken_strip")
 TARGETS = {
     "control_mean_pos_mm": 0.5,
@@ -110,6 +114,10 @@ def make_case(kind: str, condition: str, rng: np.random.Generator) -> Case:
         item_h = gen(rng, artificial=False)
         hole, xh, yh = _place(item_h, theta_h, rng)
         true_xy = (xh, yh)
+        if condition == "noisy":
+            eroded = cv2.erode(hole.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            hole = np.where(rng.random(hole.shape) < 0.5, eroded, hole)
+            hole ^= rng.random(hole.shape) < SPECKLE_FRACTION
     return Case(condition, kind, comp, hole, true_xy, theta_h - theta_c, item_c.symmetry)
 
 
@@ -174,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"bench match: unknown item kind {k!r}")
     results: dict = {"targets": TARGETS, "pitch_mm": PITCH_MM, "conditions": {}}
     sym_wrong = 0
-    for condition in ("control", "natural"):
+    for condition in CONDITIONS:
         cases = [make_case(kinds[n % len(kinds)], condition, rng) for n in range(args.cases)]
         sym_wrong += sum(c.component.symmetry != c.true_symmetry for c in cases)
         rows: dict[str, list] = {m: [] for m in METHOD_NAMES}

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ from appliance.config.profiles import (
     load_cell_profile,
     load_product_profile,
 )
+from appliance.config.schema import declared_keys
 from appliance.errors import ProfileError
 
 PROFILES_DIR = Path(__file__).resolve().parent.parent / "profiles"
@@ -75,6 +77,43 @@ def test_load_all_reads_the_directory() -> None:
     assert profiles.products["B"].component.symmetry == 2
 
 
+def _keys_in(path: Path) -> set[tuple[str, str]]:
+    raw = tomllib.loads(path.read_text())
+    found: set[tuple[str, str]] = set()
+
+    def walk(table: dict, where: str) -> None:
+        for name, value in table.items():
+            sub = f"{where}.{name}" if where else name
+            if isinstance(value, dict):
+                walk(value, sub)
+            elif isinstance(value, list) and value and isinstance(value[0], dict):
+                for item in value:
+                    walk(item, sub + "[]")
+            else:
+                found.add((where, name))
+
+    walk(raw, "")
+    return found
+
+
+@pytest.mark.parametrize(("path", "cls", "skip_tables"), [
+    (CELL_SIM, CellProfile, ()),
+    (PROFILES_DIR / "cell_example_real.toml", CellProfile, ("sim",)),
+    (PRODUCT_A, ProductProfile, ()),
+], ids=["cell_sim", "cell_example_real", "product_A"])
+def test_reference_profiles_show_every_key(path: Path, cls: type, skip_tables: tuple[str, ...]) -> None:
+    # Like Klipper's example configs: these files document every option, so a new key must be added there.
+    declared = {(k.table, k.name) for k in declared_keys(cls) if k.table.split(".")[0] not in skip_tables}
+    missing = declared - _keys_in(path)
+    assert not missing, f"{path.name} does not show: {sorted(missing)}"
+
+
+def test_declared_keys_describe_themselves() -> None:
+    lines = [k.describe() for k in declared_keys(CellProfile)]
+    assert "[encoder] ticks_per_mm: a number (> 0; <= 100000), default 40.0" in lines
+    assert any(line.startswith("[can] channel: a string") and "required" in line for line in lines)
+
+
 def test_results_are_frozen_and_typed() -> None:
     cell = load_cell_profile(CELL_SIM)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -96,7 +135,7 @@ def test_omitted_optional_table_takes_defaults(tmp_path: Path) -> None:
     out = tmp_path / "cell_sim.toml"
     out.write_text(text[: text.index("[sim]")])
     cell = load_cell_profile(out)
-    assert cell.sim.seed == 0 and cell.sim.pick_failure_rate == 0.0
+    assert cell.sim.seed == 0 and cell.sim.pick_fail_rate == 0.0
 
 
 # ---------------------------------------------------------------- refusals
@@ -111,7 +150,8 @@ def test_out_of_range_names_file_table_and_key(tmp_path: Path) -> None:
     ("node_id = 10", "node_id = 128", "[encoder] node_id = 128 must be <= 127"),
     ("rate_hz = 1000.0", "rate_hz = 0", "[camera] rate_hz = 0 must be > 0"),
     ("tilt_deg = 35.0", "tilt_deg = 90", "[camera] tilt_deg = 90 must be < 90"),
-    ("pick_failure_rate = 0.02", "pick_failure_rate = 1.5", "[sim] pick_failure_rate = 1.5 must be <= 1"),
+    ("pick_fail_rate = 0.02", "pick_fail_rate = 1.5", "[sim] pick_fail_rate = 1.5 must be <= 1"),
+    ("cycle_ms = 2 ", "cycle_ms = 0 ", "[encoder] cycle_ms = 0 must be >= 1"),
     ('backend = "sim"\nnode_id = 10', 'backend = "usb"\nnode_id = 10',
      '[encoder] backend = "usb" must be one of "sim", "can"'),
     ("bitrate = 500000", "bitrate = 400000", "[can] bitrate = 400000 must be one of"),
@@ -151,6 +191,7 @@ def test_unknown_nested_table(tmp_path: Path) -> None:
      '[encoder] ticks_per_mm = "40" must be a number, got string'),
     ("node_id = 10", "node_id = 10.5", "[encoder] node_id = 10.5 must be an integer, got float"),
     ("node_id = 10", "node_id = true", "[encoder] node_id = true must be an integer, got boolean"),
+    ("cycle_ms = 2 ", "cycle_ms = 2.5 ", "[encoder] cycle_ms = 2.5 must be an integer, got float"),
     ('channel = "appliance-sim"', "channel = 3", "[can] channel = 3 must be a string, got integer"),
 ])
 def test_wrong_type(tmp_path: Path, old: str, new: str, expected: str) -> None:
@@ -159,7 +200,8 @@ def test_wrong_type(tmp_path: Path, old: str, new: str, expected: str) -> None:
 
 
 def test_table_given_as_a_value(tmp_path: Path) -> None:
-    text = CELL_SIM.read_text().replace("[belt]\nspeed_mm_s = 100.0", "")
+    text = CELL_SIM.read_text()
+    text = text[: text.index("[belt]")] + text[text.index("[calibration]"):]
     path = tmp_path / "cell_sim.toml"
     path.write_text("belt = 100.0\n" + text)
     assert _refusal(load_cell_profile, path) == f"{path}: belt must be a table, got float 100.0"
@@ -210,12 +252,15 @@ def test_missing_required_table(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("old", "new", "expected"), [
-    ("reach_min_mm = 150.0", "reach_min_mm = 900.0",
-     "[robot] reach_min_mm = 900.0 must be < reach_max_mm (800)"),
-    ("reach_max_mm = 800.0", "reach_max_mm = 900.0",
+    ("reach_min_mm = 240.0", "reach_min_mm = 790.0",
+     "[robot] reach_min_mm = 790.0 must be < reach_max_mm (790)"),
+    ("reach_max_mm = 790.0", "reach_max_mm = 900.0",
      "[robot] reach_max_mm = 900.0 must be <= link1_mm + link2_mm (800)"),
-    ("stale_after_ms = 50.0", "stale_after_ms = 8.0",
-     "[encoder] stale_after_ms = 8.0 must be at least twice"),
+    ("heartbeat_timeout_ms = 500.0", "heartbeat_timeout_ms = 150.0",
+     "[encoder] heartbeat_timeout_ms = 150.0 must be at least twice heartbeat_producer_ms (200)"),
+    ("reach_min_mm = 240.0", "reach_min_mm = 200.0",
+     "[robot] reach_min_mm = 200.0 must be >= 232.2, the closest the arm can reach"),
+    ("z_travel_mm = 100.0", "z_travel_mm = 250.0", "[robot] z_travel_mm = 250.0 must be <= z_max_mm (200)"),
     ("node_id = 20", "node_id = 10", "[panel] node_id = 10 is already the encoder's node id"),
 ])
 def test_rules_across_keys(tmp_path: Path, old: str, new: str, expected: str) -> None:
@@ -241,7 +286,7 @@ def test_malformed_toml_reports_line(tmp_path: Path) -> None:
 
 
 def test_duplicate_key_is_malformed(tmp_path: Path) -> None:
-    path = _edited(tmp_path, CELL_SIM, "count_sign = 1", "count_sign = 1\ncount_sign = -1")
+    path = _edited(tmp_path, CELL_SIM, "ticks_per_mm = 40.0", "ticks_per_mm = 40.0\nticks_per_mm = 41.0")
     assert "malformed TOML" in _refusal(load_cell_profile, path)
 
 

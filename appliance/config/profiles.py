@@ -7,6 +7,7 @@
 # search method and the tolerances under which a placement or the whole cell is refused.
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -65,13 +66,18 @@ class EncoderSection:
     backend: str = key(choices=ENCODER_BACKENDS)
     node_id: int = key(ge=1, le=127)
     ticks_per_mm: float = key(40.0, gt=0, le=100_000)
-    count_sign: int = key(1, choices=(1, -1), doc="-1 if the count falls when the belt runs forward")
-    cycle_ms: float = key(5.0, ge=0.5, le=1000)
-    stale_after_ms: float = key(50.0, gt=0, le=10_000, doc="no position for this long is an encoder fault")
+    cycle_ms: int = key(2, ge=1, le=65_535, doc="TPDO1 period (6200h), written at bring-up")
+    stale_periods: int = key(5, ge=1, le=1000, doc="this many periods without a position is a fault")
+    heartbeat_timeout_ms: float = key(500.0, gt=0, le=60_000)
+    heartbeat_producer_ms: int = key(100, ge=0, le=65_535, doc="written to 1017h; 0 = leave the node's")
+    measuring_range: int = key(0, ge=0, le=2**32, doc="counts before wrap; 0 = read 6002h from the node")
 
     def check(self) -> None:
-        if self.stale_after_ms < 2 * self.cycle_ms:
-            raise Invalid("stale_after_ms", f"must be at least twice cycle_ms ({2 * self.cycle_ms:g})")
+        if self.heartbeat_producer_ms and self.heartbeat_timeout_ms < 2 * self.heartbeat_producer_ms:
+            raise Invalid("heartbeat_timeout_ms",
+                          f"must be at least twice heartbeat_producer_ms ({2 * self.heartbeat_producer_ms})")
+        if self.measuring_range == 1:
+            raise Invalid("measuring_range", "must be 0 (read from the node) or at least 2")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,6 +106,12 @@ class CameraSection:
             raise Invalid("replay_path", "must name a recording when backend = \"replay\"")
 
 
+def min_reach_mm(link1_mm: float, link2_mm: float, joint2_limit_deg: float) -> float:
+    """Closest the tool can come to the shoulder axis with the elbow at its limit."""
+    c = math.cos(math.radians(min(joint2_limit_deg, 180.0)))
+    return math.sqrt(max(0.0, link1_mm**2 + link2_mm**2 + 2 * link1_mm * link2_mm * c))
+
+
 @dataclass(frozen=True, kw_only=True)
 class RobotSection:
     backend: str = key(choices=ROBOT_BACKENDS)
@@ -107,36 +119,48 @@ class RobotSection:
     baud: int = key(115200, choices=SERIAL_BAUDS)
     link1_mm: float = key(425.0, gt=0, le=3000)
     link2_mm: float = key(375.0, gt=0, le=3000)
-    reach_min_mm: float = key(150.0, ge=0, le=6000)
-    reach_max_mm: float = key(800.0, gt=0, le=6000)
     joint1_limit_deg: float = key(150.0, gt=0, le=180)
     joint2_limit_deg: float = key(147.0, gt=0, le=180)
-    max_speed_mm_s: float = key(2000.0, gt=0, le=20_000)
-    max_accel_mm_s2: float = key(10_000.0, gt=0, le=200_000)
-    z_clear_mm: float = key(40.0, gt=0, le=500, doc="travel height above the belt")
-    base_downstream_mm: float = key(700.0, ge=0, le=10_000, doc="nominal: laser plane to robot axis")
-    base_across_mm: float = key(-500.0, ge=-5000, le=5000, doc="nominal: belt centre line to robot axis")
+    reach_min_mm: float = key(240.0, ge=0, le=6000, doc="planning limit, at least the kinematic minimum")
+    reach_max_mm: float = key(790.0, gt=0, le=6000, doc="planning limit, at most link1 + link2")
+    z_max_mm: float = key(200.0, gt=0, le=2000, doc="top of the quill stroke above the belt plane")
+    z_travel_mm: float = key(100.0, gt=0, le=2000, doc="travel height between stations")
+    speed_factor: float = key(1.0, gt=0, le=1, doc="fraction of the controller's rated joint speeds")
+    # Nominal robot -> belt ground frame (ground = R(yaw) * robot + (x, y)): the sim's truth and the
+    # calibration's starting guess; the calibration measures the real transform.
+    mount_x_mm: float = key(-700.0, ge=-10_000, le=10_000)
+    mount_y_mm: float = key(450.0, ge=-10_000, le=10_000)
+    mount_yaw_deg: float = key(180.0, ge=-360, le=360)
 
     def check(self) -> None:
         if self.backend == "serial" and not self.port:
             raise Invalid("port", "must name the serial device when backend = \"serial\"")
-        if self.reach_min_mm >= self.reach_max_mm:
-            raise Invalid("reach_min_mm", f"must be < reach_max_mm ({self.reach_max_mm:g})")
         if self.reach_max_mm > self.link1_mm + self.link2_mm:
             total_mm = self.link1_mm + self.link2_mm
             raise Invalid("reach_max_mm", f"must be <= link1_mm + link2_mm ({total_mm:g})")
+        kinematic_mm = min_reach_mm(self.link1_mm, self.link2_mm, self.joint2_limit_deg)
+        if self.reach_min_mm < kinematic_mm:
+            raise Invalid("reach_min_mm", f"must be >= {kinematic_mm:.1f}, the closest the arm can reach "
+                          f"with joint2_limit_deg = {self.joint2_limit_deg:g}")
+        if self.reach_min_mm >= self.reach_max_mm:
+            raise Invalid("reach_min_mm", f"must be < reach_max_mm ({self.reach_max_mm:g})")
+        if self.z_travel_mm > self.z_max_mm:
+            raise Invalid("z_travel_mm", f"must be <= z_max_mm ({self.z_max_mm:g})")
 
 
 @dataclass(frozen=True, kw_only=True)
 class DispenserSection:
-    x_robot_mm: float = key(0.0, ge=-5000, le=5000)
-    y_robot_mm: float = key(450.0, ge=-5000, le=5000)
+    """Where the supply station presents each new component, in robot coordinates."""
+
+    x_robot_mm: float = key(150.0, ge=-5000, le=5000)
+    y_robot_mm: float = key(-420.0, ge=-5000, le=5000)
     theta_robot_deg: float = key(0.0, ge=-180, le=180)
 
 
 @dataclass(frozen=True, kw_only=True)
 class BeltSection:
     speed_mm_s: float = key(100.0, gt=0, le=2000, doc="nominal forward speed")
+    half_width_mm: float = key(150.0, gt=0, le=2000, doc="usable half width either side of the centre line")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -149,9 +173,11 @@ class CalibrationSection:
 class SimSection:
     seed: int = key(0, ge=0, le=2**32 - 1)
     belt_variation: float = key(0.0, ge=0, lt=1, doc="+-fraction of random belt speed variation")
-    pick_failure_rate: float = key(0.0, ge=0, le=1)
-    dispenser_jitter_mm: float = key(2.0, ge=0, le=50)
-    dispenser_jitter_deg: float = key(3.0, ge=0, le=45)
+    pick_fail_rate: float = key(0.0, ge=0, le=1, doc="picks that find no vacuum")
+    drop_rate: float = key(0.0, ge=0, le=1, doc="components lost between pick and place")
+    dispenser_sigma_xy_mm: float = key(1.5, ge=0, le=50, doc="1-sigma variation of the presented pose")
+    dispenser_sigma_theta_deg: float = key(2.0, ge=0, le=45)
+    encoder_measuring_range: int = key(2**24, ge=2, le=2**32)
 
 
 @dataclass(frozen=True, kw_only=True)

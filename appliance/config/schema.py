@@ -235,6 +235,56 @@ class _Loader:
         return converted
 
 
+@dataclass(frozen=True)
+class KeyInfo:
+    """One declared key, for documentation and completeness checks."""
+
+    table: str          # dotted table path; an array of tables is written "stages[]"
+    name: str
+    type_name: str
+    required: bool
+    default: Any
+    spec: KeySpec
+
+    def describe(self) -> str:
+        rules = [f"{w} {b:g}" for w, b in ((">", self.spec.gt), (">=", self.spec.ge), ("<", self.spec.lt),
+                                            ("<=", self.spec.le)) if b is not None]
+        if self.spec.choices is not None:
+            rules.append("one of " + ", ".join(toml_repr(c) for c in self.spec.choices))
+        if self.spec.pattern is not None:
+            rules.append(f"matching {self.spec.pattern}")
+        default = "required" if self.required else f"default {toml_repr(self.default)}"
+        text = f"[{self.table}] {self.name}: {self.type_name}" + (f" ({'; '.join(rules)})" if rules else "")
+        return text + f", {default}" + (f" -- {self.spec.doc}" if self.spec.doc else "")
+
+
+def declared_keys(cls: type, table_path: str = "") -> list[KeyInfo]:
+    """Every key a top-level section class declares, depth first, in declaration order."""
+    out: list[KeyInfo] = []
+    hints = typing.get_type_hints(cls)
+    for fld in dataclasses.fields(cls):
+        spec = fld.metadata.get(_META)
+        if spec is None:
+            continue
+        tp = hints[fld.name]
+        sub = f"{table_path}.{fld.name}" if table_path else fld.name
+        element = _array_element(tp)
+        if _is_section(tp):
+            out.extend(declared_keys(tp, sub))
+        elif element is not None and _is_section(element):
+            out.extend(declared_keys(element, sub + "[]"))
+        else:
+            scalar = element if element is not None else tp
+            members = _union_members(scalar) or (scalar,)
+            type_name = " or ".join(_TYPE_NAMES.get(m, str(m)) for m in members)
+            if element is not None:
+                type_name = f"an array of {type_name}"
+            required = fld.default is MISSING and fld.default_factory is MISSING
+            out.append(KeyInfo(table_path, fld.name, type_name, required,
+                               None if required else fld.default, spec))
+    return out
+
+
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Parse one TOML file; I/O and syntax errors become ProfileError naming the file (and line)."""
     p = Path(path)

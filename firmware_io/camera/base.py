@@ -22,7 +22,7 @@ class CameraGeometry:
     n_cols: int
     y_pitch_mm: float
     z_mm_per_count: float
-    z_offset_count: int = 1
+    z_offset_count: int = 41  # count of the belt surface: 2 mm of headroom keeps belt noise signed
 
     def __post_init__(self) -> None:
         if self.n_cols < 1 or self.y_pitch_mm <= 0 or self.z_mm_per_count <= 0 or self.z_offset_count < 1:
@@ -60,8 +60,10 @@ def encode_heights(range_mm: np.ndarray, geometry: CameraGeometry) -> np.ndarray
     """Float heights (NaN = no data) to wire counts; the inverse of decode_counts up to quantisation."""
     h = np.asarray(range_mm, dtype=np.float64)
     counts = np.rint(h / geometry.z_mm_per_count) + geometry.z_offset_count
-    counts = np.where(np.isfinite(counts), counts, NO_DATA_COUNT)
-    return np.clip(counts, 0, 65535).astype(np.uint16)
+    valid = np.isfinite(counts)
+    # A finite height below the window floor saturates at count 1: it must not turn into "no data".
+    counts = np.where(valid, np.clip(np.where(valid, counts, 1), 1, 65535), NO_DATA_COUNT)
+    return counts.astype(np.uint16)
 
 
 class RangeCamera(abc.ABC):

@@ -32,6 +32,7 @@ from firmware_io.sim.world import Material
 RASTER_PITCH_MM = 0.2  # along and across the belt; 7 raster columns per 1.4 mm camera column
 WINDOW_AHEAD_MM = 160.0  # raster rendered ahead of the laser in the direction of travel
 WINDOW_BEHIND_MM = 20.0  # and behind it (so small jitters and a reversal do not re-render at once)
+WINDOW_FLOOR_MM = -2.0  # lowest height the sensor window reports (the belt sits 2 mm above its floor)
 ASSUMED_MAX_HEIGHT_MM = 60.0  # occluder height the shadow margin is first sized for; grows if exceeded
 SHADOW_MARGIN_SLACK_MM = 1.0
 RENDER_PAD_PX = 2  # extra raster rows asked for on each side of the span that is needed
@@ -112,7 +113,7 @@ def measure_kernel(rows, batch_row, n_batch, seed32, height_mm, opaque_mm, mater
     Profile k is row batch_row[k] (increasing) of a batch of n_batch rows. The random draws come from
     Numba's generator seeded with seed32 and are made for every row of the batch, kept or not, so a
     profile's noise does not depend on which other profiles of its batch were dropped or asked for.
-    Heights below 0 are clamped to 0: the sensor's measuring window starts at the belt surface.
+    Heights below WINDOW_FLOOR_MM are clamped: the sensor's measuring window starts 2 mm below the belt.
     """
     np.random.seed(seed32)
     n = rows.shape[0]
@@ -166,7 +167,7 @@ def measure_kernel(rows, batch_row, n_batch, seed32, height_mm, opaque_mm, mater
                 frac = u_speckle / p_speckle  # uniform in [0, 1): lower half negative, upper half positive
                 size = speckle_min + (speckle_max - speckle_min) * abs(2.0 * frac - 1.0)
                 h += size if frac >= 0.5 else -size
-            out[k, j] = max(h, 0.0)
+            out[k, j] = max(h, WINDOW_FLOOR_MM)
         if wanted:
             k += 1
     return out

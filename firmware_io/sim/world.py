@@ -116,7 +116,7 @@ class SurfaceRaster:
         return self.y0_mm + self.pitch_mm * np.arange(self.height_mm.shape[1])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # rendered in a worker thread beside the event loop
 def _compose_kernel(
     height, opaque, material, mask, x0, y0, pitch, i_lo, i_hi, j_lo, j_hi,
     h_loc, o_loc, m_loc, e_loc, e_out, u0, v0, pitch_loc, xb, yb, cos_t, sin_t, write_surface,

@@ -13,7 +13,7 @@ from firmware_io.errors import CameraError
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.items import Item, cucumber_slice, lettuce_container
 from firmware_io.sim.ranger import SimRanger
-from firmware_io.sim.ranger_optics import SensorModel, shadow_horizon_kernel
+from firmware_io.sim.ranger_optics import WINDOW_FLOOR_MM, SensorModel, shadow_horizon_kernel
 from firmware_io.sim.world import Material, World
 
 T0_S = 1000.0
@@ -128,9 +128,10 @@ def test_artificial_disc_top_within_noise_and_its_shadow():
     assert np.all(depth[hole] > -0.3) and np.all(depth[hole] < 5.0 * math.tan(math.radians(35.0)) + 0.3)
     centre_col = _column(cam, cy)
     assert np.isnan(r[:, centre_col]).sum() == pytest.approx(35, abs=3)  # 3.5 mm at 0.1 mm per profile
-    # Bare belt: noise clipped at the sensor window's floor, never a hole.
+    # Bare belt: signed noise about 0 (the window floor is 2 mm below the belt), never a hole.
     belt_px = r[p > 85.0]
-    assert np.isfinite(belt_px).all() and belt_px.min() >= 0.0
+    assert np.isfinite(belt_px).all() and belt_px.min() >= WINDOW_FLOOR_MM
+    assert float(belt_px.mean()) == pytest.approx(0.0, abs=0.02)
 
 
 def test_container_walls_do_not_occlude_and_the_bed_is_seen():
@@ -159,7 +160,9 @@ def test_empty_world_is_bare_belt_with_noise():
     cam = _ranger(World(belt), model=SensorModel(speckle_prob=0.0))
     _, _, r = _stack(cam.profiles_between(T0_S, T0_S + 0.3))
     assert np.isfinite(r).all()
-    assert float((r == 0.0).mean()) == pytest.approx(0.54, abs=0.04)  # N(0, 0.25) below 0.025 mm reads 0
+    assert float(r.mean()) == pytest.approx(0.0, abs=0.01)  # signed noise, not clipped at the belt
+    assert float(r.std()) == pytest.approx(0.25, rel=0.1)
+    assert float((r < 0.0).mean()) == pytest.approx(0.46, abs=0.04)  # N(0, 0.25) below -0.025 mm
     assert float(np.percentile(r, 99)) == pytest.approx(0.25 * 2.33, abs=0.1)
     assert cam.optics.renders == 0
 

@@ -63,8 +63,8 @@ class ScanRig:
             await self.aclose()
             raise
         self._task = asyncio.create_task(
-            acquire(self.encoder.samples(raise_faults=False), self.camera.batches(), self.camera.geometry, self.scans,
-                    ticks_per_mm=self.ticks_per_mm, stats=self.stats),
+            acquire(self.encoder.samples(raise_faults=False), self.camera.batches(), self.camera.geometry,
+                    self.scans, ticks_per_mm=self.ticks_per_mm, stats=self.stats),
             name="scanrig.acquire")
         return self
 

@@ -227,7 +227,7 @@ def test_segmenter_cuts_items_with_margins_and_merges_short_gaps():
     items, stats = _segment(_rows_from_heights(h))
     assert len(items) == 2
     a, b = items
-    margin = int(5.0 / PITCH)
+    margin = int(SegmenterParams().margin_mm / PITCH)
     assert a.meta["belt_x0_mm"] == pytest.approx((100 + 50 - margin) * PITCH)
     assert a.shape == (130 - 50 + 2 * margin, GEOM.n_cols)
     assert b.meta["belt_x0_mm"] == pytest.approx((100 + 200 - margin) * PITCH)
@@ -245,9 +245,11 @@ def test_segmenter_keeps_unknown_rows_inside_an_item_and_cuts_long_ones():
     h[20:60] = 10.0
     h[60:90] = np.nan  # dark part: no data for 15 mm, must not split the item
     h[90:110] = 10.0
+    h[110:125] = np.nan  # its shadow: part of the item
     h[200:1300] = 4.0  # 550 mm long
     items, stats = _segment(_rows_from_heights(h))
-    assert items[0].shape[0] == 110 - 20 + 20
+    margin = int(SegmenterParams().margin_mm / PITCH)
+    assert items[0].shape[0] == 125 - 20 + 2 * margin
     assert items[1].meta["truncated"] and items[2].meta["continued"]
     assert items[1].shape[0] == int(400 / PITCH)
     assert items[2].meta["belt_x0_mm"] == pytest.approx(items[1].meta["belt_x0_mm"] + 400.0)

@@ -1,13 +1,14 @@
 # Cuts the continuous stream of belt rows into item scans by height above the belt.
 """Item segmentation.
 
-A row is *occupied* when at least ``min_pixels`` of its pixels stand more than ``height_threshold_mm`` above
-the belt, *blank* when it is not occupied and at least ``min_valid_fraction`` of it has data (we see bare
+A row is *occupied* when a run of adjacent pixels at least ``min_width_mm`` wide stands more than
+``height_threshold_mm`` above the belt (food is contiguous; speckle returns are isolated pixels and, on a
+wide camera, would otherwise occupy every few rows), *blank* when it is not occupied and at least ``min_valid_fraction`` of it has data (we see bare
 belt), and *unknown* otherwise (a dark or transparent item, a shadow, a run of dropped profiles): unknown
-rows neither start an item nor count towards the gap that ends one. The default (90 % valid) assumes the
+rows do not start an item, but inside one they extend it (a shadow after an item belongs to it). The default (90 % valid) assumes the
 bare belt returns nearly everywhere; for a belt that does not, lower it. An item (a substrate and whatever
-lies on it) runs from ``margin_mm`` before its first occupied row to ``margin_mm`` after its last; blank gaps
-up to ``merge_gap_mm`` inside it are kept. Blobs with less than ``min_area_mm2`` above the threshold, or
+lies on it) runs from ``margin_mm`` before its first occupied row to ``margin_mm`` after its last non-blank
+row; blank gaps up to ``max(merge_gap_mm, margin_mm)`` inside it are kept. Blobs with less than ``min_area_mm2`` above the threshold, or
 shorter than ``min_length_mm``, are not food and are discarded. An item longer than ``max_length_mm`` is cut
 there, flagged ``truncated``, and the rest continues as a new item flagged ``continued``.
 """
@@ -39,23 +40,23 @@ class RowBlock:
 @dataclass(frozen=True)
 class SegmenterParams:
     height_threshold_mm: float = 2.0
-    min_pixels: int = 3
+    min_width_mm: float = 3.0
     min_valid_fraction: float = 0.9
-    margin_mm: float = 5.0
+    margin_mm: float = 10.0  # > the longest shadow of a substrate, so the filter can close it
     merge_gap_mm: float = 6.0
     min_area_mm2: float = 50.0
     min_length_mm: float = 4.0
     max_length_mm: float = 400.0
 
     def __post_init__(self) -> None:
-        for name in ("height_threshold_mm", "margin_mm", "merge_gap_mm", "min_area_mm2", "min_length_mm"):
+        for name in ("height_threshold_mm", "min_width_mm", "margin_mm", "merge_gap_mm", "min_area_mm2",
+                     "min_length_mm"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise AcquisitionError(f"segmenter: {name} must be a non-negative number, got {v!r}")
-        if self.min_pixels < 1 or not 0.0 <= self.min_valid_fraction <= 1.0:
+        if not 0.0 <= self.min_valid_fraction <= 1.0:
             raise AcquisitionError(
-                f"segmenter: min_pixels must be >= 1 and min_valid_fraction in [0, 1], got "
-                f"{self.min_pixels}, {self.min_valid_fraction}")
+                f"segmenter: min_valid_fraction must be in [0, 1], got {self.min_valid_fraction}")
         if not self.max_length_mm > 2 * self.margin_mm:
             raise AcquisitionError(
                 f"segmenter: max_length_mm ({self.max_length_mm}) must exceed twice margin_mm "
@@ -63,7 +64,7 @@ class SegmenterParams:
 
 
 @numba.njit(cache=True)
-def _classify_rows(rows, threshold_mm, min_pixels, min_valid):
+def _classify_rows(rows, threshold_mm, min_run, min_valid):
     """Per row: class (blank/occupied/unknown) and the number of pixels above the threshold."""
     n, nc = rows.shape
     cls = np.empty(n, dtype=np.int8)
@@ -71,14 +72,21 @@ def _classify_rows(rows, threshold_mm, min_pixels, min_valid):
     for i in range(n):
         a = 0
         v = 0
+        run = 0
+        best = 0
         for j in range(nc):
             h = rows[i, j]
             if h == h:
                 v += 1
                 if h > threshold_mm:
                     a += 1
+                    run += 1
+                    if run > best:
+                        best = run
+                    continue
+            run = 0
         above[i] = a
-        if a >= min_pixels:
+        if best >= min_run:
             cls[i] = 1
         elif v >= min_valid:
             cls[i] = 0
@@ -102,6 +110,7 @@ class ItemSegmenter:
         self._merge_rows = round(p.merge_gap_mm / self.pitch_mm)
         self._max_rows = max(int(p.max_length_mm / self.pitch_mm), 2 * self._margin_rows + 1)
         self._min_valid = math.ceil(p.min_valid_fraction * self.n_cols)
+        self._min_run = max(1, math.ceil(p.min_width_mm / self.y_pitch_mm - 1e-9))
         self._idle: deque[np.ndarray] = deque(maxlen=max(self._margin_rows, 1))
         self._next_row: int | None = None  # index of the next row expected
         self._active = False
@@ -109,6 +118,7 @@ class ItemSegmenter:
         self._start = 0  # row index of _rows[0]
         self._first_occ = 0
         self._last_occ = 0
+        self._last_nonblank = 0
         self._blank_run = 0
         self._area_px = 0
         self._continued = False
@@ -121,8 +131,7 @@ class ItemSegmenter:
         # Not contiguous (should not happen with one resampler): close what we have, start afresh.
         gap = self._next_row is not None and block.first_row != self._next_row
         items = self.flush() if gap else []
-        cls, above = _classify_rows(rows, self.params.height_threshold_mm, self.params.min_pixels,
-                                    self._min_valid)
+        cls, above = _classify_rows(rows, self.params.height_threshold_mm, self._min_run, self._min_valid)
         m = block.first_row
         for k in range(rows.shape[0]):
             c = cls[k]
@@ -136,7 +145,7 @@ class ItemSegmenter:
                     self._idle.append(row)
             else:
                 self._add(row, m, c, int(above[k]))
-                if (self._blank_run > self._merge_rows and m >= self._last_occ + self._margin_rows):
+                if self._blank_run > self._merge_rows and m >= self._last_nonblank + self._margin_rows:
                     items.extend(self._finish(truncated=False))
                 elif m - self._start + 1 >= self._max_rows:
                     items.extend(self._finish(truncated=True))
@@ -162,6 +171,7 @@ class ItemSegmenter:
         self._start = start
         self._first_occ = first_occ if first_occ is not None else -1
         self._last_occ = first_occ if first_occ is not None else start - 1
+        self._last_nonblank = self._last_occ
         self._blank_run = 0
         self._area_px = 0
         self._continued = False
@@ -172,17 +182,21 @@ class ItemSegmenter:
             if self._first_occ < 0:
                 self._first_occ = m
             self._last_occ = m
+            self._last_nonblank = m
             self._blank_run = 0
             self._area_px += above
         elif c == ROW_BLANK:
             self._blank_run += 1
+        else:
+            self._last_nonblank = m
+            self._blank_run = 0
 
     def _finish(self, *, truncated: bool) -> list[Scan]:
         self._active = False
         if truncated:
             keep = len(self._rows)
         else:
-            keep = min(len(self._rows), self._last_occ + self._margin_rows - self._start + 1)
+            keep = min(len(self._rows), self._last_nonblank + self._margin_rows - self._start + 1)
         rows, rest = self._rows[:keep], self._rows[keep:]
         self._rows = []
         if self._margin_rows:

@@ -129,6 +129,25 @@ async def test_start_fails_when_the_node_ignores_nmt() -> None:
         await node.stop()
 
 
+@pytest.mark.asyncio
+async def test_open_owns_a_filtered_bus() -> None:
+    channel = _channel()
+    async with SimPanelNode(channel, NODE_ID) as node:
+        driver = PanelDriver.open("virtual", channel, NODE_ID, long_press_s=TEST_LONG_PRESS_S)
+        async with driver:
+            await _until(lambda: driver.inputs_known, 1.0)
+            seen_before = driver.stats.frames_seen
+            other = can.Bus(interface="virtual", channel=channel)
+            for _ in range(50):   # another node's traffic never reaches the driver
+                other.send(can.Message(arbitration_id=0x183, data=b"\0\0\0\0", is_extended_id=False))
+            await node.press(0.1)
+            assert [e.kind for e in await _collect(driver)] == [K.PRESS, K.SHORT_RELEASE]
+            assert driver.stats.frames_seen - seen_before < 50
+            other.shutdown()
+    with pytest.raises(PanelInitError, match="cannot open CAN"):
+        PanelDriver.open("no-such-interface", "x", NODE_ID)
+
+
 # ---------------------------------------------------------------- buttons
 
 
@@ -263,6 +282,7 @@ async def test_malformed_frames_are_counted_and_not_fatal() -> None:
             node.send_raw(msg)
         await asyncio.sleep(0.05)
         assert driver.stats.malformed_frames == 6
+        assert driver.stats.frames_seen >= driver.stats.frames + 1   # the other node's frame: seen, ignored
         assert "unknown NMT state 0x33" in driver.stats.last_malformed
         assert driver.fault is None
         await node.press(0.1)

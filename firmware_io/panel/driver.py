@@ -83,7 +83,8 @@ class _Contact:
 
 @dataclass
 class PanelStats:
-    frames: int = 0
+    frames_seen: int = 0        # every frame the reader handed over, other nodes' included
+    frames: int = 0             # frames with the panel's COB-IDs
     malformed_frames: int = 0
     dropped_events: int = 0
     send_failures: int = 0
@@ -152,6 +153,22 @@ class PanelDriver:
         self._consecutive_send_failures = 0
         self._tasks: list[asyncio.Task[None]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._owns_bus = False
+
+    @classmethod
+    def open(cls, interface: str, channel: str, node_id: int, **kwargs: object) -> PanelDriver:
+        """A driver on its own bus (closed by stop()), filtered to the panel's frames, so that a busy bus
+        (the encoder's TPDO every few ms) costs this driver's reader thread nothing."""
+        ids = (f.tpdo1_cob_id(node_id), f.heartbeat_cob_id(node_id))
+        try:
+            bus = can.Bus(interface=interface, channel=channel,
+                          can_filters=[{"can_id": i, "can_mask": 0x7FF} for i in ids])
+        except (can.CanError, OSError, ValueError) as exc:
+            raise PanelInitError(f"panel node {node_id}: cannot open CAN {interface}:{channel}: "
+                                 f"{exc}") from exc
+        driver = cls(bus, node_id, **kwargs)  # type: ignore[arg-type]
+        driver._owns_bus = True
+        return driver
 
     # ------------------------------------------------------------ lifecycle
 
@@ -219,6 +236,9 @@ class PanelDriver:
                     self._notifier.remove_listener(self._listener)
         if self._fault is None and self._sent_leds:
             self._send(self._rpdo_id, f.encode_outputs(0, 0))
+        if self._owns_bus:
+            self._bus.shutdown()
+            self._owns_bus = False   # a shut-down bus cannot be restarted: open() a new driver
 
     # ------------------------------------------------------------ public API
 
@@ -282,6 +302,7 @@ class PanelDriver:
 
     def _on_message(self, msg: can.Message) -> None:
         cob_id = msg.arbitration_id
+        self.stats.frames_seen += 1
         if cob_id not in (self._tpdo_id, self._heartbeat_id):
             return   # another node's traffic, or our own RPDO echoed: not for us
         self.stats.frames += 1

@@ -200,3 +200,20 @@ def test_default_search_is_fast_enough_for_a_70_px_component():
         api.match(comp, hole)
         times.append(time.perf_counter() - t0)
     assert statistics.median(times) < 0.05
+
+
+def test_benchmark_runs_and_the_default_meets_the_accuracy_targets_on_a_small_sample(capsys):
+    import argparse
+    import json
+
+    bench = pytest.importorskip("firmware_io.sim.tools.bench_match")
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    assert bench.run(parser.parse_args(["--cases", "8", "--exhaustive-cases", "1", "--repeats", "1",
+                                        "--json"])) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["conditions"]["control"]) == {"paper", "improved", "exhaustive", "opencv"}
+    verdict = out["default_vs_targets"]
+    # Time is not asserted here (shared machine); the accuracy targets are.
+    for key in ("control_mean_pos_mm", "control_max_pos_mm", "control_mean_rot_deg", "natural_mean_pos_mm"):
+        assert verdict[key]["met"], (key, verdict[key])

@@ -20,6 +20,7 @@ from appliance.matching.model import (
 
 __all__ = [
     "DEFAULT_MAX_SCALE_CHANGE",
+    "DEFAULT_METHOD",
     "METHODS",
     "ComponentModel",
     "MatchError",
@@ -32,6 +33,8 @@ __all__ = [
 
 # Largest relative size change a search may apply (natural items of one kind differ by about this much).
 DEFAULT_MAX_SCALE_CHANGE = 0.15
+# The improved search is the default: measured more accurate and faster than the paper's (bench match).
+DEFAULT_METHOD = "improved"
 _SEARCHES = {
     "paper": paper_search.search,
     "improved": improved_search.search,
@@ -40,7 +43,7 @@ _SEARCHES = {
 METHODS = tuple(_SEARCHES)
 
 
-def match(component: ComponentModel, hole: np.ndarray, *, method: str = "improved",
+def match(component: ComponentModel, hole: np.ndarray, *, method: str = DEFAULT_METHOD,
           theta0_deg: float | None = None, max_scale_change: float = DEFAULT_MAX_SCALE_CHANGE,
           hole_pitch_mm: float | None = None) -> MatchResult:
     """Find where and at what angle and size the component best fills the hole.

@@ -7,10 +7,13 @@
    windowed correlation, |H - T_t|^2 = |H|^2 + |T|^2 - 2 (H corr T)(t). Scale starts at the area ratio.
 2. Starts: the lowest local minima over the (circular) angle grid, so that a wrong first guess, the local
    minima that gave the paper its few score-5 placements, does not decide the result.
-3. Refinement at full resolution on the soft cost (bilinear rendering, smooth in the pose): integer then
-   sub-pixel translation from a parabolic fit of the 3x3 correlation neighbourhood, sub-degree angle from
-   parabolic fits over shrinking brackets, and scale by the same 1-D fit. Every start gets the first levels;
-   the best continues to the finest.
+3. Refinement on the soft cost (bilinear rendering of the lightly blurred component, smooth in the pose,
+   plus a weak pull toward the hole's centroid): integer then sub-pixel translation from parabolic fits
+   of the cost at the four neighbouring shifts, sub-degree angle from parabolic fits over shrinking
+   brackets (3, 1, 0.3 degrees), and scale by the same 1-D fit. Every start runs the coarser levels on
+   images reduced so the component is about MID_TARGET_PX across; the best continues at full resolution.
+4. For an n-fold component, its turned copies (theta + k 360/n) are polished at the finest level too:
+   a real raster is only nearly symmetric and a turned copy can fit a little better.
 The exact mismatch (pixels) at the final pose is reported as the residual.
 """
 from __future__ import annotations
@@ -27,16 +30,16 @@ from appliance.matching.model import MatchResult, Problem, fundamental_period_de
 # The coarse stage works on images downsampled so the component is about this many pixels across.
 COARSE_TARGET_PX = 16.0
 # The starts are compared on images reduced so the component is about this many pixels across (full
-# resolution for components up to about 1.5 times this); only the best start is refined at full resolution.
+# resolution for components below about 1.5 times this); only the best start is refined at full resolution.
 MID_TARGET_PX = 40.0
-# Coarse angle grid step; the finest level of refinement.
+# Coarse angle grid step.
 COARSE_STEP_DEG = 10.0
 # Translation window (coarse pixels, each side) around centroid registration, as a fraction of the size.
 COARSE_WINDOW_FRAC = 0.15
 COARSE_WINDOW_MIN_PX = 2
 N_STARTS = 3
-# Refinement levels: angle bracket (deg) and scale bracket per level. All starts run the first
-# SHARED_LEVELS levels, the best start runs the rest.
+# Refinement levels: angle bracket (deg) and scale bracket per level. On a reduced mid level all starts
+# run every level but the finest; at full resolution (small components) they share SHARED_LEVELS.
 ANGLE_BRACKETS_DEG = (3.0, 1.0, 0.3)
 SCALE_BRACKETS = (0.0, 0.015, 0.005)
 SHARED_LEVELS = 1

@@ -201,11 +201,27 @@ def run(args: argparse.Namespace) -> int:
                 rows[method].append((pos, rot, dt))
         results["conditions"][condition] = {m: _stats(r) for m, r in rows.items() if r}
     results["symmetry_detection_errors"] = sym_wrong
+    results["default_vs_targets"] = _verdict(results["conditions"], api.DEFAULT_METHOD)
     if args.json:
         print(json.dumps(results))
     else:
         _print_table(results)
     return 0
+
+
+def _verdict(conditions: dict, method: str) -> dict:
+    """Each target with the default method's figure and whether it is met."""
+    c, n = conditions["control"][method], conditions["natural"][method]
+    times = [s[method]["median_ms"] for s in conditions.values()]
+    pairs = {
+        "control_mean_pos_mm": c["mean_pos_mm"],
+        "control_max_pos_mm": c["max_pos_mm"],
+        "control_mean_rot_deg": c["mean_rot_deg"],
+        "natural_mean_pos_mm": n["mean_pos_mm"],
+        "median_time_ms": max(times),
+    }
+    return {k: {"value": v, "target": TARGETS[k], "met": v is not None and v <= TARGETS[k]}
+            for k, v in pairs.items()}
 
 
 def _fmt(v, spec=".2f") -> str:
@@ -227,6 +243,9 @@ def _print_table(results: dict) -> None:
             print(f"{condition:9s} {method:10s} {s['n']:4d} {_fmt(s['mean_pos_mm']):>9s} "
                   f"{_fmt(s['max_pos_mm']):>8s} {_fmt(s['mean_rot_deg']):>9s} {_fmt(s['max_rot_deg']):>8s} "
                   f"{_fmt(s['median_ms']):>9s} {_fmt(s['p99_ms']):>9s}")
+    verdict = ", ".join(f"{k} {_fmt(v['value'])} <= {v['target']} {'met' if v['met'] else 'MISSED'}"
+                        for k, v in results["default_vs_targets"].items())
+    print(f"default search ({api.DEFAULT_METHOD}): {verdict}")
     n_sym = results["symmetry_detection_errors"]
     print(f"components whose detected symmetry differs from the item's truth: {n_sym}")
 

@@ -79,7 +79,7 @@ def test_security_exposure_is_low(tmp_path: Path) -> None:
     assert match, f"no exposure line in:\n{proc.stdout}\n{proc.stderr}"
     exposure = float(match.group(1))
     print(f"\nsystemd-analyze security --offline=yes: exposure {exposure} {match.group(2)}")
-    assert exposure <= 2.0, f"exposure {exposure} is higher than this unit reached when written (1.5)"
+    assert exposure <= 2.0, f"exposure {exposure} is higher than this unit reached when written (1.3)"
 
 
 def test_unit_contract() -> None:

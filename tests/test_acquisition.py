@@ -322,3 +322,71 @@ async def test_acquire_converts_device_errors():
     q: asyncio.Queue = asyncio.Queue(maxsize=1)
     with pytest.raises(AcquisitionError, match="EncoderFault: encoder stale"):
         await acquire(failing(), camera(), GEOM, q)
+
+
+# -- against the simulated camera and belt ------------------------------------------------------------------
+
+def _sim_scan(belt, world, t_end_rel_s, *, drop=None, seed=0):
+    from firmware_io.sim.ranger import SimRanger
+    from firmware_io.sim.tools.bench_imaging import encoder_samples, merged_events, offline_acquire
+
+    cam = SimRanger(world, seed=seed, t_ref_s=belt.t0_s)
+    if drop is not None:
+        cam.drop_burst(drop[1], belt.t0_s + drop[0])
+    batches = cam.profiles_between(belt.t0_s, belt.t0_s + t_end_rel_s)
+    samples = encoder_samples(belt, belt.t0_s - 0.05, belt.t0_s + t_end_rel_s + 0.1, seed=seed)
+    items, stats = offline_acquire(merged_events(samples, batches), cam.geometry,
+                                   latency_floor_s=cam.model.latency_min_s)
+    return cam, items, stats
+
+
+def _measure(cam, placed, scan):
+    from appliance.imaging.repair import repair_scan
+    from firmware_io.sim.tools.bench_imaging import footprint_moments
+
+    rep = repair_scan(scan)
+    thick = float(placed.item.params["thickness_mm"])
+    mask = np.nan_to_num(rep.range_mm, nan=0.0) > 0.5 * thick
+    _, cx, cy, major, minor = footprint_moments(mask, rep.x_pitch_mm)
+    tx, ty = placed.footprint_centroid_b_mm()
+    return (cx - (tx - rep.meta["belt_x0_mm"]), cy - (ty - cam.y_col0_mm), major, minor, rep)
+
+
+def test_sim_reversal_and_dropped_profiles_keep_geometry_true():
+    from firmware_io.sim.belt import Belt
+    from firmware_io.sim.items import make_item
+    from firmware_io.sim.world import World
+
+    rng = np.random.default_rng(0)
+    # forward, back 25 mm while the disc is under the laser, forward again, a speed change later
+    belt = Belt.scripted(T0_S, [(0.0, 150.0), (0.75, -100.0), (1.15, 0.0), (1.3, 120.0), (2.2, 180.0)])
+    world = World(belt)
+    disc = world.place(make_item("cucumber_slice", rng, artificial=True), 100.0, -20.0, 0.0)
+    ellipse = world.place(make_item("sausage_slice", rng, artificial=True), 230.0, 30.0, 60.0)
+    # ~3 mm of profiles lost just before the ellipse, inside its scan's leading margin: if rows after the
+    # loss were shifted, the ellipse would be out of place
+    t_drop = float(np.searchsorted(belt.position_mm(T0_S + np.arange(0, 5, 1e-3)), 208.0)) * 1e-3
+    cam, items, stats = _sim_scan(belt, world, 3.2, drop=(t_drop, 25))
+    assert len(items) == 2, stats
+    assert stats.profiles_dropped >= 25
+    for placed, scan, (major, minor) in ((disc, items[0], (35.0, 35.0)), (ellipse, items[1], (40.0, 25.0))):
+        ex, ey, m_major, m_minor, rep = _measure(cam, placed, scan)
+        assert abs(ex) < 0.3 and abs(ey) < 0.3, (placed.item.kind, ex, ey)
+        assert abs(m_major - major) < 0.5 and abs(m_minor - minor) < 0.5, (placed.item.kind, m_major, m_minor)
+    # the lost profiles left missing rows at the belt position where they were lost, not a shifted image
+    raw = items[1]
+    rows_missing = np.flatnonzero(np.isnan(raw.range_mm).all(axis=1))
+    x_missing = raw.meta["belt_x0_mm"] + rows_missing * raw.x_pitch_mm
+    p_drop = float(belt.position_mm(T0_S + t_drop))
+    p_back = float(belt.position_mm(T0_S + t_drop + 26 / cam.rate_hz))  # first profile after the loss
+    assert len(x_missing) >= int((p_back - p_drop) / raw.x_pitch_mm) - 2
+    assert x_missing.min() > p_drop - raw.x_pitch_mm and x_missing.max() < p_back + raw.x_pitch_mm
+    assert not np.isnan(rep.range_mm).all(axis=1).any()  # and the repair closed them
+
+
+def test_sim_belt_stop_with_speed_variation():
+    from firmware_io.sim.tools.bench_imaging import bench_geometry
+
+    for g in bench_geometry(seed=1):
+        assert g["centroid_err_mm"] < 0.3 and g["diameter_err_mm"] < 0.5, g
+        assert g["major_err_mm"] < 0.5 and g["minor_err_mm"] < 0.5, g

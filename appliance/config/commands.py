@@ -1,0 +1,67 @@
+# The `appliance profiles` command: check profiles before a restart, and list every key a profile may set.
+"""Profile checking from the command line.
+
+    appliance profiles check [DIR]                 every cell_*.toml and product_*.toml in DIR (./profiles)
+    appliance profiles check --cell FILE           one cell profile (e.g. /etc/appliance/cell.toml)
+    appliance profiles check --product FILE        one product profile
+    appliance profiles keys cell|product           each key with its type, range and default
+
+A bad profile raises ProfileError, which appliance.cli prints as one line naming file, table and key (exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from appliance.config.profiles import (
+    CellProfile,
+    ProductProfile,
+    load_all,
+    load_cell_profile,
+    load_product_profile,
+)
+from appliance.config.schema import declared_keys
+
+DEFAULT_DIR = "profiles"
+
+
+def run_check(args: argparse.Namespace) -> int:
+    if args.cell or args.product:
+        for path in args.cell or []:
+            cell = load_cell_profile(path)
+            print(f"ok: {path}: cell {cell.cell.name!r}")
+        for path in args.product or []:
+            product = load_product_profile(path)
+            print(f"ok: {path}: product {product.label!r}")
+        return 0
+    directory = Path(args.dir or DEFAULT_DIR)
+    profiles = load_all(directory)
+    for stem, cell in sorted(profiles.cells.items()):
+        print(f"ok: {cell.source}: cell {stem!r} ({cell.cell.name})")
+    for label, product in sorted(profiles.products.items()):
+        print(f"ok: {product.source}: product {label!r}")
+    print(f"{directory}: {len(profiles.cells)} cell and {len(profiles.products)} product profile(s) valid")
+    return 0
+
+
+def run_keys(args: argparse.Namespace) -> int:
+    cls = CellProfile if args.kind == "cell" else ProductProfile
+    for info in declared_keys(cls):
+        sys.stdout.write(info.describe() + "\n")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    parser = subparsers.add_parser("profiles", help="check cell and product profiles, list their keys")
+    sub = parser.add_subparsers(dest="profiles_command", required=True, metavar="ACTION")
+    check = sub.add_parser("check", help="validate profiles (exit 2 and one line on the first error)")
+    check.add_argument("dir", nargs="?", help=f"profile directory (default ./{DEFAULT_DIR})")
+    check.add_argument("--cell", action="append", metavar="FILE", help="a cell profile file (repeatable)")
+    check.add_argument("--product", action="append", metavar="FILE",
+                       help="a product profile file (repeatable)")
+    check.set_defaults(func=run_check)
+    keys = sub.add_parser("keys", help="list every key a profile may set")
+    keys.add_argument("kind", choices=("cell", "product"))
+    keys.set_defaults(func=run_keys)

@@ -38,6 +38,7 @@ HEADER_H_PX = 44
 FOOTER_H_PX = 64
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 NICE_LENGTHS_MM = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+AUTO_RANGE_PERCENTILES = (0.1, 99.9)
 
 
 @dataclass(frozen=True)
@@ -112,7 +113,8 @@ def height_image(scan: Scan, *, z_range_mm: tuple[float, float] | None = None, c
             raise ImagingError(f"height image: z range must be two numbers MIN < MAX, got {z_range_mm}")
         range_kind = "fixed"
     elif valid.any():
-        lo, hi = float(scan.range_mm[valid].min()), float(scan.range_mm[valid].max())
+        # A few speckle returns must not squash the colours of everything else: clip the extreme 0.1 %.
+        lo, hi = (float(v) for v in np.percentile(scan.range_mm[valid], AUTO_RANGE_PERCENTILES))
         if hi - lo < 0.1:
             lo, hi = lo - 0.05, lo + 0.05
         range_kind = "auto"

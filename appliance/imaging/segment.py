@@ -3,14 +3,17 @@
 
 A row is *occupied* when a run of adjacent pixels at least ``min_width_mm`` wide stands more than
 ``height_threshold_mm`` above the belt (food is contiguous; speckle returns are isolated pixels and, on a
-wide camera, would otherwise occupy every few rows), *blank* when it is not occupied and at least ``min_valid_fraction`` of it has data (we see bare
-belt), and *unknown* otherwise (a dark or transparent item, a shadow, a run of dropped profiles): unknown
-rows do not start an item, but inside one they extend it (a shadow after an item belongs to it). The default (90 % valid) assumes the
-bare belt returns nearly everywhere; for a belt that does not, lower it. An item (a substrate and whatever
-lies on it) runs from ``margin_mm`` before its first occupied row to ``margin_mm`` after its last non-blank
-row; blank gaps up to ``max(merge_gap_mm, margin_mm)`` inside it are kept. Blobs with less than ``min_area_mm2`` above the threshold, or
-shorter than ``min_length_mm``, are not food and are discarded. An item longer than ``max_length_mm`` is cut
-there, flagged ``truncated``, and the rest continues as a new item flagged ``continued``.
+wide camera, would otherwise occupy every few rows), *blank* when it is not occupied and at least
+``min_valid_fraction`` of it has data (we see bare belt), and *unknown* otherwise (a dark or transparent
+item, a shadow, a run of dropped profiles). Unknown rows do not start an item, but inside one they extend it
+(a shadow after an item belongs to it). The default (90 % valid) assumes the bare belt returns nearly
+everywhere; for a belt that does not, lower it.
+
+An item (a substrate and whatever lies on it) runs from ``margin_mm`` before its first occupied row to
+``margin_mm`` after its last non-blank row; blank gaps up to ``max(merge_gap_mm, margin_mm)`` inside it are
+kept. Blobs with less than ``min_area_mm2`` above the threshold, or shorter than ``min_length_mm``, are not
+food and are discarded. An item longer than ``max_length_mm`` is cut there, flagged ``truncated``, and the
+rest continues as a new item flagged ``continued``.
 """
 
 from __future__ import annotations

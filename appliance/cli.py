@@ -15,6 +15,7 @@ from appliance.errors import ApplianceError
 BUILTIN_COMMANDS = (
     "appliance.imaging.show_cmd",
     "appliance.teaching.commands",
+    "appliance.config.commands",
 )
 PLUGIN_GROUP = "appliance.commands"
 

@@ -16,6 +16,7 @@ BUILTIN_COMMANDS = (
     "appliance.imaging.show_cmd",
     "appliance.teaching.commands",
     "appliance.config.commands",
+    "appliance.daemon.run_cmd",
 )
 PLUGIN_GROUP = "appliance.commands"
 
@@ -36,8 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     for ep in entry_points(group=PLUGIN_GROUP):
         try:
             register = ep.load()
-        except ModuleNotFoundError:
-            continue
+        except ModuleNotFoundError as exc:
+            if exc.name != ep.module:
+                raise
+            continue  # a plugin not built yet
         register(sub)
     return parser
 

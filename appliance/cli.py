@@ -21,6 +21,11 @@ BUILTIN_COMMANDS = (
 PLUGIN_GROUP = "appliance.commands"
 
 
+def _is_missing(module: str, exc: ModuleNotFoundError) -> bool:
+    """True when the command's own module (or its package) is absent, not something it imports."""
+    return exc.name is not None and (module == exc.name or module.startswith(exc.name + "."))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="appliance", description=__doc__ or "food assembly appliance")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -28,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name != name:
+            if not _is_missing(name, exc):
                 raise
             continue  # a command not built yet
         module.register(sub)
@@ -38,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             register = ep.load()
         except ModuleNotFoundError as exc:
-            if exc.name != ep.module:
+            if not _is_missing(ep.module, exc):
                 raise
             continue  # a plugin not built yet
         register(sub)

@@ -139,6 +139,25 @@ def test_noisy_hole_with_speckle_and_eroded_edges():
     assert statistics.mean(rot_err) <= 1.0
 
 
+def test_hole_with_something_attached_still_places_the_component():
+    # A blob of about a fifth of the component's area touching the hole (a neighbour's edge, a crumb
+    # the hole cleaning kept): centroid and area mislead, the shape fit does not.
+    rng = np.random.default_rng(20)
+    comp, origin = component("unique", 1, rng)
+    ii, jj = np.mgrid[0:110, 0:110] * PITCH_MM
+    pos_err, rot_err = [], []
+    for theta in (-160.0, -75.0, 5.0, 95.0):
+        x, y = 27.0 + rng.uniform(-1, 1), 27.0 + rng.uniform(-1, 1)
+        a = rng.uniform(0, 2 * math.pi)
+        blob = (ii - x - 20.0 * math.cos(a)) ** 2 + (jj - y - 20.0 * math.sin(a)) ** 2 <= 6.5**2
+        r = api.match(comp, draw("unique", x, y, theta) | blob)
+        pos, rot = _errors(r, true_ref_xy(comp, origin, x, y, theta), theta, 1)
+        pos_err.append(pos)
+        rot_err.append(rot)
+    assert statistics.mean(pos_err) <= 0.5
+    assert max(rot_err) <= 3.0
+
+
 @pytest.mark.parametrize("scale", [0.92, 1.08])
 def test_scale_differences_are_recovered(scale):
     rng = np.random.default_rng(16)

@@ -105,7 +105,7 @@ def test_soft_cost_equals_squared_difference_to_bilinear_rendering():
             qi, qj = _inverse_map(shape, origin, cref, theta, scale, (ti, tj))
             ref = float(np.sum((big_hole - _bilinear_ref(comp, qi, qj)) ** 2))
             got = kernels.soft_cost(field, cref[0] + pad, cref[1] + pad, theta, scale, ti, tj,
-                                    hole.astype(np.float32), float(hole.sum()), (0.0, 0.0, 0.0))
+                                    hole.astype(np.float32), float(hole.sum()))
             assert got == pytest.approx(ref, rel=1e-4, abs=1e-3)
 
 
@@ -133,16 +133,13 @@ def test_soft_cost_shifts_equal_soft_cost_at_each_shift(cross):
     out = np.zeros((2 * radius + 1, 2 * radius + 1))
     args = (field, 10.2 + pad, 7.9 + pad, 0.4, 1.05)
     hole_sq = float(hole.sum())
-    pull = (0.7, 12.0, 15.0)
-    kernels.soft_cost_shifts(*args, 14.3, 16.6, hole, hole_sq, radius, cross, pull, out)
+    kernels.soft_cost_shifts(*args, 14.3, 16.6, hole, hole_sq, radius, cross, out)
     for di in range(-radius, radius + 1):
         for dj in range(-radius, radius + 1):
             if cross and di != 0 and dj != 0:
                 assert out[di + radius, dj + radius] == np.inf
                 continue
-            ref = kernels.soft_cost(*args, 14.3 + di, 16.6 + dj, hole, hole_sq, pull)
-            bare = kernels.soft_cost(*args, 14.3 + di, 16.6 + dj, hole, hole_sq, (0.0, 0.0, 0.0))
-            assert ref - bare == pytest.approx(0.7 * ((2.3 + di) ** 2 + (1.6 + dj) ** 2), rel=1e-6)
+            ref = kernels.soft_cost(*args, 14.3 + di, 16.6 + dj, hole, hole_sq)
             assert out[di + radius, dj + radius] == pytest.approx(ref, rel=1e-5, abs=1e-3)
 
 

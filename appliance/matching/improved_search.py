@@ -4,11 +4,13 @@
 1. Coarse stage, on both images block-averaged so the component is about COARSE_TARGET_PX across: for each
    angle of a grid over the symmetry's fundamental range (one angle for a disc, 180 degrees for two-fold,
    360 for a unique orientation), the best translation in a window around centroid registration from a
-   windowed correlation, |H - T_t|^2 = |H|^2 + |T|^2 - 2 (H corr T)(t). Scale starts at the area ratio.
+   windowed correlation, |H - T_t|^2 = |H|^2 + |T|^2 - 2 (H corr T)(t). Scale starts at 1, not at the
+   area ratio: a hole with something attached (a neighbour's edge, crumbs) has a misleading area, and
+   starting from the ratio then fits a swollen component between the hole and the extra part.
 2. Starts: the lowest local minima over the (circular) angle grid, so that a wrong first guess, the local
    minima that gave the paper its few score-5 placements, does not decide the result.
-3. Refinement on the soft cost (bilinear rendering of the lightly blurred component, smooth in the pose,
-   plus a weak pull toward the hole's centroid): integer then sub-pixel translation from parabolic fits
+3. Refinement on the soft cost (bilinear rendering of the lightly blurred component, smooth in the pose):
+   integer then sub-pixel translation from parabolic fits
    of the cost at the four neighbouring shifts, sub-degree angle from parabolic fits over shrinking
    brackets (3, 1, 0.3 degrees), and scale by the same 1-D fit. Every start runs the coarser levels on
    images reduced so the component is about MID_TARGET_PX across; the best continues at full resolution.
@@ -45,17 +47,9 @@ SCALE_BRACKETS = (0.0, 0.015, 0.005)
 SHARED_LEVELS = 1
 # Finest levels re-run on the turned copies of an n-fold component.
 SYMMETRIC_COPY_LEVELS = 1
-# Weight (pixel area per squared pixel) of a weak pull of the reference point toward the hole's centroid:
-# negligible against the cost's curvature when the hole is a copy of the component, but it breaks the
-# near-tie along the long axis of a hole longer than the component (the natural case), where the
-# centroid is the better estimate. The paper registered centroids too.
-CENTROID_PULL = 1.0
 # Integer moves allowed per translation refinement before giving up (guards against a drifting start).
 MAX_TRANSLATION_MOVES = 8
 SUBPIXEL_ITERATIONS = 2
-
-
-_NO_PULL = (0.0, 0.0, 0.0)
 
 
 class _Level:
@@ -64,20 +58,16 @@ class _Level:
     Level pixel coordinates relate to full-resolution ones by t_full = k * t_level + (k - 1) / 2.
     """
 
-    def __init__(self, field: np.ndarray, fref_i: float, fref_j: float, hole: np.ndarray, k: int,
-                 prob: Problem) -> None:
+    def __init__(self, field: np.ndarray, fref_i: float, fref_j: float, hole: np.ndarray, k: int) -> None:
         self.field, self.fref_i, self.fref_j, self.hole, self.k = field, fref_i, fref_j, hole, k
         flat = hole.ravel()
         self.hole_sq = float(np.dot(flat, flat))  # same dtype on both sides keeps numpy on its fast path
         self.buf = np.zeros((3, 3), dtype=np.float64)
         self.n = 0
-        # Centroid pull: lam * |t - hole centroid|^2, in level units (cost and distance both scale by k).
-        self.c_i, self.c_j = self.to_level(prob.hole_ci), self.to_level(prob.hole_cj)
-        self.pull = (float(CENTROID_PULL), float(self.c_i), float(self.c_j))
 
     @classmethod
     def full(cls, prob: Problem) -> _Level:
-        return cls(prob.field, prob.fref_i, prob.fref_j, prob.hole_f, 1, prob)
+        return cls(prob.field, prob.fref_i, prob.fref_j, prob.hole_f, 1)
 
     @classmethod
     def reduced(cls, prob: Problem, k: int) -> _Level:
@@ -87,7 +77,7 @@ class _Level:
         comp = _reduce(prob.comp.astype(np.float32), k)
         pad = kernels.FIELD_PAD_PX
         return cls(kernels.pad_field(comp), (prob.cref_i - half) / k + pad, (prob.cref_j - half) / k + pad,
-                   hole, k, prob)
+                   hole, k)
 
     def to_level(self, t_full: float) -> float:
         return (t_full - (self.k - 1) / 2.0) / self.k
@@ -98,14 +88,14 @@ class _Level:
     def cost(self, theta_deg: float, scale: float, ti: float, tj: float) -> float:
         self.n += 1
         c = kernels.soft_cost(self.field, self.fref_i, self.fref_j, math.radians(theta_deg), float(scale),
-                              float(ti), float(tj), self.hole, self.hole_sq, self.pull)
+                              float(ti), float(tj), self.hole, self.hole_sq)
         return float(c)
 
     def shifts(self, theta_deg: float, scale: float, ti: float, tj: float, radius: int,
                cross: bool = False) -> np.ndarray:
         out = self.buf if radius == 1 else np.zeros((2 * radius + 1, 2 * radius + 1), dtype=np.float64)
         kernels.soft_cost_shifts(self.field, self.fref_i, self.fref_j, math.radians(theta_deg), float(scale),
-                                 float(ti), float(tj), self.hole, self.hole_sq, radius, cross, self.pull, out)
+                                 float(ti), float(tj), self.hole, self.hole_sq, radius, cross, out)
         self.n += 4 * radius + 1 if cross else out.size
         return out
 
@@ -179,9 +169,9 @@ class _Start:
         self.cost, self.theta, self.scale, self.ti, self.tj = cost, theta, scale, ti, tj
 
 
-def _coarse_stage(prob: Problem, scale0: float, angles_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Best coarse cost and translation (full-resolution pixels) for every angle of the grid."""
-    k = max(1, round(prob.comp_size_px * scale0 / COARSE_TARGET_PX))
+def _coarse_stage(prob: Problem, angles_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Best coarse cost and translation (full-resolution pixels) for every angle of the grid, at scale 1."""
+    k = max(1, round(prob.comp_size_px / COARSE_TARGET_PX))
     half = (k - 1) / 2.0
     hc = np.zeros(((prob.hole.shape[0] + k - 1) // k, (prob.hole.shape[1] + k - 1) // k), dtype=np.float32)
     kernels.block_mean(prob.hole_f, k, 0, 0, hc)
@@ -192,13 +182,13 @@ def _coarse_stage(prob: Problem, scale0: float, angles_deg: np.ndarray) -> tuple
     pad = kernels.FIELD_PAD_PX
     cref_i, cref_j = (prob.cref_i - half) / k + pad, (prob.cref_j - half) / k + pad
     t0_i, t0_j = (prob.hole_ci - half) / k, (prob.hole_cj - half) / k
-    radius = max(COARSE_WINDOW_MIN_PX, math.ceil(COARSE_WINDOW_FRAC * prob.comp_size_px * scale0 / k))
+    radius = max(COARSE_WINDOW_MIN_PX, math.ceil(COARSE_WINDOW_FRAC * prob.comp_size_px / k))
     out = np.zeros((2 * radius + 1, 2 * radius + 1), dtype=np.float64)
     costs = np.empty(angles_deg.size)
     t_fine = np.empty((angles_deg.size, 2))
     for n, theta in enumerate(angles_deg):
-        kernels.soft_cost_shifts(fc, cref_i, cref_j, math.radians(float(theta)), scale0, t0_i, t0_j, hc,
-                                 hc_sq, radius, False, _NO_PULL, out)
+        kernels.soft_cost_shifts(fc, cref_i, cref_j, math.radians(float(theta)), 1.0, t0_i, t0_j, hc, hc_sq,
+                                 radius, False, out)
         a = int(np.argmin(out))
         costs[n] = out.flat[a]
         t_fine[n, 0] = (t0_i + a // out.shape[1] - radius) * k + half
@@ -252,7 +242,6 @@ def search(prob: Problem, theta0_deg: float | None = None) -> MatchResult:
     """Run the improved search on a prepared problem."""
     t_start = time.perf_counter()
     s_lo, s_hi = 1.0 - prob.max_scale_change, 1.0 + prob.max_scale_change
-    scale0 = min(s_hi, max(s_lo, math.sqrt(prob.hole_area / prob.comp_area)))
     period = fundamental_period_deg(prob.symmetry)
     oriented = period > 0.0
     centre = 0.0 if theta0_deg is None else float(theta0_deg)
@@ -261,11 +250,11 @@ def search(prob: Problem, theta0_deg: float | None = None) -> MatchResult:
         angles = centre - period / 2.0 + (np.arange(n_ang) + 0.5) * (period / n_ang)
     else:
         angles = np.array([0.0])
-    costs, t_fine, n_coarse = _coarse_stage(prob, scale0, angles)
-    starts = [_Start(costs[i], float(angles[i]), scale0, t_fine[i, 0], t_fine[i, 1])
+    costs, t_fine, n_coarse = _coarse_stage(prob, angles)
+    starts = [_Start(costs[i], float(angles[i]), 1.0, t_fine[i, 0], t_fine[i, 1])
               for i in _pick_starts(costs, circular=oriented)]
     full = _Level.full(prob)
-    k_mid = max(1, round(prob.comp_size_px * scale0 / MID_TARGET_PX))
+    k_mid = max(1, round(prob.comp_size_px / MID_TARGET_PX))
     mid = full if k_mid == 1 else _Level.reduced(prob, k_mid)
     n_levels = len(ANGLE_BRACKETS_DEG)
     # On a reduced mid level, starts run all but the finest level there; at full resolution only the first.

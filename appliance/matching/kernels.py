@@ -183,12 +183,11 @@ def render_bilinear(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i,
 
 @numba.njit(cache=True, fastmath=_FAST)
 def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, radius, cross,
-                     pull, out):
+                     out):
     """Soft cost sum (H - T)^2 for the pose and every integer shift (di, dj) in [-radius, radius]^2.
 
     With cross set only the shifts on the two axes are computed (the others get +inf): enough for
-    separable parabolic sub-pixel fits at a little over half the price. pull = (lam, c_i, c_j) adds
-    lam * |t - c|^2 to every cost (lam 0 for none).
+    separable parabolic sub-pixel fits at a little over half the price.
 
     field is padded (pad_field) and cref in its coordinates. out[di + radius, dj + radius] receives the
     cost of translation (t_i + di, t_j + dj). The component is rendered once; each shift is a dot product
@@ -237,14 +236,13 @@ def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, ho
                 for b in range(b0, b1):
                     acc += trow[b] * hrow[off + b]
                 dot += acc
-            penalty = pull[0] * ((t_i + di - pull[1]) ** 2 + (t_j + dj - pull[2]) ** 2)
-            out[di + radius, dj + radius] = hole_sq_sum + s2 - 2.0 * dot + penalty
+            out[di + radius, dj + radius] = hole_sq_sum + s2 - 2.0 * dot
     return s2
 
 
 @numba.njit(cache=True, fastmath=_FAST)
-def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, pull):
-    """Soft cost sum (H - T)^2 at one pose (padded field, no template buffer), plus the pull penalty."""
+def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum):
+    """Soft cost sum (H - T)^2 at one pose (padded field, no template buffer)."""
     hp, wp = field.shape
     nh, nw = hole.shape
     i0, i1, j0, j1 = transformed_box(hp, wp, cref_i, cref_j, theta_rad, scale, t_i, t_j, 0.0)
@@ -276,8 +274,7 @@ def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_s
         for b in range(kb, k1):
             v = _bilinear_unchecked(field, q0i + si * b, q0j + ci * b)
             s2 += v * v
-    penalty = pull[0] * ((t_i - pull[1]) ** 2 + (t_j - pull[2]) ** 2)
-    return hole_sq_sum + s2 - 2.0 * dot + penalty
+    return hole_sq_sum + s2 - 2.0 * dot
 
 
 @numba.njit(cache=True)
@@ -310,8 +307,7 @@ def warm_up() -> None:
     render_nearest(comp, 2.0, 2.0, 0.1, 1.0, 3.0, 3.0, 0, 0, np.zeros((8, 8), dtype=np.bool_))
     render_bilinear(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, 0, 0, np.zeros((8, 8), dtype=np.float32))
     shifts = np.zeros((3, 3), dtype=np.float64)
-    pull = (0.0, 0.0, 0.0)
-    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, True, pull, shifts)
-    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, False, pull, shifts)
-    soft_cost(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, pull)
+    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, True, shifts)
+    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, False, shifts)
+    soft_cost(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0)
     block_mean(hole_f, 2, 0, 0, np.zeros((4, 4), dtype=np.float32))

@@ -4,13 +4,18 @@
 The paper only scaled the template to the current substrate; a slice of bread also arrives rotated and
 shifted. The model here, from the taught frame to the new scan's frame, is
 
-    p_new = c_new + t + R(theta) @ diag(sx, sy) @ (p_taught - c_taught)
+    p_new = c_new + t + R(theta) @ R(phi) @ diag(sx, sy) @ R(-phi) @ (p_taught - c_taught)
 
-with c the footprint centroids and the two scales along x and y of the taught frame (along and across the
-belt as the substrate lay when it was taught). It is found by a full circle of candidate angles with scales
-from second moments, scored by footprint xor on a coarse grid, then a pattern search over the five parameters
-on smoothed footprints. Near-ties (a near-square slice fits at 0, 90, 180 and 270 degrees) are broken by the
-heights, which include any components already on the substrate.
+with c the footprint centroids and the two scales along perpendicular axes at phi (see below). It is found by
+a full circle of candidate angles with scales from second moments, scored by footprint xor on a coarse grid,
+then a pattern search over the six parameters on smoothed footprints. Near-ties (a near-square slice fits at
+0, 90, 180 and 270 degrees) are broken by the heights, which include any components already on the
+substrate; when the heights do not tell either (a symmetric container of redrawn lettuce), the smallest turn
+wins.
+
+The two scales apply along perpendicular axes at ``scale_axis_deg`` in the taught frame. They start along x
+and y (along and across the belt as the substrate was taught) and the axis angle is fitted with the rest,
+because a natural slice varies along its own axes, which need not be the belt's.
 """
 
 from __future__ import annotations
@@ -41,6 +46,8 @@ N_CANDIDATES = 4
 SCALE_LIMITS = (0.6, 1.6)        # beyond this the new item is not the taught kind of substrate
 MIN_IOU = 0.75                   # footprint overlap after morphing, below which we refuse
 TIE_FRACTION = 0.15              # candidates within this of the best outline fit are told apart by heights
+NCC_MARGIN = 0.05                # ... when their height correlations differ by at least this much
+MIN_DECISIVE_NCC = 0.5           # ... and the best one correlates at all (redrawn lettuce does not)
 SMOOTH_MM = 0.7                  # footprint edges are blurred so the fit varies smoothly below a pixel
 # Parameters: theta_deg, sx, sy, tx_mm, ty_mm, scale_axis_deg.
 INITIAL_STEPS = (2.0, 0.02, 0.02, 1.0, 1.0, 8.0)
@@ -189,6 +196,11 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     ties = [(medium.height_ncc(_params_to_affine(q, c_t, c_n)), c, q) for c, q in refined
             if c <= best_cost * (1.0 + TIE_FRACTION) + 1e-3]
     ties.sort(key=lambda s: -s[0])
+    decisive = ties[0][0] >= MIN_DECISIVE_NCC and (len(ties) == 1 or ties[0][0] - ties[1][0] >= NCC_MARGIN)
+    if not decisive:
+        # Neither outline nor heights tell (a bare near-square slice, a symmetric container of freshly drawn
+        # lettuce): assume the line loads substrates the way the taught one lay: the smallest turn wins.
+        ties.sort(key=lambda s: abs(wrap_deg(float(s[2][0]))))
     p0 = ties[0][2]
 
     fine = _Level(tfp, nfp, th, nh, pitch_mm, pitch_mm)

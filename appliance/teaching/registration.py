@@ -37,7 +37,7 @@ from appliance.teaching.geometry import (
 
 SUBSTRATE_THRESHOLD_MM = 2.0     # heights above this (over the belt) belong to an item
 MIN_SUBSTRATE_AREA_MM2 = 400.0   # smaller blobs are crumbs or noise, not a substrate
-CLOSE_RADIUS_MM = 1.0            # bridges single missing pixels at the outline
+CLOSE_RADIUS_MM = 2.0            # bridges missing pixels at the outline and a container's floor gap
 COARSE_PITCH_MM = 2.0            # grid of the coarse rotation search
 COARSE_STEP_DEG = 5.0
 N_REFINED_CANDIDATES = 4
@@ -49,6 +49,8 @@ CHANGE_MIN_MM = 1.0              # residuals above this (or NOISE_K sigma) count
 NOISE_K = 4.0
 CHANGE_DILATE_MM = 3.0           # exclusion margin around a change: its outline blurs the heights nearby
 N_EXCLUSION_ROUNDS = 2
+TIE_FRACTION = 0.05              # candidate fits this close to the best (relative, and absolute in mm) are
+TIE_MM = 0.01                    # indistinguishable
 OUTLINE_MARGIN_MM = 3.0          # changes are looked for this far inside the outline only
 
 
@@ -74,7 +76,9 @@ def substrate_footprint(height_mm: np.ndarray, pitch_mm: float, *,
     above = np.isfinite(height_mm) & (height_mm > threshold_mm)
     r = max(1, round(CLOSE_RADIUS_MM / pitch_mm))
     above = cv2.morphologyEx(above.astype(np.uint8), cv2.MORPH_CLOSE, disc_kernel(r)).astype(bool)
-    labels, areas = largest_blobs(above)
+    # Fill before choosing the blob: a container's wall ring and the bed inside it are one substrate even
+    # where a strip of bare floor (below the threshold) separates them.
+    labels, areas = largest_blobs(fill_holes(above))
     if len(areas) <= 1:
         raise ImagingError(f"{what}: no {noun} found (nothing higher than {threshold_mm} mm above the belt)")
     k = int(np.argmax(areas))
@@ -82,7 +86,7 @@ def substrate_footprint(height_mm: np.ndarray, pitch_mm: float, *,
     if area_mm2 < min_area_mm2:
         raise ImagingError(f"{what}: no {noun} found (largest item is {area_mm2:.0f} mm^2, less than "
                            f"{min_area_mm2:.0f} mm^2)")
-    return fill_holes(labels == k)
+    return labels == k
 
 
 def filled_heights(height_mm: np.ndarray, footprint: np.ndarray, pitch_mm: float) -> np.ndarray:
@@ -213,15 +217,17 @@ def register_rigid(fixed_mm: np.ndarray, moving_mm: np.ndarray, pitch_mm: float,
     else:
         candidates = _coarse_candidates(fixed, moving, pitch_mm, N_REFINED_CANDIDATES)
 
-    best: tuple[float, Affine2D, float] | None = None
+    refined: list[tuple[float, Affine2D, float]] = []
     for cand in candidates:
         f_excl = warp_mask(m_excl, cand, fixed.heights.shape, pitch_mm)
         t, ecc = _ecc_refine(fixed, moving, cand, pitch_mm, fixed.valid & ~f_excl, moving.valid & ~m_excl)
         _, _, score = _residual(fixed, moving, t, pitch_mm, f_excl)
-        if best is None or score < best[0]:
-            best = (score, t, ecc)
-    assert best is not None
-    _, t, ecc = best
+        refined.append((score, t, ecc))
+    best_score = min(r[0] for r in refined)
+    # A symmetric substrate (an artificial square, a nominal container) fits equally at several turns:
+    # nothing in the scans tells them apart, so assume the operator put it back the way it lay.
+    ties = [r for r in refined if r[0] <= best_score * (1.0 + TIE_FRACTION) + TIE_MM]
+    _, t, ecc = min(ties, key=lambda r: abs(r[1].rotation_deg))
 
     changed = warp_mask(m_excl, t, fixed.heights.shape, pitch_mm)
     sigma = math.inf

@@ -8,6 +8,13 @@ from pathlib import Path
 from typing import BinaryIO
 
 PREVIOUS_SUFFIX = ".prev"
+FILE_MODE = 0o644  # before the umask; mkstemp's 0600 would hide scans and templates from other users
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -31,6 +38,7 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[BinaryIO], None]
     fd, tmp_name = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     tmp = Path(tmp_name)
     try:
+        os.fchmod(fd, FILE_MODE & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             write(fh)
             fh.flush()

@@ -26,7 +26,7 @@ from firmware_io.sim.ranger import SimRanger
 from firmware_io.sim.world import PlacedItem, World
 
 ENCODER_NODE_ID = 5
-LEAD_S = 0.25  # an item placed ahead reaches the laser this long after placement, at nominal speed
+LEAD_S = 0.6  # an item placed ahead reaches the laser this long after placement (clock sync settles first)
 SCAN_QUEUE_MAXSIZE = 8
 # The simulated node is paced by asyncio, whose scheduling jitter reaches tens of ms on a busy 2-core box;
 # a real encoder's 5-period limit would fault on every hiccup. Faults still show in the driver's stats.

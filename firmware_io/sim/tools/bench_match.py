@@ -8,6 +8,8 @@ Cases (system pitch 0.5 mm, poses at any angle with sub-pixel offsets):
   the other item's pose (its footprint centroid and the relative rotation).
 - noisy (extra): as natural, and the hole has lost a pixel of rim on a ragged half of its outline and
   carries speckle (SPECKLE_FRACTION of the image), as a poorly cleaned difference surface would.
+- attached (extra): as natural, with a disc of ATTACHED_AREA_FRAC of the hole's area touching its rim
+  (a neighbour's edge, a crumb), which moves the centroid and the principal axes.
 The component's symmetry is detected from its mask (as the appliance does); rotation errors are taken
 modulo the item's true symmetry and only for oriented items. Timing is single-threaded (Numba and OpenCV
 set to one thread), counts the match call only, and keeps the fastest of --repeats runs per case because
@@ -34,7 +36,8 @@ PITCH_MM = 0.5
 HOLE_MARGIN_MM = 12.0
 NOISE_PIXELS = 6
 SPECKLE_FRACTION = 0.004
-CONDITIONS = ("control", "natural", "noisy")
+ATTACHED_AREA_FRAC = 0.2
+CONDITIONS = ("control", "natural", "noisy", "attached")
 KINDS = ("cucumber_slice", "sausage_slice", "chicken_diagonal", "chicken_strip")
 TARGETS = {
     "control_mean_pos_mm": 0.5,
@@ -118,7 +121,27 @@ def make_case(kind: str, condition: str, rng: np.random.Generator) -> Case:
             eroded = cv2.erode(hole.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
             hole = np.where(rng.random(hole.shape) < 0.5, eroded, hole)
             hole ^= rng.random(hole.shape) < SPECKLE_FRACTION
+        elif condition == "attached":
+            hole |= _attached_disc(hole, rng)
     return Case(condition, kind, comp, hole, true_xy, theta_h - theta_c, item_c.symmetry)
+
+
+def _attached_disc(hole: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A disc of ATTACHED_AREA_FRAC of the hole's area whose centre lies just outside a random rim point."""
+    r_px = math.sqrt(ATTACHED_AREA_FRAC * np.count_nonzero(hole) / math.pi)
+    ci, cj = (float(v.mean()) for v in np.nonzero(hole))
+    a = rng.uniform(0.0, 2.0 * math.pi)
+    di, dj = math.cos(a), math.sin(a)
+    # Walk out from the centroid to the rim along the random direction.
+    step = 0
+    while True:
+        i, j = round(ci + step * di), round(cj + step * dj)
+        if not (0 <= i < hole.shape[0] and 0 <= j < hole.shape[1]) or not hole[i, j]:
+            break
+        step += 1
+    bi, bj = ci + (step + 0.6 * r_px) * di, cj + (step + 0.6 * r_px) * dj
+    ii, jj = np.ogrid[0:hole.shape[0], 0:hole.shape[1]]
+    return (ii - bi) ** 2 + (jj - bj) ** 2 <= r_px**2
 
 
 def _principal(mask: np.ndarray) -> tuple[float, float, float]:

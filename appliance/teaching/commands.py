@@ -3,6 +3,10 @@
 
     appliance teach PRODUCT --substrate SUB.npz --stage S1.npz [--stage S2.npz ...] --component COMP.npz
                     [--store DIR] [--method paper|improved|exhaustive] [--symmetry N]
+
+Several examples of the product make a composite template: repeat the set, each --substrate followed by
+its own --stage scans (`--substrate A0 --stage A1 --stage A2 --substrate B0 --stage B1 --stage B2`). With
+one --substrate, every --stage belongs to it wherever it stands.
     appliance plan PRODUCT --scan NEW.npz [--store DIR] --json [--method paper|improved|exhaustive]
 
 `plan --json` prints one JSON object on stdout:
@@ -21,6 +25,7 @@ from pathlib import Path
 from appliance.errors import ApplianceError
 from appliance.matching.api import METHODS
 from appliance.scanfile import read_scan
+from appliance.teaching.composite import composite
 from appliance.teaching.planner import plan
 from appliance.teaching.store import TemplateStore, check_label
 from appliance.teaching.teach import teach
@@ -28,6 +33,41 @@ from appliance.teaching.teach import teach
 
 class UsageError(ApplianceError):
     """A command-line argument is wrong in a way argparse cannot see."""
+
+
+class _Ordered(argparse.Action):
+    """Appends like action="append" and also records (option, value) in order, to group examples."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        items = list(getattr(namespace, self.dest, None) or [])
+        items.append(values)
+        setattr(namespace, self.dest, items)
+        order = list(getattr(namespace, "example_order", None) or [])
+        order.append((self.dest, values))
+        namespace.example_order = order
+
+
+def examples_from(args: argparse.Namespace) -> list[tuple[Path, list[Path]]]:
+    """(substrate, stages) per taught example, from the order of --substrate and --stage."""
+    if len(args.substrate) == 1:
+        return [(args.substrate[0], list(args.stage))]
+    groups: list[tuple[Path, list[Path]]] = []
+    for dest, value in args.example_order:
+        if dest == "substrate":
+            groups.append((value, []))
+        elif not groups:
+            raise UsageError(f"--stage {value} comes before any --substrate: with several examples, give "
+                             f"each --substrate followed by its own --stage scans")
+        else:
+            groups[-1][1].append(value)
+    counts = [len(g[1]) for g in groups]
+    for sub, stages in groups:
+        if not stages:
+            raise UsageError(f"--substrate {sub} has no --stage scans after it")
+    if len(set(counts)) != 1:
+        raise UsageError(f"the examples have different numbers of stages ({', '.join(map(str, counts))}): "
+                         f"each must add the same components in the same order")
+    return groups
 
 
 def _store(args: argparse.Namespace) -> TemplateStore:
@@ -38,17 +78,24 @@ def run_teach(args: argparse.Namespace) -> int:
     product = check_label(args.product)
     if args.symmetry is not None and args.symmetry < 0:
         raise UsageError(f"--symmetry must be >= 0 (0 circular, 1 unique, 2 two-fold), got {args.symmetry}")
-    substrate = read_scan(args.substrate)
-    stages = [read_scan(p) for p in args.stage]
+    examples = examples_from(args)
     component = read_scan(args.component)
-    names = {"substrate": str(args.substrate), "stages": [str(p) for p in args.stage],
-             "component": str(args.component)}
-    template = teach(product, substrate, stages, component, method=args.method, symmetry=args.symmetry,
-                     names=names)
+    templates = []
+    for sub_path, stage_paths in examples:
+        substrate = read_scan(sub_path)
+        stages = [read_scan(p) for p in stage_paths]
+        names = {"substrate": str(sub_path), "stages": [str(p) for p in stage_paths],
+                 "component": str(args.component)}
+        templates.append(teach(product, substrate, stages, component, method=args.method,
+                               symmetry=args.symmetry, names=names))
+    template = composite(templates)
     path = _store(args).save(template)
     c = template.component
-    print(f"taught {product}: {len(template.stages)} stage(s), component {c.area_mm2:.0f} mm^2, "
-          f"symmetry {c.symmetry}, method {template.method} -> {path}")
+    print(f"taught {product}: {len(template.stages)} stage(s) from {len(templates)} example(s), component "
+          f"{c.area_mm2:.0f} mm^2, symmetry {c.symmetry}, method {template.method} -> {path}")
+    spread = template.source.get("composite", {}).get("spread_mm")
+    if spread:
+        print(f"  examples agree to {', '.join(f'{v:.2f}' for v in spread)} mm (rms spread per stage)")
     for k, st in enumerate(template.stages, 1):
         print(f"  stage {k}: x {st.x_mm:.2f} mm, y {st.y_mm:.2f} mm, theta {st.theta_deg:.2f} deg "
               f"(substrate frame), residual {st.residual_frac:.3f}")
@@ -78,8 +125,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description="Teach PRODUCT from a bare-substrate scan, one scan after each "
                                           "component was added by hand, and one component scan.")
     t.add_argument("product", metavar="PRODUCT", help="product label: 1-64 of A-Z a-z 0-9 _ . -")
-    t.add_argument("--substrate", required=True, type=Path, metavar="SUB.npz", help="the bare substrate")
-    t.add_argument("--stage", required=True, type=Path, action="append", metavar="S.npz",
+    t.add_argument("--substrate", required=True, type=Path, action=_Ordered, metavar="SUB.npz",
+                   help="the bare substrate (repeat, each followed by its stages, for a composite template)")
+    t.add_argument("--stage", required=True, type=Path, action=_Ordered, metavar="S.npz",
                    help="the substrate after the next component was added (repeat, in order)")
     t.add_argument("--component", required=True, type=Path, metavar="COMP.npz",
                    help="one component lying as the dispenser presents it")

@@ -97,3 +97,21 @@ def test_unlike_substrate_is_refused():
     small = _scan(Substrate(half_u_mm=20.0, half_v_mm=20.0), TAUGHT_POSE, seed=2)
     with pytest.raises(MorphError, match=r"area is 0\.1"):
         _morph(taught, small)
+
+
+def test_rotation_and_shift_only_when_scaling_is_off():
+    sub = Substrate(seed=3)
+    taught = _scan(sub, TAUGHT_POSE, seed=1)
+    pose = Pose(92.0, 110.0, 30.0)  # a bare near-square slice: loaded within 45 degrees of the taught one
+    rigid = _morph(taught, _scan(sub, pose, seed=2), allow_scale=False)
+    assert (rigid.scale_x, rigid.scale_y) == (1.0, 1.0)
+    assert _max_err(rigid.taught_to_new, _truth(pose, (1.0, 1.0))) < 0.25
+    bigger = _morph(taught, _scan(sub, pose, (1.06, 1.06), seed=3), allow_scale=False)
+    assert (bigger.scale_x, bigger.scale_y) == (1.0, 1.0)
+    # Unscaled, the taught centre still lands on the new centre (up to 6 % of the few mm between the slice's
+    # pose origin and its footprint centroid); points further out fall short by 6 %.
+    centre = bigger.taught_to_new.apply([100.0, 100.0])
+    np.testing.assert_allclose(centre, [pose.x_mm, pose.y_mm], atol=0.6)
+    corner = np.array([130.0, 130.0])
+    short = np.linalg.norm(bigger.taught_to_new.apply(corner) - _truth(pose, (1.06, 1.06)).apply(corner))
+    assert 1.5 < short < 6.0  # about 6 % of the ~42 mm from the centre, plus the unscaled fit's compromise

@@ -149,8 +149,14 @@ def _pattern_search(level: _Level, p0: np.ndarray, c_t: np.ndarray, c_n: np.ndar
 
 
 def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.ndarray, new_fp: np.ndarray,
-                    pitch_mm: float, *, what: str = "new substrate") -> Morph:
-    """Map the taught substrate (heights + footprint, system frame) onto a new one (same pitch)."""
+                    pitch_mm: float, *, allow_scale: bool = True, what: str = "new substrate") -> Morph:
+    """Map the taught substrate (heights + footprint, system frame) onto a new one (same pitch).
+
+    ``allow_scale=False`` fits rotation and shift only (the product profile's morph_substrate = false):
+    for rigid substrates, or to keep the taught spacing whatever the new item's size.
+    """
+    # Scale parameters (sx, sy, axis) are frozen by giving them no step.
+    free = np.array([1, 1, 1, 1, 1, 1] if allow_scale else [1, 0, 0, 1, 1, 0], dtype=np.float64)
     margin = round(CROP_MARGIN_MM / pitch_mm)
     rt, ct = bbox_slices(taught_fp, margin)
     rn, cn = bbox_slices(new_fp, margin)
@@ -173,8 +179,8 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     for theta in np.arange(0.0, 360.0, COARSE_STEP_DEG):
         r = rotation_matrix(float(theta))
         m = r.T @ cov_n @ r
-        sx = float(np.clip(math.sqrt(m[0, 0] / cov_t[0, 0]), lo, hi))
-        sy = float(np.clip(math.sqrt(m[1, 1] / cov_t[1, 1]), lo, hi))
+        sx = float(np.clip(math.sqrt(m[0, 0] / cov_t[0, 0]), lo, hi)) if allow_scale else 1.0
+        sy = float(np.clip(math.sqrt(m[1, 1] / cov_t[1, 1]), lo, hi)) if allow_scale else 1.0
         p = np.array([float(theta), sx, sy, 0.0, 0.0, 0.0])
         scored.append((coarse.cost(_params_to_affine(p, c_t, c_n)), p))
     scored.sort(key=lambda s: s[0])
@@ -188,7 +194,7 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     medium = _Level(tfp, nfp, th, nh, pitch_mm, MEDIUM_PITCH_MM)
     refined = []
     for p in picked:
-        q, cost = _pattern_search(medium, p, c_t, c_n, INITIAL_STEPS, MEDIUM_STEPS,
+        q, cost = _pattern_search(medium, p, c_t, c_n, free * INITIAL_STEPS, MEDIUM_STEPS,
                                   MAX_EVALUATIONS // (2 * N_CANDIDATES))
         refined.append((cost, q))
     refined.sort(key=lambda s: s[0])
@@ -204,7 +210,7 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     p0 = ties[0][2]
 
     fine = _Level(tfp, nfp, th, nh, pitch_mm, pitch_mm)
-    p, _ = _pattern_search(fine, p0, c_t, c_n, FINE_STEPS, FINAL_STEPS, MAX_EVALUATIONS // 2)
+    p, _ = _pattern_search(fine, p0, c_t, c_n, free * FINE_STEPS, FINAL_STEPS, MAX_EVALUATIONS // 2)
     t_crop = _params_to_affine(p, c_t, c_n)
     iou = fine.iou(t_crop)
     ncc = fine.height_ncc(t_crop)

@@ -77,10 +77,11 @@ class Plan:
 
 
 def plan(template: Template, new_scan: Scan, *, method: str | None = None, symmetry: int | None = None,
-         what: str = "new scan") -> Plan:
+         morph_scale: bool = True, what: str = "new scan") -> Plan:
     """Placements for every taught stage on the substrate in ``new_scan`` (see module doc for frames).
 
-    ``method``: the search (default: the template's); ``symmetry``: override of the learned order.
+    ``method``: the search (default: the template's); ``symmetry``: override of the learned order;
+    ``morph_scale``: scale the template to the new substrate (False: rotation and shift only).
     """
     method = method or template.method
     if method not in METHODS:
@@ -88,7 +89,8 @@ def plan(template: Template, new_scan: Scan, *, method: str | None = None, symme
     pitch = template.pitch_mm
     new = to_system(new_scan, pitch, what)
     new_fp = substrate_footprint(new, pitch, what=what)
-    morph = morph_substrate(template.substrate_mm, template.substrate_mask, new, new_fp, pitch, what=what)
+    morph = morph_substrate(template.substrate_mm, template.substrate_mask, new, new_fp, pitch,
+                            allow_scale=morph_scale, what=what)
     t = morph.taught_to_new
     model = template.component.model(symmetry)
     placements = []

@@ -1,0 +1,1 @@
+# The appliance daemon: supervisor, systemd notification, devices and the assembly service.

@@ -224,7 +224,8 @@ class RobotLink(Robot):
         self._last_rx_s = self.clock()
         rx = asyncio.get_running_loop().create_task(self._read_loop(reader), name="robot-link-reader")
         try:
-            fields = await asyncio.wait_for(self._ping(), self.HANDSHAKE_TIMEOUT_S)
+            async with asyncio.timeout(self.HANDSHAKE_TIMEOUT_S):
+                fields = await self._ping()
             self._on_handshake(fields)
         except (TimeoutError, _LinkLost, KeyError, ValueError) as exc:
             rx.cancel()
@@ -240,7 +241,8 @@ class RobotLink(Robot):
         if writer is not None:
             writer.close()
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(writer.wait_closed(), 1.0)
+                async with asyncio.timeout(1.0):
+                    await writer.wait_closed()
 
     def _on_handshake(self, fields: dict[str, str]) -> None:
         boot, last = fields["boot"], int(fields["last"])
@@ -470,8 +472,10 @@ class RobotLink(Robot):
                 await self._transmit(self._backlog.popleft())
             due = min((r.due_s for r in self._inflight.values()), default=math.inf)
             timeout = None if due == math.inf else max(0.0, due - self.clock())
+            # asyncio.timeout, not wait_for: 3.11's wait_for can swallow a cancel that races its timeout
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), timeout)
+                async with asyncio.timeout(timeout):
+                    await self._wake.wait()
 
     async def _transmit(self, req: _Request) -> None:
         now = self.clock()

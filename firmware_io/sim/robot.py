@@ -87,8 +87,8 @@ class RobotMount:
 class SupplyStation:
     """Where the dispenser presents components (robot frame) and how much that varies (1 sigma)."""
 
-    x_mm: float = 150.0
-    y_mm: float = -420.0
+    x_mm: float = 250.0  # beside the belt (which covers robot y 300..600 in the default mount)
+    y_mm: float = 120.0
     theta_deg: float = 0.0
     sigma_xy_mm: float = 1.5
     sigma_theta_deg: float = 2.0
@@ -585,9 +585,7 @@ class SimRobot:
         if self.held is not None:
             raise _Failed("HOLDING")
         s = self.supply
-        here = self.pose_now()
-        await self._go(Pose(here.x_mm, here.y_mm, Z_TRAVEL_MM, here.theta_deg))
-        await self._go(Pose(s.x_mm, s.y_mm, Z_TRAVEL_MM, s.theta_deg))
+        await self._go(Pose(s.x_mm, s.y_mm, Z_TRAVEL_MM, s.theta_deg))  # z rises during the swing
         await self._go(Pose(s.x_mm, s.y_mm, Z_PICK_MM, s.theta_deg))
         self.vacuum = False
         await self._dwell(VACUUM_SETTLE_S)

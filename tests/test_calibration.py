@@ -1,0 +1,177 @@
+# Calibration: the fit recovers known transforms from noisy points, refuses degenerate sets; strict file.
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from appliance.calibration import Calibration, CalibrationError, CalibrationStore, fit, umeyama
+from appliance.calibration.store import KIND, read_calibration_file
+from appliance.frames import Frames
+
+TPM = 40.0
+
+
+def _rot(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, -s], [s, c]])
+
+
+def _targets(n: int, rng: np.random.Generator) -> np.ndarray:
+    return np.column_stack([rng.uniform(120, 450, n), rng.uniform(40, 220, n)])
+
+
+@pytest.mark.parametrize("rot_deg, reflect, scale_u", [(0.0, True, 1.0), (180.0, True, 1.012),
+                                                         (63.0, False, 0.995), (-150.0, False, 1.0)])
+def test_fit_recovers_a_known_transform_from_noisy_points(rot_deg, reflect, scale_u):
+    rng = np.random.default_rng(int(rot_deg) % 101)
+    a_true = _rot(rot_deg) @ (np.diag([1.0, -1.0]) if reflect else np.eye(2)) @ np.diag([scale_u, 1.0])
+    t_true = np.array([-700.0, 575.0])
+    uv = _targets(12, rng)
+    noise_mm = 0.2
+    xy = uv @ a_true.T + t_true + rng.normal(0.0, noise_mm, uv.shape)
+    cal = fit(uv, xy, ticks_per_mm=TPM)
+    assert cal.model == "affine" and cal.n_targets == 12 and cal.dof == 18
+    f = cal.frames
+    np.testing.assert_allclose(f.matrix, a_true, atol=0.005)
+    np.testing.assert_allclose(f.translation, t_true, atol=1.5)
+    # The transform is good where it matters: inside the target area, well under a millimetre.
+    probe = _targets(50, np.random.default_rng(9))
+    got = np.column_stack(f.conveyor_to_robot(probe[:, 0], probe[:, 1]))
+    assert np.abs(got - (probe @ a_true.T + t_true)).max() < 0.45
+    assert 0.5 * noise_mm < cal.rms_mm < 1.5 * noise_mm and cal.max_mm >= cal.rms_mm
+    assert cal.rigid.reflected == reflect
+    assert (cal.rigid.rotation_deg - rot_deg + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=0.2)
+    assert f.corrected_ticks_per_mm == pytest.approx(TPM / scale_u, rel=0.003)
+    summary = cal.summary()
+    assert summary["targets"] == 12 and len(summary["residuals_mm"]) == 12
+
+
+def test_similarity_model_and_umeyama_with_reflection():
+    rng = np.random.default_rng(4)
+    uv = _targets(5, rng)
+    q_true = _rot(30.0) @ np.diag([1.0, -1.0])
+    xy = uv @ (1.001 * q_true).T + np.array([10.0, -20.0])
+    q, s, t = umeyama(uv, xy)
+    np.testing.assert_allclose(q, q_true, atol=1e-9)
+    assert s == pytest.approx(1.001) and np.allclose(t, [10.0, -20.0])
+    # Without reflection Umeyama cannot fit a mirrored set: the residual shows it.
+    q2, s2, t2 = umeyama(uv, xy, allow_reflection=False)
+    assert np.linalg.det(q2) > 0 and np.abs(uv @ (s2 * q2).T + t2 - xy).max() > 10.0
+    cal = fit(uv, xy, ticks_per_mm=TPM, model="similarity")
+    assert cal.rigid.reflected and cal.rigid.rotation_deg == pytest.approx(30.0)
+    assert cal.max_mm < 1e-9 and cal.dof == 6
+    tri = np.array([[150.0, 50.0], [400.0, 80.0], [260.0, 210.0]])
+    three = fit(tri, tri @ q_true.T, ticks_per_mm=TPM)
+    assert three.model == "similarity"  # 3 targets: an affine fit would be exact and say nothing
+
+
+def test_degenerate_and_bad_target_sets_are_refused():
+    rng = np.random.default_rng(5)
+    uv = _targets(6, rng)
+    xy = uv @ np.diag([1.0, -1.0]).T
+    with pytest.raises(CalibrationError, match="2 target"):
+        fit(uv[:2], xy[:2], ticks_per_mm=TPM)
+    line = np.column_stack([np.linspace(100, 400, 5), 100.0 + np.linspace(0, 3, 5)])
+    with pytest.raises(CalibrationError, match="on a line"):
+        fit(line, line, ticks_per_mm=TPM)
+    with pytest.raises(CalibrationError, match="6 measured points for 5"):
+        fit(uv, xy[:5], ticks_per_mm=TPM)
+    bad = uv.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(CalibrationError, match=r"target\(s\) \[3\]"):
+        fit(bad, xy, ticks_per_mm=TPM)
+    with pytest.raises(CalibrationError, match="unknown model"):
+        fit(uv, xy, ticks_per_mm=TPM, model="projective")
+
+
+def test_check_names_the_worst_target():
+    rng = np.random.default_rng(6)
+    uv = _targets(8, rng)
+    xy = uv @ np.diag([1.0, -1.0]).T + 5.0
+    xy[4] += (8.0, -6.0)  # one target was knocked
+    cal = fit(uv, xy, ticks_per_mm=TPM)
+    with pytest.raises(CalibrationError, match="target 5 is"):
+        cal.check(max_residual_mm=1.0)
+    cal.check(max_residual_mm=10.0)
+
+
+# ---- the file ------------------------------------------------------------------------------------------
+
+def _cal() -> Calibration:
+    rng = np.random.default_rng(7)
+    uv = _targets(6, rng)
+    xy = uv @ (_rot(180.0) @ np.diag([1.0, -1.0])).T + (-700.0, 575.0) + rng.normal(0, 0.1, uv.shape)
+    return fit(uv, xy, ticks_per_mm=TPM, source={"note": "synthetic", "seed": np.int64(7)})
+
+
+def test_store_round_trip_keeps_previous(tmp_path):
+    store = CalibrationStore(tmp_path)
+    assert not store.exists()
+    with pytest.raises(CalibrationError, match="no calibration stored"):
+        store.load()
+    first = _cal()
+    store.save(first)
+    back = store.load()
+    assert back.frames == first.frames and back.residuals_mm == first.residuals_mm
+    assert back.rigid == first.rigid and back.source == {"note": "synthetic", "seed": 7}
+    second = fit(np.array(first.conveyor_uv_mm), np.array(first.robot_xy_mm) + 1.0, ticks_per_mm=TPM)
+    store.save(second)
+    assert store.load().frames == second.frames
+    assert store.load(previous=True).frames == first.frames
+
+
+def _damage(path, change) -> None:
+    doc = json.loads(path.read_text())
+    change(doc)
+    path.write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("change, problem", [
+    (lambda d: d.update(kind="appliance-template"), "not a calibration file"),
+    (lambda d: d.update(format_version=99), "newer than"),
+    (lambda d: d["calibration"].update(rms_mm=0.001), "checksum mismatch"),
+    (lambda d: d["calibration"].pop("dof"), "lacks dof"),
+    (lambda d: d["calibration"].update(extra=1), "unknown key"),
+    (lambda d: d.pop("checksum"), "lacks checksum"),
+])
+def test_strict_loading_names_file_and_problem(tmp_path, change, problem):
+    store = CalibrationStore(tmp_path)
+    store.save(_cal())
+    _damage(store.path, change)
+    with pytest.raises(CalibrationError, match=problem) as info:
+        store.load()
+    assert str(store.path) in str(info.value)
+
+
+def test_loading_refuses_garbage_and_bad_values_even_with_a_fresh_checksum(tmp_path):
+    p = tmp_path / "calibration.json"
+    p.write_bytes(b"\x00\xffnot json")
+    with pytest.raises(CalibrationError, match=r"cannot read|not JSON"):
+        read_calibration_file(p)
+    p.write_text("[1, 2]")
+    with pytest.raises(CalibrationError, match="must be an object"):
+        read_calibration_file(p)
+    # A singular matrix with a recomputed checksum: the checksum is right, the content is not.
+    import hashlib
+
+    from appliance.calibration.store import _canonical, to_json
+    doc = to_json(_cal())
+    doc["calibration"]["frames"]["a"] = [[1.0, 2.0], [2.0, 4.0]]
+    doc["checksum"] = hashlib.sha256(_canonical(doc["calibration"])).hexdigest()
+    p.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationError, match="singular"):
+        read_calibration_file(p)
+    assert doc["kind"] == KIND
+
+
+def test_frames_from_the_stored_calibration_map_points_like_the_fit(tmp_path):
+    cal = _cal()
+    CalibrationStore(tmp_path).save(cal)
+    f: Frames = CalibrationStore(tmp_path).load().frames
+    uv = np.array(cal.conveyor_uv_mm)
+    got = np.column_stack(f.conveyor_to_robot(uv[:, 0], uv[:, 1]))
+    err = np.linalg.norm(got - np.array(cal.robot_xy_mm), axis=1)
+    np.testing.assert_allclose(err, cal.residuals_mm, atol=1e-9)

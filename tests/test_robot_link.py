@@ -298,6 +298,17 @@ async def test_seq_starts_after_what_the_controller_remembers(peer_link):
 
 
 @pytest.mark.asyncio
+async def test_close_right_after_a_result_returns(peer_link):
+    # close() once hung in robot_bench: 3.11's wait_for (then used in the sender) can swallow a cancel that
+    # comes with the wake-up. This drives the close path at several timings; it did not reproduce the race.
+    for run_s in (0.0, 0.001, 0.005, 0.01, 0.02) * 4:
+        link = await peer_link(ScriptedPeer(run_s=run_s))
+        await link.move(1, 2, 3, 4)
+        await link.submit(Move(1, 2, 3, 4)).result()
+        await asyncio.wait_for(link.close(), 1.0)
+
+
+@pytest.mark.asyncio
 async def test_open_failures_are_device_init_errors(peer_link, monkeypatch, tmp_path):
     with pytest.raises(DeviceInitError, match="cannot open"):
         await FastLink(str(tmp_path / "no-such-tty")).open()

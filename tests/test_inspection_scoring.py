@@ -6,7 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from appliance.inspection.inspect import InspectionError, InspectionTarget, agreement, inspect_assembly
+from appliance.inspection.inspect import (
+    InspectionError,
+    InspectionTarget,
+    agreement,
+    footprints_of,
+    inspect_assembly,
+)
 from appliance.inspection.table1 import STATUS_MISSING, ScoreResult, ScoringError
 from appliance.scanfile import Scan
 from appliance.teaching.component import learn_component
@@ -201,3 +207,52 @@ def test_bad_inputs_are_refused(disc_model):
     empty = Scan(np.zeros((50, 50), np.float32), PITCH, PITCH, {"frame": "system", "repaired": True})
     with pytest.raises(InspectionError, match="register"):
         inspect_assembly(after, empty, p.plan_targets(), disc_model)
+
+
+def test_earlier_components_given_as_neighbours_chained_from_the_previous_inspection(disc_model):
+    rng = np.random.default_rng(5)
+    world = World(Belt(0.0))
+    bread = world.place(items.bread_slice(rng, artificial=True), *BREAD_POSE)
+    bare = scan_of(world, 11)
+    cuke_pose = (*on_bread(15.0, 0.0), 0.0)
+    cuke = world.place(DISC, *cuke_pose)
+    with_cuke = scan_of(world, 12)
+    # stage A's inspection: its after scan is stage B's before scan
+    prev = inspect_assembly(with_cuke, bare, [InspectionTarget(*to_scan_frame(*cuke_pose[:2]), 0.0)],
+                            disc_model)
+    assert prev.results[0].score == 8
+    neighbours = footprints_of(prev.found, disc_model, prev.after_shape)
+    # a sausage across the belt (minor axis towards the cucumber), its target 0.5 mm from the cucumber's
+    # rim, placed 2.5 mm towards it
+    th = BREAD_POSE[2] + 90.0
+    target = TargetPose(*on_bread(15.0 - 30.5, 0.0), th)
+    sausage = world.place(SAUSAGE, *on_bread(15.0 - 28.0, 0.0), th)
+    truth = score_assembly(world, bread, [ComponentOutcome(sausage, target)], neighbours=[cuke]).results[0]
+    after = scan_of(world, 13)
+    plan = [InspectionTarget(*to_scan_frame(target.x_b_mm, target.y_b_mm), th)]
+    model = learned(SAUSAGE)
+    res = inspect_assembly(after, with_cuke, plan, model, neighbours=neighbours)
+    assert truth.score == 6 and "small overlap" in truth.reasons[0]
+    assert res.results[0].score == 6, res.results[0].reasons
+    blind = inspect_assembly(after, with_cuke, plan, model)
+    assert blind.results[0].score == 7          # without them the cucumber is only substrate
+    with pytest.raises(InspectionError, match="neighbours"):
+        inspect_assembly(after, with_cuke, plan, model, neighbours=[np.zeros((3, 3), bool)])
+
+
+@pytest.mark.parametrize(("turn_deg", "expected"), [(0.0, 8), (10.0, 6), (180.0, 5)])
+def test_unique_chicken_on_a_flat_bed_in_a_container(turn_deg, expected):
+    rng = np.random.default_rng(6)
+    world = World(Belt(0.0))
+    bed = world.place(items.lettuce_container(rng, artificial=True), 100.0, 0.0, 10.0)
+    before = scan_of(world, 21)
+    chicken = items.chicken_diagonal(rng, artificial=True)
+    target = TargetPose(95.0, 20.0, 40.0)
+    placed = world.place(chicken, target.x_b_mm, target.y_b_mm, target.theta_deg + turn_deg)
+    truth = score_assembly(world, bed, [ComponentOutcome(placed, target)]).results[0]
+    res = inspect_assembly(scan_of(world, 22), before,
+                           [InspectionTarget(*to_scan_frame(target.x_b_mm, target.y_b_mm), target.theta_deg)],
+                           learned(chicken))
+    assert truth.score == expected
+    assert res.results[0].score == expected, res.results[0].reasons
+    assert res.results[0].rot_err_deg == pytest.approx(turn_deg, abs=1.5)

@@ -10,6 +10,7 @@ from appliance.inspection.table1 import STATUS_DROPPED, ScoringError
 from firmware_io.sim import items
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.tools.scoring import (
+    DROPPED,
     ComponentOutcome,
     TargetPose,
     score_assembly,
@@ -149,15 +150,16 @@ def test_natural_shape_variation_is_not_an_error():
 
 def test_dropped_components_score_0_and_are_counted():
     world, bread, disc, targets = setup()
-    placed = place_all(world, disc, targets[:2], [(0, 0), (0, 0)])
+    placed = place_all(world, disc, [targets[0], targets[2]], [(0, 0), (0, 0)])
     a = score_assembly(world, bread, [ComponentOutcome(placed[0], targets[0]),
                                       ComponentOutcome(None, targets[1], "gripper lost it"),
+                                      ComponentOutcome(DROPPED, targets[1]),
                                       ComponentOutcome(placed[1], targets[2])])
-    assert a.results[1].score == 0 and a.results[1].status == STATUS_DROPPED
-    assert a.summary.dropped == 1 and a.summary.counts[0] == 1
-    assert a.results[0].score == 8
+    assert [r.status for r in a.results[1:3]] == [STATUS_DROPPED] * 2
+    assert a.summary.dropped == 2 and a.summary.counts[0] == 2
+    assert a.results[0].score == 8 and a.results[3].score == 8
     js = a.to_json()
-    assert len(js["components"]) == 3 and js["summary"]["scores"][0] == 1
+    assert len(js["components"]) == 4 and js["summary"]["scores"][0] == 2
 
 
 def test_truth_errors_and_bad_input():

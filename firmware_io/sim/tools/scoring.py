@@ -36,6 +36,8 @@ from firmware_io.sim.world import PlacedItem, World
 
 # 0.25 mm: a 1 % detection limit on a 35 mm disc is ~150 pixels, so rasterisation never decides a score.
 TRUTH_PITCH_MM = 0.25
+# What a caller may pass instead of a PlacedItem for a component the gripper lost (None works too).
+DROPPED = "dropped"
 # Around the union of component and target: the rules never look further, and neighbours only matter there.
 WINDOW_MARGIN_MM = 2.0
 
@@ -59,7 +61,7 @@ class TargetPose:
 class ComponentOutcome:
     """One component of an assembly: where it ended up (None = dropped by the gripper) and its target."""
 
-    placed: PlacedItem | None
+    placed: PlacedItem | str | None     # None or DROPPED: lost by the gripper
     target: TargetPose
     name: str = ""
 
@@ -95,16 +97,16 @@ def _boxes_meet(a, b) -> bool:
     return a[0] <= b[1] and b[0] <= a[1] and a[2] <= b[3] and b[2] <= a[3]
 
 
-def score_placed(world: World, placed: PlacedItem | None, target: TargetPose,
+def score_placed(world: World, placed: PlacedItem | str | None, target: TargetPose,
                  substrate: PlacedItem | Sequence[PlacedItem], others: Sequence[PlacedItem] = (), *,
                  pitch_mm: float = TRUTH_PITCH_MM, thresholds: Table1Thresholds = DEFAULT_THRESHOLDS,
                  ) -> ScoreResult:
-    """Score one component from the truth. ``placed`` None: dropped by the gripper (0).
+    """Score one component from the truth. ``placed`` None or "dropped": lost by the gripper (0).
 
     substrate: the item (or items, taken together) the component must lie on; others: the other components
     it must not overlap (the rest of this assembly, and earlier components such as product B's cucumbers).
     """
-    if placed is None:
+    if placed is None or placed == DROPPED:
         return ScoreResult.dropped()
     if not isinstance(placed, PlacedItem):
         raise ScoringError(f"truth scoring: placed must be a PlacedItem or None, got {type(placed).__name__}")
@@ -138,10 +140,10 @@ def score_assembly(world: World, substrate: PlacedItem | Sequence[PlacedItem],
                    ) -> AssemblyScore:
     """Score every component of one product; each is judged against the other placed components and the
     ``neighbours`` (components already on the substrate before this assembly stage)."""
-    placed_all = [c.placed for c in components if c.placed is not None]
+    placed_all = [c.placed for c in components if isinstance(c.placed, PlacedItem)]
     results = []
     for c in components:
-        others = [p for p in placed_all if c.placed is None or p.id != c.placed.id] + list(neighbours)
+        others = [p for p in placed_all if p is not c.placed] + list(neighbours)
         results.append(score_placed(world, c.placed, c.target, substrate, others, pitch_mm=pitch_mm,
                                     thresholds=thresholds))
     return AssemblyScore(results, summarise(results))

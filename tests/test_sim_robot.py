@@ -464,3 +464,28 @@ async def test_vanish_reappear_and_power_cycle(sim, port):
         assert fields["boot"] != boot and fields["homed"] == "0" and fields["last"] == "-1"
     finally:
         port2.close()
+
+
+@pytest.mark.asyncio
+async def test_ack_time_ahead_estimates_the_queue(tmp_path):
+    robot = SimRobot(_world(), cucumber_slice, speed_factor=4.0, link_dir=tmp_path)
+    await robot.start()
+    port = RawPort(robot.port_path)
+    try:
+        await _home(port, 0)
+        frames = [P.Frame(1, "PICK"), P.Frame(2, "MOVE", ("400", "-300", "80", "0")),
+                  P.Frame(3, "MOVE", ("400", "300", "80", "90"))]
+        t0 = time.time()
+        os.write(port.fd, b"".join(P.encode(f) for f in frames))
+        acks = {}
+        while len(acks) < 3:
+            f = await port.next()
+            if f.verb == "ACK":
+                acks[f.seq] = int(f.args[1]) / 1000.0
+        await port.until(3, ("DONE",), timeout_s=5.0)
+        actual_s = time.time() - t0
+        assert acks[1] < acks[2] < acks[3]
+        assert acks[3] == pytest.approx(actual_s, rel=0.3), (acks, actual_s)
+    finally:
+        port.close()
+        await robot.close()

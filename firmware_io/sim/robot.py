@@ -197,6 +197,7 @@ class SimRobot:
         self._queue: deque[_Entry] = deque()
         self._running: _Entry | None = None
         self._running_end_s = 0.0
+        self._plan_end = HOME_JOINTS  # where the last queued command is expected to leave the arm
         self._memory: OrderedDict[int, _Entry] = OrderedDict()
         self._newest_seq: int | None = None
         self._wake = asyncio.Event()
@@ -486,20 +487,41 @@ class SimRobot:
         await asyncio.sleep(seconds / self.speed_factor)
 
     def _estimate_s(self, frame: P.Frame) -> float:
-        """Rough duration, for ACK's ahead_ms (joint moves from the current pose, tracking ignored)."""
+        """Duration of `frame` queued behind the others, for ACK's ahead_ms: joint moves chained from where
+        the previous queued command will leave the arm (tracking approximated by the belt speed now)."""
+        start = self._plan_end if (self._queue or self._running is not None) else self._joints
         try:
-            here = self._joints
-            if frame.verb == "MOVE":
-                x, y, z, th = P.parse_nums(frame, 4)
-                return JointMove.plan(self.geom, here, inverse(self.geom, Pose(x, y, z, th), here), 0.0,
-                                      self.speed_factor).duration_s
-            if frame.verb in ("PICK", "PLACE_TRACK"):
-                return (1.2 + VACUUM_SETTLE_S) / self.speed_factor
-            if frame.verb == "HOME":
-                return JointMove.plan(self.geom, here, HOME_JOINTS, 0.0, self.speed_factor).duration_s
+            duration_s, self._plan_end = self._estimate(frame, start)
         except (ReachError, RobotFrameError):
-            return 0.0
-        return 0.05 / self.speed_factor
+            return 0.0  # it will fail at once
+        return duration_s / self.speed_factor
+
+    def _estimate(self, frame: P.Frame, start: Joints) -> tuple[float, Joints]:
+        geom = self.geom
+
+        def t(a: Joints, b: Joints) -> float:
+            return JointMove.plan(geom, a, b, 0.0).duration_s
+
+        if frame.verb == "MOVE":
+            end = inverse(geom, Pose(*P.parse_nums(frame, 4)), start)
+            return t(start, end), end
+        if frame.verb == "HOME":
+            top = Joints(start.q1_deg, start.q2_deg, HOME_JOINTS.z_mm, start.q4_deg)
+            return t(start, top) + t(top, HOME_JOINTS), HOME_JOINTS
+        if frame.verb == "PICK":
+            s = self.supply
+            above = inverse(geom, Pose(s.x_mm, s.y_mm, Z_TRAVEL_MM, s.theta_deg), start)
+            low = inverse(geom, Pose(s.x_mm, s.y_mm, Z_PICK_MM, s.theta_deg), above)
+            return t(start, above) + 2 * t(above, low) + VACUUM_SETTLE_S, above
+        if frame.verb == "PLACE_TRACK":
+            x, y, th, count = P.parse_nums(frame, 4)
+            now = self.clock()
+            ahead_counts = float(self.world.belt.speed_mm_s(now)) * self.encoder_ticks_per_mm
+            pose = Pose(x, y, Z_PLACE_MM + Z_APPROACH_MM, th)
+            end = inverse(geom, self._track_target(pose, round(count), round(self.encoder_count(now)
+                                                                                + ahead_counts)), start)
+            return t(start, end) + 2 * _z_time_s(geom, Z_APPROACH_MM) + VACUUM_RELEASE_S, end
+        return 0.05, start
 
     # ---- execution -----------------------------------------------------------------------------------------
 

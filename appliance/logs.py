@@ -8,6 +8,20 @@ import sys
 import structlog
 
 
+class _CurrentStream:
+    """Writes to whatever sys.stdout/sys.stderr is at the time of writing (they get replaced by test
+    harnesses and redirections after configuration)."""
+
+    def __init__(self, name: str) -> None:
+        self._name = name
+
+    def write(self, text: str) -> int:
+        return getattr(sys, self._name).write(text)
+
+    def flush(self) -> None:
+        getattr(sys, self._name).flush()
+
+
 def configure(*, json_stdout: bool = False, level: int = logging.INFO) -> None:
     """Configure structlog once per process (calling again replaces the configuration)."""
     processors: list = [
@@ -17,10 +31,10 @@ def configure(*, json_stdout: bool = False, level: int = logging.INFO) -> None:
     ]
     if json_stdout:
         processors += [structlog.processors.format_exc_info, structlog.processors.JSONRenderer()]
-        stream = sys.stdout
+        stream = _CurrentStream("stdout")
     else:
         processors += [structlog.dev.ConsoleRenderer(colors=False)]
-        stream = sys.stderr
+        stream = _CurrentStream("stderr")
     structlog.configure(
         processors=processors,
         wrapper_class=structlog.make_filtering_bound_logger(level),

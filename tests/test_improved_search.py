@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import math
 import statistics
-import time
 
 import cv2
 import numpy as np
@@ -205,20 +204,6 @@ def test_improved_is_more_accurate_than_the_paper_and_exhaustive_bounds_the_grid
     assert r.method == "exhaustive"
     assert pos <= 0.75 * PITCH_MM
     assert rot <= 1.0
-
-
-def test_default_search_is_fast_enough_for_a_70_px_component():
-    # Generous bound (shared CI machine); the benchmark measures the 5 ms target properly.
-    rng = np.random.default_rng(19)
-    comp, _ = component("disc", 1, rng)
-    api.warm_up()
-    times = []
-    for theta in (-150.0, -50.0, 0.0, 60.0, 170.0):
-        hole = draw("disc", 27.0, 27.0, theta) & ~draw("disc", 40.0, 27.0, 0.0)
-        t0 = time.perf_counter()
-        api.match(comp, hole)
-        times.append(time.perf_counter() - t0)
-    assert statistics.median(times) < 0.05
 
 
 def test_benchmark_runs_and_the_default_meets_the_accuracy_targets_on_a_small_sample(capsys):

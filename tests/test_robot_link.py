@@ -342,6 +342,9 @@ def _count(sim: SimRobot, seq: int) -> int:
 @pytest.mark.asyncio
 async def test_full_cycle_on_the_pty_robot(cell):
     sim, link = cell
+    await link.set_belt(1.5, 39.5)
+    assert (sim.track_dir_deg, sim.track_ticks_per_mm) == (1.5, 39.5)
+    await link.set_belt(0.0, 40.0)
     moved = await link.move(450.0, -100.0, 80.0, 30.0)
     assert moved.pose.x_mm == pytest.approx(450.0) and moved.pose.theta_deg == pytest.approx(30.0)
     picked = await link.pick()

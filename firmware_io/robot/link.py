@@ -198,7 +198,7 @@ class RobotLink(Robot):
                 await self._task
             self._task = None
         await self._close_writer()
-        self._fail_all(DeviceOperationError("robot link closed with the command outstanding"))
+        self._fail_all("robot link closed")
 
     @property
     def connected(self) -> bool:
@@ -283,7 +283,8 @@ class RobotLink(Robot):
                     with contextlib.suppress(BaseException):
                         await t
             self._connected.clear()
-            reason = next(iter(done)).exception() if done else None
+            ended = next(iter(done))
+            reason = None if ended.cancelled() else ended.exception()
             if isinstance(reason, _LinkLost):
                 log.warning("robot_link_lost", reason=str(reason))
             else:
@@ -298,8 +299,7 @@ class RobotLink(Robot):
             await asyncio.sleep(delay_s)
             delay_s = min(delay_s * self.RECONNECT_FACTOR, self.RECONNECT_MAX_S)
             if self._down_since_s is not None and self.clock() - self._down_since_s > self.OUTAGE_LIMIT_S:
-                self._fail_all(DeviceOperationError(f"robot link down for more than {self.OUTAGE_LIMIT_S} s; "
-                                                    "the command may or may not have run"))
+                self._fail_all(f"robot link down for more than {self.OUTAGE_LIMIT_S} s")
             self.reconnect_attempts += 1
             try:
                 rx = await self._connect_once()
@@ -310,9 +310,12 @@ class RobotLink(Robot):
             log.info("robot_link_reconnected", reconnects=self.reconnects)
             return rx
 
-    def _fail_all(self, exc: DeviceOperationError) -> None:
-        for req in [*self._inflight.values(), *self._backlog, *self._priority]:
-            req.fail(exc)
+    def _fail_all(self, why: str) -> None:
+        for req in self._inflight.values():
+            req.fail(DeviceOperationError(f"{why} with {req.frame.verb} seq {req.seq} outstanding: it may or "
+                                          "may not have run"))
+        for req in [*self._backlog, *self._priority]:
+            req.fail(DeviceOperationError(f"{why} before the command was sent: it has not run"))
         self._inflight.clear()
         self._backlog.clear()
         self._priority.clear()

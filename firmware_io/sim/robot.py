@@ -295,6 +295,7 @@ class SimRobot:
 
     def power_cycle(self) -> None:
         """The controller restarts: queue and frame memory lost, new boot id, arm not homed, gripper off."""
+        self._joints, self._move, self._tracking = self.joints_now(), None, None  # it stops where it is
         self._queue.clear()
         self._memory.clear()
         self._newest_seq = None
@@ -558,7 +559,7 @@ class SimRobot:
         verb = frame.verb
         if verb == "BELT":
             self.track_dir_deg, self.track_ticks_per_mm = P.parse_nums(frame, 2)
-            return {}
+            return self._pose_fields()
         if verb == "HOME":
             await self._go_joints(Joints(self._joints.q1_deg, self._joints.q2_deg, HOME_JOINTS.z_mm,
                                          self._joints.q4_deg))

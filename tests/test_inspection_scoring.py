@@ -256,3 +256,15 @@ def test_unique_chicken_on_a_flat_bed_in_a_container(turn_deg, expected):
     assert truth.score == expected
     assert res.results[0].score == expected, res.results[0].reasons
     assert res.results[0].rot_err_deg == pytest.approx(turn_deg, abs=1.5)
+
+
+def test_components_stacked_across_each_other_are_both_found(disc_model):
+    # the second disc lands 17 mm short of its target, a third of it on the first: the rise is 1.7 discs
+    p = Product(DISC, [(-18.5, 0.0, 0.0), (18.5, 0.0, 0.0)])
+    p.place(0)
+    p.place(1, *np.subtract(on_bread(1.5, 0.0), on_bread(18.5, 0.0)))
+    truth = [r.score for r in p.truth()]
+    res = p.inspect(learned_comp=disc_model)
+    assert truth == [8, 4]
+    assert [r.score for r in res.results] == truth, [r.reasons for r in res.results]
+    assert res.results[1].overlap_frac > 0.25

@@ -13,7 +13,8 @@ the learned component (footprint mask at the system pitch, reference point, symm
 2. The difference surface (after - registered before) rose by more than max(MIN_RISE_MM, NOISE_K sigma of
    its noise over the quiet substrate) where a component was added. The rise is opened and closed against
    speckle and outline slivers; blobs smaller than MIN_PART_FRAC of the component's area are crumbs or noise.
-3. Each blob holds round(area / component area) components (at least one). A blob of several touching
+3. Each blob holds floor(area / component area) components (at least one), or one more when the fitted
+   shapes explain the blob clearly better with it (stacked components). A blob of several touching
    components is split by assigning its pixels to the nearest of that many centres, started at the nearest
    targets and moved by a few k-means rounds (so displaced components split where they really touch).
 4. The learned component is matched to each part (appliance.matching), giving its pose; touching
@@ -27,7 +28,7 @@ the learned component (footprint mask at the system pitch, reference point, symm
 Components already on the substrate before this stage (product B's cucumbers) are substrate to the
 difference: overlap with them is only judged when their footprints are given as ``neighbours`` (for example
 ``footprints_of`` the previous stage's inspection, whose after scan is this stage's before scan). Two
-components stacked by more than half their area look like one.
+components stacked by more than half most of their area look like one.
 """
 
 from __future__ import annotations
@@ -72,6 +73,10 @@ from appliance.teaching.template import LearnedComponent
 MIN_PART_FRAC = 0.3
 # Rounds of k-means moving the split centres from the targets to the components that touch.
 SPLIT_ROUNDS = 8
+# A blob larger than a whole number of components by this share of one may hold one more (stacked ones).
+MIN_EXTRA_AREA_FRAC = 0.2
+# ... which is believed when it lowers |blob xor drawn components| by more than this share of a component.
+EXTRA_COMPONENT_COST = 0.15
 # Touching components: rounds of re-splitting by the fitted shapes, until no fit moves by more than
 # GROUP_SETTLED_MM (a degree of turn counted as GROUP_DEG_AS_MM: about what it moves a 40 mm slice's ends).
 GROUP_REFINE_ROUNDS = 4
@@ -262,6 +267,39 @@ def _refine_group(blob: np.ndarray, fits: list[FoundComponent], t_after, model: 
     return fits
 
 
+def _fit_group(blob: np.ndarray, n: int, t_after, model: ComponentModel, method: str, what: str,
+               ) -> list[FoundComponent]:
+    if n == 1:
+        return [_fit(blob, None, t_after, model, method, what)]
+    pitch = model.pitch_mm
+    ii, jj = np.nonzero(blob)
+    pts = np.stack([ii * pitch, jj * pitch], axis=1)
+    near = sorted(t_after, key=lambda t: float(np.min(np.hypot(*(pts - t[0]).T))))
+    fits = [_fit(part, None, t_after, model, method, what)
+            for part in _split(blob, n, [t[0] for t in near], pitch)]
+    return _refine_group(blob, fits, t_after, model, method, what)
+
+
+def _fit_blob(blob: np.ndarray, area_ratio: float, t_after, model: ComponentModel, method: str, what: str,
+              ) -> list[FoundComponent]:
+    """The components in one blob of the rise: as many as its area says, or one more when that explains
+    the blob much better (components stacked by half their area leave a blob of 1.5 components)."""
+    n_lo = max(1, math.floor(area_ratio))
+    counts = [n_lo] if area_ratio - n_lo < MIN_EXTRA_AREA_FRAC else [n_lo, n_lo + 1]
+    area_px = float(np.count_nonzero(model.mask))
+    best: tuple[float, list[FoundComponent]] | None = None
+    for n in counts:
+        fits = _fit_group(blob, n, t_after, model, method, what)
+        drawn = np.logical_or.reduce([draw_component(model, f.x_mm, f.y_mm, f.theta_deg, blob.shape)
+                                      for f in fits])
+        # Each extra component must earn its place by explaining a good share of a component's area.
+        cost = np.count_nonzero(drawn ^ blob) + EXTRA_COMPONENT_COST * area_px * (n - n_lo)
+        if best is None or cost < best[0]:
+            best = (cost, fits)
+    assert best is not None
+    return best[1]
+
+
 def _assign(cost: np.ndarray) -> list[int | None]:
     """For each target (row), the part (column) of the least total cost, None where parts ran out."""
     n, m = cost.shape
@@ -356,17 +394,7 @@ def inspect_assembly(after: Scan, before: Scan, targets: Sequence[Any],
         a_mm2 = areas[k] * pitch**2
         if a_mm2 < MIN_PART_FRAC * area_model:
             continue
-        blob = labels == k
-        n = max(1, round(a_mm2 / area_model))
-        if n == 1:
-            found.append(_fit(blob, None, t_after, model, method, what))
-            continue
-        ii, jj = np.nonzero(blob)
-        pts = np.stack([ii * pitch, jj * pitch], axis=1)
-        near = sorted(t_after, key=lambda t: float(np.min(np.hypot(*(pts - t[0]).T))))
-        fits = [_fit(part, None, t_after, model, method, what)
-                for part in _split(blob, n, [t[0] for t in near], pitch)]
-        found.extend(_refine_group(blob, fits, t_after, model, method, what))
+        found.extend(_fit_blob(labels == k, a_mm2 / area_model, t_after, model, method, what))
 
     cost = np.array([[math.hypot(f.x_mm - xy[0], f.y_mm - xy[1]) for f in found] for xy, _ in t_after])
     assigned = _assign(cost.reshape(len(tgts), len(found)))

@@ -83,10 +83,10 @@ def _error(rng: np.random.Generator, oriented: bool) -> tuple[float, float, floa
     return dist * math.cos(ang), dist * math.sin(ang), dth
 
 
-def _learn(kind: str, rng: np.random.Generator):
-    """The component as the appliance learns it: another natural item on the bare belt, at theta 0."""
+def _learn(kind: str, rng: np.random.Generator, artificial: bool):
+    """The component as the appliance learns it: another item of the kind on the bare belt, at theta 0."""
     cw = World(Belt(0.0))
-    cw.place(items.make_item(kind, rng), 100.0, 0.0, 0.0)
+    cw.place(items.make_item(kind, rng, artificial=artificial), 100.0, 0.0, 0.0)
     return learn_component(np.array(cw.render(*WINDOW_B, PITCH_MM).opaque_mm), PITCH_MM)
 
 
@@ -94,15 +94,20 @@ def _plan_target(x_b: float, y_b: float, theta_deg: float) -> InspectionTarget:
     return InspectionTarget(x_b - WINDOW_B[0], y_b - WINDOW_B[2], theta_deg)
 
 
-def run_product(name: str, n: int, seed: int) -> dict:
+def run_product(name: str, n: int, seed: int, artificial: bool = False) -> dict:
+    """n assemblies of product ``name`` (artificial: the control test's rigid items, not natural ones)."""
     spec = PRODUCTS[name]
     rng = np.random.default_rng(seed)
-    comp = _learn(spec.component, rng)
-    base_comp = _learn(spec.base_kind, rng) if spec.base else None
+
+    def make(kind: str) -> items.Item:
+        return items.make_item(kind, rng, artificial=artificial)
+
+    comp = _learn(spec.component, rng, artificial)
+    base_comp = _learn(spec.base_kind, rng, artificial) if spec.base else None
     truth_scores, insp_scores, times, details = [], [], [], []
     for _ in range(n):
         world = World(Belt(0.0))
-        sub_item = items.make_item(spec.substrate, rng)
+        sub_item = make(spec.substrate)
         sub = world.place(sub_item, 130.0 + rng.uniform(-10, 10), rng.uniform(-10, 10), rng.uniform(-30, 30))
         neighbours = []
         if spec.base:
@@ -110,7 +115,7 @@ def run_product(name: str, n: int, seed: int) -> dict:
             # components it found are the ones the new ones must not overlap (no truth used).
             bare = scan_of(world, rng)
             base_poses = [_pose_on(sub, *loc) for loc in spec.base]
-            base = [world.place(items.make_item(spec.base_kind, rng), x + rng.normal(0, 0.5),
+            base = [world.place(make(spec.base_kind), x + rng.normal(0, 0.5),
                                 y + rng.normal(0, 0.5), th) for x, y, th in base_poses]
             before = scan_of(world, rng)
             prev = inspect_assembly(before, bare, [_plan_target(*p) for p in base_poses], base_comp)
@@ -121,7 +126,7 @@ def run_product(name: str, n: int, seed: int) -> dict:
         outcomes, plan = [], []
         for loc in spec.locals_:
             tx, ty, tth = _pose_on(sub, *loc)
-            item = items.make_item(spec.component, rng)
+            item = make(spec.component)
             dx, dy, dth = _error(rng, item.symmetry != 0)
             placed = None if rng.random() < LOST_FRAC else world.place(item, tx + dx, ty + dy, tth + dth)
             outcomes.append(ComponentOutcome(placed, TargetPose(tx, ty, tth)))
@@ -137,7 +142,7 @@ def run_product(name: str, n: int, seed: int) -> dict:
             truth_scores.append(t.score)
             insp_scores.append(i.score)
     a = agreement(truth_scores, insp_scores)
-    return {"product": name, "assemblies": n, "components": len(truth_scores), **a,
+    return {"product": name, "artificial": artificial, "assemblies": n, "components": len(truth_scores), **a,
             "inspect_s_mean": float(np.mean(times)), "inspect_s_max": float(np.max(times)),
             "truth_scores": np.bincount(truth_scores, minlength=9).tolist(),
             "inspection_scores": np.bincount(insp_scores, minlength=9).tolist(), "details": details}
@@ -147,6 +152,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--product", choices=[*PRODUCTS, "all"], default="all")
     parser.add_argument("-n", type=int, default=20, help="assemblies per product")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--artificial", action="store_true", help="the control test's artificial items")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--verbose", action="store_true", help="print the reasons behind each disagreement")
 
@@ -154,7 +160,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     names = list(PRODUCTS) if args.product == "all" else [args.product]
     for k, name in enumerate(names):
-        out = run_product(name, args.n, args.seed + 1000 * k)
+        out = run_product(name, args.n, args.seed + 1000 * k, args.artificial)
         if args.json:
             print(json.dumps({key: v for key, v in out.items() if key not in ("confusion", "details")}))
             continue

@@ -194,6 +194,12 @@ def _changed(diff: np.ndarray, sigma: float, pitch_mm: float, interior: np.ndarr
     return cv2.dilate(ch, disc_kernel(round(CHANGE_DILATE_MM / pitch_mm))).astype(bool)
 
 
+def _interior(fixed: _Prepared, moving: _Prepared, t: Affine2D, pitch_mm: float) -> np.ndarray:
+    """Both footprints' overlap, OUTLINE_MARGIN_MM inside its edge (fixed crop frame)."""
+    both = fixed.footprint & warp_mask(moving.footprint, t, fixed.heights.shape, pitch_mm)
+    return cv2.erode(both.astype(np.uint8), disc_kernel(round(OUTLINE_MARGIN_MM / pitch_mm))).astype(bool)
+
+
 def register_rigid(fixed_mm: np.ndarray, moving_mm: np.ndarray, pitch_mm: float, *,
                    init: Affine2D | None = None, moving_exclude: np.ndarray | None = None,
                    what: str = "registration") -> Registration:
@@ -221,7 +227,11 @@ def register_rigid(fixed_mm: np.ndarray, moving_mm: np.ndarray, pitch_mm: float,
     for cand in candidates:
         f_excl = warp_mask(m_excl, cand, fixed.heights.shape, pitch_mm)
         t, ecc = _ecc_refine(fixed, moving, cand, pitch_mm, fixed.valid & ~f_excl, moving.valid & ~m_excl)
-        _, _, score = _residual(fixed, moving, t, pitch_mm, f_excl)
+        # Score without the change inside the outline (the new component), which costs every candidate the
+        # same and would drown the small outline differences that tell a right turn from a wrong one.
+        diff, sigma, _ = _residual(fixed, moving, t, pitch_mm, f_excl)
+        change = _changed(diff, sigma, pitch_mm, _interior(fixed, moving, t, pitch_mm))
+        _, _, score = _residual(fixed, moving, t, pitch_mm, f_excl | change)
         refined.append((score, t, ecc))
     best_score = min(r[0] for r in refined)
     # A symmetric substrate (an artificial square, a nominal container) fits equally at several turns:
@@ -233,9 +243,7 @@ def register_rigid(fixed_mm: np.ndarray, moving_mm: np.ndarray, pitch_mm: float,
     sigma = math.inf
     for _ in range(N_EXCLUSION_ROUNDS):
         diff, sigma, _ = _residual(fixed, moving, t, pitch_mm, changed)
-        interior = cv2.erode((fixed.footprint & warp_mask(moving.footprint, t, fixed.heights.shape, pitch_mm))
-                             .astype(np.uint8), disc_kernel(round(OUTLINE_MARGIN_MM / pitch_mm))).astype(bool)
-        changed = changed | _changed(diff, sigma, pitch_mm, interior)
+        changed = changed | _changed(diff, sigma, pitch_mm, _interior(fixed, moving, t, pitch_mm))
         # The moving scan's own view of the change, so neither side's copy of it is compared.
         m_changed = warp_mask(changed, t.inverse(), moving.heights.shape, pitch_mm) | m_excl
         t_new, ecc_new = _ecc_refine(fixed, moving, t, pitch_mm, fixed.valid & ~changed,

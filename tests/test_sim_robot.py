@@ -14,7 +14,7 @@ import pytest_asyncio
 
 from firmware_io.robot import protocol as P
 from firmware_io.sim.belt import Belt
-from firmware_io.sim.items import cucumber_slice
+from firmware_io.sim.items import cucumber_slice, sausage_slice
 from firmware_io.sim.robot import RobotMount, SimRobot, SupplyStation
 from firmware_io.sim.robot_arm import (
     ArmGeometry,
@@ -319,6 +319,12 @@ async def test_pick_failure_keeps_the_component_at_the_dispenser(sim, port):
     assert done.verb == "DONE" and P.parse_fields(done.args)["vac"] == "1"
     assert sim.held.item is presented and sim.vacuum
     assert (await _pick(port, 3)).args[0] == "HOLDING"
+    # another kind of component from a refilled dispenser
+    port.send(4, "RELEASE")
+    await port.until(4, ("DONE",))
+    sim.load_dispenser(sausage_slice)
+    await _pick(port, 5)
+    assert sim.held.item.kind == "sausage_slice"
 
 
 async def _place_noise_free(tmp_path, **kw):

@@ -31,6 +31,7 @@ import time
 import tty
 from collections import OrderedDict, deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -177,6 +178,7 @@ class SimRobot:
         self.rng = np.random.default_rng(seed)
         # Components are generated in a worker thread (some take ~50 ms) with an rng of their own.
         self._component_rng = np.random.default_rng([seed, 7])
+        self._component_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="simrobot-dispenser")
         self._next_component: asyncio.Future[Any] | None = None
         self.boot_id = f"{int(self.rng.integers(0, 2**32)):08x}"
         self._link_dir = Path(link_dir if link_dir is not None else tempfile.mkdtemp(prefix="simrobot-"))
@@ -230,6 +232,7 @@ class SimRobot:
         if self._next_component is not None:
             with contextlib.suppress(Exception):
                 await self._next_component
+        self._component_pool.shutdown(wait=False, cancel_futures=True)
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -292,6 +295,13 @@ class SimRobot:
         if self._stall_handle is not None:
             self._stall_handle.cancel()
         self._stall_handle = asyncio.get_running_loop().call_later(seconds, self._flush)
+
+    def load_dispenser(self, make_component: Callable[[np.random.Generator], Any]) -> None:
+        """Refill the dispenser with another kind of component (e.g. calibration targets, another product's
+        component); the one presented now and the one being readied are thrown away."""
+        self.make_component = make_component
+        self._presented = None
+        self._prepare_next_component()
 
     def power_cycle(self) -> None:
         """The controller restarts: queue and frame memory lost, new boot id, arm not homed, gripper off."""
@@ -588,8 +598,10 @@ class SimRobot:
                     pose.theta_deg + self.repeatability_deg * n[2])
 
     def _prepare_next_component(self) -> None:
+        # One worker: jobs run one after the other, so the rng is never used by two threads at once.
         loop = asyncio.get_running_loop()
-        self._next_component = loop.run_in_executor(None, self.make_component, self._component_rng)
+        self._next_component = loop.run_in_executor(self._component_pool, self.make_component,
+                                                    self._component_rng)
 
     async def _present(self) -> tuple[Any, float, float, float]:
         """The component at the dispenser and its offset (dx, dy, dtheta) from the nominal pose."""

@@ -1,0 +1,90 @@
+# Pick-and-place jobs in belt coordinates, and when their item leaves the robot's reach.
+"""Jobs.
+
+A :class:`PickPlaceJob` says: pick a component from the dispenser and put its reference point on belt point
+(X, y_s) (belt coordinates, see appliance.frames), turned theta_deg (scan frame) from how it lay in the
+component scan. ``count`` is the encoder count the job was planned at; the tool pose is expressed at that
+count and the robot tracks the belt from there, so a job never goes stale by itself, only by its item
+leaving the workspace.
+
+The deadline: the item leaves the workspace when its u (distance downstream of the laser) exceeds
+``u_max_mm``; :func:`reach_u_max_mm` finds that u from the arm's reach for the job's y_s, and
+:func:`deadline_s` turns it into a host time with the current belt speed estimate.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from appliance.errors import ApplianceError
+from appliance.frames import Frames
+
+_job_ids = itertools.count(1)
+
+
+class JobError(ApplianceError):
+    """A job is malformed (non-finite coordinates, no deadline)."""
+
+
+@dataclass(frozen=True)
+class PickPlaceJob:
+    item_id: int
+    x_belt_mm: float  # X of the target point (component reference point goes here)
+    y_s_mm: float
+    theta_deg: float  # turn relative to the component scan, scan frame, ccw
+    count: int  # encoder count the job refers to
+    deadline_s: float  # host time by which the place must be finished (item leaves reach)
+    stage: int = 0
+    job_id: int = field(default_factory=lambda: next(_job_ids))
+
+    def __post_init__(self) -> None:
+        for name in ("x_belt_mm", "y_s_mm", "theta_deg"):
+            if not math.isfinite(getattr(self, name)):
+                raise JobError(f"job for item {self.item_id}: {name} is not finite ({getattr(self, name)!r})")
+        if math.isnan(self.deadline_s):
+            raise JobError(f"job for item {self.item_id}: deadline_s is NaN")
+
+
+def reach_u_max_mm(frames: Frames, y_s_mm: float, reach_max_mm: float, *, margin_mm: float = 0.0) -> float:
+    """Largest u (mm downstream of the laser) at which belt row y_s_mm is still within reach_max_mm - margin
+    of the robot's shoulder axis (the robot frame's origin). -inf if that row never comes within reach."""
+    r = reach_max_mm - margin_mm
+    # robot(u) = A (u, v) + t = u * a0 + (v * a1 + t): |robot(u)| = r is a quadratic in u.
+    a = frames.matrix
+    d = a[:, 0]
+    c = a[:, 1] * y_s_mm + frames.translation
+    qa, qb, qc = float(d @ d), 2.0 * float(d @ c), float(c @ c) - r * r
+    disc = qb * qb - 4.0 * qa * qc
+    if disc < 0:
+        return -math.inf
+    return (-qb + math.sqrt(disc)) / (2.0 * qa)
+
+
+def deadline_s(frames: Frames, x_belt_mm: float, *, count: int, t_count_s: float, speed_mm_s: float,
+               u_max_mm: float) -> float:
+    """Host time at which the point X leaves the workspace (u > u_max_mm), given that the encoder read
+    `count` at t_count_s and the belt runs at speed_mm_s (encoder mm/s). inf if the belt is not moving
+    forward; in the past if the point is already beyond u_max_mm."""
+    u_now = frames.downstream_mm(x_belt_mm, count)
+    if u_now > u_max_mm:
+        return t_count_s - (u_now - u_max_mm) / max(speed_mm_s, 1e-9)
+    if speed_mm_s <= 0.0:
+        return math.inf
+    return t_count_s + (u_max_mm - u_now) / speed_mm_s
+
+
+def job_for(frames: Frames, *, item_id: int, x_belt_mm: float, y_s_mm: float, theta_deg: float, count: int,
+            t_count_s: float, speed_mm_s: float, reach_max_mm: float, reach_margin_mm: float = 0.0,
+            stage: int = 0) -> PickPlaceJob:
+    """A job with its deadline from the arm's reach along the belt."""
+    u_max = reach_u_max_mm(frames, y_s_mm, reach_max_mm, margin_mm=reach_margin_mm)
+    if not np.isfinite(u_max):
+        dl = -math.inf
+    else:
+        dl = deadline_s(frames, x_belt_mm, count=count, t_count_s=t_count_s, speed_mm_s=speed_mm_s,
+                        u_max_mm=u_max)
+    return PickPlaceJob(item_id, x_belt_mm, y_s_mm, theta_deg, count, dl, stage)

@@ -1,0 +1,331 @@
+# Motion queue against a scripted fake robot: back-pressure by time ahead, expiry, pick retry, drops, stop.
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections import deque
+
+import pytest
+
+from appliance.frames import ComponentGrasp, Frames, place_pose
+from appliance.motion import MotionQueue, MotionQueueClosed, PickPlaceJob, deadline_s, job_for, reach_u_max_mm
+from firmware_io.robot.base import (
+    MotionHandle,
+    MotionResult,
+    Pick,
+    PickResult,
+    PlaceResult,
+    PlaceTrack,
+    Robot,
+    RobotCommand,
+    RobotPose,
+    RobotStatus,
+)
+from firmware_io.robot.errors import command_error
+
+FRAMES = Frames.from_mount(-700.0, 450.0, 180.0, y_col0_mm=-125.0, ticks_per_mm=40.0)
+POSE = RobotPose(0.0, 0.0, 100.0, 0.0)
+FAR_S = math.inf  # a deadline nobody reaches in a test
+
+
+class FakeHandle(MotionHandle):
+    def __init__(self, command: RobotCommand) -> None:
+        loop = asyncio.get_running_loop()
+        self.command = command
+        self.seq = None
+        self._acc: asyncio.Future[None] = loop.create_future()
+        self._res: asyncio.Future[MotionResult] = loop.create_future()
+        self._res.add_done_callback(lambda f: f.exception() if not f.cancelled() else None)
+        self._ahead: float | None = None
+
+    async def accepted(self) -> None:
+        await asyncio.shield(self._acc)
+
+    async def result(self) -> MotionResult:
+        return await asyncio.shield(self._res)
+
+    def done(self) -> bool:
+        return self._res.done()
+
+    @property
+    def ahead_s(self) -> float | None:
+        return self._ahead
+
+
+class FakeRobot(Robot):
+    """A controller with `slots` queue credits that ACKs with a scripted ahead_s and finishes each command
+    when `gate` is open, with scripted outcomes for picks ("ok" / "NO_VACUUM") and places ("ok" / code)."""
+
+    def __init__(self, *, slots: int = 4, ahead_s: float | None = None, step_s: float = 0.002) -> None:
+        self.slots = slots
+        self.ahead_script = ahead_s
+        self.step_s = step_s
+        self.gate = asyncio.Event()
+        self.gate.set()
+        self.pick_outcomes: deque[str] = deque()
+        self.place_outcomes: deque[str] = deque()
+        self.sent: list[RobotCommand] = []  # in the order the controller accepted them
+        self.acked = asyncio.Event()
+        self._backlog: deque[FakeHandle] = deque()
+        self._queue: deque[FakeHandle] = deque()
+        self._wake = asyncio.Event()
+        self._task = asyncio.get_running_loop().create_task(self._execute())
+        self.seq = 0
+
+    def submit(self, command: RobotCommand) -> MotionHandle:
+        h = FakeHandle(command)
+        self._backlog.append(h)
+        self._admit()
+        return h
+
+    def _admit(self) -> None:
+        while self._backlog and len(self._queue) < self.slots:
+            h = self._backlog.popleft()
+            h.seq = self.seq
+            self.seq += 1
+            self._queue.append(h)
+            self.sent.append(h.command)
+            h._ahead = self.ahead_script if self.ahead_script is not None else 0.1 * len(self._queue)
+            h._acc.set_result(None)
+            self.acked.set()
+        self._wake.set()
+
+    async def _execute(self) -> None:
+        while True:
+            while not self._queue:
+                self._wake.clear()
+                await self._wake.wait()
+            h = self._queue[0]
+            await self.gate.wait()
+            await asyncio.sleep(self.step_s)
+            self._queue.popleft()
+            self._finish(h)
+            self._admit()
+
+    def _finish(self, h: FakeHandle) -> None:
+        if isinstance(h.command, Pick):
+            outcome = self.pick_outcomes.popleft() if self.pick_outcomes else "ok"
+            self._holding = outcome == "ok"
+            if outcome == "ok":
+                h._res.set_result(PickResult(h.seq, POSE, True))
+            else:
+                h._res.set_exception(command_error("PICK", h.seq, outcome))
+        elif isinstance(h.command, PlaceTrack):
+            if not getattr(self, "_holding", False):
+                h._res.set_exception(command_error("PLACE_TRACK", h.seq, "NOT_HOLDING"))
+                return
+            self._holding = False
+            outcome = self.place_outcomes.popleft() if self.place_outcomes else "ok"
+            if outcome == "ok":
+                h._res.set_result(PlaceResult(h.seq, POSE, h.command.count))
+            else:
+                h._res.set_exception(command_error("PLACE_TRACK", h.seq, outcome))
+        else:
+            h._res.set_result(MotionResult(h.seq, POSE))
+
+    async def status(self) -> RobotStatus:
+        free = self.slots - len(self._queue)
+        return RobotStatus(POSE, False, False, True, free, self.slots, "fake", time.time())
+
+    async def close(self) -> None:
+        self._task.cancel()
+
+    def places(self) -> list[PlaceTrack]:
+        return [c for c in self.sent if isinstance(c, PlaceTrack)]
+
+
+def _job(item_id: int, deadline: float = FAR_S, x: float = 100.0) -> PickPlaceJob:
+    return PickPlaceJob(item_id, x_belt_mm=x + item_id, y_s_mm=120.0, theta_deg=10.0, count=4000,
+                        deadline_s=deadline)
+
+
+@pytest.mark.asyncio
+async def test_jobs_become_pick_then_place_at_the_frames_pose():
+    robot = FakeRobot()
+    grasp = ComponentGrasp((3.0, -1.0), 20.0)
+    q = MotionQueue(robot, FRAMES, grasp=grasp, buffer_time_high_s=10.0)
+    q.start()
+    jobs = [_job(k) for k in range(3)]
+    for j in jobs:
+        await q.put(j)
+    await q.drain()
+    assert q.stats.done == 3 and q.stats.submitted == 3 and q.stats.failed == 0
+    assert [type(c).__name__ for c in robot.sent] == ["Pick", "PlaceTrack"] * 3
+    for j, cmd in zip(jobs, robot.places(), strict=True):
+        want = place_pose(FRAMES, grasp, (j.x_belt_mm, j.y_s_mm), 0.0, j.theta_deg, j.count)
+        assert (cmd.x_mm, cmd.y_mm, cmd.theta_deg, cmd.count) == pytest.approx(
+            (want.x_mm, want.y_mm, want.theta_deg, want.count))
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_a_job_whose_item_left_reach_is_skipped_and_never_sent():
+    robot = FakeRobot()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0, job_time_s=1.0)
+    q.start()
+    now = time.time()
+    await q.put(_job(1, deadline=now - 1.0))  # already gone
+    await q.put(_job(2, deadline=now + 0.5))  # cannot make it: a job takes ~1 s plus the margin
+    await q.put(_job(3))
+    await q.drain()
+    assert q.stats.skipped_late == 2 and q.stats.done == 1
+    assert [c.x_mm for c in robot.places()] == pytest.approx(
+        [place_pose(FRAMES, q.grasp, (103.0, 120.0), 0.0, 10.0, 4000).x_mm])
+    assert len(robot.sent) == 2
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_time_already_committed_to_the_arm_counts_against_the_deadline():
+    robot = FakeRobot(ahead_s=30.0)  # the controller says its queue needs 30 s
+    robot.gate.clear()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=100.0, job_time_s=1.0)
+    q.start()
+    await q.put(_job(1))
+    await robot.acked.wait()
+    # 10 s would do on an idle arm; behind 30 s of motion it cannot, so it is never sent.
+    await q.put(_job(2, deadline=time.time() + 10.0))
+    await asyncio.sleep(0.05)
+    assert q.stats.skipped_late == 1 and len(robot.places()) == 1
+    robot.gate.set()
+    await q.drain()
+    assert q.stats.done == 1
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_put_waits_while_the_arm_is_more_than_buffer_time_ahead():
+    robot = FakeRobot(ahead_s=5.0)
+    robot.gate.clear()  # the arm is busy with the first job until the test lets it finish
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=1.0)
+    q.start()
+    await q.put(_job(1))  # nothing ahead: accepted at once
+    await robot.acked.wait()
+    assert q.ahead_s() > 1.0
+    second = asyncio.create_task(q.put(_job(2)))
+    for _ in range(20):
+        await asyncio.sleep(0.01)
+    assert not second.done() and q.stats.backpressure_waits == 1
+    assert len(robot.sent) == 2  # only the first job's pick and place reached the controller
+    robot.gate.set()  # the arm works off its queue
+    await asyncio.wait_for(second, 10.0)
+    await q.drain()
+    assert q.stats.done == 2 and len(robot.sent) == 4
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_unacked_commands_held_back_for_credits_count_as_time_ahead():
+    robot = FakeRobot(slots=1, ahead_s=0.0)  # ACKs say "nothing ahead", but only one command fits
+    robot.gate.clear()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=1.0, job_time_s=3.0)
+    q.start()
+    await q.put(_job(1))
+    await robot.acked.wait()
+    await asyncio.sleep(0.01)  # let the queue note the ACK
+    assert q.ahead_s() == pytest.approx(1.5)  # the place waits for a credit: half a job's estimate
+    robot.gate.set()
+    await q.drain()
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_a_pick_without_vacuum_is_retried_from_the_dispenser():
+    robot = FakeRobot()
+    robot.pick_outcomes.extend(["NO_VACUUM", "ok"])
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0)
+    q.start()
+    await q.put(_job(1))
+    await q.drain()
+    assert q.stats.done == 1 and q.stats.pick_retries == 1 and q.stats.failed == 0
+    assert [type(c).__name__ for c in robot.sent] == ["Pick", "PlaceTrack", "Pick", "PlaceTrack"]
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_retries_stop_at_the_limit_and_at_the_deadline():
+    robot = FakeRobot()
+    robot.pick_outcomes.extend(["NO_VACUUM"] * 3)
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0, max_pick_attempts=3)
+    q.start()
+    await q.put(_job(1))
+    await q.drain()
+    assert q.stats.pick_retries == 2 and q.stats.failed == 1 and q.stats.done == 0
+    assert sum(isinstance(c, Pick) for c in robot.sent) == 3
+    # A retry that would finish after the item leaves reach is skipped instead of sent.
+    robot2 = FakeRobot()
+    robot2.pick_outcomes.append("NO_VACUUM")
+    q2 = MotionQueue(robot2, FRAMES, buffer_time_high_s=10.0, job_time_s=0.2, deadline_margin_s=0.0)
+    q2.start()
+    robot2.gate.clear()
+    await q2.put(_job(2, deadline=time.time() + 0.5))
+    await robot2.acked.wait()
+    await asyncio.sleep(0.6)  # the arm is slow today: when the pick fails, the deadline has gone
+    robot2.gate.set()
+    await q2.drain()
+    assert q2.stats.pick_retries == 1 and q2.stats.skipped_late == 1 and q2.stats.done == 0
+    assert sum(isinstance(c, Pick) for c in robot2.sent) == 1
+    for queue, r in ((q, robot), (q2, robot2)):
+        await queue.stop()
+        await r.close()
+
+
+@pytest.mark.asyncio
+async def test_drops_and_other_errors_are_counted():
+    robot = FakeRobot()
+    robot.place_outcomes.extend(["DROPPED", "OUT_OF_REACH", "ok"])
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0)
+    q.start()
+    for k in range(3):
+        await q.put(_job(k))
+    await q.drain()
+    assert (q.stats.dropped, q.stats.failed, q.stats.done) == (1, 1, 1)
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_stop_finishes_the_motion_in_hand_and_refuses_more():
+    robot = FakeRobot(ahead_s=5.0)
+    robot.gate.clear()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=1.0)
+    q.start()
+    await q.put(_job(1))
+    await robot.acked.wait()
+    waiting = asyncio.create_task(q.put(_job(2)))  # held back by the time bound
+    await asyncio.sleep(0.02)
+    stopping = asyncio.create_task(q.stop(finish_current=True))
+    with pytest.raises(MotionQueueClosed):
+        await asyncio.wait_for(waiting, 5.0)
+    await asyncio.sleep(0.02)
+    assert not stopping.done()  # the first job's motions are still running
+    robot.gate.set()
+    stats = await asyncio.wait_for(stopping, 10.0)
+    assert stats.done == 1 and len(robot.sent) == 2
+    with pytest.raises(MotionQueueClosed, match="item 3"):
+        await q.put(_job(3))
+    await robot.close()
+
+
+def test_reach_and_deadline_from_the_frames():
+    # Sim mount: the shoulder axis is 700 mm downstream of the laser, 450 mm beside the belt centre line.
+    y_s = 125.0  # belt centre line
+    u_max = reach_u_max_mm(FRAMES, y_s, 790.0)
+    assert u_max == pytest.approx(700.0 + math.sqrt(790.0**2 - 450.0**2))
+    assert reach_u_max_mm(FRAMES, y_s, 400.0) == -math.inf  # the centre line never comes that close
+    count, t0 = 40_000, 1000.0  # belt at 1000 mm
+    x_belt = 900.0  # 100 mm past the laser
+    dl = deadline_s(FRAMES, x_belt, count=count, t_count_s=t0, speed_mm_s=100.0, u_max_mm=u_max)
+    assert dl == pytest.approx(t0 + (u_max - 100.0) / 100.0)
+    assert deadline_s(FRAMES, x_belt, count=count, t_count_s=t0, speed_mm_s=0.0, u_max_mm=u_max) == math.inf
+    assert deadline_s(FRAMES, -2000.0, count=count, t_count_s=t0, speed_mm_s=100.0, u_max_mm=u_max) < t0
+    job = job_for(FRAMES, item_id=7, x_belt_mm=x_belt, y_s_mm=y_s, theta_deg=5.0, count=count, t_count_s=t0,
+                  speed_mm_s=100.0, reach_max_mm=790.0, reach_margin_mm=20.0)
+    assert job.deadline_s < dl and job.item_id == 7

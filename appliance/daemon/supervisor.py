@@ -168,6 +168,12 @@ class Supervisor:
         spec = self._specs.get(name)
         return spec is not None and spec.task is not None and not spec.task.done()
 
+    async def cancel_task(self, name: str) -> None:
+        """Cancel one supervised task (no restart) and wait for it; nothing if it is not running."""
+        spec = self._specs.get(name)
+        if spec is not None:
+            await self._cancel([spec.task])
+
     @property
     def task_names(self) -> list[str]:
         return list(self._specs)

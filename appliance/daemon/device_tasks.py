@@ -1,0 +1,327 @@
+# The daemon's device tasks (acquisition, motion, panel): one run each, raising when its device is lost.
+"""Device tasks, each run by the Supervisor (which restarts a failed run with back-off).
+
+AcquisitionTask: a fresh CanEncoder and the camera, the appliance's acquire() between them; item scans go
+to a bounded queue. It watches its inputs: no encoder position for encoder_silent_s, or no camera batch for
+camera_silent_s, ends the run with a DeviceTaskError (kind "encoder" / "camera"). Every encoder sample also
+feeds the BeltTracker (what the planner needs: the count now, the belt speed, when the belt passed a
+position).
+
+MotionTask: a connected RobotLink, homed, told the belt direction, and a MotionQueue on it. The link
+reconnects by itself; if it stays down for robot_outage_s the run ends (kind "robot"), so the supervisor
+opens the port afresh and, when that keeps failing, stops safely.
+
+PanelTask: a PanelDriver showing the current indication; its events go to a bounded queue (the newest
+win); a panel fault ends the run (kind "panel").
+
+Heartbeats ("acquisition", "motion", "panel") are beaten only while the device is delivering.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+
+import structlog
+
+from appliance.daemon.devices import DeviceFactory
+from appliance.daemon.supervisor import DaemonError, Heartbeats
+from appliance.frames import Frames
+from appliance.imaging.acquisition import AcquisitionStats, acquire
+from appliance.leds import Indication, display_for
+from appliance.motion.queue import MotionQueue
+from appliance.scanfile import Scan
+from firmware_io.camera.base import ProfileBatch
+from firmware_io.encoder.base import EncoderSample
+from firmware_io.errors import DeviceError
+from firmware_io.panel.driver import PanelDriver, PanelEvent, PanelEventKind
+from firmware_io.robot.link import RobotLink
+
+log = structlog.get_logger(__name__)
+
+MONITOR_PERIOD_S = 0.05  # device tasks look at their inputs this often
+TRACKER_KEEP = 4096  # encoder samples kept by the BeltTracker (8 s at a 2 ms cycle)
+SPEED_WINDOW_S = 0.2  # belt speed estimated over this much encoder history
+PANEL_EVENT_QUEUE = 32
+
+
+class DeviceTaskError(DaemonError):
+    """A device task lost its device; kind names the device ("encoder", "camera", "robot", "panel")."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+@dataclass(frozen=True)
+class DeviceTimeouts:
+    """How long a device may be silent before its task gives up (tests shrink these)."""
+
+    encoder_silent_s: float = 1.0
+    camera_silent_s: float = 2.0
+    robot_outage_s: float = 5.0
+
+
+# ---- belt tracking ---------------------------------------------------------------------------------------
+
+
+class BeltTracker:
+    """Recent encoder samples: the count now, the belt speed, and when the belt reached a position."""
+
+    def __init__(self, ticks_per_mm: float) -> None:
+        self.ticks_per_mm = float(ticks_per_mm)
+        self._samples: deque[tuple[float, int]] = deque(maxlen=TRACKER_KEEP)
+
+    def push(self, t_s: float, count: int) -> None:
+        self._samples.append((t_s, count))
+
+    @property
+    def latest(self) -> tuple[float, int] | None:
+        return self._samples[-1] if self._samples else None
+
+    def speed_mm_s(self) -> float:
+        """Encoder mm/s over the last SPEED_WINDOW_S (0 when unknown)."""
+        if len(self._samples) < 2:
+            return 0.0
+        t1, c1 = self._samples[-1]
+        t0, c0 = self._samples[0]
+        for t, c in reversed(self._samples):
+            t0, c0 = t, c
+            if t1 - t >= SPEED_WINDOW_S:
+                break
+        if t1 <= t0:
+            return 0.0
+        return (c1 - c0) / self.ticks_per_mm / (t1 - t0)
+
+    def time_at_mm(self, p_mm: float) -> float | None:
+        """Host time at which the belt first reached p_mm within the kept history (None: not in it)."""
+        target = p_mm * self.ticks_per_mm
+        prev: tuple[float, int] | None = None
+        for t_s, count in self._samples:
+            if count >= target:
+                if prev is None:
+                    return None  # already past it before the history starts
+                (t0, c0), (t1, c1) = prev, (t_s, count)
+                return t0 + (t1 - t0) * ((target - c0) / (c1 - c0) if c1 != c0 else 1.0)
+            prev = (t_s, count)
+        return None
+
+
+# ---- acquisition -----------------------------------------------------------------------------------------
+
+
+class AcquisitionTask:
+    def __init__(self, devices: DeviceFactory, scans: asyncio.Queue[Scan], heartbeats: Heartbeats,
+                 tracker: BeltTracker, *, timeouts: DeviceTimeouts, stats: AcquisitionStats | None = None,
+                 on_scan_time: Callable[[Scan, float], None] | None = None) -> None:
+        self.devices = devices
+        self.scans = scans
+        self.heartbeats = heartbeats
+        self.tracker = tracker
+        self.timeouts = timeouts
+        self.stats = stats or AcquisitionStats()
+        self._last_enc_s = -math.inf
+        self._last_batch_s = -math.inf
+        self.runs = 0
+
+    async def _encoder_tap(self, samples: AsyncIterator[EncoderSample]) -> AsyncIterator[EncoderSample]:
+        async for s in samples:
+            self._last_enc_s = time.monotonic()
+            self.tracker.push(s.t_s, s.count)
+            yield s
+
+    async def _camera_tap(self, batches: AsyncIterator[ProfileBatch]) -> AsyncIterator[ProfileBatch]:
+        async for b in batches:
+            self._last_batch_s = time.monotonic()
+            yield b
+
+    async def run(self) -> None:
+        self.runs += 1
+        encoder = self.devices.encoder()
+        camera = self.devices.camera()
+        acq: asyncio.Task | None = None
+        try:
+            try:
+                await encoder.start()
+            except DeviceError as exc:
+                raise DeviceTaskError("encoder", f"encoder did not start: {exc}") from exc
+            try:
+                await camera.start()
+            except DeviceError as exc:
+                raise DeviceTaskError("camera", f"camera did not start: {exc}") from exc
+            now = time.monotonic()
+            self._last_enc_s = self._last_batch_s = now
+            acq = asyncio.get_running_loop().create_task(
+                acquire(self._encoder_tap(encoder.samples(raise_faults=False)),
+                        self._camera_tap(camera.batches()), camera.geometry, self.scans,
+                        ticks_per_mm=self.devices.cell.encoder.ticks_per_mm, stats=self.stats),
+                name="acquisition.acquire")
+            log.info("daemon.acquisition_started", run=self.runs)
+            while True:
+                await asyncio.sleep(MONITOR_PERIOD_S)
+                if acq.done():
+                    exc = acq.exception()
+                    if exc is not None:
+                        raise DeviceTaskError("camera", f"acquisition stopped: {exc}") from exc
+                    raise DeviceTaskError("camera", "the camera stream ended")
+                now = time.monotonic()
+                enc_silent_s = now - self._last_enc_s
+                cam_silent_s = now - self._last_batch_s
+                if enc_silent_s > self.timeouts.encoder_silent_s:
+                    raise DeviceTaskError("encoder", f"no encoder position for {enc_silent_s:.1f} s "
+                                          f"(faults: {sorted(encoder.active_faults)})")
+                if cam_silent_s > self.timeouts.camera_silent_s:
+                    raise DeviceTaskError("camera", f"no camera profiles for {cam_silent_s:.1f} s")
+                self.heartbeats.beat("acquisition")
+        finally:
+            self.heartbeats.forget("acquisition")
+            if acq is not None:
+                acq.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await acq
+            with contextlib.suppress(Exception):
+                await camera.stop()
+            with contextlib.suppress(Exception):
+                await encoder.stop()
+
+
+# ---- motion ----------------------------------------------------------------------------------------------
+
+
+class MotionTask:
+    """Owns the robot link and the motion queue of the current run (None between runs)."""
+
+    def __init__(self, devices: DeviceFactory, heartbeats: Heartbeats, frames: Callable[[], Frames], *,
+                 timeouts: DeviceTimeouts, grasp: Callable[[], object | None] = lambda: None) -> None:
+        self.devices = devices
+        self.heartbeats = heartbeats
+        self.frames = frames
+        self.grasp = grasp
+        self.timeouts = timeouts
+        self.link: RobotLink | None = None
+        self.queue: MotionQueue | None = None
+        self.ready = asyncio.Event()  # link up, arm homed, queue running
+        self.runs = 0
+        self.finished_stats: list[dict[str, int]] = []
+
+    async def run(self) -> None:
+        self.runs += 1
+        try:
+            link = await self.devices.robot()
+        except DeviceError as exc:
+            raise DeviceTaskError("robot", f"robot link did not open: {exc}") from exc
+        self.link = link
+        try:
+            try:
+                status = await link.status()
+                if not status.homed:
+                    await link.home()
+                await self.configure_belt()
+            except DeviceError as exc:
+                raise DeviceTaskError("robot", f"robot set-up failed: {exc}") from exc
+            self.queue = MotionQueue(link, self.frames(), grasp=self.grasp())  # type: ignore[arg-type]
+            self.queue.start()
+            self.ready.set()
+            log.info("daemon.motion_started", run=self.runs, boot_id=link.boot_id)
+            down_since: float | None = None
+            while True:
+                await asyncio.sleep(MONITOR_PERIOD_S)
+                now = time.monotonic()
+                if link.connected:
+                    down_since = None
+                    self.heartbeats.beat("motion")
+                    continue
+                down_since = now if down_since is None else down_since
+                if now - down_since > self.timeouts.robot_outage_s:
+                    raise DeviceTaskError("robot", f"robot link down for {now - down_since:.1f} s "
+                                          f"(port {self.devices.robot_port})")
+        finally:
+            self.ready.clear()
+            self.heartbeats.forget("motion")
+            await self._close(finish_current=False)
+
+    async def configure_belt(self) -> None:
+        """Tell the controller the belt direction and scale of the current frames."""
+        if self.link is None:
+            return
+        dir_deg, tpm = self.frames().set_belt_args()
+        await self.link.set_belt(dir_deg, tpm)
+
+    def replace_frames(self) -> None:
+        """New calibration: the queue plans with the new frames and grasp from its next job on."""
+        if self.queue is not None:
+            self.queue.frames = self.frames()
+            g = self.grasp()
+            if g is not None:
+                self.queue.grasp = g  # type: ignore[assignment]
+
+    async def finish(self) -> None:
+        """SIGTERM: no new jobs, wait for the motions in hand, close the link (the run then ends)."""
+        await self._close(finish_current=True)
+
+    async def _close(self, *, finish_current: bool) -> None:
+        queue, self.queue = self.queue, None
+        if queue is not None:
+            with contextlib.suppress(Exception):
+                stats = await queue.stop(finish_current=finish_current)
+                self.finished_stats.append(stats.as_dict())
+        link, self.link = self.link, None
+        if link is not None:
+            with contextlib.suppress(Exception):
+                await link.close()
+
+
+# ---- panel -----------------------------------------------------------------------------------------------
+
+
+class PanelTask:
+    def __init__(self, devices: DeviceFactory, heartbeats: Heartbeats,
+                 indication: Callable[[], Indication]) -> None:
+        self.devices = devices
+        self.heartbeats = heartbeats
+        self.indication = indication
+        self.driver: PanelDriver | None = None
+        self.events: asyncio.Queue[PanelEvent] = asyncio.Queue(PANEL_EVENT_QUEUE)
+        self.runs = 0
+
+    def show(self, indication: Indication) -> None:
+        if self.driver is not None and self.driver.fault is None:
+            self.driver.set_leds(display_for(indication))
+
+    def _put(self, event: PanelEvent) -> None:
+        if self.events.full():  # overflow: the oldest press is the least relevant
+            self.events.get_nowait()
+        self.events.put_nowait(event)
+
+    async def run(self) -> None:
+        self.runs += 1
+        try:
+            driver = self.devices.panel()
+            await driver.start()
+        except DeviceError as exc:
+            raise DeviceTaskError("panel", f"panel did not start: {exc}") from exc
+        self.driver = driver
+        try:
+            self.show(self.indication())
+            while True:
+                try:
+                    event = await driver.next_event(MONITOR_PERIOD_S * 4)
+                except TimeoutError:
+                    event = None
+                if driver.fault is not None:
+                    raise DeviceTaskError("panel", f"panel lost: {driver.fault}")
+                if event is not None:
+                    if event.kind is PanelEventKind.FAULT:
+                        raise DeviceTaskError("panel", f"panel lost: {event.detail}")
+                    self._put(event)
+                self.heartbeats.beat("panel")
+        finally:
+            self.driver = None
+            self.heartbeats.forget("panel")
+            with contextlib.suppress(Exception):
+                await driver.stop()

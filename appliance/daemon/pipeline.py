@@ -1,0 +1,156 @@
+# The assembly pipeline: an item scan -> a plan with the product's template -> pick-and-place jobs queued.
+"""Assembly of one scanned substrate.
+
+plan(template, scan) gives a placement per taught stage in the scan's own frame (system frame = scan frame
+translated by belt_x0_mm along the belt). A placement whose mismatch (residual_frac) is over the product's
+[tolerances] max_residual_fraction is refused, not placed (logged, counted). The rest become PickPlaceJobs in
+belt coordinates (X = belt_x0_mm + x, y_s = y) at the encoder count of now, with the deadline at which their
+point leaves the robot's reach, and go to the motion queue in stage order (put() waits while the arm is far
+enough ahead: back-pressure).
+
+Planning runs in a worker thread (the matcher takes tens of ms); the loop keeps serving the devices.
+
+Latency (a benchmark figure): from the item's last profile (when the belt carried its last scan row past
+the laser, from the encoder history) to its first job being queued.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, field
+
+import structlog
+
+from appliance.config.profiles import CellProfile, ProductProfile
+from appliance.daemon.device_tasks import BeltTracker
+from appliance.errors import ApplianceError
+from appliance.frames import Frames
+from appliance.motion.jobs import PickPlaceJob, job_for
+from appliance.motion.queue import MotionQueue
+from appliance.scanfile import Scan
+from appliance.teaching.planner import Placement, Plan, plan
+from appliance.teaching.template import Template
+
+log = structlog.get_logger(__name__)
+
+REACH_MARGIN_MM = 20.0  # jobs are due before their point comes this close to the edge of reach
+MIN_SPEED_MM_S = 1.0  # below this the belt counts as stopped for deadlines (nominal speed is used)
+LATENCIES_KEPT = 10_000
+
+
+@dataclass
+class ProductRecord:
+    """What happened to one scanned substrate (for progress lines, the log and the demo's summary)."""
+
+    item_index: int
+    belt_x0_mm: float
+    t_scan_s: float  # when its scan came out of the acquisition
+    t_last_profile_s: float | None
+    plan: Plan | None = None
+    jobs: list[PickPlaceJob] = field(default_factory=list)
+    refused: list[tuple[int, str]] = field(default_factory=list)  # (stage, why)
+    error: str = ""
+    t_first_queued_s: float | None = None
+
+    @property
+    def latency_s(self) -> float | None:
+        if self.t_first_queued_s is None or self.t_last_profile_s is None:
+            return None
+        return self.t_first_queued_s - self.t_last_profile_s
+
+
+@dataclass
+class PipelineStats:
+    scans: int = 0
+    planned: int = 0
+    plan_failed: int = 0
+    refused_placements: int = 0
+    jobs_queued: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+
+
+class Assembler:
+    """Plans scanned substrates and queues their jobs (see module doc)."""
+
+    def __init__(self, cell: CellProfile, product: ProductProfile, template: Template, frames: Frames,
+                 tracker: BeltTracker) -> None:
+        self.cell = cell
+        self.product = product
+        self.template = template
+        self.frames = frames
+        self.tracker = tracker
+        self.stats = PipelineStats()
+        self.records: list[ProductRecord] = []
+
+    def last_profile_time_s(self, scan: Scan) -> float | None:
+        x_last_mm = float(scan.meta["belt_x0_mm"]) + (scan.shape[0] - 1) * scan.x_pitch_mm
+        return self.tracker.time_at_mm(x_last_mm)
+
+    def _accept(self, p: Placement) -> str | None:
+        limit = self.product.tolerances.max_residual_fraction
+        if p.residual_frac > limit:
+            return f"residual {p.residual_frac:.3f} of the hole over the limit {limit:g}"
+        return None
+
+    def jobs_for(self, record: ProductRecord, placements: tuple[Placement, ...]) -> list[PickPlaceJob]:
+        latest = self.tracker.latest
+        if latest is None:
+            raise ApplianceError("no encoder position yet: cannot date the jobs")
+        t_count_s, count = latest
+        speed = self.tracker.speed_mm_s()
+        if speed < MIN_SPEED_MM_S:
+            speed = self.cell.belt.speed_mm_s
+        jobs = []
+        for p in sorted(placements, key=lambda q: q.stage):
+            why = self._accept(p)
+            if why is not None:
+                record.refused.append((p.stage, why))
+                self.stats.refused_placements += 1
+                log.warning("assembly.placement_refused", item=record.item_index, stage=p.stage, reason=why)
+                continue
+            jobs.append(job_for(self.frames, item_id=record.item_index, x_belt_mm=record.belt_x0_mm + p.x_mm,
+                                y_s_mm=p.y_mm, theta_deg=p.theta_deg, count=count, t_count_s=t_count_s,
+                                speed_mm_s=speed, reach_max_mm=self.cell.robot.reach_max_mm,
+                                reach_margin_mm=REACH_MARGIN_MM, stage=p.stage))
+        return jobs
+
+    async def handle(self, scan: Scan, queue: MotionQueue | None) -> ProductRecord:
+        """Plan one scan and queue its jobs; errors of planning are recorded and logged, never raised."""
+        t_scan = time.time()
+        self.stats.scans += 1
+        record = ProductRecord(int(scan.meta.get("item_index", self.stats.scans)),
+                               float(scan.meta["belt_x0_mm"]), t_scan, self.last_profile_time_s(scan))
+        self.records.append(record)
+        try:
+            record.plan = await asyncio.to_thread(plan, self.template, scan,
+                                                  method=self.product.matching.search,
+                                                  what=f"item {record.item_index}")
+        except ApplianceError as exc:
+            self.stats.plan_failed += 1
+            record.error = str(exc)
+            log.warning("assembly.plan_failed", item=record.item_index, error=str(exc))
+            return record
+        self.stats.planned += 1
+        if queue is None:
+            record.error = "the robot is not ready (no motion queue)"
+            log.warning("assembly.no_motion", item=record.item_index)
+            return record
+        try:
+            record.jobs = self.jobs_for(record, record.plan.placements)
+        except ApplianceError as exc:
+            record.error = str(exc)
+            log.warning("assembly.jobs_failed", item=record.item_index, error=str(exc))
+            return record
+        for k, job in enumerate(record.jobs):
+            await queue.put(job)
+            self.stats.jobs_queued += 1
+            if k == 0:
+                record.t_first_queued_s = time.time()
+                if record.latency_s is not None and len(self.stats.latencies_s) < LATENCIES_KEPT:
+                    self.stats.latencies_s.append(record.latency_s)
+        log.info("assembly.planned", item=record.item_index, belt_x0_mm=round(record.belt_x0_mm, 1),
+                 jobs=len(record.jobs), refused=len(record.refused),
+                 latency_ms=None if record.latency_s is None else round(1000 * record.latency_s, 1),
+                 placements=[q.to_json() for q in record.plan.placements])
+        return record

@@ -1,0 +1,336 @@
+# The appliance service: devices up, kernels warm, READY; calibrate, teach or resume; assemble; stop cleanly.
+"""Service: one cell, one active product.
+
+Start-up: warm the Numba kernels (compiled or loaded from the cache) in a worker thread, start the
+supervised device tasks (acquisition, motion, panel) and the scan router (planning), the watchdog, then
+READY=1 once acquisition and motion are alive. Then the *cell procedure* (a one-shot supervised task):
+
+1. calibration: load it from the state directory; when there is none, run the calibration and target
+   practice (appliance.calibration) and store both. Target practice over the product's
+   max_target_practice_error_mm refuses assembly (ASSEMBLY_REFUSED on the LEDs) until recalibrated;
+2. template: load the active product's template (and the learned grasp) from the state directory; without
+   one the cell waits, IDLE, for the operator to teach it with the panel (teachflow.TeachFlow);
+3. assembly: every item scan goes through pipeline.Assembler to the motion queue.
+
+Scans: one router reads the acquisition's queue; a procedure that waits for a scan (teaching, component
+learning, calibration) gets it, otherwise the scan is assembled (or dropped with a log line when the cell is
+not assembling).
+
+Stop (SIGTERM, request_stop): STOPPING=1, no new jobs, the motions in hand finish, devices close, run()
+returns 0. A fault the supervisor cannot recover is a SAFE STOP (see supervisor.py); run() then waits for
+the stop request and returns 0 as well (systemd's watchdog, no longer fed, restarts the service), unless
+exit_on_safe_stop asks for exit status 3 at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import time
+from collections.abc import Awaitable, Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from appliance.atomic import atomic_write
+from appliance.calibration.store import CalibrationStore
+from appliance.config.profiles import CellProfile, ProductProfile
+from appliance.daemon import warmup
+from appliance.daemon.device_tasks import (
+    AcquisitionTask,
+    BeltTracker,
+    DeviceTimeouts,
+    MotionTask,
+    PanelTask,
+)
+from appliance.daemon.devices import DeviceFactory, Endpoints
+from appliance.daemon.pipeline import Assembler, ProductRecord
+from appliance.daemon.sdnotify import Notifier
+from appliance.daemon.supervisor import DaemonError, Fault, SafeStopRequest, Supervisor
+from appliance.errors import ApplianceError, TemplateError
+from appliance.frames import ComponentGrasp, Frames, ToolPose, learn_grasp
+from appliance.imaging.acquisition import AcquisitionStats
+from appliance.leds import Indication, safe_stop_for
+from appliance.scanfile import Scan
+from appliance.teaching.store import TemplateStore
+from appliance.teaching.template import Template
+
+log = structlog.get_logger(__name__)
+
+SCAN_QUEUE_MAXSIZE = 8  # item scans waiting for the router (acquisition drops beyond, logged)
+READY_TIMEOUT_S = 20.0  # devices must be alive this long after start, or start-up fails
+GRASP_FILE = "grasp_{label}.json"
+EXIT_OK = 0
+EXIT_SAFE_STOP = 3
+
+
+@dataclass
+class ServiceOptions:
+    state_dir: Path | None = None  # overrides [cell] state_dir
+    timeouts: DeviceTimeouts = field(default_factory=DeviceTimeouts)
+    supervisor_cls: type[Supervisor] = Supervisor
+    exit_on_safe_stop: bool = False
+    teach_scan_timeout_s: float | None = None  # overrides teachflow.SCAN_TIMEOUT_S
+
+
+class Service:
+    def __init__(self, cell: CellProfile, product: ProductProfile, endpoints: Endpoints | None = None, *,
+                 notifier: Notifier | None = None, options: ServiceOptions | None = None,
+                 calibrate: Callable[[Service], Awaitable[Frames]] | None = None) -> None:
+        self.cell = cell
+        self.product = product
+        self.options = options or ServiceOptions()
+        self.state_dir = self.options.state_dir or cell.state_path
+        self.devices = DeviceFactory(cell, endpoints)
+        self.notifier = notifier or Notifier({})
+        self.supervisor = self.options.supervisor_cls(on_safe_stop=self._on_safe_stop)
+        self.heartbeats = self.supervisor.heartbeats
+        self.tracker = BeltTracker(cell.encoder.ticks_per_mm)
+        self.scans: asyncio.Queue[Scan] = asyncio.Queue(SCAN_QUEUE_MAXSIZE)
+        self.acq_stats = AcquisitionStats()
+        self.templates = TemplateStore(self.state_dir)
+        self.calibrations = CalibrationStore(self.state_dir)
+        self._calibrate = calibrate
+        self.frames: Frames = Frames.from_mount(cell.robot.mount_x_mm, cell.robot.mount_y_mm,
+                                                cell.robot.mount_yaw_deg, y_col0_mm=cell.camera.y_col0_mm,
+                                                ticks_per_mm=cell.encoder.ticks_per_mm)
+        self.calibrated = False
+        self.grasp: ComponentGrasp | None = None
+        self.template: Template | None = None
+        self.assembler: Assembler | None = None
+        self.acquisition = AcquisitionTask(self.devices, self.scans, self.heartbeats, self.tracker,
+                                           timeouts=self.options.timeouts, stats=self.acq_stats)
+        self.motion = MotionTask(self.devices, self.heartbeats, lambda: self.frames,
+                                 timeouts=self.options.timeouts, grasp=lambda: self.grasp)
+        self.panel = PanelTask(self.devices, self.heartbeats, lambda: self.indication) \
+            if self.devices.has_panel else None
+        self.indication = Indication.STARTING
+        self.status_text = "starting"
+        self.assembling = asyncio.Event()
+        self._scan_waiters: list[asyncio.Future[Scan]] = []
+        self.on_record: Callable[[ProductRecord], None] | None = None  # progress hook (the demo's lines)
+        self.ready_s: float | None = None  # start -> READY
+        self.t_start_s = time.monotonic()
+        self.teachflow: Any = None
+
+    # ---- state shown to the operator ------------------------------------------------------------------
+
+    def show(self, indication: Indication, text: str) -> None:
+        if self.supervisor.safe_stopped and not indication.value.startswith("safe_stop"):
+            return  # the fault stays on the panel
+        changed = indication is not self.indication or text != self.status_text
+        self.indication, self.status_text = indication, text
+        if self.panel is not None:
+            self.panel.show(indication)
+        self.notifier.status(text)
+        if changed:
+            log.info("daemon.state", indication=indication.value, status=text)
+
+    async def _on_safe_stop(self, fault: Fault) -> None:
+        """No motion: the queue stops (nothing more goes to the robot), the fault shows on the LEDs."""
+        self.assembling.clear()
+        queue = self.motion.queue
+        if queue is not None:
+            with contextlib.suppress(Exception):
+                await queue.stop(finish_current=False)
+        conveyor = self.devices.conveyor
+        if conveyor is not None:
+            with contextlib.suppress(Exception):
+                await conveyor.stop()
+        self.show(safe_stop_for(fault.kind), f"SAFE STOP: {fault.source}: {fault.message}")
+
+    # ---- scans ----------------------------------------------------------------------------------------
+
+    async def next_scan(self, timeout_s: float) -> Scan:
+        """The next item scan completed after this call (for procedures); TimeoutError after timeout_s."""
+        fut: asyncio.Future[Scan] = asyncio.get_running_loop().create_future()
+        self._scan_waiters.append(fut)
+        try:
+            return await asyncio.wait_for(fut, timeout_s)
+        finally:
+            with contextlib.suppress(ValueError):
+                self._scan_waiters.remove(fut)
+
+    async def _route_scans(self) -> None:
+        while True:
+            scan = await self.scans.get()
+            waiters = [w for w in self._scan_waiters if not w.done()]
+            if waiters:
+                waiters[0].set_result(scan)
+                continue
+            if self.assembling.is_set() and self.assembler is not None:
+                record = await self.assembler.handle(scan, self.motion.queue)
+                if self.on_record is not None:
+                    self.on_record(record)
+                continue
+            log.info("daemon.scan_ignored", reason=f"not assembling ({self.indication.value})",
+                     belt_x0_mm=scan.meta.get("belt_x0_mm"))
+
+    # ---- state directory ------------------------------------------------------------------------------
+
+    def grasp_path(self) -> Path:
+        return self.state_dir / GRASP_FILE.format(label=self.product.label)
+
+    def save_grasp(self, grasp: ComponentGrasp) -> None:
+        data = json.dumps(grasp.to_json(), indent=1).encode() + b"\n"
+        atomic_write(self.grasp_path(), lambda fh: fh.write(data))
+
+    def load_grasp(self) -> ComponentGrasp | None:
+        path = self.grasp_path()
+        if not path.exists():
+            return None
+        try:
+            return ComponentGrasp.from_json(json.loads(path.read_text()))
+        except (ValueError, KeyError, TypeError, ApplianceError) as exc:
+            raise TemplateError(f"{path}: unusable grasp: {exc}") from exc
+
+    def load_calibration(self) -> bool:
+        if not self.calibrations.exists():
+            return False
+        cal = self.calibrations.load()
+        self.frames = cal.frames
+        self.calibrated = True
+        log.info("daemon.calibration_loaded", path=str(self.calibrations.path), **cal.summary())
+        return True
+
+    def load_template(self) -> bool:
+        if not self.templates.exists(self.product.label):
+            return False
+        template = self.templates.load(self.product.label)
+        grasp = self.load_grasp()
+        if grasp is None:
+            log.warning("daemon.template_without_grasp", product=self.product.label,
+                        reason="no learned grasp stored; teach again to learn the component")
+            return False
+        self.template, self.grasp = template, grasp
+        self.motion.replace_frames()
+        log.info("daemon.template_loaded", product=self.product.label, stages=len(template.stages),
+                 path=str(self.templates.path_for(self.product.label)))
+        return True
+
+    # ---- the cell procedure ---------------------------------------------------------------------------
+
+    async def _cell_procedure(self) -> None:
+        await self.motion.ready.wait()
+        if not self.load_calibration():
+            if self._calibrate is None:
+                raise SafeStopRequest(f"no calibration in {self.state_dir} and no calibration procedure "
+                                      "available", kind="calibration")
+            self.show(Indication.CALIBRATING, "calibrating")
+            self.frames = await self._calibrate(self)
+            self.calibrated = True
+        await self.motion.configure_belt()
+        self.motion.replace_frames()
+        if self.load_template():
+            self.start_assembly()
+        else:
+            self.show(Indication.IDLE, f"no template for product {self.product.label}: hold TEACH to teach")
+        await self._teach_loop()
+
+    def start_assembly(self) -> None:
+        assert self.template is not None
+        self.assembler = Assembler(self.cell, self.product, self.template, self.frames, self.tracker)
+        self.assembling.set()
+        self.show(Indication.ASSEMBLING, f"assembling {self.product.label}")
+
+    async def _teach_loop(self) -> None:
+        """Teaching through the panel whenever the operator holds TEACH (forever; returns without a panel)."""
+        if self.panel is None:
+            return
+        from appliance.daemon.teaching import make_teachflow  # teaching is only needed with a panel
+
+        self.teachflow = make_teachflow(self)
+        await self.teachflow.run()
+
+    def teaching_started(self) -> None:
+        self.assembling.clear()
+
+    def teaching_done(self, template: Template, grasp: ComponentGrasp) -> None:
+        self.template, self.grasp = template, grasp
+        self.save_grasp(grasp)
+        self.motion.replace_frames()
+        self.start_assembly()
+
+    def learn_grasp(self, component_scan: Scan, tool: ToolPose, template: Template) -> ComponentGrasp:
+        ref = template.component.ref_xy_mm
+        return learn_grasp(self.frames, tool, (float(ref[0]), float(ref[1])),
+                           float(component_scan.meta["belt_x0_mm"]))
+
+    # ---- run ------------------------------------------------------------------------------------------
+
+    def request_stop(self, reason: str = "") -> None:
+        self.supervisor.request_stop(reason)
+
+    async def run(self) -> int:
+        sup = self.supervisor
+        self.show(Indication.STARTING, "starting: compiling kernels")
+        timings = await asyncio.to_thread(warmup.warm_up)
+        log.info("daemon.kernels_ready", numba_cache_dir=warmup.numba_cache_dir() or "(next to the sources)",
+                 **timings)
+        if self.panel is not None:
+            sup.add("panel", self.panel.run, device=True, keep_in_safe_stop=True)
+        sup.add("acquisition", self.acquisition.run, device=True)
+        sup.add("motion", self.motion.run, device=True)
+        sup.add("planning", self._route_scans, device=False)
+        sup.spawn(sup.run_watchdog(self.notifier, ("acquisition", "motion")), "watchdog")
+        stop = asyncio.ensure_future(sup.wait_stop_requested())
+        safe = asyncio.ensure_future(sup.wait_safe_stop())
+        try:
+            alive = asyncio.ensure_future(self._wait_alive())
+            await asyncio.wait({alive, stop, safe}, timeout=READY_TIMEOUT_S,
+                               return_when=asyncio.FIRST_COMPLETED)
+            if not alive.done():
+                alive.cancel()
+                if not (stop.done() or safe.done()):
+                    stale = sup.heartbeats.stale(("acquisition", "motion"))
+                    await sup.safe_stop(Fault("daemon", "start", f"devices not alive within "
+                                              f"{READY_TIMEOUT_S} s (stale: {stale})", time.time()))
+            else:
+                self.ready_s = time.monotonic() - self.t_start_s
+                self.notifier.ready(status=self.status_text)
+                log.info("daemon.ready", start_to_ready_s=round(self.ready_s, 3))
+                sup.add("cell", self._cell_procedure, device=False)
+            await asyncio.wait({stop, safe}, return_when=asyncio.FIRST_COMPLETED)
+            if safe.done() and not stop.done():
+                if self.options.exit_on_safe_stop:
+                    return await self._shutdown(EXIT_SAFE_STOP)
+                await stop
+            return await self._shutdown(EXIT_OK)
+        finally:
+            for f in (stop, safe):
+                f.cancel()
+
+    async def _wait_alive(self) -> None:
+        while not (self.heartbeats.fresh(("acquisition", "motion")) and self.motion.ready.is_set()):
+            await asyncio.sleep(0.05)
+
+    async def _shutdown(self, code: int) -> int:
+        self.assembling.clear()
+        if not self.supervisor.safe_stopped:
+            self.show(Indication.STOPPING, "stopping: finishing the motion in hand")
+        self.notifier.stopping(self.status_text)
+        await self.supervisor.cancel_task("cell")  # teaching or calibration stop where they are
+        if self.teachflow is not None:
+            with contextlib.suppress(Exception):
+                await self.teachflow.aclose()
+        await self.motion.finish()  # the motions already on the controller finish; nothing new is sent
+        conveyor = self.devices.conveyor
+        if conveyor is not None:
+            with contextlib.suppress(Exception):
+                await conveyor.stop()
+        await self.supervisor.close()
+        log.info("daemon.stopped", exit_code=code, reason=self.supervisor.stop_reason,
+                 motion=self.motion.finished_stats[-1] if self.motion.finished_stats else None,
+                 items_out=self.acq_stats.items_out, items_dropped=self.acq_stats.items_dropped)
+        return code
+
+
+def check_products(products: Mapping[str, ProductProfile], label: str) -> ProductProfile:
+    try:
+        return products[label]
+    except KeyError:
+        raise DaemonError(f"unknown product {label!r}; the cell's product profiles are: "
+                          f"{', '.join(sorted(products)) or 'none'}") from None

@@ -1,0 +1,230 @@
+# The whole simulated plant of a cell profile: belt, world, camera, encoder, panel, robot, conveyor, feeder.
+"""SimCell builds every simulated device from a cell profile's device sections and its [sim] table:
+
+    Belt --> World --> SimRanger ..................................... camera object  --> daemon
+    Belt --> SimEncoderNode  --virtual CAN channel--\\
+             SimPanelNode    --virtual CAN channel---> CanEncoder, PanelDriver (the daemon's real drivers)
+    World <-- SimRobot on a pty (picks from its dispenser, places on the belt) <-- RobotLink (daemon)
+    Belt <-- SimConveyorDrive <-- daemon
+    World <-- SubstrateFeeder (puts naturally varying substrates on the belt at intervals)
+
+The daemon gets only `endpoints` (channel name, pty path, camera and conveyor objects); the simulation's
+truth (world, robot placements, the substrates fed) stays here for demos, tests and benchmarks to score.
+A unique virtual CAN channel per SimCell keeps several cells in one process (tests) apart.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import math
+import os
+import time
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+
+from appliance.config.profiles import CellProfile, ProductProfile
+from appliance.daemon.devices import Endpoints
+from firmware_io.camera.base import CameraGeometry
+from firmware_io.sim.belt import Belt
+from firmware_io.sim.conveyor import SimConveyorDrive
+from firmware_io.sim.encoder_node import SimEncoderNode
+from firmware_io.sim.items import Item, make_item
+from firmware_io.sim.panel_node import SimPanelNode
+from firmware_io.sim.ranger import SimRanger
+from firmware_io.sim.robot import RobotMount, SimRobot, SupplyStation
+from firmware_io.sim.robot_arm import ArmGeometry
+from firmware_io.sim.world import PlacedItem, World
+
+log = structlog.get_logger(__name__)
+
+FEED_LEAD_S = 0.5  # a fed substrate reaches the laser this long after it is put on the belt (nominal speed)
+FEED_GAP_MM = 60.0  # at least this much bare belt between consecutive substrates
+CLEAR_DOWNSTREAM_MM = 2500.0  # items this far past the laser have left the cell: removed from the world
+DEFAULT_FEED_INTERVAL_S = 8.0
+_channels = itertools.count()
+
+
+def substrate_maker(kind: str) -> Callable[[np.random.Generator], Item]:
+    """Generator of the product profile's substrate kind ("artificial_plane" is the control test's plane)."""
+    if kind == "artificial_plane":
+        return lambda rng: make_item("lettuce_container", rng, flat=True)
+    return lambda rng: make_item(kind, rng)
+
+
+@dataclass
+class FedSubstrate:
+    placed: PlacedItem
+    t_s: float  # when it was put on the belt
+    index: int  # 1, 2, ... in feeding order
+
+
+@dataclass
+class SubstrateFeeder:
+    """Puts substrates on the belt upstream of the laser, one per interval (absolute deadlines), never
+    closer than FEED_GAP_MM to the previous one."""
+
+    world: World
+    make: Callable[[np.random.Generator], Item]
+    speed_mm_s: float
+    seed: int = 0
+    fed: list[FedSubstrate] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.rng = np.random.default_rng([self.seed, 0x5EED])
+        self._task: asyncio.Task[None] | None = None
+
+    def feed_one(self, *, lead_s: float = FEED_LEAD_S, theta_deg: float | None = None,
+                 y_b_mm: float | None = None) -> FedSubstrate:
+        item = self.make(self.rng)
+        now = time.time()
+        half_mm = 0.5 * math.hypot(*item.height_mm.shape) * item.pitch_mm
+        x_b = float(self.world.belt.position_mm(now)) + lead_s * self.speed_mm_s + half_mm
+        if self.fed:
+            prev = self.fed[-1].placed.bbox_b_mm()
+            x_b = max(x_b, prev[1] + FEED_GAP_MM + half_mm)
+        theta = float(self.rng.uniform(-25.0, 25.0)) if theta_deg is None else float(theta_deg)
+        y_b = float(self.rng.normal(0.0, 8.0)) if y_b_mm is None else float(y_b_mm)
+        placed = self.world.place(item, x_b, y_b, theta)
+        fed = FedSubstrate(placed, now, len(self.fed) + 1)
+        self.fed.append(fed)
+        log.info("sim.substrate_fed", index=fed.index, kind=item.kind, x_b_mm=round(x_b, 1),
+                 y_b_mm=round(y_b, 1), theta_deg=round(theta, 1))
+        return fed
+
+    def start(self, interval_s: float, count: int | None = None) -> None:
+        if self._task is not None and not self._task.done():
+            raise RuntimeError("substrate feeder already running")
+        self._task = asyncio.get_running_loop().create_task(self._run(interval_s, count), name="sim-feeder")
+
+    async def stop(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    @property
+    def running(self) -> bool:
+        return self._task is not None and not self._task.done()
+
+    async def _run(self, interval_s: float, count: int | None) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time()
+        n = 0
+        while count is None or n < count:
+            self.feed_one()
+            n += 1
+            deadline += interval_s
+            await asyncio.sleep(max(0.0, deadline - loop.time()))
+
+
+class SimCell:
+    """The simulated plant. ``async with SimCell(cell, product) as sim:`` then hand ``sim.endpoints`` to the
+    daemon. `product` chooses the substrate the feeder puts down and the component the dispenser holds."""
+
+    def __init__(self, cell: CellProfile, product: ProductProfile | None = None, *,
+                 speed_factor: float | None = None, t0_s: float | None = None) -> None:
+        s = cell.sim
+        self.cell = cell
+        self.product = product
+        self.t0_s = time.time() if t0_s is None else t0_s
+        self.belt = Belt(self.t0_s, cell.belt.speed_mm_s, variation=s.belt_variation, seed=s.seed)
+        self.world = World(self.belt)
+        self.channel = f"{cell.can.channel}-{os.getpid()}-{next(_channels)}"
+        cam = cell.camera
+        self.camera = SimRanger(self.world, geometry=CameraGeometry(cam.n_cols, cam.y_pitch_mm,
+                                                                    cam.z_mm_per_count),
+                                y_col0_mm=cam.y_col0_mm, tilt_deg=cam.tilt_deg, rate_hz=cam.rate_hz,
+                                batch_size=cam.batch_size, seed=s.seed)
+        e = cell.encoder
+        self.encoder_node = SimEncoderNode(
+            self.belt, self.channel, node_id=e.node_id, ticks_per_mm=e.ticks_per_mm,
+            measuring_range=s.encoder_measuring_range, cycle_ms=e.cycle_ms,
+            heartbeat_ms=e.heartbeat_producer_ms or 100, seed=s.seed)
+        self.panel_node = (SimPanelNode(self.channel, cell.panel.node_id, seed=s.seed)
+                           if cell.panel.backend == "sim" else None)
+        r = cell.robot
+        component_kind = product.component.type if product is not None else "cucumber_slice"
+        d = cell.dispenser
+        self.robot = SimRobot(
+            self.world, lambda rng: make_item(component_kind, rng),
+            geometry=ArmGeometry(l1_mm=r.link1_mm, l2_mm=r.link2_mm, q1_limit_deg=r.joint1_limit_deg,
+                                 q2_limit_deg=r.joint2_limit_deg, z_max_mm=r.z_max_mm),
+            mount=RobotMount(r.mount_x_mm, r.mount_y_mm, r.mount_yaw_deg),
+            supply=SupplyStation(d.x_robot_mm, d.y_robot_mm, d.theta_robot_deg, s.dispenser_sigma_xy_mm,
+                                 s.dispenser_sigma_theta_deg),
+            speed_factor=r.speed_factor if speed_factor is None else speed_factor,
+            pick_fail_rate=s.pick_fail_rate, drop_rate=s.drop_rate, encoder_ticks_per_mm=e.ticks_per_mm,
+            belt_half_width_mm=cell.belt.half_width_mm, seed=s.seed)
+        self.conveyor = SimConveyorDrive(self.belt)
+        kind = product.substrate.kind if product is not None else "bread_slice"
+        self.feeder = SubstrateFeeder(self.world, substrate_maker(kind), cell.belt.speed_mm_s, seed=s.seed)
+        self._started: list[object] = []
+        self._reaper: asyncio.Task[None] | None = None
+
+    @property
+    def endpoints(self) -> Endpoints:
+        return Endpoints(can_channel=self.channel, robot_port=self.robot.port_path, camera=self.camera,
+                         conveyor=self.conveyor, extras={"sim_cell": self})
+
+    async def start(self) -> None:
+        try:
+            await self.encoder_node.start()
+            self._started.append(self.encoder_node)
+            if self.panel_node is not None:
+                await self.panel_node.start()
+                self._started.append(self.panel_node)
+            await self.robot.start()
+            self._started.append(self.robot)
+        except BaseException:
+            await self.stop()
+            raise
+        self._reaper = asyncio.get_running_loop().create_task(self._reap(), name="sim-reaper")
+        log.info("sim.cell_started", channel=self.channel, robot_port=self.robot.port_path)
+
+    async def stop(self) -> None:
+        await self.feeder.stop()
+        if self._reaper is not None:
+            self._reaper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._reaper
+            self._reaper = None
+        with contextlib.suppress(Exception):
+            await self.camera.stop()
+        for dev in reversed(self._started):
+            with contextlib.suppress(Exception):
+                if isinstance(dev, SimRobot):
+                    await dev.close()
+                else:
+                    await dev.stop()  # type: ignore[attr-defined]
+        self._started.clear()
+
+    async def __aenter__(self) -> SimCell:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    async def _reap(self) -> None:
+        """Items far downstream have left the cell: drop them from the world so renders stay cheap (their
+        PlacedItem records stay with the feeder and the robot for scoring)."""
+        while True:
+            await asyncio.sleep(1.0)
+            p = float(self.belt.position_mm(time.time()))
+            for placed in self.world.items:
+                if placed.bbox_b_mm()[1] < p - CLEAR_DOWNSTREAM_MM:
+                    self.world.remove(placed.id)
+
+
+@contextlib.asynccontextmanager
+async def open_plant(cell: CellProfile, product: ProductProfile | None) -> AsyncIterator[Endpoints]:
+    """Plant provider for `appliance run` on a cell with "sim" backends (see appliance.daemon.devices): the
+    simulated cell, with substrates fed at DEFAULT_FEED_INTERVAL_S once the daemon runs the belt."""
+    async with SimCell(cell, product) as sim:
+        yield sim.endpoints

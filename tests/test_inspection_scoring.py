@@ -18,6 +18,7 @@ from appliance.scanfile import Scan
 from appliance.teaching.component import learn_component
 from firmware_io.sim import items
 from firmware_io.sim.belt import Belt
+from firmware_io.sim.tools import scoring_agreement
 from firmware_io.sim.tools.scoring import ComponentOutcome, TargetPose, score_assembly
 from firmware_io.sim.world import World
 
@@ -268,3 +269,10 @@ def test_components_stacked_across_each_other_are_both_found(disc_model):
     assert truth == [8, 4]
     assert [r.score for r in res.results] == truth, [r.reasons for r in res.results]
     assert res.results[1].overlap_frac > 0.25
+
+
+def test_raw_noisy_scans_through_repair_and_the_agreement_study():
+    # the study's scans: unrepaired scanner frame, noise, dropouts, dark skin half missing, natural items
+    out = scoring_agreement.run_product("A", 3, seed=5)
+    assert out["components"] == 9 and sum(out["truth_scores"]) == 9 == sum(out["inspection_scores"])
+    assert out["within_one"] == 1.0 and out["exact"] >= 7 / 9, out["details"]

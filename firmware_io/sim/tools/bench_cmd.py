@@ -8,6 +8,7 @@ import importlib
 BENCHMARKS = {
     "imaging": ("firmware_io.sim.tools.bench_imaging", "range imaging: geometry, shadow repair, throughput"),
     "match": ("firmware_io.sim.tools.bench_match", "matching: paper vs improved vs exhaustive vs OpenCV"),
+    "scoring": ("firmware_io.sim.tools.scoring_agreement", "Table 1: inspection vs truth scores"),
     "encoder": ("firmware_io.sim.encoder_bench", "CAN encoder: tracking error, frame cost, recovery"),
 }
 

@@ -38,7 +38,7 @@ def model_figures() -> list[str]:
     return out
 
 
-async def run(cycles: int, speed: float, n_status: int) -> list[str]:
+async def measure(cycles: int, speed: float, n_status: int) -> list[str]:
     world = World(Belt(time.time(), 100.0))
     with tempfile.TemporaryDirectory() as tmp:
         sim = SimRobot(world, cucumber_slice, speed_factor=speed, link_dir=tmp, seed=1)
@@ -78,17 +78,25 @@ async def run(cycles: int, speed: float, n_status: int) -> list[str]:
             await sim.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cycles", type=int, default=5)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cycles", type=int, default=5, help="pick+place cycles to time")
     parser.add_argument("--speed", type=float, default=1.0, help="arm speed factor (1 = real)")
     parser.add_argument("--status", type=int, default=200, help="STATUS round trips to time")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry for a bench dispatcher (`appliance bench robot` if the lead wires it)."""
     for line in model_figures():
         print(line)
-    for line in asyncio.run(run(args.cycles, args.speed, args.status)):
+    for line in asyncio.run(measure(args.cycles, args.speed, args.status)):
         print(line)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

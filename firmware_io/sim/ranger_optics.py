@@ -32,6 +32,7 @@ from firmware_io.sim.world import Material
 RASTER_PITCH_MM = 0.2  # along and across the belt; 7 raster columns per 1.4 mm camera column
 WINDOW_AHEAD_MM = 160.0  # raster rendered ahead of the laser in the direction of travel
 WINDOW_BEHIND_MM = 20.0  # and behind it (so small jitters and a reversal do not re-render at once)
+CLIFF_MM = 1.0  # a height change between adjacent raster rows beyond this is an edge, not a slope
 WINDOW_FLOOR_MM = -2.0  # lowest height the sensor window reports (the belt sits 2 mm above its floor)
 ASSUMED_MAX_HEIGHT_MM = 60.0  # occluder height the shadow margin is first sized for; grows if exceeded
 SHADOW_MARGIN_SLACK_MM = 1.0
@@ -146,7 +147,12 @@ def measure_kernel(rows, batch_row, n_batch, seed32, height_mm, opaque_mm, mater
             if inside:
                 m = material[inear, j]
                 hz = horizon_mm[inear, j]
-                floor_mm = opaque_mm[i0, j] * (1.0 - f) + opaque_mm[i1, j] * f
+                if abs(opaque_mm[i1, j] - opaque_mm[i0, j]) > CLIFF_MM:
+                    # The laser hits one side of an edge or the other: blending rows across a cliff would
+                    # invent a slope, which the neighbouring row then hides from the camera.
+                    floor_mm = opaque_mm[inear, j]
+                else:
+                    floor_mm = opaque_mm[i0, j] * (1.0 - f) + opaque_mm[i1, j] * f
                 h = floor_mm
                 if m == MATERIAL_TRANSPARENT:
                     if u_return < p_t_missing:

@@ -451,6 +451,7 @@ async def test_vanish_reappear_and_power_cycle(sim, port):
     port.send(1, "MOVE", "400", "-300", "50", "0")
     await port.until(1, ("ACK",))
     sim.vanish()
+    assert not os.path.lexists(sim.port_path)
     await asyncio.sleep(0.2)  # the motion carries on without a port
     with pytest.raises(OSError):
         os.write(port.fd, b"x")

@@ -168,8 +168,11 @@ class SimRobot(ArmCell):
     # ---- fault injection -----------------------------------------------------------------------------------
 
     def vanish(self) -> None:
-        """The USB adapter is unplugged: the pty closes (the host sees an I/O error); the arm carries on."""
+        """The USB adapter is unplugged: the pty closes (the host sees an I/O error) and its symlink goes, as
+        udev removes a by-id link (a stale one could reach a recycled /dev/pts number); the arm goes on."""
         self._close_pty()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.port_path)
 
     def reappear(self) -> None:
         """The adapter re-enumerates: a new pty, `port_path` re-pointed at it."""

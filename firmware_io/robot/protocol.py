@@ -36,20 +36,24 @@ Controller -> host (SEQ = the SEQ of the host frame answered)
     ``DONE key=value...``     command finished (fields below)
     ``ERR code [detail]``     command finished without doing its job: OUT_OF_REACH, NO_VACUUM (pick found no
                               vacuum; the component stays at the dispenser), DROPPED (vacuum lost in transit),
-                              NOT_HOLDING, NOT_HOMED, HOLDING (PICK while holding)
+                              NOT_HOLDING, NOT_HOMED, HOLDING (PICK while holding), INTERNAL
     ``PONG key=value...``     heartbeat answer with the status fields
 
     Status fields (PONG, DONE of STATUS; the pose fields in every DONE): ``x``, ``y``, ``z`` (mm), ``th``
     (deg) tool pose in the robot frame; ``vac`` 0/1 vacuum sensed; ``hold`` 0/1; ``free`` and ``slots`` queue
-    credits and capacity; ``homed`` 0/1; ``boot`` controller boot id (changes when the controller restarts).
+    credits and capacity; ``homed`` 0/1; ``last`` newest queued-command SEQ it has seen (-1: none);
+    ``boot`` controller boot id (changes when the controller restarts).
     DONE of PICK has ``vac=1``; DONE of PLACE_TRACK has ``count`` = encoder count at release.
 
 Reliability
     A window of at most WINDOW frames is unacknowledged at any time; a frame is resent with the same SEQ when
     its ACK does not come in time, and an ACKed frame is resent when its DONE/ERR does not come in time. The
-    controller remembers the last DUPLICATE_MEMORY frames (SEQ and body): a duplicate is never executed again;
-    it is re-ACKed while queued or running and its final DONE/ERR is re-sent once finished. So a resend never
-    moves the arm twice, including resends after a reconnect. Flow control: the host never has more queued
+    controller remembers queued commands (SEQ and body) up to DUPLICATE_MEMORY sequence numbers behind the
+    newest: a duplicate is never executed again; it is re-ACKed while queued or running and its final
+    DONE/ERR is re-sent once finished. So a resend never moves the arm twice, including resends after a
+    reconnect. A new host starts at ``last`` + 1 from its first PONG, beyond anything remembered; PING and
+    STATUS are not remembered (they change nothing). If ``boot`` changed across a reconnect, the host fails
+    its outstanding commands instead of resending them. Flow control: the host never has more queued
     commands outstanding than the credits advertised in ACK/PONG allow. Lines with a seq the host does not
     expect are ignored.
 """

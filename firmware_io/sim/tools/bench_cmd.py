@@ -9,6 +9,7 @@ BENCHMARKS = {
     "imaging": ("firmware_io.sim.tools.bench_imaging", "range imaging: geometry, shadow repair, throughput"),
     "match": ("firmware_io.sim.tools.bench_match", "matching: paper vs improved vs exhaustive vs OpenCV"),
     "scoring": ("firmware_io.sim.tools.scoring_agreement", "Table 1: inspection vs truth scores"),
+    "robot": ("firmware_io.sim.robot_bench", "robot link and arm: move times, cycle, link latency"),
     "encoder": ("firmware_io.sim.encoder_bench", "CAN encoder: tracking error, frame cost, recovery"),
 }
 

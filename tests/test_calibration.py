@@ -175,3 +175,38 @@ def test_frames_from_the_stored_calibration_map_points_like_the_fit(tmp_path):
     got = np.column_stack(f.conveyor_to_robot(uv[:, 0], uv[:, 1]))
     err = np.linalg.norm(got - np.array(cal.robot_xy_mm), axis=1)
     np.testing.assert_allclose(err, cal.residuals_mm, atol=1e-9)
+
+
+# ---- a real run: SimRobot on a pty, real-time scanning rig, simulated conveyor drive -----------------------
+
+@pytest.mark.asyncio
+async def test_calibration_on_the_simulated_cell_recovers_the_mount():
+    import time as _time
+
+    from calibration_rig import TARGETS_ROBOT_XY, Cell
+
+    from appliance.calibration.procedure import calibrate
+    from firmware_io.sim.robot import RobotMount
+
+    t_start = _time.perf_counter()
+    async with Cell(["target"] * len(TARGETS_ROBOT_XY)) as cell:
+        # The nominal mount from the profile is off by a few mm and a degree: the calibration measures it.
+        guess = Frames.from_mount(-695.0, 455.0, 179.0, y_col0_mm=cell.rig.y_col0_mm, ticks_per_mm=TPM)
+        cal = await calibrate(cell.link, cell.conveyor, cell.next_scan, targets_robot_xy=TARGETS_ROBOT_XY,
+                              latest_sample=cell.latest_sample, ticks_per_mm=TPM, guess=guess,
+                              rearm_scanner=cell.rearm, max_residual_mm=1.0)
+        mount: RobotMount = cell.sim.mount
+        assert cell.rearms == 1 and len(cell.rig.world.items) == len(TARGETS_ROBOT_XY)
+    truth = Frames.from_mount(mount.gx_mm, mount.gy_mm, mount.yaw_deg, y_col0_mm=-125.0, ticks_per_mm=TPM)
+    f = cal.frames
+    print(f"\ncalibration on the sim cell: {cal.summary()} in {_time.perf_counter() - t_start:.1f} s")
+    assert cal.n_targets == len(TARGETS_ROBOT_XY) and cal.rms_mm < 0.7
+    assert f.belt_forward_deg == pytest.approx(truth.belt_forward_deg, abs=0.3)
+    assert f.orientation_sign == truth.orientation_sign
+    assert f.corrected_ticks_per_mm == pytest.approx(TPM, rel=0.005)
+    # Over the workspace the fitted map agrees with the sim's true mount to well under a millimetre.
+    rng = np.random.default_rng(1)
+    uv = np.column_stack([rng.uniform(150, 400, 30), rng.uniform(50, 200, 30)])
+    got = np.column_stack(f.conveyor_to_robot(uv[:, 0], uv[:, 1]))
+    want = np.column_stack(truth.conveyor_to_robot(uv[:, 0], uv[:, 1]))
+    assert np.linalg.norm(got - want, axis=1).max() < 1.0

@@ -1,0 +1,450 @@
+# Calibration and target practice on the cell: the robot lays targets, the belt carries them back, we scan.
+"""The procedures the daemon runs with the devices.
+
+Calibration (:func:`calibrate`)
+    With the belt stopped, the robot picks calibration targets (rigid discs) from the dispenser and places
+    each at a commanded robot point (PlaceTrack at the current count, so no belt tracking is involved: the
+    tracking parameters are what we are calibrating). Those points are downstream of the laser, where the
+    arm reaches, and the scanner images on forward travel only, so the belt runs backwards until every
+    target is upstream of the laser, then forwards at the scanning speed past them. Each target's footprint
+    centroid in the scans gives its belt coordinates, hence its conveyor point (u, v) at the count it was
+    placed at; a least-squares fit (appliance.calibration.fit) gives the transform.
+
+    Acquisition emits each belt position once (a reversal does not rescan what already passed), so the
+    caller passes ``rearm_scanner``, awaited while the belt stands upstream, which makes the acquisition
+    forget its high-water mark (the daemon restarts its acquisition task). Measurements are matched to the
+    commanded targets through ``guess`` (the nominal transform from the cell profile's robot mount,
+    Frames.from_mount): nearest measured blob within MATCH_RADIUS_MM of where the guess puts a target.
+
+Component learning (:func:`learn_component_grasp`)
+    The same carry-back scan for one component placed from the dispenser at a known tool pose: the
+    component scan, the learned component and the grasp (appliance.frames.learn_grasp).
+
+Target practice (:func:`target_practice`, paper 3.2)
+    The whole chain robot -> scanner -> system frame -> robot with a learned component: place a component
+    with its reference point commanded at a robot point and turn, scan it, find it with the matcher (the
+    footprint as the hole), map the result back into the robot frame at the placing count, and report the
+    placement error. The daemon refuses assembly while ``report.acceptable(limit_mm)`` is false.
+
+``next_scan`` is an async callable returning the next item Scan from acquisition; ``latest_sample`` returns
+the encoder's newest EncoderSample (e.g. ``lambda: encoder.latest``); counts are only taken from fresh
+samples. Host and controller read the same encoder, so its counts go into PlaceTrack as they are.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import structlog
+
+from appliance.calibration.fit import Calibration, CalibrationError, fit
+from appliance.errors import ApplianceError
+from appliance.frames import ComponentGrasp, Frames, FramesError, ToolPose, learn_grasp, place_pose, wrap_deg
+from appliance.imaging.repair import DEFAULT_SYSTEM_PITCH_MM, repair_scan
+from appliance.matching.api import angle_error_deg, match
+from appliance.scanfile import Scan
+from appliance.teaching.component import learn_component
+from appliance.teaching.difference import MIN_RISE_MM
+from appliance.teaching.template import LearnedComponent
+from firmware_io.conveyor.base import ConveyorDrive
+from firmware_io.encoder.base import EncoderSample
+from firmware_io.errors import DeviceError
+from firmware_io.robot.base import Robot
+from firmware_io.robot.errors import DroppedError, NoVacuumError
+
+log = structlog.get_logger(__name__)
+
+NextScan = Callable[[], Awaitable[Scan]]
+LatestSample = Callable[[], EncoderSample | None]  # the encoder's newest sample (CanEncoder.latest)
+
+REVERSE_SPEED_MM_S = 300.0  # belt speed carrying targets back upstream
+SCAN_SPEED_MM_S = 200.0  # belt speed scanning them (well under pitch x camera rate)
+UPSTREAM_CLEARANCE_MM = 70.0  # the belt stops this far past the furthest target (radius + segment margin)
+FORWARD_PAST_MM = 90.0  # forward travel past the last target before the scans are complete
+TARGET_RADIUS_MM = 25.0  # largest target/component radius the windows allow for
+MATCH_RADIUS_MM = 40.0  # a measured blob this close to a target's guessed position is that target
+MIN_BLOB_AREA_MM2 = 150.0  # smaller blobs are debris or noise, not a 35 mm disc
+MAX_BLOB_AREA_MM2 = 5000.0
+STANDSTILL_S = 0.15  # count unchanged this long = the belt stands
+STOP_TIMEOUT_S = 5.0  # s for the belt to come to a standstill
+TRAVEL_TIMEOUT_FACTOR = 3.0  # a travel may take this times its nominal duration (+ TRAVEL_SLACK_S)
+TRAVEL_SLACK_S = 3.0
+SCAN_SETTLE_S = 0.5  # s after the forward travel for the last scans to come out of acquisition
+POLL_S = 0.005  # s between encoder polls while the belt travels
+ENCODER_FRESH_S = 0.1  # a sample older than this does not say where the belt is now
+ENCODER_WAIT_S = 2.0  # s to wait for a fresh sample before giving up
+MAX_PICK_ATTEMPTS = 3  # per target (NO_VACUUM / DROPPED retried from the dispenser)
+
+
+class ProcedureError(ApplianceError):
+    """A calibration-time procedure failed (the belt did not move, a target was not seen, ...)."""
+
+
+# ---- belt moves -------------------------------------------------------------------------------------------
+
+async def _count(latest: LatestSample) -> int:
+    """The current count from a fresh sample (a stale one would misplace everything by the travel since)."""
+    t_end = time.monotonic() + ENCODER_WAIT_S
+    while True:
+        s = latest()
+        if s is not None and time.time() - s.t_s <= ENCODER_FRESH_S:
+            return int(s.count)
+        if time.monotonic() > t_end:
+            age = "none yet" if s is None else f"newest {time.time() - s.t_s:.2f} s old"
+            raise ProcedureError(f"no fresh encoder sample within {ENCODER_WAIT_S:g} s ({age}): "
+                                 "is the encoder running?")
+        await asyncio.sleep(POLL_S)
+
+
+async def wait_standstill(latest: LatestSample, *, timeout_s: float = STOP_TIMEOUT_S) -> int:
+    """The count once it has not changed for STANDSTILL_S (fresh samples only)."""
+    deadline = time.monotonic() + timeout_s
+    last, since = await _count(latest), time.monotonic()
+    while True:
+        await asyncio.sleep(POLL_S * 4)
+        c = await _count(latest)
+        now = time.monotonic()
+        if c != last:
+            last, since = c, now
+        elif now - since >= STANDSTILL_S:
+            return c
+        if now > deadline:
+            raise ProcedureError(f"the belt did not stop within {timeout_s:g} s (count still changing)")
+
+
+async def travel_to(conveyor: ConveyorDrive, latest_sample: LatestSample, target_count: int,
+                    speed_mm_s: float,
+                    ticks_per_mm: float, what: str) -> int:
+    """Run the belt (forward if target_count is ahead, else backwards) until the encoder passes
+    target_count, then stop; returns the count at standstill."""
+    start = await _count(latest_sample)
+    forward = target_count > start
+    dist_mm = abs(target_count - start) / ticks_per_mm
+    timeout_s = TRAVEL_TIMEOUT_FACTOR * dist_mm / speed_mm_s + TRAVEL_SLACK_S
+    await conveyor.set_speed(speed_mm_s if forward else -speed_mm_s)
+    t_end = time.monotonic() + timeout_s
+    try:
+        while True:
+            c = await _count(latest_sample)
+            if (c >= target_count) if forward else (c <= target_count):
+                break
+            if time.monotonic() > t_end:
+                raise ProcedureError(f"{what}: the belt did not travel {dist_mm:.0f} mm within "
+                                     f"{timeout_s:.1f} s "
+                                     f"(count {c}, wanted {target_count})")
+            await asyncio.sleep(POLL_S)
+    finally:
+        await conveyor.stop()
+    return await wait_standstill(latest_sample)
+
+
+# ---- measuring ------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Blob:
+    x_belt_mm: float  # footprint centroid, belt coordinate
+    y_s_mm: float
+    area_mm2: float
+
+
+def measure_blobs(scan: Scan, *, pitch_mm: float = DEFAULT_SYSTEM_PITCH_MM,
+                  threshold_mm: float = MIN_RISE_MM) -> list[Blob]:
+    """Footprints (connected, above threshold_mm) of a scan with their centroids in belt coordinates."""
+    system = repair_scan(scan, system_pitch_mm=pitch_mm).range_mm
+    above = (np.isfinite(system) & (system > threshold_mm)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(above, connectivity=8)
+    x0 = float(scan.meta["belt_x0_mm"])
+    out = []
+    for k in range(1, n):
+        area = float(stats[k, cv2.CC_STAT_AREA]) * pitch_mm**2
+        if not MIN_BLOB_AREA_MM2 <= area <= MAX_BLOB_AREA_MM2:
+            continue
+        ii, jj = np.nonzero(labels == k)
+        out.append(Blob(x0 + float(ii.mean()) * pitch_mm, float(jj.mean()) * pitch_mm, area))
+    return out
+
+
+async def _collect_scans(next_scan: NextScan, sink: list[Scan]) -> None:
+    while True:
+        sink.append(await next_scan())
+
+
+async def carry_back_and_scan(conveyor: ConveyorDrive, next_scan: NextScan, latest_sample: LatestSample, *,
+                              x_belt_range_mm: tuple[float, float], ticks_per_mm: float,
+                              rearm_scanner: Callable[[], Awaitable[None]] | None = None,
+                              reverse_speed_mm_s: float = REVERSE_SPEED_MM_S,
+                              scan_speed_mm_s: float = SCAN_SPEED_MM_S) -> list[Scan]:
+    """Carry the belt span x_belt_range_mm (belt coordinates, already downstream of the laser) back
+    upstream, then scan it on forward travel; returns the item scans overlapping the span."""
+    x_lo, x_hi = x_belt_range_mm
+    back_to = math.floor((x_lo - UPSTREAM_CLEARANCE_MM) * ticks_per_mm)
+    await travel_to(conveyor, latest_sample, back_to, reverse_speed_mm_s, ticks_per_mm, "carrying back")
+    if rearm_scanner is not None:
+        await rearm_scanner()
+    scans: list[Scan] = []
+    collector = asyncio.create_task(_collect_scans(next_scan, scans), name="calibration.scans")
+    try:
+        await travel_to(conveyor, latest_sample, math.ceil((x_hi + FORWARD_PAST_MM) * ticks_per_mm),
+                        scan_speed_mm_s, ticks_per_mm, "scanning")
+        await asyncio.sleep(SCAN_SETTLE_S)
+    finally:
+        collector.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await collector
+    keep = []
+    for s in scans:
+        x0 = float(s.meta.get("belt_x0_mm", math.nan))
+        x1 = x0 + s.shape[0] * s.x_pitch_mm
+        if x1 >= x_lo - TARGET_RADIUS_MM and x0 <= x_hi + TARGET_RADIUS_MM:
+            keep.append(s)
+    log.info("calibration.scanned", scans=len(scans), kept=len(keep), x_lo_mm=round(x_lo, 1),
+             x_hi_mm=round(x_hi, 1))
+    return keep
+
+
+async def _pick(robot: Robot, what: str) -> None:
+    for attempt in range(1, MAX_PICK_ATTEMPTS + 1):
+        try:
+            await robot.pick()
+            return
+        except NoVacuumError:
+            log.warning("calibration.pick_no_vacuum", what=what, attempt=attempt)
+    raise ProcedureError(f"{what}: no vacuum after {MAX_PICK_ATTEMPTS} picks: is the dispenser loaded?")
+
+
+async def _pick_and_place(robot: Robot, x_mm: float, y_mm: float, theta_deg: float, count: int,
+                          what: str) -> int:
+    """Pick from the dispenser and place at (x, y, theta) robot frame with the belt stopped; the count at
+    release. A drop in transit is retried with a new component."""
+    for attempt in range(1, MAX_PICK_ATTEMPTS + 1):
+        await _pick(robot, what)
+        try:
+            res = await robot.place(x_mm, y_mm, theta_deg, count)
+            return int(res.count)
+        except DroppedError:
+            log.warning("calibration.dropped", what=what, attempt=attempt)
+        except DeviceError as exc:
+            raise ProcedureError(f"{what}: placing at ({x_mm:.1f}, {y_mm:.1f}) mm failed: {exc}") from exc
+    raise ProcedureError(f"{what}: dropped {MAX_PICK_ATTEMPTS} times in transit")
+
+
+# ---- calibration ----------------------------------------------------------------------------------------
+
+def match_targets(predicted: np.ndarray, blobs: Sequence[Blob],
+                  radius_mm: float = MATCH_RADIUS_MM) -> list[int]:
+    """Index into blobs for each predicted (X, y_s), nearest first; each blob used once."""
+    if not blobs:
+        raise ProcedureError("no target was seen in the scans")
+    meas = np.array([[b.x_belt_mm, b.y_s_mm] for b in blobs])
+    d = np.linalg.norm(predicted[:, None, :] - meas[None, :, :], axis=2)
+    chosen: list[int] = [-1] * len(predicted)
+    used: set[int] = set()
+    for flat in np.argsort(d, axis=None):
+        i, j = np.unravel_index(int(flat), d.shape)
+        if chosen[i] >= 0 or j in used or d[i, j] > radius_mm:
+            continue
+        chosen[i] = int(j)
+        used.add(int(j))
+    missing = [i + 1 for i, j in enumerate(chosen) if j < 0]
+    if missing:
+        raise ProcedureError(f"target(s) {missing} not seen within {radius_mm:g} mm of where the nominal "
+                             f"mount puts them ({len(blobs)} blobs measured)")
+    return chosen
+
+
+async def calibrate(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, *,
+                    targets_robot_xy: Sequence[tuple[float, float]], latest_sample: LatestSample,
+                    ticks_per_mm: float,
+                    guess: Frames, rearm_scanner: Callable[[], Awaitable[None]] | None = None,
+                    max_residual_mm: float | None = None, model: str | None = None,
+                    reverse_speed_mm_s: float = REVERSE_SPEED_MM_S,
+                    scan_speed_mm_s: float = SCAN_SPEED_MM_S) -> Calibration:
+    """Lay targets at targets_robot_xy (robot frame), scan them, fit (see module doc). Raises
+    CalibrationError for a degenerate target set or a fit over max_residual_mm, ProcedureError when the
+    cell does not do what it should."""
+    targets = np.asarray(targets_robot_xy, dtype=float)
+    if targets.ndim != 2 or targets.shape[1] != 2 or len(targets) < 3:
+        raise CalibrationError(f"calibration: targets_robot_xy must be at least 3 (x, y) points, got "
+                               f"shape {targets.shape}")
+    await conveyor.stop()
+    count0 = await wait_standstill(latest_sample)
+    counts: list[int] = []
+    for k, (x, y) in enumerate(targets, 1):
+        counts.append(await _pick_and_place(robot, float(x), float(y), 0.0, await _count(latest_sample),
+                                            f"calibration target {k}"))
+    predicted = np.array([guess.robot_to_belt(x, y, c) for (x, y), c in zip(targets, counts, strict=True)])
+    window = (float(predicted[:, 0].min()) - TARGET_RADIUS_MM,
+              float(predicted[:, 0].max()) + TARGET_RADIUS_MM)
+    scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
+                                      ticks_per_mm=ticks_per_mm, rearm_scanner=rearm_scanner,
+                                      reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
+    blobs = [b for s in scans for b in measure_blobs(s)]
+    chosen = match_targets(predicted, blobs)
+    meas = np.array([[blobs[j].x_belt_mm, blobs[j].y_s_mm] for j in chosen])
+    uv = np.column_stack([np.asarray(counts, float) / ticks_per_mm - meas[:, 0], meas[:, 1]])
+    cal = fit(uv, targets, ticks_per_mm=ticks_per_mm, model=model,
+              source={"procedure": "targets", "count_start": count0, "counts": counts,
+                      "blobs_mm2": [round(blobs[j].area_mm2, 1) for j in chosen], "scans": len(scans)})
+    try:
+        cal.frames.check_plausible()
+    except FramesError as exc:
+        raise CalibrationError(f"calibration: {exc}") from exc
+    log.info("calibration.fitted", **cal.summary())
+    if max_residual_mm is not None:
+        cal.check(max_residual_mm)
+    return cal
+
+
+# ---- component learning and target practice ------------------------------------------------------------
+
+async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, frames: Frames, *,
+                                tool_xy_robot: tuple[float, float], tool_theta_deg: float,
+                                latest_sample: LatestSample,
+                                rearm_scanner: Callable[[], Awaitable[None]] | None = None,
+                                symmetry: int | None = None, pitch_mm: float = DEFAULT_SYSTEM_PITCH_MM,
+                                ) -> tuple[Scan, LearnedComponent, ComponentGrasp]:
+    """Component learning with the robot: place one component from the dispenser at a known tool pose
+    (belt stopped), scan it, learn it and the grasp. Returns (component scan, component, grasp)."""
+    await conveyor.stop()
+    await wait_standstill(latest_sample)
+    x, y = tool_xy_robot
+    count = await _pick_and_place(robot, x, y, tool_theta_deg, await _count(latest_sample),
+                                  "component learning")
+    x_belt, _ = frames.robot_to_belt(x, y, count)
+    scans = await carry_back_and_scan(conveyor, next_scan, latest_sample,
+                                      x_belt_range_mm=(x_belt - TARGET_RADIUS_MM, x_belt + TARGET_RADIUS_MM),
+                                      ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner)
+    scan = _nearest_scan(scans, x_belt, "component learning")
+    comp = learn_component(repair_scan(scan, system_pitch_mm=pitch_mm).range_mm, pitch_mm, symmetry=symmetry,
+                           what="component learning scan")
+    grasp = learn_grasp(frames, ToolPose(x, y, tool_theta_deg, count), comp.ref_xy_mm,
+                        float(scan.meta["belt_x0_mm"]))
+    return scan, comp, grasp
+
+
+def _nearest_scan(scans: Sequence[Scan], x_belt_mm: float, what: str) -> Scan:
+    if not scans:
+        raise ProcedureError(f"{what}: the component was not seen by the scanner")
+
+    def miss(s: Scan) -> float:
+        x0 = float(s.meta["belt_x0_mm"])
+        return abs(x0 + 0.5 * s.shape[0] * s.x_pitch_mm - x_belt_mm)
+
+    return min(scans, key=miss)
+
+
+@dataclass(frozen=True)
+class PracticeShot:
+    commanded_xy_robot: tuple[float, float]  # where the reference point was to go (robot frame, at `count`)
+    commanded_theta_deg: float  # turn relative to the component scan (scan frame)
+    measured_xy_robot: tuple[float, float]  # where the chain says it went, mapped back at `count`
+    measured_theta_deg: float
+    count: int
+    error_mm: float
+    error_deg: float  # NaN for a circular component
+    residual_frac: float  # matcher's mismatch of the found component
+
+
+@dataclass(frozen=True)
+class TargetPracticeReport:
+    shots: tuple[PracticeShot, ...]
+    symmetry: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def max_error_mm(self) -> float:
+        return max(s.error_mm for s in self.shots)
+
+    @property
+    def mean_error_mm(self) -> float:
+        return float(np.mean([s.error_mm for s in self.shots]))
+
+    @property
+    def max_error_deg(self) -> float:
+        errs = [s.error_deg for s in self.shots if math.isfinite(s.error_deg)]
+        return max(errs) if errs else math.nan
+
+    def acceptable(self, limit_mm: float, limit_deg: float | None = None) -> bool:
+        if not self.shots or self.max_error_mm > limit_mm:
+            return False
+        return limit_deg is None or not math.isfinite(self.max_error_deg) or self.max_error_deg <= limit_deg
+
+    def summary(self) -> dict[str, Any]:
+        return {"shots": len(self.shots), "mean_error_mm": round(self.mean_error_mm, 3),
+                "max_error_mm": round(self.max_error_mm, 3),
+                "max_error_deg": None if math.isnan(self.max_error_deg) else round(self.max_error_deg, 2),
+                "errors_mm": [round(s.error_mm, 3) for s in self.shots], "symmetry": self.symmetry}
+
+
+async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan,
+                          calibration: Calibration, component_model: LearnedComponent,
+                          grasp: ComponentGrasp, *, latest_sample: LatestSample,
+                          shots: Sequence[tuple[float, float, float]],
+                          rearm_scanner: Callable[[], Awaitable[None]] | None = None,
+                          pitch_mm: float | None = None) -> TargetPracticeReport:
+    """Place a component per shot (reference point to robot (x, y) with the belt stopped, turned theta_deg
+    relative to the component scan), scan, find and map back; report the errors (see module doc)."""
+    if not shots:
+        raise ProcedureError("target practice needs at least one shot")
+    frames = calibration.frames
+    pitch = pitch_mm or component_model.pitch_mm
+    model = component_model.model()
+    await conveyor.stop()
+    await wait_standstill(latest_sample)
+    placed: list[tuple[float, float, float, int, float]] = []  # x_r, y_r, theta, count, X
+    for k, (x_r, y_r, theta) in enumerate(shots, 1):
+        count = await _count(latest_sample)
+        x_belt, y_s = frames.robot_to_belt(x_r, y_r, count)
+        tool = place_pose(frames, grasp, (x_belt, y_s), 0.0, theta, count)
+        await _pick_and_place(robot, tool.x_mm, tool.y_mm, tool.theta_deg, count, f"target practice shot {k}")
+        placed.append((x_r, y_r, theta, count, x_belt))
+    xs = [p[4] for p in placed]
+    scans = await carry_back_and_scan(conveyor, next_scan, latest_sample,
+                                      x_belt_range_mm=(min(xs) - TARGET_RADIUS_MM,
+                                                       max(xs) + TARGET_RADIUS_MM),
+                                      ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner)
+    results = []
+    for k, (x_r, y_r, theta, count, x_belt) in enumerate(placed, 1):
+        what = f"target practice shot {k}"
+        scan = _nearest_scan(scans, x_belt, what)
+        system = repair_scan(scan, system_pitch_mm=pitch).range_mm
+        hole = _footprint_near(system, pitch, x_belt - float(scan.meta["belt_x0_mm"]),
+                               frames.robot_to_belt(x_r, y_r, count)[1], what)
+        try:
+            found = match(model, hole, theta0_deg=theta, hole_pitch_mm=pitch)
+        except ApplianceError as exc:
+            raise ProcedureError(f"{what}: the component was not found: {exc}") from exc
+        x0 = float(scan.meta["belt_x0_mm"])
+        mx, my = frames.belt_to_robot(x0 + found.x_mm, found.y_mm, count)
+        err_deg = math.nan if model.symmetry == 0 else angle_error_deg(found.theta_deg, theta, model.symmetry)
+        results.append(PracticeShot((x_r, y_r), theta, (float(mx), float(my)), wrap_deg(found.theta_deg),
+                                    count, math.hypot(mx - x_r, my - y_r), err_deg,
+                                    float(found.residual_frac)))
+    report = TargetPracticeReport(tuple(results), int(model.symmetry))
+    log.info("target_practice.report", **report.summary())
+    return report
+
+
+def _footprint_near(system: np.ndarray, pitch_mm: float, x_mm: float, y_mm: float, what: str) -> np.ndarray:
+    """The blob (above MIN_RISE_MM) nearest scan point (x_mm, y_mm): the placed component, as a hole."""
+    above = (np.isfinite(system) & (system > MIN_RISE_MM)).astype(np.uint8)
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(above, connectivity=8)
+    best, best_d = 0, math.inf
+    for k in range(1, n):
+        if stats[k, cv2.CC_STAT_AREA] * pitch_mm**2 < MIN_BLOB_AREA_MM2 / 4:
+            continue
+        cy_col, cx_row = centroids[k]  # OpenCV: (column, row)
+        d = math.hypot(cx_row * pitch_mm - x_mm, cy_col * pitch_mm - y_mm)
+        if d < best_d:
+            best, best_d = k, d
+    if best == 0 or best_d > MATCH_RADIUS_MM:
+        raise ProcedureError(f"{what}: nothing found within {MATCH_RADIUS_MM:g} mm of the commanded point")
+    return labels == best

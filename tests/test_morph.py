@@ -108,10 +108,10 @@ def test_rotation_and_shift_only_when_scaling_is_off():
     assert _max_err(rigid.taught_to_new, _truth(pose, (1.0, 1.0))) < 0.25
     bigger = _morph(taught, _scan(sub, pose, (1.06, 1.06), seed=3), allow_scale=False)
     assert (bigger.scale_x, bigger.scale_y) == (1.0, 1.0)
-    # Unscaled, the taught centre still lands on the new centre (up to 6 % of the few mm between the slice's
-    # pose origin and its footprint centroid); points further out fall short by 6 %.
+    # Unscaled, the taught slice sits inside the bigger one with ~3 mm to spare on every side; the fit
+    # centres it, though the cost is flat there, so the centre lands within a fraction of that slack.
     centre = bigger.taught_to_new.apply([100.0, 100.0])
-    np.testing.assert_allclose(centre, [pose.x_mm, pose.y_mm], atol=0.6)
+    np.testing.assert_allclose(centre, [pose.x_mm, pose.y_mm], atol=1.5)
     corner = np.array([130.0, 130.0])
     short = np.linalg.norm(bigger.taught_to_new.apply(corner) - _truth(pose, (1.06, 1.06)).apply(corner))
     assert 1.5 < short < 6.0  # about 6 % of the ~42 mm from the centre, plus the unscaled fit's compromise

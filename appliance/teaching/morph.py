@@ -42,10 +42,12 @@ from appliance.teaching.registration import CROP_MARGIN_MM, filled_heights
 COARSE_PITCH_MM = 2.0
 MEDIUM_PITCH_MM = 1.0
 COARSE_STEP_DEG = 5.0
-N_CANDIDATES = 4
+N_CANDIDATES = 8                 # distinct coarse basins refined (a square has four, each may split)
+SAME_BASIN_DEG = 3.0             # refined turns closer than this are one solution
 SCALE_LIMITS = (0.6, 1.6)        # beyond this the new item is not the taught kind of substrate
 MIN_IOU = 0.75                   # footprint overlap after morphing, below which we refuse
-TIE_FRACTION = 0.15              # candidates within this of the best outline fit are told apart by heights
+TIE_FRACTION = 0.5               # outline fits this close to the best differ by natural variation, not by
+                                 # orientation: such candidates are told apart by heights
 NCC_MARGIN = 0.05                # ... when their height correlations differ by at least this much
 MIN_DECISIVE_NCC = 0.5           # ... and the best one correlates at all (redrawn lettuce does not)
 SMOOTH_MM = 0.7                  # footprint edges are blurred so the fit varies smoothly below a pixel
@@ -54,7 +56,8 @@ INITIAL_STEPS = (2.0, 0.02, 0.02, 1.0, 1.0, 8.0)
 MEDIUM_STEPS = (0.1, 0.002, 0.002, 0.1, 0.1, 1.0)
 FINE_STEPS = (0.2, 0.002, 0.002, 0.2, 0.2, 2.0)
 FINAL_STEPS = (0.01, 0.0002, 0.0002, 0.01, 0.01, 0.1)
-MAX_EVALUATIONS = 1500
+MEDIUM_EVALUATIONS = 200         # per candidate, on the 1 mm grid
+FINE_EVALUATIONS = 750           # for the chosen one, on the full grid
 
 
 class MorphError(ImagingError):
@@ -195,9 +198,16 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     refined = []
     for p in picked:
         q, cost = _pattern_search(medium, p, c_t, c_n, free * INITIAL_STEPS, MEDIUM_STEPS,
-                                  MAX_EVALUATIONS // (2 * N_CANDIDATES))
+                                  MEDIUM_EVALUATIONS)
         refined.append((cost, q))
     refined.sort(key=lambda s: s[0])
+    # Several coarse starts may climb into one basin: keep each basin once (its best), so a duplicate is
+    # never mistaken for a rival turn.
+    basins: list[tuple[float, np.ndarray]] = []
+    for c, q in refined:
+        if all(abs(wrap_deg(float(q[0] - b[1][0]))) > SAME_BASIN_DEG for b in basins):
+            basins.append((c, q))
+    refined = basins
     best_cost = refined[0][0]
     ties = [(medium.height_ncc(_params_to_affine(q, c_t, c_n)), c, q) for c, q in refined
             if c <= best_cost * (1.0 + TIE_FRACTION) + 1e-3]
@@ -210,7 +220,7 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     p0 = ties[0][2]
 
     fine = _Level(tfp, nfp, th, nh, pitch_mm, pitch_mm)
-    p, _ = _pattern_search(fine, p0, c_t, c_n, free * FINE_STEPS, FINAL_STEPS, MAX_EVALUATIONS // 2)
+    p, _ = _pattern_search(fine, p0, c_t, c_n, free * FINE_STEPS, FINAL_STEPS, FINE_EVALUATIONS)
     t_crop = _params_to_affine(p, c_t, c_n)
     iou = fine.iou(t_crop)
     ncc = fine.height_ncc(t_crop)

@@ -227,10 +227,12 @@ def register_rigid(fixed_mm: np.ndarray, moving_mm: np.ndarray, pitch_mm: float,
     for cand in candidates:
         f_excl = warp_mask(m_excl, cand, fixed.heights.shape, pitch_mm)
         t, ecc = _ecc_refine(fixed, moving, cand, pitch_mm, fixed.valid & ~f_excl, moving.valid & ~m_excl)
-        # Score without the change inside the outline (the new component), which costs every candidate the
-        # same and would drown the small outline differences that tell a right turn from a wrong one.
+        # Score without the largest change inside the outline (the new component), which costs every
+        # candidate the same and would drown the small outline differences that tell a right turn from a
+        # wrong one. Only the largest: at a wrong turn, earlier components mismatch too, and must count.
         diff, sigma, _ = _residual(fixed, moving, t, pitch_mm, f_excl)
-        change = _changed(diff, sigma, pitch_mm, _interior(fixed, moving, t, pitch_mm))
+        labels, areas = largest_blobs(_changed(diff, sigma, pitch_mm, _interior(fixed, moving, t, pitch_mm)))
+        change = labels == int(np.argmax(areas)) if len(areas) > 1 else np.zeros_like(f_excl)
         _, _, score = _residual(fixed, moving, t, pitch_mm, f_excl | change)
         refined.append((score, t, ecc))
     best_score = min(r[0] for r in refined)

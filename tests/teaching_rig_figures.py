@@ -1,8 +1,8 @@
 # Teach and plan on scans from the real-time simulated cell (camera optics, CAN encoder, acquisition, repair).
-"""`.venv/bin/python tests/teaching_rig_figures.py [N]`: N products A and B taught and planned on scans that
-went through the simulated Ranger (oblique shadows, specular and dark dropouts), the CAN encoder and the
-appliance's acquisition, at a varying belt speed. Prints the position and angle errors against the world's
-truth. Slow (real time: a few seconds per scan); not part of the test suite.
+"""`.venv/bin/python tests/teaching_rig_figures.py [N [ABC]]`: N of products A, B, C taught and planned
+on scans that went through the simulated Ranger (oblique shadows, specular and dark dropouts, transparent
+walls), the CAN encoder and the appliance's acquisition, at a varying belt speed. Prints the position and
+angle errors against the world's truth. Slow (real time: a few seconds per scan); not part of the suite.
 """
 
 from __future__ import annotations
@@ -44,7 +44,12 @@ async def one(seed: int, product: str):
     rng = np.random.default_rng(seed)
     bread, new_bread = items.bread_slice(rng), items.bread_slice(rng)
     base: list = []
-    if product == "A":
+    if product == "C":  # the same container, its lettuce redrawn for the new one
+        bread, new_bread = (items.lettuce_container(rng, container_seed=seed) for _ in range(2))
+        comps = [items.chicken_diagonal(rng) for _ in range(2)]
+        locals_ = [(-40.0, 5.0, 80.0), (40.0, -5.0, -100.0)]
+        comp_item = items.chicken_diagonal(rng)
+    elif product == "A":
         comps = [items.cucumber_slice(rng) for _ in range(3)]
         locals_ = [(25.0, 22.0, 0.0), (-24.0, 20.0, 0.0), (0.0, -25.0, 0.0)]
         comp_item = items.cucumber_slice(rng)
@@ -65,7 +70,7 @@ async def one(seed: int, product: str):
             stage_scans.append(s)
         comp_scan, _ = await scan(rig, comp_item, comp_theta, 0.0, [])
         scale = (new_bread.params["size_u_mm"] / bread.params["size_u_mm"],
-                 new_bread.params["size_v_mm"] / bread.params["size_v_mm"])
+                 new_bread.params["size_v_mm"] / bread.params["size_v_mm"]) if product != "C" else (1.0, 1.0)
         new_theta = sub_theta + float(rng.uniform(-30, 30))
         new_scan, new_base = await scan(rig, new_bread, new_theta, float(rng.uniform(-15, 15)),
                                         [(it, loc) for it, loc in base], scale)
@@ -85,7 +90,7 @@ async def one(seed: int, product: str):
 
 
 def main(n: int) -> None:
-    for product in ("A", "B"):
+    for product in sys.argv[2] if len(sys.argv) > 2 else "ABC":
         errs, angs, tt, tp = [], [], [], []
         for seed in range(n):
             e, a, t_teach, t_plan = asyncio.run(one(500 + seed, product))
@@ -95,7 +100,7 @@ def main(n: int) -> None:
             tp.append(t_plan)
             print(f"  product {product} seed {500 + seed}: errors mm {np.round(e, 2)}, deg {np.round(a, 2)}",
                   flush=True)
-        ang = f"angle mean {np.mean(angs):.2f} max {np.max(angs):.2f} deg" if product == "B" else ""
+        ang = f"angle mean {np.mean(angs):.2f} max {np.max(angs):.2f} deg" if product != "A" else ""
         print(f"product {product}: {len(errs)} placements, position mean {np.mean(errs):.2f} max "
               f"{np.max(errs):.2f} mm {ang}; teach {np.median(tt):.2f} s, plan {np.median(tp):.2f} s")
 

@@ -256,10 +256,20 @@ class TeachFlow:
                 continue
             await self.session(product)
             with contextlib.suppress(_EventsEnded):
-                held = await self._wait_event(timeout_s=self.result_hold_s)
-                if held is not None:
-                    self._pending_event = held  # the press that ends the hold counts in IDLE
+                await self._hold_result()
             self._fire(Tr.RESET)
+
+    async def _hold_result(self) -> None:
+        """Keep the result shown for result_hold_s; a new press ends it early and then counts in IDLE. The
+        release of the press that ended the session (e.g. CANCEL's) does not."""
+        deadline_s = time.monotonic() + self.result_hold_s
+        while (left_s := deadline_s - time.monotonic()) > 0:
+            event = await self._wait_event(timeout_s=left_s)
+            if event is None:
+                return
+            if event.kind in (PanelEventKind.PRESS, PanelEventKind.LONG_PRESS, PanelEventKind.FAULT):
+                self._pending_event = event
+                return
 
     async def session(self, product: ProductProfile | None = None) -> TeachOutcome:
         """One teaching session from START to DONE, CANCELLED or FAILED (the state stays there)."""

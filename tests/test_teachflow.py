@@ -577,3 +577,27 @@ async def test_run_starts_on_long_press_and_request_and_returns_to_idle(scans, s
         await flow.aclose()
     assert store.exists("A") and not store.exists("B")
 
+
+
+@pytest.mark.asyncio
+async def test_result_stays_until_the_hold_ends_or_a_new_press(scans, store):
+    queue: asyncio.Queue[PanelEvent] = asyncio.Queue()
+    rec = Recorder()
+    flow = TeachFlow(events=queue, next_scan=FakeScans([]).next_scan, learn_component=FakeLearn(None),
+                     store=store, product=_product(), on_state=rec, result_hold_s=WAIT_S * 10)
+    runner = asyncio.create_task(flow.run())
+    try:
+        for e in [*_long(), _event(K.PRESS, Button.CANCEL), _event(K.SHORT_RELEASE, Button.CANCEL)]:
+            queue.put_nowait(e)
+        await rec.until(S.CANCELLED)
+        await _until(queue.empty)
+        for _ in range(20):
+            await asyncio.sleep(0)
+        assert flow.state is S.CANCELLED        # the CANCEL button's own release did not end the hold
+        queue.put_nowait(_event(K.PRESS))
+        await rec.until(S.IDLE)
+    finally:
+        runner.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await runner
+        await flow.aclose()

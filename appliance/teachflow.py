@@ -522,6 +522,8 @@ class TeachFlow:
 
     def _make_status(self) -> TeachStatus:
         indication, text = self._describe()
+        if self._state is S.IDLE:   # the last session's outcome is in its TeachOutcome, not in IDLE
+            return TeachStatus(self._state, self.product.label, 0, 0, self._expected, indication, text)
         return TeachStatus(self._state, self.product.label, self._stage, self._stages_done, self._expected,
                            indication, text, self._failure, self._reason)
 

@@ -214,13 +214,15 @@ class TeachOperator:
         report = TeachReport(final=Indication.IDLE, layout_uv=layout)
         pose = (0.0, self.y_home_mm, float(self.rng.uniform(-10.0, 10.0)))
         added = 0          # components on the substrate
-        since_s = time.time()
+        since_s = time.time() - READ_HISTORY_S   # not started by us: the prompt may already be showing
         if start:
             since_s = await self._press(self.long_press_s + LONG_PRESS_MARGIN_S, report)
         wanted = {Indication.TEACH_WAIT_SUBSTRATE}
         while True:
-            ind = await self.reader.wait_for(wanted | TERMINAL | {Indication.TEACH_SCAN_MISSED},
-                                             since_s=since_s, timeout_s=timeout_s)
+            look_for = wanted | TERMINAL | {Indication.TEACH_SCAN_MISSED}
+            if cancel_at is not None:
+                look_for.add(cancel_at)
+            ind = await self.reader.wait_for(look_for, since_s=since_s, timeout_s=timeout_s)
             report.seen.append((time.time(), ind))
             log.info("sim_operator.sees", indication=ind.value, components_added=added)
             if ind in TERMINAL:
@@ -231,7 +233,7 @@ class TeachOperator:
             stage_prompt = ind in WAIT_COMPONENT or ind is Indication.TEACH_WAIT_FINISH
             if cancel_at is ind and (cancel_stage is None or cancel_stage == added + 1 or not stage_prompt):
                 since_s = await self._press(SHORT_PRESS_S, report, Button.CANCEL)
-                wanted = set()
+                wanted, cancel_at = set(), None
                 continue
             if ind is Indication.TEACH_SCAN_MISSED:
                 pose = self._put_on_belt(substrate, components, layout, added, pose, report)

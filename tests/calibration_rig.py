@@ -13,14 +13,16 @@ from appliance.scanfile import Scan
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.robot.link import RobotLink
 from firmware_io.sim.conveyor import SimConveyorDrive
-from firmware_io.sim.items import Item, cucumber_slice
+from firmware_io.sim.items import Item, cucumber_slice, sausage_slice
 from firmware_io.sim.robot import SimRobot, SupplyStation
 from firmware_io.sim.tools.rig import ScanRig
 
-ROBOT_SPEED_FACTOR = 10.0  # the arm runs this much faster than real, so a test takes seconds
+ROBOT_SPEED_FACTOR = 20.0  # the arm runs this much faster than real, so a test takes seconds
 SCAN_TIMEOUT_S = 30.0
 PRE_RUN_SPEED_MM_S = 1000.0
-PRE_RUN_S = 1.0
+PRE_RUN_S = 0.8
+BELT_ACCEL_MM_S2 = 3000.0
+FAST = {"reverse_speed_mm_s": 800.0, "scan_speed_mm_s": 450.0}  # belt speeds that keep the tests short
 # Where the calibration targets go in the robot frame: over the belt, within reach, near the laser (so the
 # belt need not travel far), spread over a triangle-rich pattern.
 TARGETS_ROBOT_XY = [(-540.0, 390.0), (-510.0, 515.0), (-420.0, 450.0), (-330.0, 385.0), (-300.0, 510.0)]
@@ -39,24 +41,29 @@ class Dispenser:
         self.made.append(kind)
         if kind == "target":
             return cucumber_slice(rng, artificial=True)  # a rigid 35 mm disc
-        from firmware_io.sim.items import sausage_slice
-        return sausage_slice(rng)  # two-fold symmetric: its orientation is measurable
+        # Sausage slices are two-fold symmetric, so their orientation is measurable; "artificial" ones are
+        # identical rigid ellipses (the paper's control test), natural ones vary in size and outline.
+        return sausage_slice(rng, artificial=kind == "artificial")
 
 
 class Cell:
     """``async with Cell(plan) as cell``: rig, robot (homed), link, conveyor drive."""
 
     def __init__(self, plan: list[str], *, seed: int = 3, sigma_xy_mm: float = 0.2,
-                 sigma_theta_deg: float = 0.2, robot_kw: dict[str, Any] | None = None) -> None:
+                 sigma_theta_deg: float = 0.2, robot_kw: dict[str, Any] | None = None,
+                 host_ticks_per_mm: float = 40.0) -> None:
         self.dispenser = Dispenser()
         self.dispenser.plan.extend(plan)
         self.seed = seed
         self.supply = SupplyStation(sigma_xy_mm=sigma_xy_mm, sigma_theta_deg=sigma_theta_deg)
         self.robot_kw = robot_kw or {}
         self.rearms = 0
+        self.host_ticks_per_mm = host_ticks_per_mm  # what the host believes; the encoder really gives 40
 
     async def __aenter__(self) -> Cell:
         self.rig = ScanRig(speed_mm_s=150.0, seed=self.seed)
+        self.rig.belt.accel_mm_s2 = BELT_ACCEL_MM_S2  # a stiffer drive than the default: shorter ramps
+        self.rig.ticks_per_mm = self.host_ticks_per_mm  # the acquisition's belt mm (a mis-set profile)
         self.conveyor = SimConveyorDrive(self.rig.belt)
         await self.conveyor.stop()
         # The robot first: the rig's first scans compile (or load) Numba kernels, which holds the loop.

@@ -1,15 +1,20 @@
 # Calibration: the fit recovers known transforms from noisy points, refuses degenerate sets; strict file.
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import time
 
 import numpy as np
 import pytest
+from calibration_rig import FAST, TARGETS_ROBOT_XY, Cell
 
 from appliance.calibration import Calibration, CalibrationError, CalibrationStore, fit, umeyama
+from appliance.calibration.procedure import calibrate
 from appliance.calibration.store import KIND, read_calibration_file
 from appliance.frames import Frames
+from firmware_io.sim.robot import RobotMount
 
 TPM = 40.0
 
@@ -155,8 +160,6 @@ def test_loading_refuses_garbage_and_bad_values_even_with_a_fresh_checksum(tmp_p
     with pytest.raises(CalibrationError, match="must be an object"):
         read_calibration_file(p)
     # A singular matrix with a recomputed checksum: the checksum is right, the content is not.
-    import hashlib
-
     from appliance.calibration.store import _canonical, to_json
     doc = to_json(_cal())
     doc["calibration"]["frames"]["a"] = [[1.0, 2.0], [2.0, 4.0]]
@@ -181,25 +184,19 @@ def test_frames_from_the_stored_calibration_map_points_like_the_fit(tmp_path):
 
 @pytest.mark.asyncio
 async def test_calibration_on_the_simulated_cell_recovers_the_mount():
-    import time as _time
 
-    from calibration_rig import TARGETS_ROBOT_XY, Cell
-
-    from appliance.calibration.procedure import calibrate
-    from firmware_io.sim.robot import RobotMount
-
-    t_start = _time.perf_counter()
+    t_start = time.perf_counter()
     async with Cell(["target"] * len(TARGETS_ROBOT_XY)) as cell:
         # The nominal mount from the profile is off by a few mm and a degree: the calibration measures it.
         guess = Frames.from_mount(-695.0, 455.0, 179.0, y_col0_mm=cell.rig.y_col0_mm, ticks_per_mm=TPM)
         cal = await calibrate(cell.link, cell.conveyor, cell.next_scan, targets_robot_xy=TARGETS_ROBOT_XY,
                               latest_sample=cell.latest_sample, ticks_per_mm=TPM, guess=guess,
-                              rearm_scanner=cell.rearm, max_residual_mm=1.0)
+                              rearm_scanner=cell.rearm, max_residual_mm=1.0, **FAST)
         mount: RobotMount = cell.sim.mount
         assert cell.rearms == 1 and len(cell.rig.world.items) == len(TARGETS_ROBOT_XY)
     truth = Frames.from_mount(mount.gx_mm, mount.gy_mm, mount.yaw_deg, y_col0_mm=-125.0, ticks_per_mm=TPM)
     f = cal.frames
-    print(f"\ncalibration on the sim cell: {cal.summary()} in {_time.perf_counter() - t_start:.1f} s")
+    print(f"\ncalibration on the sim cell: {cal.summary()} in {time.perf_counter() - t_start:.1f} s")
     assert cal.n_targets == len(TARGETS_ROBOT_XY) and cal.rms_mm < 0.7
     assert f.belt_forward_deg == pytest.approx(truth.belt_forward_deg, abs=0.3)
     assert f.orientation_sign == truth.orientation_sign
@@ -210,3 +207,22 @@ async def test_calibration_on_the_simulated_cell_recovers_the_mount():
     got = np.column_stack(f.conveyor_to_robot(uv[:, 0], uv[:, 1]))
     want = np.column_stack(truth.conveyor_to_robot(uv[:, 0], uv[:, 1]))
     assert np.linalg.norm(got - want, axis=1).max() < 1.0
+
+
+@pytest.mark.asyncio
+async def test_calibration_reports_a_wrong_ticks_per_mm_and_the_corrected_value():
+    host_tpm = 40.4  # the profile says 40.4 ticks per mm; the encoder really gives 40.0
+    async with Cell(["target"] * len(TARGETS_ROBOT_XY), host_ticks_per_mm=host_tpm, seed=5) as cell:
+        guess = Frames.from_mount(-700.0, 450.0, 180.0, y_col0_mm=cell.rig.y_col0_mm, ticks_per_mm=host_tpm)
+        cal = await calibrate(cell.link, cell.conveyor, cell.next_scan, targets_robot_xy=TARGETS_ROBOT_XY,
+                              latest_sample=cell.latest_sample, ticks_per_mm=host_tpm, guess=guess,
+                              rearm_scanner=cell.rearm, max_residual_mm=1.0, **FAST)
+    summary = cal.summary()
+    print(f"\nwrong ticks_per_mm: {summary}")
+    assert summary["ticks_per_mm_used"] == host_tpm
+    # The belt moved 1 % further than the counts said. Each target carries ~0.2 mm of placement noise
+    # (dispenser, repeatability), which over a 250 mm x 130 mm pattern allows a few 0.1 % of scale error.
+    assert cal.frames.scale_u == pytest.approx(host_tpm / 40.0, abs=0.004)
+    assert cal.frames.scale_v == pytest.approx(1.0, abs=0.006)
+    assert cal.frames.corrected_ticks_per_mm == pytest.approx(40.0, abs=0.16)
+    assert cal.frames.set_belt_args()[1] == pytest.approx(cal.frames.corrected_ticks_per_mm)

@@ -51,8 +51,10 @@ from appliance.frames import ComponentGrasp, Frames, FramesError, ToolPose, lear
 from appliance.imaging.repair import DEFAULT_SYSTEM_PITCH_MM, repair_scan
 from appliance.matching.api import angle_error_deg, match
 from appliance.scanfile import Scan
-from appliance.teaching.component import learn_component
+from appliance.teaching.component import MIN_COMPONENT_AREA_MM2, learn_component
 from appliance.teaching.difference import MIN_RISE_MM
+from appliance.teaching.geometry import disc_kernel, fill_holes
+from appliance.teaching.registration import CLOSE_RADIUS_MM
 from appliance.teaching.template import LearnedComponent
 from firmware_io.conveyor.base import ConveyorDrive
 from firmware_io.encoder.base import EncoderSample
@@ -310,6 +312,8 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan
                                 latest_sample: LatestSample,
                                 rearm_scanner: Callable[[], Awaitable[None]] | None = None,
                                 symmetry: int | None = None, pitch_mm: float = DEFAULT_SYSTEM_PITCH_MM,
+                                reverse_speed_mm_s: float = REVERSE_SPEED_MM_S,
+                                scan_speed_mm_s: float = SCAN_SPEED_MM_S,
                                 ) -> tuple[Scan, LearnedComponent, ComponentGrasp]:
     """Component learning with the robot: place one component from the dispenser at a known tool pose
     (belt stopped), scan it, learn it and the grasp. Returns (component scan, component, grasp)."""
@@ -321,7 +325,8 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan
     x_belt, _ = frames.robot_to_belt(x, y, count)
     scans = await carry_back_and_scan(conveyor, next_scan, latest_sample,
                                       x_belt_range_mm=(x_belt - TARGET_RADIUS_MM, x_belt + TARGET_RADIUS_MM),
-                                      ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner)
+                                      ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
+                                      reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
     scan = _nearest_scan(scans, x_belt, "component learning")
     comp = learn_component(repair_scan(scan, system_pitch_mm=pitch_mm).range_mm, pitch_mm, symmetry=symmetry,
                            what="component learning scan")
@@ -389,7 +394,8 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
                           grasp: ComponentGrasp, *, latest_sample: LatestSample,
                           shots: Sequence[tuple[float, float, float]],
                           rearm_scanner: Callable[[], Awaitable[None]] | None = None,
-                          pitch_mm: float | None = None) -> TargetPracticeReport:
+                          pitch_mm: float | None = None, reverse_speed_mm_s: float = REVERSE_SPEED_MM_S,
+                          scan_speed_mm_s: float = SCAN_SPEED_MM_S) -> TargetPracticeReport:
     """Place a component per shot (reference point to robot (x, y) with the belt stopped, turned theta_deg
     relative to the component scan), scan, find and map back; report the errors (see module doc)."""
     if not shots:
@@ -410,19 +416,19 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
     scans = await carry_back_and_scan(conveyor, next_scan, latest_sample,
                                       x_belt_range_mm=(min(xs) - TARGET_RADIUS_MM,
                                                        max(xs) + TARGET_RADIUS_MM),
-                                      ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner)
+                                      ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
+                                      reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
     results = []
     for k, (x_r, y_r, theta, count, x_belt) in enumerate(placed, 1):
         what = f"target practice shot {k}"
         scan = _nearest_scan(scans, x_belt, what)
         system = repair_scan(scan, system_pitch_mm=pitch).range_mm
-        hole = _footprint_near(system, pitch, x_belt - float(scan.meta["belt_x0_mm"]),
-                               frames.robot_to_belt(x_r, y_r, count)[1], what)
+        x0 = float(scan.meta["belt_x0_mm"])
+        hole = _footprint_near(system, pitch, x_belt - x0, frames.robot_to_belt(x_r, y_r, count)[1], what)
         try:
             found = match(model, hole, theta0_deg=theta, hole_pitch_mm=pitch)
         except ApplianceError as exc:
             raise ProcedureError(f"{what}: the component was not found: {exc}") from exc
-        x0 = float(scan.meta["belt_x0_mm"])
         mx, my = frames.belt_to_robot(x0 + found.x_mm, found.y_mm, count)
         err_deg = math.nan if model.symmetry == 0 else angle_error_deg(found.theta_deg, theta, model.symmetry)
         results.append(PracticeShot((x_r, y_r), theta, (float(mx), float(my)), wrap_deg(found.theta_deg),
@@ -434,15 +440,20 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
 
 
 def _footprint_near(system: np.ndarray, pitch_mm: float, x_mm: float, y_mm: float, what: str) -> np.ndarray:
-    """The blob (above MIN_RISE_MM) nearest scan point (x_mm, y_mm): the placed component, as a hole."""
-    above = (np.isfinite(system) & (system > MIN_RISE_MM)).astype(np.uint8)
-    n, labels, stats, centroids = cv2.connectedComponentsWithStats(above, connectivity=8)
+    """The placed component nearest scan point (x_mm, y_mm), as a hole: cut like component learning cuts
+    its footprint (above MIN_RISE_MM, closed over CLOSE_RADIUS_MM, holes filled), so model and hole agree;
+    the nearest blob rather than the largest, since neighbouring shots may share a scan."""
+    above = np.isfinite(system) & (system > MIN_RISE_MM)
+    r = max(1, round(CLOSE_RADIUS_MM / pitch_mm))
+    above = cv2.morphologyEx(above.astype(np.uint8), cv2.MORPH_CLOSE, disc_kernel(r)).astype(bool)
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(fill_holes(above).astype(np.uint8),
+                                                                   connectivity=8)
     best, best_d = 0, math.inf
     for k in range(1, n):
-        if stats[k, cv2.CC_STAT_AREA] * pitch_mm**2 < MIN_BLOB_AREA_MM2 / 4:
+        if stats[k, cv2.CC_STAT_AREA] * pitch_mm**2 < MIN_COMPONENT_AREA_MM2:
             continue
-        cy_col, cx_row = centroids[k]  # OpenCV: (column, row)
-        d = math.hypot(cx_row * pitch_mm - x_mm, cy_col * pitch_mm - y_mm)
+        col, row = centroids[k]  # OpenCV gives (column, row)
+        d = math.hypot(row * pitch_mm - x_mm, col * pitch_mm - y_mm)
         if d < best_d:
             best, best_d = k, d
     if best == 0 or best_d > MATCH_RADIUS_MM:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
 import uuid
 from collections.abc import AsyncIterator
 
@@ -163,18 +162,15 @@ async def teach_cell(tmp_path, count: int, seed: int) -> AsyncIterator[tuple]:
 
 @pytest.mark.asyncio
 async def test_operator_teaches_two_cucumber_slices_on_bread(tmp_path):
-    async with teach_cell(tmp_path, count=2, seed=4) as (rig, operator, flow, store, scans, statuses, rng):
+    async with teach_cell(tmp_path, count=2, seed=4) as (rig, operator, _flow, store, scans, statuses, rng):
         bread = bread_slice(rng)
         slices = [cucumber_slice(rng) for _ in range(2)]
         report = await operator.teach(bread, slices)
         assert report.final is Indication.TEACH_DONE, (report.indications(), statuses[-1])
-        await_idle_deadline_s = time.monotonic() + 5.0
-        while flow.state is not TeachState.IDLE and time.monotonic() < await_idle_deadline_s:
-            await asyncio.sleep(0.02)
         y_col0_mm = rig.y_col0_mm
-    assert report.indications() == [Indication.TEACH_WAIT_SUBSTRATE, Indication.TEACH_WAIT_COMPONENT,
-                                    Indication.TEACH_WAIT_COMPONENT, Indication.TEACH_WAIT_FINISH,
-                                    Indication.TEACH_DONE]
+    assert report.indications() == [Indication.IDLE, Indication.TEACH_WAIT_SUBSTRATE,
+                                    Indication.TEACH_WAIT_COMPONENT, Indication.TEACH_WAIT_COMPONENT,
+                                    Indication.TEACH_WAIT_FINISH, Indication.TEACH_DONE]
     assert report.presses == 5       # long to start, substrate, two components, long to finish
     # Put back by hand between scans: never twice at the same pose.
     poses = report.substrate_poses

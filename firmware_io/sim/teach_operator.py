@@ -60,6 +60,7 @@ LONG_PRESS_MARGIN_S = 0.35   # held this much longer than the long-press time
 THINK_S = 0.15           # between reading a prompt and acting on it
 PROMPT_TIMEOUT_S = 60.0  # the operator gives up waiting for a prompt after this
 
+READY_TO_TEACH = (Indication.IDLE, Indication.ASSEMBLING)   # displays in which holding TEACH starts teaching
 WAIT_COMPONENT = (Indication.TEACH_WAIT_COMPONENT, Indication.TEACH_WAIT_COMPONENT_OR_FINISH)
 TERMINAL = frozenset({Indication.TEACH_DONE, Indication.TEACH_CANCELLED, Indication.TEACH_FAILED_SCAN,
                       Indication.TEACH_FAILED_IMAGING, Indication.TEACH_FAILED_COMPONENT,
@@ -206,16 +207,21 @@ class TeachOperator:
         self._on_belt: list[int] = []
 
     async def teach(self, substrate: Item, components: Sequence[Item], *, start: bool = True,
+                    ready: Collection[Indication] | None = READY_TO_TEACH,
                     cancel_at: Indication | None = None, cancel_stage: int | None = None,
                     theta_deg: list[float] | None = None, timeout_s: float = PROMPT_TIMEOUT_S) -> TeachReport:
-        """One teaching session. start: hold TEACH first (False when the daemon was asked to teach).
-        cancel_at (with cancel_stage for the k-th component prompt): press CANCEL when that shows."""
+        """One teaching session. start: hold TEACH first, once the panel shows one of ``ready`` (None: at
+        once); start=False when the daemon was asked to teach. cancel_at: press CANCEL when that display
+        shows (for a component prompt, at the cancel_stage-th component if given)."""
         layout = plan_layout(substrate, components, self.rng, theta_deg)
         report = TeachReport(final=Indication.IDLE, layout_uv=layout)
         pose = (0.0, self.y_home_mm, float(self.rng.uniform(-10.0, 10.0)))
         added = 0          # components on the substrate
         since_s = time.time() - READ_HISTORY_S   # not started by us: the prompt may already be showing
         if start:
+            if ready is not None:
+                shown = await self.reader.wait_for(ready, since_s=since_s, timeout_s=timeout_s)
+                report.seen.append((time.time(), shown))
             since_s = await self._press(self.long_press_s + LONG_PRESS_MARGIN_S, report)
         wanted = {Indication.TEACH_WAIT_SUBSTRATE}
         while True:

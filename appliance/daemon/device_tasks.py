@@ -48,6 +48,7 @@ MONITOR_PERIOD_S = 0.05  # device tasks look at their inputs this often
 TRACKER_KEEP = 4096  # encoder samples kept by the BeltTracker (8 s at a 2 ms cycle)
 SPEED_WINDOW_S = 0.2  # belt speed estimated over this much encoder history
 PANEL_EVENT_QUEUE = 32
+REARM_TIMEOUT_S = 5.0  # a re-arm request must be served by a running acquisition within this
 
 
 class DeviceTaskError(DaemonError):
@@ -127,7 +128,31 @@ class AcquisitionTask:
         self.stats = stats or AcquisitionStats()
         self._last_enc_s = -math.inf
         self._last_batch_s = -math.inf
+        self._rearm: asyncio.Future[None] | None = None
+        self._stream = None
         self.runs = 0
+        self.rearms = 0
+
+    async def rearm(self) -> None:
+        """Restart the acquisition on the running devices, so belt positions already scanned are scanned
+        again (after the belt carried something back upstream; acquisition emits a position only once)."""
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._rearm = fut
+        try:
+            await asyncio.wait_for(asyncio.shield(fut), REARM_TIMEOUT_S)
+        except TimeoutError:
+            raise DeviceTaskError("camera", f"acquisition not re-armed within {REARM_TIMEOUT_S:g} s") \
+                from None
+
+    def _start(self, encoder, camera) -> asyncio.Task:
+        if self._stream is not None:
+            self._stream.close()  # the previous run's subscription
+        self._stream = encoder.samples(raise_faults=False)
+        return asyncio.get_running_loop().create_task(
+            acquire(self._encoder_tap(self._stream),
+                    self._camera_tap(camera.batches()), camera.geometry, self.scans,
+                    ticks_per_mm=self.devices.cell.encoder.ticks_per_mm, stats=self.stats),
+            name="acquisition.acquire")
 
     async def _encoder_tap(self, samples: AsyncIterator[EncoderSample]) -> AsyncIterator[EncoderSample]:
         async for s in samples:
@@ -156,14 +181,19 @@ class AcquisitionTask:
                 raise DeviceTaskError("camera", f"camera did not start: {exc}") from exc
             now = time.monotonic()
             self._last_enc_s = self._last_batch_s = now
-            acq = asyncio.get_running_loop().create_task(
-                acquire(self._encoder_tap(encoder.samples(raise_faults=False)),
-                        self._camera_tap(camera.batches()), camera.geometry, self.scans,
-                        ticks_per_mm=self.devices.cell.encoder.ticks_per_mm, stats=self.stats),
-                name="acquisition.acquire")
+            acq = self._start(encoder, camera)
             log.info("daemon.acquisition_started", run=self.runs)
             while True:
                 await asyncio.sleep(MONITOR_PERIOD_S)
+                if self._rearm is not None:
+                    fut, self._rearm = self._rearm, None
+                    acq.cancel()
+                    with contextlib.suppress(asyncio.CancelledError, Exception):
+                        await acq
+                    acq = self._start(encoder, camera)
+                    self.rearms += 1
+                    if not fut.done():
+                        fut.set_result(None)
                 if acq.done():
                     exc = acq.exception()
                     if exc is not None:
@@ -184,6 +214,9 @@ class AcquisitionTask:
                 acq.cancel()
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await acq
+            if self._stream is not None:
+                self._stream.close()
+                self._stream = None
             with contextlib.suppress(Exception):
                 await camera.stop()
             with contextlib.suppress(Exception):

@@ -14,7 +14,7 @@ appliance/ never imports the simulation. When a profile names a "sim" backend, s
 must run the simulated plant in this process and tell the daemon where its devices are (the virtual CAN
 channel, the pty path, the camera object): a *plant provider*, registered under a name with
 register_plant() (firmware_io.sim's command plugin registers "sim") or found in the entry-point group
-PLANT_GROUP. It is an async context manager factory: provider(cell, product) -> Endpoints.
+PLANT_GROUP. It is an async context manager factory: provider(cell, product, state_dir) -> Endpoints.
 
 Every factory makes a fresh driver object, so the supervisor's restart of a device task opens the device
 anew (a stopped CanEncoder or PanelDriver cannot be started again).
@@ -27,6 +27,7 @@ from collections.abc import Callable
 from contextlib import AbstractAsyncContextManager
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any
 
 from appliance.config.profiles import CellProfile, ProductProfile
@@ -57,7 +58,8 @@ class Endpoints:
     extras: dict[str, Any] = field(default_factory=dict)  # plant-specific handles (never read by appliance/)
 
 
-PlantProvider = Callable[[CellProfile, "ProductProfile | None"], AbstractAsyncContextManager[Endpoints]]
+PlantProvider = Callable[[CellProfile, "ProductProfile | None", Path],
+                         AbstractAsyncContextManager[Endpoints]]
 _PLANTS: dict[str, PlantProvider] = {}
 
 
@@ -82,7 +84,7 @@ def needs_plant(cell: CellProfile) -> bool:
 
 
 @contextlib.asynccontextmanager
-async def plant_for(cell: CellProfile, product: ProductProfile | None):
+async def plant_for(cell: CellProfile, product: ProductProfile | None, state_dir: Path):
     """The endpoints of the cell's simulated devices (an empty Endpoints when it has none)."""
     if not needs_plant(cell):
         yield Endpoints()
@@ -92,7 +94,7 @@ async def plant_for(cell: CellProfile, product: ProductProfile | None):
         raise DeviceSetupError(
             f"{cell.source}: the cell uses \"sim\" backends, but no simulated plant is installed (register "
             f"one with appliance.daemon.devices.register_plant or the {PLANT_GROUP!r} entry-point group)")
-    async with provider(cell, product) as endpoints:
+    async with provider(cell, product, state_dir) as endpoints:
         yield endpoints
 
 

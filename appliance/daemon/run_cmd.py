@@ -66,7 +66,7 @@ def resolve_state_dir(cell: CellProfile, arg: Path | None) -> Path:
 async def serve(cell: CellProfile, product: ProductProfile, state_dir: Path, *,
                 exit_on_safe_stop: bool = False) -> int:
     notifier = Notifier()
-    async with plant_for(cell, product) as endpoints:
+    async with plant_for(cell, product, state_dir) as endpoints:
         service = Service(cell, product, endpoints, notifier=notifier,
                           options=ServiceOptions(state_dir=state_dir, exit_on_safe_stop=exit_on_safe_stop))
         loop = asyncio.get_running_loop()

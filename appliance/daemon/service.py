@@ -28,7 +28,7 @@ import asyncio
 import contextlib
 import json
 import time
-from collections.abc import Awaitable, Callable, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,18 +51,26 @@ from appliance.daemon.pipeline import Assembler, ProductRecord
 from appliance.daemon.sdnotify import Notifier
 from appliance.daemon.supervisor import DaemonError, Fault, SafeStopRequest, Supervisor
 from appliance.errors import ApplianceError, TemplateError
-from appliance.frames import ComponentGrasp, Frames, ToolPose, learn_grasp
+from appliance.frames import ComponentGrasp, Frames
 from appliance.imaging.acquisition import AcquisitionStats
 from appliance.leds import Indication, safe_stop_for
 from appliance.scanfile import Scan
 from appliance.teaching.store import TemplateStore
 from appliance.teaching.template import Template
+from firmware_io.encoder.base import EncoderSample
 
 log = structlog.get_logger(__name__)
 
 SCAN_QUEUE_MAXSIZE = 8  # item scans waiting for the router (acquisition drops beyond, logged)
 READY_TIMEOUT_S = 20.0  # devices must be alive this long after start, or start-up fails
 GRASP_FILE = "grasp_{label}.json"
+PRACTICE_FILE = "target_practice.json"
+PROCEDURE_SCAN_WAIT_S = 3600.0  # procedures bound their own waits; a scan wait never times out by itself
+REACH_SLACK_MM = 30.0  # calibration targets stay this far inside the planning reach
+TARGET_U_MM = (200.0, 420.0)  # calibration targets this far downstream of the laser (short carry-back)
+TARGET_V_SPREAD_MM = 60.0  # ... zig-zag this far either side of the belt centre line
+# Target practice shots: (u mm downstream of the laser, v offset from the belt centre mm, turn deg)
+PRACTICE_SHOTS = ((250.0, -40.0, 0.0), (330.0, 40.0, 45.0), (410.0, 0.0, 90.0))
 EXIT_OK = 0
 EXIT_SAFE_STOP = 3
 
@@ -78,8 +86,7 @@ class ServiceOptions:
 
 class Service:
     def __init__(self, cell: CellProfile, product: ProductProfile, endpoints: Endpoints | None = None, *,
-                 notifier: Notifier | None = None, options: ServiceOptions | None = None,
-                 calibrate: Callable[[Service], Awaitable[Frames]] | None = None) -> None:
+                 notifier: Notifier | None = None, options: ServiceOptions | None = None) -> None:
         self.cell = cell
         self.product = product
         self.options = options or ServiceOptions()
@@ -93,10 +100,11 @@ class Service:
         self.acq_stats = AcquisitionStats()
         self.templates = TemplateStore(self.state_dir)
         self.calibrations = CalibrationStore(self.state_dir)
-        self._calibrate = calibrate
-        self.frames: Frames = Frames.from_mount(cell.robot.mount_x_mm, cell.robot.mount_y_mm,
+        self.practice: dict[str, Any] | None = None  # target practice summary (stored)
+        self.nominal: Frames = Frames.from_mount(cell.robot.mount_x_mm, cell.robot.mount_y_mm,
                                                 cell.robot.mount_yaw_deg, y_col0_mm=cell.camera.y_col0_mm,
-                                                ticks_per_mm=cell.encoder.ticks_per_mm)
+                                                 ticks_per_mm=cell.encoder.ticks_per_mm)
+        self.frames: Frames = self.nominal
         self.calibrated = False
         self.grasp: ComponentGrasp | None = None
         self.template: Template | None = None
@@ -213,19 +221,132 @@ class Service:
 
     # ---- the cell procedure ---------------------------------------------------------------------------
 
+    def latest_sample(self) -> EncoderSample | None:
+        latest = self.tracker.latest
+        return None if latest is None else EncoderSample(*latest)
+
+    async def _procedure_scan(self) -> Scan:
+        return await self.next_scan(PROCEDURE_SCAN_WAIT_S)
+
+    def _robot_and_conveyor(self, what: str) -> tuple[Any, Any]:
+        link, conveyor = self.motion.link, self.devices.conveyor
+        if link is None:
+            raise SafeStopRequest(f"{what}: the robot link is not up", kind="robot")
+        if conveyor is None:
+            raise SafeStopRequest(f"{what} needs the conveyor drive (to carry what the robot placed back "
+                                  "under the scanner); this cell has none", kind="calibration")
+        return link, conveyor
+
+    async def belt_forward(self) -> None:
+        conveyor = self.devices.conveyor
+        if conveyor is not None:
+            await conveyor.set_speed(self.cell.belt.speed_mm_s)
+
+    def calibration_targets_robot(self) -> list[tuple[float, float]]:
+        """cell [calibration] targets points over the belt near the laser, zig-zag across it, in reach
+        (through the nominal mount: the fit then measures the true transform)."""
+        n = self.cell.calibration.targets
+        centre_v = -self.cell.camera.y_col0_mm
+        r = self.cell.robot
+        r_lo, r_hi = r.reach_min_mm + REACH_SLACK_MM, r.reach_max_mm - REACH_SLACK_MM
+        out = []
+        for k in range(n):
+            u = TARGET_U_MM[0] + (TARGET_U_MM[1] - TARGET_U_MM[0]) * k / max(1, n - 1)
+            for dv in ((TARGET_V_SPREAD_MM if k % 2 else -TARGET_V_SPREAD_MM), 0.0):
+                x, y = self.nominal.conveyor_to_robot(u, centre_v + dv)
+                if r_lo <= (x * x + y * y) ** 0.5 <= r_hi:
+                    out.append((float(x), float(y)))
+                    break
+        if len(out) < 3:
+            raise SafeStopRequest("calibration: fewer than 3 target points are within the robot's reach over "
+                                  "the belt (check [robot] mount and reach)", kind="calibration")
+        return out
+
+    async def _run_calibration(self) -> None:
+        from appliance.calibration import procedure  # only a first start calibrates
+
+        link, conveyor = self._robot_and_conveyor("calibration")
+        self.show(Indication.CALIBRATING, "calibrating: the robot lays targets on the belt")
+        try:
+            cal = await procedure.calibrate(
+                link, conveyor, self._procedure_scan, targets_robot_xy=self.calibration_targets_robot(),
+                latest_sample=self.latest_sample, ticks_per_mm=self.cell.encoder.ticks_per_mm,
+                guess=self.nominal,
+                rearm_scanner=self.acquisition.rearm, max_residual_mm=self.cell.calibration.max_residual_mm)
+        except ApplianceError as exc:
+            raise SafeStopRequest(f"calibration failed: {exc}", kind="calibration") from exc
+        self.calibrations.save(cal)
+        self.frames = cal.frames
+        self.calibrated = True
+        self.practice = None  # a new calibration needs new target practice
+        with contextlib.suppress(FileNotFoundError):
+            self.practice_path().unlink()
+        log.info("daemon.calibrated", path=str(self.calibrations.path), **cal.summary())
+
+    def practice_path(self) -> Path:
+        return self.state_dir / PRACTICE_FILE
+
+    def load_practice(self) -> dict[str, Any] | None:
+        path = self.practice_path()
+        if not path.exists():
+            return None
+        try:
+            doc = json.loads(path.read_text())
+            float(doc["mean_error_mm"])
+        except (ValueError, KeyError, TypeError) as exc:
+            log.warning("daemon.practice_unreadable", path=str(path), error=str(exc))
+            return None
+        return doc
+
+    def practice_shots(self) -> list[tuple[float, float, float]]:
+        centre_v = -self.cell.camera.y_col0_mm
+        return [(*self.frames.conveyor_to_robot(u, centre_v + dv), th) for u, dv, th in PRACTICE_SHOTS]
+
+    async def _run_practice(self) -> None:
+        from appliance.calibration import procedure
+
+        assert self.template is not None and self.grasp is not None
+        link, conveyor = self._robot_and_conveyor("target practice")
+        self.assembling.clear()
+        self.show(Indication.TARGET_PRACTICE, "target practice: robot -> scanner -> robot")
+        try:
+            report = await procedure.target_practice(
+                link, conveyor, self._procedure_scan, self.calibrations.load(), self.template.component,
+                self.grasp, latest_sample=self.latest_sample, shots=self.practice_shots(),
+                rearm_scanner=self.acquisition.rearm)
+        except ApplianceError as exc:
+            raise SafeStopRequest(f"target practice failed: {exc}", kind="target_practice") from exc
+        finally:
+            await self.belt_forward()
+        self.practice = {**report.summary(), "product": self.product.label, "t_unix_s": time.time()}
+        data = json.dumps(self.practice, indent=1).encode() + b"\n"
+        atomic_write(self.practice_path(), lambda fh: fh.write(data))
+
+    def start_or_refuse(self) -> None:
+        # The mean over the shots: the chain's systematic error. Single shots also scatter with the dispenser
+        # presentation (about 1.5 mm per axis in the simulated cell), which no calibration can remove.
+        limit = self.product.tolerances.max_target_practice_error_mm
+        if self.practice is not None and self.practice["mean_error_mm"] > limit:
+            self.assembling.clear()
+            self.show(Indication.ASSEMBLY_REFUSED, f"assembly refused: target practice missed by "
+                      f"{self.practice['mean_error_mm']:.2f} mm on average (limit {limit:g} mm); recalibrate")
+            log.error("daemon.assembly_refused", mean_error_mm=self.practice["mean_error_mm"],
+                      max_error_mm=self.practice["max_error_mm"], limit_mm=limit)
+            return
+        self.start_assembly()
+
     async def _cell_procedure(self) -> None:
         await self.motion.ready.wait()
         if not self.load_calibration():
-            if self._calibrate is None:
-                raise SafeStopRequest(f"no calibration in {self.state_dir} and no calibration procedure "
-                                      "available", kind="calibration")
-            self.show(Indication.CALIBRATING, "calibrating")
-            self.frames = await self._calibrate(self)
-            self.calibrated = True
+            await self._run_calibration()
         await self.motion.configure_belt()
         self.motion.replace_frames()
+        await self.belt_forward()
+        self.practice = self.load_practice()
         if self.load_template():
-            self.start_assembly()
+            if self.practice is None:
+                await self._run_practice()
+            self.start_or_refuse()
         else:
             self.show(Indication.IDLE, f"no template for product {self.product.label}: hold TEACH to teach")
         await self._teach_loop()
@@ -248,16 +369,13 @@ class Service:
     def teaching_started(self) -> None:
         self.assembling.clear()
 
-    def teaching_done(self, template: Template, grasp: ComponentGrasp) -> None:
+    async def teaching_done(self, template: Template, grasp: ComponentGrasp) -> None:
+        """A template was saved: keep the grasp beside it, run target practice, then assemble (or refuse)."""
         self.template, self.grasp = template, grasp
         self.save_grasp(grasp)
         self.motion.replace_frames()
-        self.start_assembly()
-
-    def learn_grasp(self, component_scan: Scan, tool: ToolPose, template: Template) -> ComponentGrasp:
-        ref = template.component.ref_xy_mm
-        return learn_grasp(self.frames, tool, (float(ref[0]), float(ref[1])),
-                           float(component_scan.meta["belt_x0_mm"]))
+        await self._run_practice()
+        self.start_or_refuse()
 
     # ---- run ------------------------------------------------------------------------------------------
 

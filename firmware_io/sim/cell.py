@@ -23,10 +23,12 @@ import os
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import structlog
 
+from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import CellProfile, ProductProfile
 from appliance.daemon.devices import Endpoints
 from firmware_io.camera.base import CameraGeometry
@@ -46,6 +48,9 @@ FEED_LEAD_S = 0.5  # a fed substrate reaches the laser this long after it is put
 FEED_GAP_MM = 60.0  # at least this much bare belt between consecutive substrates
 CLEAR_DOWNSTREAM_MM = 2500.0  # items this far past the laser have left the cell: removed from the world
 DEFAULT_FEED_INTERVAL_S = 8.0
+BELT_PREROLL_S = 60.0  # the simulated belt started this long before the cell
+TARGET_SIGMA_XY_MM = 0.2  # calibration targets sit in a jig at the dispenser: little presentation variation
+TARGET_SIGMA_THETA_DEG = 0.2
 _channels = itertools.count()
 
 
@@ -54,6 +59,28 @@ def substrate_maker(kind: str) -> Callable[[np.random.Generator], Item]:
     if kind == "artificial_plane":
         return lambda rng: make_item("lettuce_container", rng, flat=True)
     return lambda rng: make_item(kind, rng)
+
+
+class Dispenser:
+    """The SimRobot's make_component: first `targets` calibration targets (rigid 35 mm discs, from a jig with
+    little presentation variation), then the product's component. The controller readies each component one
+    ahead, so the presentation variation switches back when the first component is made (after the last
+    target was presented)."""
+
+    def __init__(self, component_kind: str, targets: int) -> None:
+        self.component_kind = component_kind
+        self.targets = targets
+        self.made = 0
+        self.robot: SimRobot | None = None
+        self.supply_normal: SupplyStation | None = None
+
+    def __call__(self, rng: np.random.Generator) -> Item:
+        self.made += 1
+        if self.made <= self.targets:
+            return make_item("cucumber_slice", rng, artificial=True)
+        if self.made == self.targets + 1 and self.robot is not None and self.supply_normal is not None:
+            self.robot.supply = self.supply_normal
+        return make_item(self.component_kind, rng)
 
 
 @dataclass
@@ -128,11 +155,14 @@ class SimCell:
     daemon. `product` chooses the substrate the feeder puts down and the component the dispenser holds."""
 
     def __init__(self, cell: CellProfile, product: ProductProfile | None = None, *,
-                 speed_factor: float | None = None, t0_s: float | None = None) -> None:
+                 speed_factor: float | None = None, calibration_targets: int = 0,
+                 t0_s: float | None = None) -> None:
         s = cell.sim
         self.cell = cell
         self.product = product
-        self.t0_s = time.time() if t0_s is None else t0_s
+        # The belt has been running for a while, so belt positions stay positive even after a carry-back
+        # (item scans at negative belt positions come out wrong: reported to the acquisition's owner).
+        self.t0_s = time.time() - BELT_PREROLL_S if t0_s is None else t0_s
         self.belt = Belt(self.t0_s, cell.belt.speed_mm_s, variation=s.belt_variation, seed=s.seed)
         self.world = World(self.belt)
         self.channel = f"{cell.can.channel}-{os.getpid()}-{next(_channels)}"
@@ -151,16 +181,21 @@ class SimCell:
         r = cell.robot
         component_kind = product.component.type if product is not None else "cucumber_slice"
         d = cell.dispenser
+        self.dispenser = Dispenser(component_kind, calibration_targets)
+        supply = SupplyStation(d.x_robot_mm, d.y_robot_mm, d.theta_robot_deg, s.dispenser_sigma_xy_mm,
+                               s.dispenser_sigma_theta_deg)
+        jig = SupplyStation(d.x_robot_mm, d.y_robot_mm, d.theta_robot_deg, TARGET_SIGMA_XY_MM,
+                            TARGET_SIGMA_THETA_DEG)
         self.robot = SimRobot(
-            self.world, lambda rng: make_item(component_kind, rng),
+            self.world, self.dispenser,
             geometry=ArmGeometry(l1_mm=r.link1_mm, l2_mm=r.link2_mm, q1_limit_deg=r.joint1_limit_deg,
                                  q2_limit_deg=r.joint2_limit_deg, z_max_mm=r.z_max_mm),
             mount=RobotMount(r.mount_x_mm, r.mount_y_mm, r.mount_yaw_deg),
-            supply=SupplyStation(d.x_robot_mm, d.y_robot_mm, d.theta_robot_deg, s.dispenser_sigma_xy_mm,
-                                 s.dispenser_sigma_theta_deg),
+            supply=jig if calibration_targets else supply,
             speed_factor=r.speed_factor if speed_factor is None else speed_factor,
             pick_fail_rate=s.pick_fail_rate, drop_rate=s.drop_rate, encoder_ticks_per_mm=e.ticks_per_mm,
             belt_half_width_mm=cell.belt.half_width_mm, seed=s.seed)
+        self.dispenser.robot, self.dispenser.supply_normal = self.robot, supply
         self.conveyor = SimConveyorDrive(self.belt)
         kind = product.substrate.kind if product is not None else "bread_slice"
         self.feeder = SubstrateFeeder(self.world, substrate_maker(kind), cell.belt.speed_mm_s, seed=s.seed)
@@ -222,9 +257,53 @@ class SimCell:
                     self.world.remove(placed.id)
 
 
+LINE_WATCH_S = 0.25  # the line operator looks at the panel this often
+SOLID_GREEN_S = 1.2  # green steady (and nothing else lit) this long means ASSEMBLING
+
+
+def panel_shows_assembling(node: SimPanelNode | None, now_s: float) -> bool:
+    """Green steadily lit and every other LED dark for SOLID_GREEN_S (the ASSEMBLING display)."""
+    if node is None:
+        return True  # a cell without a panel: the line just runs
+    from firmware_io.panel.dio_frames import LedColour
+
+    frames = node.led_frames
+    if not frames:
+        return False
+    recent = [f for f in frames if f.t_s >= now_s - SOLID_GREEN_S]
+    last_before = next((f for f in reversed(frames) if f.t_s < now_s - SOLID_GREEN_S), None)
+    if last_before is None:
+        return False
+    others = [c for c in LedColour if c is not LedColour.GREEN]
+    return all(f.lit(LedColour.GREEN) and not any(f.lit(c) for c in others) for f in [last_before, *recent])
+
+
+async def feed_while_assembling(sim: SimCell, interval_s: float = DEFAULT_FEED_INTERVAL_S) -> None:
+    """The line operator of a sim cell under `appliance run`: puts a substrate on the belt every interval_s
+    while the panel shows ASSEMBLING (so calibration and teaching are not disturbed)."""
+    loop = asyncio.get_running_loop()
+    next_s = loop.time()
+    while True:
+        await asyncio.sleep(LINE_WATCH_S)
+        if loop.time() >= next_s and panel_shows_assembling(sim.panel_node, time.time()):
+            sim.feeder.feed_one()
+            next_s = loop.time() + interval_s
+
+
 @contextlib.asynccontextmanager
-async def open_plant(cell: CellProfile, product: ProductProfile | None) -> AsyncIterator[Endpoints]:
+async def open_plant(cell: CellProfile, product: ProductProfile | None,
+                     state_dir: Path | None = None) -> AsyncIterator[Endpoints]:
     """Plant provider for `appliance run` on a cell with "sim" backends (see appliance.daemon.devices): the
-    simulated cell, with substrates fed at DEFAULT_FEED_INTERVAL_S once the daemon runs the belt."""
-    async with SimCell(cell, product) as sim:
-        yield sim.endpoints
+    simulated cell, with a substrate fed every DEFAULT_FEED_INTERVAL_S while the daemon assembles. Its
+    dispenser starts with calibration targets when the state directory holds no calibration (the operator
+    would load the jig for a first calibration)."""
+    calibrated = CalibrationStore(state_dir or cell.state_path).exists()
+    targets = 0 if calibrated else cell.calibration.targets
+    async with SimCell(cell, product, calibration_targets=targets) as sim:
+        line = asyncio.get_running_loop().create_task(feed_while_assembling(sim), name="sim-line")
+        try:
+            yield sim.endpoints
+        finally:
+            line.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await line

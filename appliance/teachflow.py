@@ -17,9 +17,10 @@ States and transitions (TRANSITIONS is the whole table; nothing else changes ``s
     DONE / CANCELLED / FAILED --RESET--> IDLE
 
 Only SAVING writes, and only through TemplateStore.save (atomic, keeps .prev): CANCELLED and FAILED leave
-the product's stored template exactly as it was. A CANCEL that arrives while the file is being renamed into
-place (the last few ms of SAVING) is too late and is logged as such; the build before it, which takes the
-time, is cancellable.
+the product's stored template exactly as it was. SAVING first builds the template in a worker thread (the
+part that takes time, cancellable: its result is dropped) and then writes it; a CANCEL pressed during the
+write itself (milliseconds) is too late, is logged (teach.cancel_after_save) and the new template stays, the
+old one being kept as .prev for TemplateStore.rollback.
 
 Stage count against the product profile ([component] count): with ``exact_count=True`` (the default) the
 template must have exactly that many stages: a long press before the last component is refused (logged,
@@ -267,6 +268,8 @@ class TeachFlow:
             event = await self._wait_event(timeout_s=left_s)
             if event is None:
                 return
+            if self._state is S.DONE and _is(event, PanelEventKind.PRESS, Button.CANCEL):
+                log.warning("teach.cancel_after_save", product=self.product.label, path=str(self._saved_path))
             if event.kind in (PanelEventKind.PRESS, PanelEventKind.LONG_PRESS, PanelEventKind.FAULT):
                 self._pending_event = event
                 return

@@ -184,7 +184,6 @@ def test_frames_from_the_stored_calibration_map_points_like_the_fit(tmp_path):
 
 @pytest.mark.asyncio
 async def test_calibration_on_the_simulated_cell_recovers_the_mount():
-
     t_start = time.perf_counter()
     async with Cell(["target"] * len(TARGETS_ROBOT_XY)) as cell:
         # The nominal mount from the profile is off by a few mm and a degree: the calibration measures it.

@@ -329,3 +329,47 @@ def test_reach_and_deadline_from_the_frames():
     job = job_for(FRAMES, item_id=7, x_belt_mm=x_belt, y_s_mm=y_s, theta_deg=5.0, count=count, t_count_s=t0,
                   speed_mm_s=100.0, reach_max_mm=790.0, reach_margin_mm=20.0)
     assert job.deadline_s < dl and job.item_id == 7
+
+
+# ---- against the simulated controller on a pty, the belt moving -------------------------------------------
+
+@pytest.mark.asyncio
+async def test_jobs_on_the_moving_belt_land_where_they_were_aimed(tmp_path):
+    from firmware_io.robot.link import RobotLink
+    from firmware_io.sim.belt import Belt
+    from firmware_io.sim.items import sausage_slice
+    from firmware_io.sim.robot import SimRobot, SupplyStation
+    from firmware_io.sim.world import World
+
+    belt = Belt(time.time(), 100.0)
+    world = World(belt)
+    sim = SimRobot(world, lambda rng: sausage_slice(rng, artificial=True), speed_factor=20.0,
+                   supply=SupplyStation(sigma_xy_mm=0.0, sigma_theta_deg=0.0), link_dir=tmp_path, seed=2)
+    await sim.start()
+    link = await RobotLink.connect(sim.port_path)
+    try:
+        await link.home()
+        await link.set_belt(*FRAMES.set_belt_args())
+        # The dispenser presents the component under the tool point, turned as the tool: grasp (0, 0), and
+        # "as it lay in the component scan" means tool yaw 0.
+        q = MotionQueue(link, FRAMES, grasp=ComponentGrasp((0.0, 0.0), 0.0), buffer_time_high_s=1.0)
+        q.start()
+        now = time.time()
+        count = sim.encoder_count(now)
+        p_mm = count / 40.0
+        aims = [(p_mm - 250.0, 100.0, 0.0), (p_mm - 300.0, 160.0, 30.0), (p_mm - 350.0, 80.0, -45.0)]
+        for k, (x_belt, y_s, theta) in enumerate(aims):
+            await q.put(job_for(FRAMES, item_id=k, x_belt_mm=x_belt, y_s_mm=y_s, theta_deg=theta, count=count,
+                                t_count_s=now, speed_mm_s=100.0, reach_max_mm=790.0, reach_margin_mm=30.0))
+        await asyncio.wait_for(q.drain(), 30.0)
+        stats = await q.stop()
+    finally:
+        await link.close()
+        await sim.close()
+    assert stats.done == 3 and stats.skipped_late == 0 and stats.failed == 0
+    assert len(world.items) == 3
+    for (x_belt, y_s, theta), item in zip(aims, world.items, strict=True):
+        # Truth: the sim world's pose of the component (belt frame), against the aim in belt coordinates.
+        assert math.hypot(item.x_b_mm - x_belt, item.y_b_mm - (y_s - 125.0)) < 0.8
+        turn = (item.theta_deg - 180.0 - theta + 90.0) % 180.0 - 90.0  # tool yaw 0 lays it at 180 deg
+        assert abs(turn) < 0.5

@@ -2,9 +2,10 @@
 """Motion queue.
 
 Producer side: ``await put(job)`` returns once the job is queued. It waits (back-pressure) while the robot
-is more than ``buffer_time_high_s`` ahead, i.e. while the motions already committed to the controller need
-more than that to finish (Klipper's BUFFER_TIME_HIGH): so planning never runs far ahead of the arm and a job
-is committed late enough for its deadline check to mean something. It also waits while ``max_jobs`` jobs
+is more than ``buffer_time_high_s`` ahead, i.e. while the motions already committed to the controller (and
+the jobs queued here, at their estimated duration) need more than that to finish (Klipper's
+BUFFER_TIME_HIGH): so planning never runs far ahead of the arm and a job is committed late enough for its
+deadline check to mean something. It also waits while ``max_jobs`` jobs
 are queued and not yet submitted (a count bound on top of the time bound).
 
 Time ahead: the controller reports at ACK its estimate of the time until its queue, that command included,
@@ -16,7 +17,8 @@ Runner: for each job in order, check that it can still be done before its item l
 ahead + the job's estimated duration + DEADLINE_MARGIN_S <= deadline); otherwise it is skipped and counted,
 never sent. Then Pick and PlaceTrack are submitted back to back (pipelined: the place is queued on the
 controller while the pick runs, so the arm never waits for the host between them), and the runner moves on
-to the next job while a watcher task collects the results. A pick without vacuum (NO_VACUUM) is retried
+to the next job once the place is ACKed (so the next check sees the controller's estimate) while a watcher
+task collects the results. A pick without vacuum (NO_VACUUM) is retried
 from the dispenser, with the same deadline check, up to MAX_PICK_ATTEMPTS. The place queued behind a failed
 pick finishes with NOT_HOLDING; that is expected and not counted as a failure.
 
@@ -125,7 +127,8 @@ class MotionQueue:
         while True:
             if self._closed:
                 raise MotionQueueClosed(f"motion queue is stopped; job for item {job.item_id} refused")
-            ahead = self.ahead_s()
+            # Jobs queued but not yet submitted are time ahead too (they will be submitted at once).
+            ahead = self.ahead_s() + len(self._jobs) * self.job_time_s
             if ahead <= self.buffer_time_high_s and len(self._jobs) < self.max_jobs:
                 break
             if not waited:
@@ -181,6 +184,8 @@ class MotionQueue:
         for tail in self._tails:
             if tail.handle.done():
                 continue
+            if tail.t_ack_s is None and tail.handle.ahead_s is not None:
+                tail.t_ack_s = now  # ACKed, not yet noted by its watcher: as good as now
             if tail.t_ack_s is not None and tail.handle.ahead_s is not None:
                 newest_acked = tail
                 total = 0.0  # the controller's estimate covers everything queued before it
@@ -220,14 +225,18 @@ class MotionQueue:
                 self._skip(job, attempt=1)
                 continue
             self.stats.submitted += 1
-            self._submit(job, attempt=1)
+            place = self._submit(job, attempt=1)
+            # The next job's deadline check wants the controller's estimate for this one, which comes with
+            # the ACK (and waits for a credit when the controller's queue is full: back-pressure too).
+            with contextlib.suppress(Exception):
+                await place.accepted()
 
     def _skip(self, job: PickPlaceJob, attempt: int) -> None:
         self.stats.skipped_late += 1
         log.info("motion.job_skipped_late", item_id=job.item_id, job_id=job.job_id, attempt=attempt,
                  deadline_in_s=round(job.deadline_s - self.clock(), 3), ahead_s=round(self.ahead_s(), 3))
 
-    def _submit(self, job: PickPlaceJob, attempt: int) -> None:
+    def _submit(self, job: PickPlaceJob, attempt: int) -> MotionHandle:
         tool = place_pose(self.frames, self.grasp, (job.x_belt_mm, job.y_s_mm), 0.0, job.theta_deg, job.count)
         t_submit = self.clock()
         pick = self.robot.submit(Pick())
@@ -235,6 +244,7 @@ class MotionQueue:
         place = self.robot.submit(PlaceTrack(tool.x_mm, tool.y_mm, tool.theta_deg, tool.count))
         self._track(place)
         self._spawn(self._watch(job, attempt, pick, place, t_submit))
+        return place
 
     async def _watch(self, job: PickPlaceJob, attempt: int, pick: MotionHandle, place: MotionHandle,
                      t_submit_s: float) -> None:

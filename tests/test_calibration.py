@@ -225,3 +225,70 @@ async def test_calibration_reports_a_wrong_ticks_per_mm_and_the_corrected_value(
     assert cal.frames.scale_v == pytest.approx(1.0, abs=0.006)
     assert cal.frames.corrected_ticks_per_mm == pytest.approx(40.0, abs=0.16)
     assert cal.frames.set_belt_args()[1] == pytest.approx(cal.frames.corrected_ticks_per_mm)
+
+
+# ---- procedure pieces that must fail cleanly ---------------------------------------------------------------
+
+def test_targets_are_matched_to_the_nearest_blob_and_a_missing_one_is_named():
+    from appliance.calibration.procedure import Blob, ProcedureError, match_targets
+
+    predicted = np.array([[100.0, 50.0], [160.0, 120.0], [220.0, 60.0]])
+    blobs = [Blob(221.0, 61.0, 960.0), Blob(99.0, 52.0, 960.0), Blob(158.5, 121.0, 960.0),
+             Blob(400.0, 9.0, 500.0)]
+    assert match_targets(predicted, blobs) == [1, 2, 0]
+    with pytest.raises(ProcedureError, match=r"target\(s\) \[2\] not seen"):
+        match_targets(predicted, [blobs[0], blobs[1]])
+    with pytest.raises(ProcedureError, match="rearm_scanner"):
+        match_targets(predicted, [])
+
+
+class _DeadDrive:
+    """A conveyor drive that accepts commands and moves nothing."""
+
+    def __init__(self) -> None:
+        self.speeds: list[float] = []
+
+    async def set_speed(self, speed_mm_s: float) -> None:
+        self.speeds.append(speed_mm_s)
+
+    async def stop(self) -> None:
+        self.speeds.append(0.0)
+
+
+@pytest.mark.asyncio
+async def test_a_belt_that_does_not_move_or_an_encoder_that_is_silent_is_an_error(monkeypatch):
+    from appliance.calibration import procedure as P
+    from firmware_io.encoder.base import EncoderSample
+
+    monkeypatch.setattr(P, "TRAVEL_SLACK_S", 0.2)
+    monkeypatch.setattr(P, "ENCODER_WAIT_S", 0.1)
+    drive = _DeadDrive()
+    fresh = lambda: EncoderSample(time.time(), 1000)  # noqa: E731  the belt stands still for ever
+    with pytest.raises(P.ProcedureError, match="did not travel 100 mm"):
+        await P.travel_to(drive, fresh, 1000 - 4000, 1000.0, TPM, "carrying back")
+    assert drive.speeds[0] == -1000.0 and drive.speeds[-1] == 0.0  # reversed, then stopped despite the error
+    stale = lambda: EncoderSample(time.time() - 5.0, 1000)  # noqa: E731
+    with pytest.raises(P.ProcedureError, match="no fresh encoder sample"):
+        await P.wait_standstill(stale)
+    with pytest.raises(P.ProcedureError, match="none yet"):
+        await P.wait_standstill(lambda: None)
+
+
+@pytest.mark.asyncio
+async def test_sim_conveyor_drive_ramps_the_belt_and_refuses_nonsense():
+    from firmware_io.conveyor import ConveyorError
+    from firmware_io.sim.belt import Belt
+    from firmware_io.sim.conveyor import SimConveyorDrive
+
+    t0 = time.time()
+    belt = Belt(t0, 100.0, accel_mm_s2=1000.0)
+    drive = SimConveyorDrive(belt)
+    await drive.set_speed(-200.0)
+    t_cmd = drive.commands[-1][0]
+    assert drive.commanded_mm_s == -200.0 and drive.ramp_s == pytest.approx(0.2)
+    assert float(belt.speed_mm_s(t_cmd + 0.35)) == pytest.approx(-200.0)  # 300 mm/s of change at 1000 mm/s^2
+    await drive.stop()
+    assert float(belt.speed_mm_s(drive.commands[-1][0] + 0.25)) == pytest.approx(0.0)
+    for bad in (float("nan"), 5000.0):
+        with pytest.raises(ConveyorError, match="mm/s"):
+            await drive.set_speed(bad)

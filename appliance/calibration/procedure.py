@@ -244,7 +244,8 @@ def match_targets(predicted: np.ndarray, blobs: Sequence[Blob],
                   radius_mm: float = MATCH_RADIUS_MM) -> list[int]:
     """Index into blobs for each predicted (X, y_s), nearest first; each blob used once."""
     if not blobs:
-        raise ProcedureError("no target was seen in the scans")
+        raise ProcedureError("no target was seen in the scans (if the acquisition does not rescan belt that "
+                             "already passed the laser, pass rearm_scanner)")
     meas = np.array([[b.x_belt_mm, b.y_s_mm] for b in blobs])
     d = np.linalg.norm(predicted[:, None, :] - meas[None, :, :], axis=2)
     chosen: list[int] = [-1] * len(predicted)

@@ -49,6 +49,9 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[BinaryIO], None]
             prev_tmp.unlink(missing_ok=True)
             os.link(p, prev_tmp)
             os.replace(prev_tmp, prev)
+            # If main and .prev were already one file (a crash between rename and the directory fsync),
+            # replace() is a no-op that leaves prev_tmp behind.
+            prev_tmp.unlink(missing_ok=True)
         os.replace(tmp, p)
         _fsync_dir(p.parent)
     except BaseException:

@@ -26,6 +26,11 @@ def _is_missing(module: str, exc: ModuleNotFoundError) -> bool:
     return exc.name is not None and (module == exc.name or module.startswith(exc.name + "."))
 
 
+def _warn_broken_plugin(name: str, exc: Exception) -> None:
+    # A broken plugin must not take the built-in commands (teach, plan, run) down with it.
+    print(f"appliance: warning: command {name!r} is unavailable: {type(exc).__name__}: {exc}", file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="appliance", description=__doc__ or "food assembly appliance")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -42,11 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     for ep in entry_points(group=PLUGIN_GROUP):
         try:
             register = ep.load()
+            register(sub)
         except ModuleNotFoundError as exc:
             if not _is_missing(ep.module, exc):
-                raise
+                _warn_broken_plugin(ep.name, exc)
             continue  # a plugin not built yet
-        register(sub)
+        except ImportError as exc:
+            _warn_broken_plugin(ep.name, exc)
     return parser
 
 

@@ -97,9 +97,10 @@ def read_scan(path: str | os.PathLike[str]) -> Scan:
     if size > MAX_SCAN_FILE_BYTES:
         raise ScanFileError(f"{p}: file is {size} bytes, more than the limit of {MAX_SCAN_FILE_BYTES}")
     try:
-        with np.load(p, allow_pickle=False) as npz:
-            if not isinstance(npz, np.lib.npyio.NpzFile):
-                raise ScanFileError(f"{p}: not an .npz archive (a bare .npy array?)")
+        loaded = np.load(p, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise ScanFileError(f"{p}: not an .npz archive (a bare .npy array?)")
+        with loaded as npz:
             keys = set(npz.files)
             missing = [k for k in REQUIRED_KEYS if k not in keys]
             if missing:

@@ -28,7 +28,8 @@ def _is_missing(module: str, exc: ModuleNotFoundError) -> bool:
 
 def _warn_broken_plugin(name: str, exc: Exception) -> None:
     # A broken plugin must not take the built-in commands (teach, plan, run) down with it.
-    print(f"appliance: warning: command {name!r} is unavailable: {type(exc).__name__}: {exc}", file=sys.stderr)
+    print(f"appliance: warning: command {name!r} is unavailable: {type(exc).__name__}: {exc}",
+          file=sys.stderr)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -81,7 +81,7 @@ def test_report_verdicts():
              PracticeShot((10.0, 0.0), 0.0, (11.2, 0.0), -2.0, 0, 1.2, 2.0, 0.07))
     r = TargetPracticeReport(shots, symmetry=2)
     assert r.max_error_mm == pytest.approx(1.2) and r.mean_error_mm == pytest.approx(0.85)
-    assert r.acceptable(1.5) and not r.acceptable(1.0)
+    assert r.acceptable(1.5) and not r.acceptable(1.0) and r.acceptable(1.0, statistic="mean")
     assert not r.acceptable(1.5, limit_deg=1.5) and r.acceptable(1.5, limit_deg=2.5)
     circ = TargetPracticeReport((PracticeShot((0.0, 0.0), 0.0, (0.1, 0.0), 0.0, 0, 0.1, math.nan, 0.0),),
                                 symmetry=0)

@@ -378,8 +378,15 @@ class TargetPracticeReport:
         errs = [s.error_deg for s in self.shots if math.isfinite(s.error_deg)]
         return max(errs) if errs else math.nan
 
-    def acceptable(self, limit_mm: float, limit_deg: float | None = None) -> bool:
-        if not self.shots or self.max_error_mm > limit_mm:
+    def acceptable(self, limit_mm: float, limit_deg: float | None = None, *, statistic: str = "max") -> bool:
+        """Whether the chain is good enough to assemble. statistic "max": every shot within limit_mm;
+        "mean": the mean within limit_mm (the systematic error, when the dispenser's presentation scatter
+        dominates single shots). limit_deg, if given, bounds the worst angle error (non-circular parts)."""
+        if statistic not in ("max", "mean"):
+            raise ValueError(f"target practice: statistic must be 'max' or 'mean', got {statistic!r}")
+        if not self.shots:
+            return False
+        if (self.max_error_mm if statistic == "max" else self.mean_error_mm) > limit_mm:
             return False
         return limit_deg is None or not math.isfinite(self.max_error_deg) or self.max_error_deg <= limit_deg
 

@@ -390,3 +390,17 @@ def test_sim_belt_stop_with_speed_variation():
     for g in bench_geometry(seed=1):
         assert g["centroid_err_mm"] < 0.3 and g["diameter_err_mm"] < 0.5, g
         assert g["major_err_mm"] < 0.5 and g["minor_err_mm"] < 0.5, g
+
+
+def test_items_at_negative_belt_positions_are_kept():
+    # Calibration reverses the belt through position 0: items there have negative row indices.
+    from appliance.imaging.segment import ItemSegmenter, RowBlock
+
+    n_cols = 40
+    seg = ItemSegmenter(n_cols, 0.5, 1.4)
+    rows = np.zeros((200, n_cols), np.float32)
+    rows[60:120, 10:30] = 8.0  # a 30 mm item
+    items = seg.push(RowBlock(-150, rows)) + seg.flush()
+    assert len(items) == 1
+    assert items[0].meta["belt_x0_mm"] < 0.0
+    assert np.nanmax(items[0].range_mm) == pytest.approx(8.0)

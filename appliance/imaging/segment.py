@@ -119,7 +119,7 @@ class ItemSegmenter:
         self._active = False
         self._rows: list[np.ndarray] = []
         self._start = 0  # row index of _rows[0]
-        self._first_occ = 0
+        self._first_occ: int | None = None
         self._last_occ = 0
         self._last_nonblank = 0
         self._blank_run = 0
@@ -172,7 +172,7 @@ class ItemSegmenter:
         self._active = True
         self._rows = rows
         self._start = start
-        self._first_occ = first_occ if first_occ is not None else -1
+        self._first_occ = first_occ  # None until a row is occupied (row indices can be negative)
         self._last_occ = first_occ if first_occ is not None else start - 1
         self._last_nonblank = self._last_occ
         self._blank_run = 0
@@ -182,7 +182,7 @@ class ItemSegmenter:
     def _add(self, row: np.ndarray, m: int, c: int, above: int) -> None:
         self._rows.append(row)
         if c == ROW_OCCUPIED:
-            if self._first_occ < 0:
+            if self._first_occ is None:
                 self._first_occ = m
             self._last_occ = m
             self._last_nonblank = m
@@ -206,7 +206,8 @@ class ItemSegmenter:
             for r in rest[-self._margin_rows:]:
                 self._idle.append(r)
         area_mm2 = self._area_px * self.pitch_mm * self.y_pitch_mm
-        length_mm = (self._last_occ - self._first_occ + 1) * self.pitch_mm if self._first_occ >= 0 else 0.0
+        first = self._first_occ
+        length_mm = (self._last_occ - first + 1) * self.pitch_mm if first is not None else 0.0
         if not truncated and not self._continued and (
                 area_mm2 < self.params.min_area_mm2 or length_mm < self.params.min_length_mm):
             if self.stats is not None:

@@ -15,7 +15,6 @@ Scan frame: the centre of pixel (i, j) is at x_mm = i * x_pitch_mm, y_mm = j * y
 from __future__ import annotations
 
 import os
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import numpy as np
 
 from appliance.atomic import atomic_write
 from appliance.errors import ScanFileError
+from firmware_io.npz_safe import NpzProblem, load_npz
 
 SCAN_FORMAT_VERSION = 1
 MAX_SCAN_PIXELS = 64_000_000  # 256 MB of float32: far beyond any item on a 250 mm belt
@@ -89,62 +89,19 @@ def read_scan(path: str | os.PathLike[str]) -> Scan:
     """Read and validate a scan file; any problem raises ScanFileError naming the file."""
     p = Path(path)
     try:
-        size = p.stat().st_size
-    except FileNotFoundError:
-        raise ScanFileError(f"{p}: no such scan file") from None
-    except OSError as exc:
-        raise ScanFileError(f"{p}: cannot read scan file: {exc.strerror or exc}") from exc
-    if size > MAX_SCAN_FILE_BYTES:
-        raise ScanFileError(f"{p}: file is {size} bytes, more than the limit of {MAX_SCAN_FILE_BYTES}")
-    try:
-        loaded = np.load(p, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise ScanFileError(f"{p}: not an .npz archive (a bare .npy array?)")
-        with loaded as npz:
-            keys = set(npz.files)
-            missing = [k for k in REQUIRED_KEYS if k not in keys]
-            if missing:
-                raise ScanFileError(f"{p}: missing key(s) {', '.join(missing)}; found {sorted(keys)}")
-            # Check declared sizes before decompressing anything large.
-            for key in npz.files:
-                shape = _member_shape(npz, key)
-                limit = MAX_SCAN_PIXELS if key == "range_mm" else MAX_META_ARRAY_ELEMENTS
-                if shape is not None and int(np.prod(shape, dtype=np.int64)) > limit:
-                    raise ScanFileError(f"{p}: key {key!r} has shape {shape}, more than {limit} elements")
-            range_mm = npz["range_mm"]
-            x_pitch = npz["x_pitch_mm"]
-            y_pitch = npz["y_pitch_mm"]
-            meta: dict[str, Any] = {}
-            for key in npz.files:
-                if key in REQUIRED_KEYS:
-                    continue
-                value = npz[key]
-                meta[key] = value.item() if value.shape == () else value
-    except ScanFileError:
-        raise
-    except ValueError as exc:
-        # numpy raises ValueError for pickled object arrays under allow_pickle=False.
-        raise ScanFileError(f"{p}: refused: {exc}") from exc
-    except (zipfile.BadZipFile, EOFError, OSError, KeyError) as exc:
-        raise ScanFileError(f"{p}: not a readable .npz archive ({type(exc).__name__}: {exc})") from exc
-    problem = _check_arrays(range_mm, x_pitch, y_pitch)
+        arrays = load_npz(p, max_file_bytes=MAX_SCAN_FILE_BYTES, default_max_elements=MAX_META_ARRAY_ELEMENTS,
+                          max_elements={"range_mm": MAX_SCAN_PIXELS})
+    except NpzProblem as exc:
+        what = "no such scan file" if exc.kind == "missing" else str(exc)
+        raise ScanFileError(f"{p}: {what}") from exc
+    missing = [k for k in REQUIRED_KEYS if k not in arrays]
+    if missing:
+        raise ScanFileError(f"{p}: missing key(s) {', '.join(missing)}; found {sorted(arrays)}")
+    problem = _check_arrays(arrays["range_mm"], arrays["x_pitch_mm"], arrays["y_pitch_mm"])
     if problem:
         raise ScanFileError(f"{p}: {problem}")
-    return Scan(range_mm, float(x_pitch), float(y_pitch), meta)
-
-
-def _member_shape(npz: np.lib.npyio.NpzFile, key: str) -> tuple[int, ...] | None:
-    """Shape declared in a member's .npy header, read without loading its data."""
-    try:
-        with npz.zip.open(key + ".npy") as fh:
-            version = np.lib.format.read_magic(fh)
-            if version == (1, 0):
-                shape, _, _ = np.lib.format.read_array_header_1_0(fh)
-            else:
-                shape, _, _ = np.lib.format.read_array_header_2_0(fh)
-            return tuple(int(s) for s in shape)
-    except (KeyError, ValueError, OSError, zipfile.BadZipFile):
-        return None
+    meta = {k: (v.item() if v.shape == () else v) for k, v in arrays.items() if k not in REQUIRED_KEYS}
+    return Scan(arrays["range_mm"], float(arrays["x_pitch_mm"]), float(arrays["y_pitch_mm"]), meta)
 
 
 def write_scan(path: str | os.PathLike[str], scan: Scan) -> Path:

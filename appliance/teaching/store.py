@@ -19,8 +19,6 @@ import hashlib
 import json
 import os
 import re
-import zipfile
-import zlib
 from pathlib import Path
 from typing import BinaryIO
 
@@ -29,6 +27,7 @@ import numpy as np
 from appliance.atomic import PREVIOUS_SUFFIX, atomic_write
 from appliance.errors import TemplateError
 from appliance.teaching.template import LearnedComponent, StageTemplate, Template
+from firmware_io.npz_safe import NpzProblem, load_npz
 
 KIND = "appliance-template"
 FORMAT_VERSION = 1
@@ -36,6 +35,7 @@ SUFFIX = ".template.npz"
 SUBDIR = "templates"
 LABEL_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 MAX_TEMPLATE_FILE_BYTES = 256 * 1024 * 1024
+MAX_MEMBER_ELEMENTS = 64_000_000  # per array, checked from its header before decompression
 MAX_PIXELS = 16_000_000          # per image: a 2 m x 2 m substrate at 0.5 mm
 MAX_STAGES = 64
 DEFAULT_STATE_DIR = "state"
@@ -185,44 +185,33 @@ def from_arrays(a: dict[str, np.ndarray], where: str) -> Template:
 def read_template_file(path: Path, product: str | None = None) -> Template:
     """Read and fully validate one template file."""
     try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise TemplateError(f"{path}: no such template file") from None
-    except OSError as exc:
-        raise TemplateError(f"{path}: cannot read template: {exc.strerror or exc}") from exc
-    if size > MAX_TEMPLATE_FILE_BYTES:
-        raise TemplateError(f"{path}: file is {size} bytes, more than the limit of {MAX_TEMPLATE_FILE_BYTES}")
-    try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise TemplateError(f"{path}: not a template (a bare .npy array, not an .npz archive)")
-        with loaded as npz:
-            keys = set(npz.files)
-            if "kind" not in keys or npz["kind"].dtype.kind != "U" or str(npz["kind"]) != KIND:
-                raise TemplateError(f"{path}: not a template (foreign file: no kind = {KIND!r})")
-            version = npz["format_version"] if "format_version" in keys else None
-            if version is None or version.shape != () or version.dtype.kind not in "iu":
-                raise TemplateError(f"{path}: corrupt template: format_version missing or not an integer")
-            if int(version) > FORMAT_VERSION:
-                raise TemplateError(f"{path}: written by a newer version (template format {int(version)}; "
-                                    f"this software reads up to {FORMAT_VERSION})")
-            if int(version) < 1:
-                raise TemplateError(f"{path}: corrupt template: format_version {int(version)}")
-            missing = sorted(set(FIELDS) - keys)
-            extra = sorted(keys - set(FIELDS))
-            if missing:
-                raise TemplateError(f"{path}: corrupt template: missing key(s) {', '.join(missing)}")
-            if extra:
-                raise TemplateError(f"{path}: corrupt template: unexpected key(s) {', '.join(extra)}")
-            arrays = {k: npz[k] for k in FIELDS}
-    except TemplateError:
-        raise
-    except ValueError as exc:
-        # numpy raises ValueError for object arrays under allow_pickle=False, and for damaged headers.
-        raise TemplateError(f"{path}: corrupt template (refused: {exc})") from exc
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError) as exc:
-        raise TemplateError(f"{path}: corrupt template (not a readable archive: {type(exc).__name__}: "
-                            f"{exc})") from exc
+        npz = load_npz(path, max_file_bytes=MAX_TEMPLATE_FILE_BYTES, default_max_elements=MAX_MEMBER_ELEMENTS)
+    except NpzProblem as exc:
+        if exc.kind == "missing":
+            raise TemplateError(f"{path}: no such template file") from exc
+        if exc.kind == "not_npz":
+            raise TemplateError(f"{path}: not a template (a bare .npy array, not an .npz archive)") from exc
+        if exc.kind in ("unreadable", "too_big"):
+            raise TemplateError(f"{path}: cannot read template: {exc}") from exc
+        raise TemplateError(f"{path}: corrupt template ({exc})") from exc
+    keys = set(npz)
+    if "kind" not in keys or npz["kind"].dtype.kind != "U" or str(npz["kind"]) != KIND:
+        raise TemplateError(f"{path}: not a template (foreign file: no kind = {KIND!r})")
+    version = npz["format_version"] if "format_version" in keys else None
+    if version is None or version.shape != () or version.dtype.kind not in "iu":
+        raise TemplateError(f"{path}: corrupt template: format_version missing or not an integer")
+    if int(version) > FORMAT_VERSION:
+        raise TemplateError(f"{path}: written by a newer version (template format {int(version)}; "
+                            f"this software reads up to {FORMAT_VERSION})")
+    if int(version) < 1:
+        raise TemplateError(f"{path}: corrupt template: format_version {int(version)}")
+    missing = sorted(set(FIELDS) - keys)
+    extra = sorted(keys - set(FIELDS))
+    if missing:
+        raise TemplateError(f"{path}: corrupt template: missing key(s) {', '.join(missing)}")
+    if extra:
+        raise TemplateError(f"{path}: corrupt template: unexpected key(s) {', '.join(extra)}")
+    arrays = {k: npz[k] for k in FIELDS}
     for key, (spec, ndim) in FIELDS.items():
         a = arrays[key]
         if a.ndim != ndim or not _dtype_ok(a, spec):

@@ -22,7 +22,6 @@ import math
 import os
 import tempfile
 import time
-import zipfile
 from collections.abc import AsyncIterator, Iterable
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from firmware_io.camera.base import CameraGeometry, ProfileBatch, RangeCamera, decode_counts, encode_heights
 from firmware_io.errors import CameraError
+from firmware_io.npz_safe import NpzProblem, load_npz
 
 FORMAT_NAME = "profile-stream"
 FORMAT_VERSION = 1
@@ -95,20 +95,6 @@ def record_batches(path: str | os.PathLike[str], geometry: CameraGeometry,
     return p
 
 
-def _member_shape(npz: np.lib.npyio.NpzFile, key: str) -> tuple[int, ...] | None:
-    """Shape declared in a member's .npy header, read without loading the data."""
-    try:
-        with npz.zip.open(key + ".npy") as fh:
-            version = np.lib.format.read_magic(fh)
-            if version == (1, 0):
-                shape, _, _ = np.lib.format.read_array_header_1_0(fh)
-            else:
-                shape, _, _ = np.lib.format.read_array_header_2_0(fh)
-            return tuple(int(s) for s in shape)
-    except (KeyError, ValueError, OSError, zipfile.BadZipFile):
-        return None
-
-
 def _scalar(p: Path, arrays: dict[str, np.ndarray], key: str, kinds: str) -> float | int | str:
     a = arrays[key]
     if a.shape != () or a.dtype.kind not in kinds:
@@ -128,31 +114,14 @@ def load_recording(path: str | os.PathLike[str]) -> tuple[CameraGeometry, list[P
     """Read and validate a recording; any problem raises ReplayFileError naming the file and the fault."""
     p = Path(path)
     try:
-        size = p.stat().st_size
-    except OSError as exc:
-        raise ReplayFileError(f"{p}: cannot open recording: {exc.strerror or exc}") from exc
-    if size > MAX_FILE_BYTES:
-        raise ReplayFileError(f"{p}: file is {size} bytes, more than the limit of {MAX_FILE_BYTES}")
-    try:
-        loaded = np.load(p, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise ReplayFileError(f"{p}: not an .npz archive (a bare .npy array?)")
-        with loaded as npz:
-            missing = [k for k in (*SCALAR_KEYS, *ARRAY_KEYS) if k not in npz.files]
-            if missing:
-                raise ReplayFileError(f"{p}: missing key(s) {', '.join(missing)}; found {sorted(npz.files)}")
-            for key in npz.files:
-                shape = _member_shape(npz, key)
-                limit = MAX_COUNT_ELEMENTS if key == "counts" else MAX_PROFILES
-                if shape is not None and int(np.prod(shape, dtype=np.int64)) > limit:
-                    raise ReplayFileError(f"{p}: key {key!r} has shape {shape}, more than {limit} elements")
-            arrays = {k: npz[k] for k in (*SCALAR_KEYS, *ARRAY_KEYS)}
-    except ReplayFileError:
-        raise
-    except ValueError as exc:  # numpy's refusal of pickled object arrays, or a corrupt header
-        raise ReplayFileError(f"{p}: refused: {exc}") from exc
-    except (zipfile.BadZipFile, EOFError, OSError, KeyError) as exc:
-        raise ReplayFileError(f"{p}: not a readable .npz archive ({type(exc).__name__}: {exc})") from exc
+        arrays = load_npz(p, max_file_bytes=MAX_FILE_BYTES, default_max_elements=MAX_PROFILES,
+                          max_elements={"counts": MAX_COUNT_ELEMENTS})
+    except NpzProblem as exc:
+        what = "cannot open recording: no such file" if exc.kind == "missing" else str(exc)
+        raise ReplayFileError(f"{p}: {what}") from exc
+    missing = [k for k in (*SCALAR_KEYS, *ARRAY_KEYS) if k not in arrays]
+    if missing:
+        raise ReplayFileError(f"{p}: missing key(s) {', '.join(missing)}; found {sorted(arrays)}")
     return _validate(p, arrays)
 
 

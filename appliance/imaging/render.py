@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +40,11 @@ FOOTER_H_PX = 64
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 NICE_LENGTHS_MM = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
 AUTO_RANGE_PERCENTILES = (0.1, 99.9)
+HALO_BGR = (0, 0, 0)
+HALO_PX = 1  # dark rim each side of an overlay line
+POSE_AXIS_STYLES = ("arrow", "line", "none")
+LEGEND_SCALE = 0.45
+LEGEND_LINE_H_PX = 20
 
 
 @dataclass(frozen=True)
@@ -174,8 +180,9 @@ def add_scale_bar(img: np.ndarray, tf: MmToPx, *, length_mm: float | None = None
 
 
 def draw_outline(img: np.ndarray, tf: MmToPx, outline: np.ndarray, colour: tuple[int, int, int],
-                 label: str | None = None, *, thickness: int = 2) -> None:
-    """Draw a region's outline: a bool mask on the scan's pixel grid, or an (N, 2) polygon of scan mm."""
+                 label: str | None = None, *, thickness: int = 2, halo: bool = False) -> None:
+    """Draw a region's outline: a bool mask on the scan's pixel grid, or an (N, 2) polygon of scan mm.
+    ``halo``: a dark rim under the line, so it stands out on every colour of the map."""
     arr = np.asarray(outline)
     if arr.dtype == bool:
         if arr.shape != tf.scan_shape:
@@ -186,10 +193,16 @@ def draw_outline(img: np.ndarray, tf: MmToPx, outline: np.ndarray, colour: tuple
                                        offset=(round(tf.u0_px), round(tf.v0_px)))
         if not contours:
             return
+        if halo:
+            cv2.drawContours(img, contours, -1, HALO_BGR, thickness + 2 * HALO_PX, cv2.LINE_AA)
         cv2.drawContours(img, contours, -1, colour, thickness, cv2.LINE_AA)
         pts = np.concatenate(contours).reshape(-1, 2)
     elif arr.ndim == 2 and arr.shape[1] == 2 and len(arr) >= 2:
+        if not np.isfinite(arr).all():
+            raise ImagingError("draw_outline: the polygon has non-finite coordinates")
         poly = tf.polyline(arr)
+        if halo:
+            cv2.polylines(img, [poly], True, HALO_BGR, thickness + 2 * HALO_PX, cv2.LINE_AA)
         cv2.polylines(img, [poly], True, colour, thickness, cv2.LINE_AA)
         pts = poly.reshape(-1, 2)
     else:
@@ -202,22 +215,52 @@ def draw_outline(img: np.ndarray, tf: MmToPx, outline: np.ndarray, colour: tuple
 
 def draw_pose(img: np.ndarray, tf: MmToPx, x_mm: float, y_mm: float, theta_deg: float,
               outline_xy_mm: np.ndarray | None = None, label: str | None = None, *,
-              colour: tuple[int, int, int] = (255, 255, 255), axis_mm: float = 15.0) -> None:
-    """Mark a pose: a cross at (x, y), an arrow along the local +u axis, the outline (local mm, about the
-    pose origin) rotated by theta and moved there."""
+              colour: tuple[int, int, int] = (255, 255, 255), axis_mm: float = 15.0, axis: str = "arrow",
+              halo: bool = False) -> None:
+    """Mark a pose: a cross at (x, y), the local +u axis (``axis``: "arrow", "line" for an axis whose sign
+    means nothing, or "none"), and the outline (local mm about the pose origin) rotated by theta and moved
+    there."""
+    if axis not in POSE_AXIS_STYLES:
+        raise ImagingError(f"draw_pose: axis must be one of {POSE_AXIS_STYLES}, got {axis!r}")
+    if not all(math.isfinite(v) for v in (x_mm, y_mm, theta_deg, axis_mm)):
+        raise ImagingError(f"draw_pose: non-finite pose ({x_mm}, {y_mm}, {theta_deg}) or axis length "
+                           f"{axis_mm}")
     c, s = math.cos(math.radians(theta_deg)), math.sin(math.radians(theta_deg))
     if outline_xy_mm is not None:
         loc = np.asarray(outline_xy_mm, dtype=np.float64).reshape(-1, 2)
         xy = np.stack([x_mm + c * loc[:, 0] - s * loc[:, 1], y_mm + s * loc[:, 0] + c * loc[:, 1]], axis=1)
-        draw_outline(img, tf, xy, colour)
+        draw_outline(img, tf, xy, colour, halo=halo)
     p0 = tf.point(x_mm, y_mm)
     p1 = tf.point(x_mm + axis_mm * c, y_mm + axis_mm * s)
     arm = max(4, round(2.0 * tf.px_per_mm))
-    cv2.line(img, (p0[0] - arm, p0[1]), (p0[0] + arm, p0[1]), colour, 2, cv2.LINE_AA)
-    cv2.line(img, (p0[0], p0[1] - arm), (p0[0], p0[1] + arm), colour, 2, cv2.LINE_AA)
-    cv2.arrowedLine(img, p0, p1, colour, 2, cv2.LINE_AA, tipLength=0.25)
+    strokes = [((p0[0] - arm, p0[1]), (p0[0] + arm, p0[1])), ((p0[0], p0[1] - arm), (p0[0], p0[1] + arm))]
+    for width, col in ([(2 + 2 * HALO_PX, HALO_BGR)] if halo else []) + [(2, colour)]:
+        for a, b in strokes:
+            cv2.line(img, a, b, col, width, cv2.LINE_AA)
+        if axis == "arrow":
+            cv2.arrowedLine(img, p0, p1, col, width, cv2.LINE_AA, tipLength=0.25)
+        elif axis == "line":
+            cv2.line(img, p0, p1, col, width, cv2.LINE_AA)
     if label:
         _text(img, label, (p0[0] + arm + 3, p0[1] - arm - 3), 0.45, colour)
+
+
+def add_text_lines(img: np.ndarray, lines: Sequence[tuple[str, tuple[int, int, int]]]) -> np.ndarray:
+    """A copy of the image with one text line per entry (text, colour) in a band added at the bottom; the
+    image is widened on the right if a line needs it. Neither changes where the scan is drawn, so the
+    image's MmToPx stays valid."""
+    if not lines:
+        return img
+    widths = [cv2.getTextSize(t, FONT, LEGEND_SCALE, 1)[0][0] for t, _ in lines]
+    w = max(img.shape[1], max(widths) + 2 * MARGIN_PX)
+    band_h = len(lines) * LEGEND_LINE_H_PX + MARGIN_PX
+    out = np.full((img.shape[0] + band_h, w, 3), BACKGROUND_BGR, dtype=np.uint8)
+    out[:img.shape[0], :img.shape[1]] = img
+    v = img.shape[0]
+    for text, colour in lines:
+        v += LEGEND_LINE_H_PX
+        _text(out, text, (MARGIN_PX, v - 5), LEGEND_SCALE, colour)
+    return out
 
 
 def save_png(path: str | os.PathLike[str], img: np.ndarray) -> Path:

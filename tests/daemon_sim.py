@@ -86,3 +86,17 @@ def store_template_a(cell: CellProfile, state_dir: Path, seed: int = 3) -> None:
 def profiles(tmp_path: Path, **overrides: str):
     path = write_cell_profile(tmp_path, **overrides)
     return load_cell_profile(path), load_product_profile(PROFILES / "product_A.toml"), path
+
+
+def store_practice(state_dir: Path, mean_error_mm: float = 1.0) -> None:
+    """A passed target practice, so a resumed daemon assembles at once."""
+    doc = {"shots": 3, "mean_error_mm": mean_error_mm, "max_error_mm": mean_error_mm * 1.5,
+           "errors_mm": [mean_error_mm] * 3, "symmetry": 0, "product": "A"}
+    (state_dir / "target_practice.json").write_text(json.dumps(doc))
+
+
+def store_all(cell: CellProfile, state_dir: Path, *, practice_mm: float = 1.0) -> None:
+    state_dir.mkdir(parents=True, exist_ok=True)
+    store_calibration(cell, state_dir)
+    store_template_a(cell, state_dir)
+    store_practice(state_dir, practice_mm)

@@ -228,7 +228,8 @@ class Supervisor:
 
     @property
     def safe_stopped(self) -> bool:
-        return self._safe_stopped.is_set()
+        """True from the moment a safe stop begins."""
+        return self.fault is not None
 
     @property
     def stopping(self) -> bool:
@@ -238,7 +239,6 @@ class Supervisor:
         """No more motion: the daemon's callback, then cancel every task not kept; idempotent."""
         if self.safe_stopped:
             return
-        self._safe_stopped.set()
         self.fault = fault
         log.error("daemon.safe_stop", source=fault.source, kind=fault.kind, fault=fault.message)
         if self._on_safe_stop is not None:
@@ -250,6 +250,7 @@ class Supervisor:
         doomed = [s.task for s in self._specs.values()
                   if s.task is not None and not s.keep_in_safe_stop and s.task is not current]
         await self._cancel(doomed)
+        self._safe_stopped.set()
 
     def request_stop(self, reason: str = "") -> None:
         """Ask the daemon to stop (SIGTERM); wait_stop_requested() returns."""
@@ -262,6 +263,7 @@ class Supervisor:
         await self._stop.wait()
 
     async def wait_safe_stop(self) -> Fault:
+        """The fault, once the safe stop is complete (motion tasks ended)."""
         await self._safe_stopped.wait()
         assert self.fault is not None
         return self.fault

@@ -24,6 +24,7 @@ from appliance.frames import ComponentGrasp
 from appliance.leds import Indication
 from appliance.scanfile import Scan
 from appliance.teachflow import TeachFlow, TeachState, TeachStatus
+from appliance.teaching.template import Template
 from firmware_io.panel.driver import PanelEvent
 from firmware_io.robot.base import RobotPose
 
@@ -75,24 +76,29 @@ def make_teachflow(service: Service) -> TeachFlow:
     assert service.panel is not None
     learner = ComponentLearner(service)
 
+    pending: list[tuple[Template, ComponentGrasp]] = []
+
     def on_state(status: TeachStatus) -> None:
         if status.state is TeachState.WAIT_SUBSTRATE and status.stages_done == 0:
             service.teaching_started()
         if status.state is TeachState.DONE:
             if learner.grasp is None:
                 log.error("teach.no_grasp", reason="the component-learning stage left no grasp")
-                return
-            template = service.templates.load(service.product.label)  # what the flow just saved
+            else:  # assembly resumes once the result has been shown (the flow's result hold)
+                pending.append((service.templates.load(service.product.label), learner.grasp))
+        if status.indication is not None:
+            service.show(status.indication, status.text)
+            return
+        # The teach flow is idle again: the daemon's own state shows.
+        if pending:
+            template, grasp = pending.pop()
+            pending.clear()
             service.supervisor.add(f"after-teaching-{next(_sessions)}",
-                                   lambda: service.teaching_done(template, learner.grasp), device=False)
-            return
-        if status.indication is None:  # teach flow idle again: the daemon's own state shows
-            if service.template is None:
-                service.show(Indication.IDLE, f"no template for product {service.product.label}: hold TEACH")
-            elif service.practice is not None and not service.assembling.is_set():
-                service.start_or_refuse()  # teaching was cancelled or failed: back to the old template
-            return
-        service.show(status.indication, status.text)
+                                   lambda: service.teaching_done(template, grasp), device=False)
+        elif service.template is None:
+            service.show(Indication.IDLE, f"no template for product {service.product.label}: hold TEACH")
+        elif service.practice is not None and not service.assembling.is_set():
+            service.start_or_refuse()  # teaching was cancelled or failed: back to the old template
 
     kw = {}
     if service.options.teach_scan_timeout_s is not None:

@@ -11,8 +11,11 @@ passed the laser), hence the point at x_b is hidden when, for some d > 0, the op
 higher than h + d / tan(tilt). Laser and camera are fixed relative to each other, so visibility is a
 property of the belt-fixed surface alone: for every raster pixel we compute the *horizon*, the lowest height
 at which a laser point there is still seen, once per world version. A box of height H then shadows
-H * tan(tilt) of belt on its upstream side (behind it as the camera sees it). Transparent walls do not
-occlude: the horizon is built from the opaque surface.
+H * tan(tilt) of belt on its upstream side (behind it as the camera sees it). Between raster rows the
+surface is linear, or a step where rows differ by more than CLIFF_MM, both for the heights sampled and for
+the occluders, so a smooth slope falling away from the camera is hidden exactly where it is steeper than
+the ray (1 / tan(tilt)): that is how much of a rounded upstream edge the camera cannot see. Transparent
+walls do not occlude: the horizon is built from the opaque surface.
 
 Sensor effects per pixel (probabilities in SensorModel): Gaussian height noise, rare speckle outliers, missing
 returns on glossy and dark material, and for transparent walls mostly no return, sometimes a spurious return
@@ -81,21 +84,31 @@ class SensorModel:
 
 @numba.njit(cache=True, nogil=True)  # runs in a worker thread during realtime streaming
 def shadow_horizon_kernel(opaque_mm, pitch_mm, tilt_deg, occluders_at_low_x):
-    """Lowest visible height per pixel of a [nx, ncol] opaque surface (rows along x_b, from x0 upward).
+    """Lowest visible height at each row centre of a [nx, ncol] opaque surface (rows along x_b, from x0 up).
 
     occluders_at_low_x: the camera is downstream, so the surface at smaller x_b (lower rows) can hide a
-    point. A pixel is a square, so pixel k occludes from its near edge, half a pitch closer than its centre:
-    H[i] = max over k < i of opaque[k] - (i - k - 0.5) * pitch / tan(tilt), computed as a running maximum.
+    point. The surface between row centres is the one measure_kernel samples: linear where adjacent rows
+    differ by at most CLIFF_MM, a step halfway between them where they differ more. The highest ray over a
+    linear piece touches it at one of its ends, so H[i] = max over k < i of opaque[k] - (i - k) * drop; a
+    step down (away from the camera) adds the top's far corner, half a pitch nearer than its row centre:
+    opaque[k] - (i - k - 0.5) * drop. Computed as a running maximum. (Treating every row as a flat square,
+    corners everywhere, would invent a staircase on a smooth slope and hide any surface falling away faster
+    than half the ray's slope instead of the ray's slope.)
     """
     nx, nc = opaque_mm.shape
     horizon = np.empty((nx, nc), np.float32)
     drop_per_row = pitch_mm / math.tan(math.radians(tilt_deg))
     for j in range(nc):
         h = -np.inf
+        prev = 0.0
         for s in range(nx):
             i = s if occluders_at_low_x else nx - 1 - s
+            cur = opaque_mm[i, j]
+            if s > 0 and prev - cur > CLIFF_MM:
+                h = max(h, prev - 0.5 * drop_per_row)
             horizon[i, j] = h
-            h = max(h, opaque_mm[i, j] + 0.5 * drop_per_row) - drop_per_row
+            h = max(h, cur) - drop_per_row
+            prev = cur
     return horizon
 
 
@@ -107,9 +120,15 @@ def uniforms_kernel(seed32, n):
 
 
 @numba.njit(cache=True)
-def measure_kernel(rows, batch_row, n_batch, seed32, height_mm, opaque_mm, material, horizon_mm, sigma_mm,
-                   p_glossy, p_dark, p_t_missing, p_t_spurious, p_speckle, speckle_min, speckle_max, tol_mm):
+def measure_kernel(rows, batch_row, n_batch, seed32, height_mm, opaque_mm, material, horizon_mm, drop_per_row,
+                   occluders_at_low_x, sigma_mm, p_glossy, p_dark, p_t_missing, p_t_spurious, p_speckle,
+                   speckle_min, speckle_max, tol_mm):
     """Heights [n, ncol] (NaN = no return) seen at fractional raster rows ``rows`` (outside = bare belt).
+
+    The horizon at a fractional row is carried on from the row centre on the camera's side of it (the ray
+    drops by drop_per_row per row), with that row's own surface and, past the middle of a step down, the
+    step's top corner as further occluders, so that a point between rows is judged on the same surface it
+    is sampled from.
 
     Profile k is row batch_row[k] (increasing) of a batch of n_batch rows. The random draws come from
     Numba's generator seeded with seed32 and are made for every row of the batch, kept or not, so a
@@ -146,8 +165,18 @@ def measure_kernel(rows, batch_row, n_batch, seed32, height_mm, opaque_mm, mater
             hz = -np.inf
             if inside:
                 m = material[inear, j]
-                hz = horizon_mm[inear, j]
-                if abs(opaque_mm[i1, j] - opaque_mm[i0, j]) > CLIFF_MM:
+                o0 = opaque_mm[i0, j]
+                o1 = opaque_mm[i1, j]
+                cliff = abs(o1 - o0) > CLIFF_MM
+                if occluders_at_low_x:
+                    hz = max(horizon_mm[i0, j], o0) - f * drop_per_row
+                    if cliff and o0 > o1 and f >= 0.5:
+                        hz = max(hz, o0 - (f - 0.5) * drop_per_row)
+                else:
+                    hz = max(horizon_mm[i1, j], o1) - (i1 - i0 - f) * drop_per_row
+                    if cliff and o1 > o0 and f < 0.5:
+                        hz = max(hz, o1 - (0.5 - f) * drop_per_row)
+                if cliff:
                     # The laser hits one side of an edge or the other: blending rows across a cliff would
                     # invent a slope, which the neighbouring row then hides from the camera.
                     floor_mm = opaque_mm[inear, j]
@@ -305,8 +334,10 @@ class RangerOptics:
         forward = bool(p[-1] >= p[0])
         w = self.window(float(p.min()), float(p.max()), forward)
         rows = (p - w.x0_mm) / w.pitch_mm
+        drop_per_row = w.pitch_mm / math.tan(math.radians(self.tilt_deg))
         return measure_kernel(rows, np.asarray(batch_row, np.int64), int(n_batch), int(seed32), w.height_mm,
-                              w.opaque_mm, w.material, w.horizon_mm, model.noise_sigma_mm,
+                              w.opaque_mm, w.material, w.horizon_mm, drop_per_row, self.camera_downstream,
+                              model.noise_sigma_mm,
                               model.glossy_missing_prob, model.dark_missing_prob,
                               model.transparent_missing_prob,
                               model.transparent_spurious_prob, model.speckle_prob, model.speckle_min_mm,

@@ -97,15 +97,31 @@ def test_box_shadow_has_length_h_tan_tilt_on_the_right_side(tilt_deg, side):
 
 def test_horizon_kernel_against_hand_computed_values():
     # One column: belt 0, a 2 mm post one pixel wide at row 2 (x in [1.5, 2.5]), pitch 1 mm, tilt 45 deg.
-    # Row 4 at height 0 is 1.5 mm past the post's edge: the ray has risen 1.5 mm there, below the 2 mm top.
+    # Row 4 at height 0 is 1.5 mm past the post's far edge: the ray has risen 1.5 mm there, below the 2 mm
+    # top. Flat belt between row centres is linear, so a belt row only hides what lies a whole pitch below
+    # the ray from its centre.
     opaque = np.zeros((7, 1), np.float32)
     opaque[2, 0] = 2.0
     hz = shadow_horizon_kernel(opaque, 1.0, 45.0, True)[:, 0]
     assert np.isneginf(hz[0])
-    np.testing.assert_allclose(hz[1:], [-0.5, -0.5, 1.5, 0.5, -0.5, -0.5], atol=1e-6)
+    np.testing.assert_allclose(hz[1:], [-1.0, -1.0, 1.5, 0.5, -0.5, -1.0], atol=1e-6)
     hz_up = shadow_horizon_kernel(opaque, 1.0, 45.0, False)[:, 0]
     assert np.isneginf(hz_up[6])
-    np.testing.assert_allclose(hz_up[:6], [0.5, 1.5, -0.5, -0.5, -0.5, -0.5], atol=1e-6)
+    np.testing.assert_allclose(hz_up[:6], [0.5, 1.5, -1.0, -1.0, -1.0, -1.0], atol=1e-6)
+
+
+@pytest.mark.parametrize(("slope", "hidden"), [(0.8, False), (1.2, True)])
+def test_smooth_slope_is_hidden_only_when_steeper_than_the_ray(slope, hidden):
+    # At 45 deg the ray rises 1 mm per mm. A smooth surface falling away from the camera (downstream camera:
+    # falling toward larger x) at 0.8 mm/mm faces it and is seen; at 1.2 mm/mm it faces away and is not.
+    # At a 0.5 mm pitch both slopes change less than CLIFF_MM per row: slopes, not edges.
+    pitch = 0.5
+    opaque = np.maximum(10.0 - slope * pitch * np.arange(12), 0.0).astype(np.float32)[:, None]
+    hz = shadow_horizon_kernel(opaque, pitch, 45.0, True)[:, 0]
+    on_slope = opaque[1:10, 0] > 0
+    seen = opaque[1:10, 0] >= hz[1:10] - 1e-6
+    assert on_slope.all()
+    assert (not seen.any()) if hidden else seen.all()
 
 
 def test_artificial_disc_top_within_noise_and_its_shadow():

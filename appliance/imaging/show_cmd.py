@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -57,8 +58,8 @@ def is_template_file(path: str | Path) -> bool:
                 return False
             kind = npz["kind"]
             return kind.dtype.kind == "U" and str(kind) == KIND
-    except Exception:  # a damaged member: not recognisably a template; read_scan reports the damage
-        return False
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error):
+        return False  # a damaged member: not recognisably a template; read_scan reports the damage
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -1,0 +1,77 @@
+# Daemon plumbing without devices: plant lookup, device factory refusals, belt tracking, product choice.
+from __future__ import annotations
+
+import pytest
+
+from appliance.config.profiles import load_all, load_cell_profile
+from appliance.daemon import devices
+from appliance.daemon.device_tasks import BeltTracker
+from appliance.daemon.devices import DeviceFactory, DeviceSetupError, Endpoints, plant_for
+from appliance.daemon.run_cmd import pick_product, resolve_state_dir
+from appliance.daemon.supervisor import DaemonError
+
+PROFILES = "profiles"
+
+
+@pytest.fixture
+def sim_cell():
+    return load_cell_profile(f"{PROFILES}/cell_sim.toml")
+
+
+@pytest.mark.asyncio
+async def test_sim_backends_without_a_plant_are_refused(sim_cell, monkeypatch):
+    monkeypatch.setattr(devices, "_PLANTS", {})
+    monkeypatch.setattr(devices, "entry_points", lambda group: [])
+    with pytest.raises(DeviceSetupError, match="no simulated plant is installed"):
+        async with plant_for(sim_cell, None, sim_cell.state_path):
+            pass
+
+
+@pytest.mark.asyncio
+async def test_registered_plant_provides_the_endpoints(sim_cell, monkeypatch, tmp_path):
+    import contextlib
+
+    seen = []
+
+    @contextlib.asynccontextmanager
+    async def provider(cell, product, state_dir):
+        seen.append((cell.cell.name, state_dir))
+        yield Endpoints(can_channel="x", robot_port="/dev/null", camera=object())
+
+    monkeypatch.setattr(devices, "_PLANTS", {"sim": provider})
+    async with plant_for(sim_cell, None, tmp_path) as ep:
+        assert ep.can_channel == "x"
+    assert seen == [("sim", tmp_path)]
+
+
+def test_factory_refuses_sim_devices_without_their_endpoints(sim_cell):
+    with pytest.raises(DeviceSetupError, match=r"\[camera\] backend = \"sim\""):
+        DeviceFactory(sim_cell, Endpoints(robot_port="/dev/null"))
+    with pytest.raises(DeviceSetupError, match=r"\[robot\] backend = \"sim\""):
+        DeviceFactory(sim_cell, Endpoints(camera=object()))
+    f = DeviceFactory(sim_cell, Endpoints(can_channel="chan-1", robot_port="/tmp/r", camera=object()))
+    enc = f.encoder()
+    assert enc.channel == "chan-1" and enc.node_id == sim_cell.encoder.node_id
+    assert f.robot_port == "/tmp/r" and f.has_panel
+
+
+def test_belt_tracker_dates_positions_and_speed():
+    t = BeltTracker(40.0)
+    assert t.latest is None and t.speed_mm_s() == 0.0 and t.time_at_mm(1.0) is None
+    for k in range(200):  # 100 mm/s: 4 counts per ms sample
+        t.push(10.0 + k * 0.001 * 10, k * 40)
+    assert t.speed_mm_s() == pytest.approx(100.0)
+    assert t.time_at_mm(5.5) == pytest.approx(10.055)
+    assert t.time_at_mm(-1.0) is None  # before the history
+    assert t.time_at_mm(1e6) is None  # not reached yet
+
+
+def test_product_choice_and_state_dir(sim_cell, tmp_path, monkeypatch):
+    products = dict(load_all(PROFILES).products)
+    assert pick_product(sim_cell, products, tmp_path, "B").label == "B"
+    assert pick_product(sim_cell, products, tmp_path, None).label == "A"  # nothing taught: first label
+    with pytest.raises(DaemonError, match="unknown product 'Z'"):
+        pick_product(sim_cell, products, tmp_path, "Z")
+    monkeypatch.setenv("STATE_DIRECTORY", "/var/lib/appliance:/other")
+    assert str(resolve_state_dir(sim_cell, None)) == "/var/lib/appliance"
+    assert resolve_state_dir(sim_cell, tmp_path) == tmp_path

@@ -150,14 +150,15 @@ def mask_centroid_mm(mask: np.ndarray, pitch_mm: float) -> np.ndarray:
 
 def mask_moments_mm(mask: np.ndarray, pitch_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Centroid (x_mm, y_mm) and 2x2 covariance (mm^2) of a mask's pixels."""
-    ii, jj = np.nonzero(mask)
-    if ii.size == 0:
+    # cv2.moments sums in double precision in one pass; OpenCV's x is our column (y), its y our row (x).
+    m = cv2.moments(np.ascontiguousarray(mask, dtype=np.uint8), binaryImage=True)
+    n = m["m00"]
+    if n <= 0:
         raise ValueError("empty mask has no moments")
-    xy = np.stack([ii * pitch_mm, jj * pitch_mm], axis=1).astype(np.float64)
-    c = xy.mean(axis=0)
-    d = xy - c
-    cov = d.T @ d / len(xy) + np.eye(2) * pitch_mm**2 / 12.0
-    return c, cov
+    c = np.array([m["m01"] / n * pitch_mm, m["m10"] / n * pitch_mm])
+    p2 = pitch_mm**2
+    cov = np.array([[m["mu02"] / n, m["mu11"] / n], [m["mu11"] / n, m["mu20"] / n]]) * p2
+    return c, cov + np.eye(2) * p2 / 12.0
 
 
 def principal_angle_deg(cov: np.ndarray) -> float:

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from appliance.errors import ImagingError
+from appliance.teaching import morph_kernels
 from appliance.teaching.geometry import (
     Affine2D,
     bbox_slices,
@@ -41,6 +42,7 @@ from appliance.teaching.registration import CROP_MARGIN_MM, filled_heights
 
 COARSE_PITCH_MM = 2.0
 MEDIUM_PITCH_MM = 1.0
+FINE_PITCH_MM: float | None = 1.0    # None: the system pitch
 COARSE_STEP_DEG = 5.0
 N_CANDIDATES = 8                 # distinct coarse basins refined (a square has four, each may split)
 SAME_BASIN_DEG = 3.0             # refined turns closer than this are one solution
@@ -58,6 +60,16 @@ FINE_STEPS = (0.2, 0.002, 0.002, 0.2, 0.2, 2.0)
 FINAL_STEPS = (0.01, 0.0002, 0.0002, 0.01, 0.01, 0.1)
 MEDIUM_EVALUATIONS = 200         # per candidate, on the 1 mm grid
 FINE_EVALUATIONS = 750           # for the chosen one, on the full grid
+# Scored band about the new outline, per level (None: the whole crop); see _Level.
+COARSE_SCORE_BAND_MM: float | None = 12.0
+COARSE_BAND_MM: float | None = 8.0
+MEDIUM_BAND_MM: float | None = 6.0
+FINE_BAND_MM: float | None = 3.0
+COARSE_FINAL_STEPS = (0.5, 0.005, 0.005, 0.5, 0.5, 2.0)
+COARSE_EVALUATIONS = 120
+MEDIUM_START_STEPS = (0.5, 0.005, 0.005, 0.25, 0.25, 2.0)
+KEEP_FACTOR = 2.0                # coarse fits within this factor of the best (and KEEP_ABS) go on to the
+KEEP_ABS = 0.01                  # medium grid; TIE_FRACTION (0.5) decides among them there
 
 
 class MorphError(ImagingError):
@@ -84,31 +96,155 @@ def _params_to_affine(p: np.ndarray, c_t: np.ndarray, c_n: np.ndarray) -> Affine
     return Affine2D.about(lin, c_t, c_n + p[3:5])
 
 
-class _Level:
-    """Both footprints (and heights) on one grid, cropped, for cheap repeated scoring."""
+@dataclass(frozen=True)
+class _TaughtLevel:
+    image: np.ndarray        # float32, the footprint block-averaged to the level's grid and blurred
+    padded: np.ndarray       # the same with the kernels' zero border
+    heights: np.ndarray      # float32, filled heights block-averaged
 
-    def __init__(self, taught_fp: np.ndarray, new_fp: np.ndarray, taught_h: np.ndarray, new_h: np.ndarray,
-                 pitch_mm: float, grid_mm: float):
-        f = max(1, round(grid_mm / pitch_mm))
+    @classmethod
+    def of(cls, fp: np.ndarray, heights: np.ndarray, f: int, pitch_mm: float) -> _TaughtLevel:
+        image = _blurred(fp, f, pitch_mm)
+        return cls(image, morph_kernels.pad_zero(image), downsample(heights, f))
+
+
+class _NewHeights:
+    """The new crop's filled heights, computed only if a tie or the report needs them."""
+
+    def __init__(self, new_mm: np.ndarray, fp: np.ndarray, pitch_mm: float):
+        self._args = (new_mm, fp, pitch_mm)
+        self._value: np.ndarray | None = None
+
+    def get(self) -> np.ndarray:
+        if self._value is None:
+            self._value = filled_heights(*self._args)
+        return self._value
+
+
+@dataclass(frozen=True)
+class TaughtSubstrate:
+    """The taught side of morphing, prepared once per template (a daemon plans many items with one)."""
+
+    pitch_mm: float
+    footprint: np.ndarray    # bool, cropped to the footprint's box plus CROP_MARGIN_MM
+    heights: np.ndarray      # float32, filled, same crop
+    offset_mm: np.ndarray    # mm of crop pixel (0, 0) in the taught frame
+    centroid_mm: np.ndarray  # of the cropped footprint, crop frame
+    cov_mm2: np.ndarray
+    area_px: int
+    levels: dict[int, _TaughtLevel]   # by downsampling factor
+
+
+def _level_factor(grid_mm: float, pitch_mm: float) -> int:
+    return max(1, round(grid_mm / pitch_mm))
+
+
+def _blurred(fp: np.ndarray, f: int, pitch_mm: float) -> np.ndarray:
+    sigma = max(SMOOTH_MM / (pitch_mm * f), 0.3)
+    return cv2.GaussianBlur(downsample(fp, f), (0, 0), sigma)
+
+
+def prepare_taught(taught_mm: np.ndarray, taught_fp: np.ndarray, pitch_mm: float) -> TaughtSubstrate:
+    """Crop, fill and pyramid the taught substrate: what morphing needs of it, whatever the new one."""
+    if taught_mm.shape != taught_fp.shape:
+        raise MorphError(f"taught substrate: heights {taught_mm.shape} and footprint {taught_fp.shape} "
+                         f"differ in shape")
+    if not taught_fp.any():
+        raise MorphError("taught substrate: empty footprint")
+    rt, ct = bbox_slices(taught_fp, round(CROP_MARGIN_MM / pitch_mm))
+    fp = np.ascontiguousarray(taught_fp[rt, ct])
+    heights = filled_heights(taught_mm[rt, ct], fp, pitch_mm)
+    c, cov = mask_moments_mm(fp, pitch_mm)
+    levels = {}
+    for grid_mm in (COARSE_PITCH_MM, MEDIUM_PITCH_MM, FINE_PITCH_MM or pitch_mm):
+        f = _level_factor(grid_mm, pitch_mm)
+        levels[f] = _TaughtLevel.of(fp, heights, f, pitch_mm)
+    return TaughtSubstrate(pitch_mm, fp, heights, np.array([rt.start, ct.start]) * pitch_mm, c, cov,
+                           int(np.count_nonzero(fp)), levels)
+
+
+class _Level:
+    """Both footprints (and heights) on one grid, cropped, for cheap repeated scoring.
+
+    A search scores only the new-grid pixels within ``band_mm`` of the new outline (None: every pixel).
+    Beyond the band both blurred footprints are 0 or 1 and agree unless the taught outline is mapped more
+    than the band away, which the stage before has ruled out; the cost is then exact.
+    """
+
+    def __init__(self, taught: TaughtSubstrate, new_fp: np.ndarray, new_h: _NewHeights, grid_mm: float):
+        pitch_mm = taught.pitch_mm
+        f = _level_factor(grid_mm, pitch_mm)
         self.pitch_mm = pitch_mm * f
         self.shift = downsample_shift(pitch_mm, f)
-        sigma = max(SMOOTH_MM / self.pitch_mm, 0.3)
+        self.d_mm = float(self.shift.offset_mm[0])
+        tl = taught.levels.get(f)
+        if tl is None:
+            tl = _TaughtLevel.of(taught.footprint, taught.heights, f, pitch_mm)
+        self.taught = tl.image
+        self.taught_pad = tl.padded
+        self.taught_h = tl.heights
+        self.new = _blurred(new_fp, f, pitch_mm)
+        self._new_h_source = new_h
+        self._f = f
+        self._new_h: np.ndarray | None = None
+        self.inv_area = 1.0 / float(self.new.sum())
+        self._dist: np.ndarray | None = None
+        self._spans: dict[float | None, np.ndarray] = {}
 
-        def down(img: np.ndarray) -> np.ndarray:
-            return downsample(img, f)
+    def spans(self, band_mm: float | None) -> np.ndarray:
+        """Runs of pixels within ``band_mm`` of the new outline."""
+        if band_mm not in self._spans:
+            if band_mm is None:
+                self._spans[band_mm] = morph_kernels.spans_of(np.ones(self.new.shape, bool))
+            else:
+                if self._dist is None:
+                    inside = (self.new >= 0.5).astype(np.uint8)
+                    d_in = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+                    d_out = cv2.distanceTransform(1 - inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+                    self._dist = np.where(inside > 0, d_in, d_out) * self.pitch_mm
+                self._spans[band_mm] = morph_kernels.spans_of(self._dist <= band_mm)
+        return self._spans[band_mm]
 
-        self.taught = cv2.GaussianBlur(down(taught_fp), (0, 0), sigma)
-        self.new = cv2.GaussianBlur(down(new_fp), (0, 0), sigma)
-        self.taught_h = down(taught_h)
-        self.new_h = down(new_h)
-        self.new_area = float(self.new.sum())
+    def spans_about(self, band_mm: float, t: Affine2D) -> np.ndarray:
+        """Runs of pixels within ``band_mm`` of the new outline or of the taught one mapped by ``t``: where
+        the cost can differ from 0 while a search moves the taught outline less than ``band_mm`` from t,
+        however far the two outlines are apart (an unscaled fit inside a bigger substrate)."""
+        self.spans(band_mm)
+        warped = warp_soft(self.taught, self.local(t), self.new.shape, self.pitch_mm)
+        warped = (warped >= 0.5).astype(np.uint8)
+        d_in = cv2.distanceTransform(warped, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        d_out = cv2.distanceTransform(1 - warped, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        near = (np.where(warped > 0, d_in, d_out) * self.pitch_mm <= band_mm) | (self._dist <= band_mm)
+        return morph_kernels.spans_of(near)
+
+    @property
+    def new_h(self) -> np.ndarray:
+        if self._new_h is None:
+            self._new_h = downsample(self._new_h_source.get(), self._f)
+        return self._new_h
+
+    def costs(self, params: np.ndarray, c_t: np.ndarray, c_n: np.ndarray, band_mm: float | None,
+              ) -> np.ndarray:
+        """Mismatch / new area for each row of params [n, 6]."""
+        return morph_kernels.score_many(self.taught_pad, self.new, self.spans(band_mm),
+                                        np.ascontiguousarray(params, dtype=np.float64), c_t, c_n,
+                                        self.pitch_mm, self.d_mm) * self.inv_area
+
+    def search(self, p0: np.ndarray, c_t: np.ndarray, c_n: np.ndarray, band_mm: float | None, steps0,
+               final_steps, budget: int, *, about_start: bool = False) -> tuple[np.ndarray, float]:
+        """Pattern search from p0 on the band (``about_start``: also about the start's taught outline)."""
+        if about_start and band_mm is not None:
+            spans = self.spans_about(band_mm, _params_to_affine(p0, c_t, c_n))
+        else:
+            spans = self.spans(band_mm)
+        p, cost, _ = morph_kernels.pattern_search(
+            self.taught_pad, self.new, spans, c_t, c_n, self.pitch_mm, self.d_mm,
+            self.inv_area, np.asarray(p0, dtype=np.float64), np.asarray(steps0, dtype=np.float64),
+            np.asarray(final_steps, dtype=np.float64), int(budget))
+        return p, float(cost)
 
     def local(self, t: Affine2D) -> Affine2D:
         return self.shift.inverse().compose(t).compose(self.shift)
-
-    def cost(self, t: Affine2D) -> float:
-        warped = warp_soft(self.taught, self.local(t), self.new.shape, self.pitch_mm)
-        return float(np.abs(warped - self.new).sum()) / self.new_area
 
     def iou(self, t: Affine2D) -> float:
         warped = warp_soft(self.taught, self.local(t), self.new.shape, self.pitch_mm) >= 0.5
@@ -121,92 +257,90 @@ class _Level:
         both = inside & (self.new > 0.99)
         if np.count_nonzero(both) < 16:
             return -1.0
-        a, b = warped[both] - warped[both].mean(), self.new_h[both] - self.new_h[both].mean()
+        new_h = self.new_h
+        a, b = warped[both] - warped[both].mean(), new_h[both] - new_h[both].mean()
         den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
         return float((a * b).sum()) / den if den > 0 else 0.0
 
 
-def _pattern_search(level: _Level, p0: np.ndarray, c_t: np.ndarray, c_n: np.ndarray,
-                    steps0, final_steps, budget: int) -> tuple[np.ndarray, float]:
-    p = p0.astype(np.float64).copy()
-    steps = np.array(steps0, dtype=np.float64)
-    final = np.array(final_steps, dtype=np.float64)
-    best = level.cost(_params_to_affine(p, c_t, c_n))
-    evals = 1
-    while evals < budget and np.any(steps > final):
-        improved = False
-        for k in range(len(p)):
-            if steps[k] <= final[k]:
-                continue
-            for sign in (1.0, -1.0):
-                q = p.copy()
-                q[k] += sign * steps[k]
-                c = level.cost(_params_to_affine(q, c_t, c_n))
-                evals += 1
-                if c < best - 1e-9:
-                    p, best, improved = q, c, True
-                    break
-        if not improved:
-            steps = np.where(steps > final, steps * 0.5, steps)
-    return p, best
+def _distinct_basins(fits: list[tuple[float, np.ndarray]]) -> list[tuple[float, np.ndarray]]:
+    """Fits (cost, params) sorted by cost, each turn's basin once (its best)."""
+    basins: list[tuple[float, np.ndarray]] = []
+    for c, q in fits:
+        if all(abs(wrap_deg(float(q[0] - b[1][0]))) > SAME_BASIN_DEG for b in basins):
+            basins.append((c, q))
+    return basins
 
 
 def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.ndarray, new_fp: np.ndarray,
-                    pitch_mm: float, *, allow_scale: bool = True, what: str = "new substrate") -> Morph:
+                    pitch_mm: float, *, allow_scale: bool = True, what: str = "new substrate",
+                    taught: TaughtSubstrate | None = None) -> Morph:
     """Map the taught substrate (heights + footprint, system frame) onto a new one (same pitch).
 
     ``allow_scale=False`` fits rotation and shift only (the product profile's morph_substrate = false):
     for rigid substrates, or to keep the taught spacing whatever the new item's size.
+    ``taught``: prepare_taught(taught_mm, taught_fp, pitch_mm) computed beforehand (a Planner keeps it);
+    then taught_mm and taught_fp are not looked at again.
     """
+    if taught is None:
+        taught = prepare_taught(taught_mm, taught_fp, pitch_mm)
+    elif abs(taught.pitch_mm - pitch_mm) > 1e-9:
+        raise MorphError(f"{what}: prepared taught substrate is at {taught.pitch_mm} mm/px, the new scan at "
+                         f"{pitch_mm}")
     # Scale parameters (sx, sy, axis) are frozen by giving them no step.
     free = np.array([1, 1, 1, 1, 1, 1] if allow_scale else [1, 0, 0, 1, 1, 0], dtype=np.float64)
-    margin = round(CROP_MARGIN_MM / pitch_mm)
-    rt, ct = bbox_slices(taught_fp, margin)
-    rn, cn = bbox_slices(new_fp, margin)
-    off_t = np.array([rt.start, ct.start]) * pitch_mm
+    rn, cn = bbox_slices(new_fp, round(CROP_MARGIN_MM / pitch_mm))
     off_n = np.array([rn.start, cn.start]) * pitch_mm
-    tfp, nfp = taught_fp[rt, ct], new_fp[rn, cn]
-    th = filled_heights(taught_mm[rt, ct], tfp, pitch_mm)
-    nh = filled_heights(new_mm[rn, cn], nfp, pitch_mm)
+    nfp = new_fp[rn, cn]
+    nh = _NewHeights(new_mm[rn, cn], nfp, pitch_mm)
 
-    c_t, cov_t = mask_moments_mm(tfp, pitch_mm)
+    c_t, cov_t = taught.centroid_mm, taught.cov_mm2
     c_n, cov_n = mask_moments_mm(nfp, pitch_mm)
     lo, hi = SCALE_LIMITS
-    area_ratio = np.count_nonzero(nfp) / np.count_nonzero(tfp)
+    area_ratio = np.count_nonzero(nfp) / taught.area_px
     if not lo**2 <= area_ratio <= hi**2:
         raise MorphError(f"{what}: its area is {area_ratio:.2f} times the taught substrate's: "
                          f"not the taught kind of substrate")
 
-    coarse = _Level(tfp, nfp, th, nh, pitch_mm, COARSE_PITCH_MM)
-    scored = []
+    levels: dict[float, _Level] = {}
+
+    def level(grid_mm: float) -> _Level:
+        if grid_mm not in levels:
+            levels[grid_mm] = _Level(taught, nfp, nh, grid_mm)
+        return levels[grid_mm]
+
+    coarse = level(COARSE_PITCH_MM)
+    cands = []
     for theta in np.arange(0.0, 360.0, COARSE_STEP_DEG):
         r = rotation_matrix(float(theta))
         m = r.T @ cov_n @ r
         sx = float(np.clip(math.sqrt(m[0, 0] / cov_t[0, 0]), lo, hi)) if allow_scale else 1.0
         sy = float(np.clip(math.sqrt(m[1, 1] / cov_t[1, 1]), lo, hi)) if allow_scale else 1.0
-        p = np.array([float(theta), sx, sy, 0.0, 0.0, 0.0])
-        scored.append((coarse.cost(_params_to_affine(p, c_t, c_n)), p))
-    scored.sort(key=lambda s: s[0])
+        cands.append([float(theta), sx, sy, 0.0, 0.0, 0.0])
+    params = np.array(cands)
+    costs = coarse.costs(params, c_t, c_n, COARSE_SCORE_BAND_MM)
     picked: list[np.ndarray] = []
-    for _, p in scored:
+    for k in np.argsort(costs, kind="stable"):
+        p = params[k]
         if all(abs(wrap_deg(p[0] - q[0])) > 2.5 * COARSE_STEP_DEG for q in picked):
             picked.append(p)
         if len(picked) == N_CANDIDATES:
             break
 
-    medium = _Level(tfp, nfp, th, nh, pitch_mm, MEDIUM_PITCH_MM)
-    refined = []
-    for p in picked:
-        q, cost = _pattern_search(medium, p, c_t, c_n, free * INITIAL_STEPS, MEDIUM_STEPS,
-                                  MEDIUM_EVALUATIONS)
-        refined.append((cost, q))
-    refined.sort(key=lambda s: s[0])
+    # Every start climbs first on the coarse grid (cheap); only distinct basins whose fit is anywhere near
+    # the best go on to the medium grid, where ties are judged.
+    climbed = sorted((coarse.search(p, c_t, c_n, COARSE_BAND_MM, free * INITIAL_STEPS, COARSE_FINAL_STEPS,
+                                         COARSE_EVALUATIONS)[::-1] for p in picked), key=lambda s: s[0])
+    starts = _distinct_basins(climbed)
+    starts = [(c, q) for c, q in starts if c <= starts[0][0] * KEEP_FACTOR + KEEP_ABS]
+
+    medium = level(MEDIUM_PITCH_MM)
+    refined = sorted((medium.search(q, c_t, c_n, MEDIUM_BAND_MM, free * MEDIUM_START_STEPS, MEDIUM_STEPS,
+                                    MEDIUM_EVALUATIONS, about_start=True)[::-1] for _, q in starts),
+                     key=lambda s: s[0])
     # Several coarse starts may climb into one basin: keep each basin once (its best), so a duplicate is
     # never mistaken for a rival turn.
-    basins: list[tuple[float, np.ndarray]] = []
-    for c, q in refined:
-        if all(abs(wrap_deg(float(q[0] - b[1][0]))) > SAME_BASIN_DEG for b in basins):
-            basins.append((c, q))
+    basins = _distinct_basins(refined)
     refined = basins
     best_cost = refined[0][0]
     ties = [(medium.height_ncc(_params_to_affine(q, c_t, c_n)), c, q) for c, q in refined
@@ -219,8 +353,9 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
         ties.sort(key=lambda s: abs(wrap_deg(float(s[2][0]))))
     p0 = ties[0][2]
 
-    fine = _Level(tfp, nfp, th, nh, pitch_mm, pitch_mm)
-    p, _ = _pattern_search(fine, p0, c_t, c_n, free * FINE_STEPS, FINAL_STEPS, FINE_EVALUATIONS)
+    fine = level(FINE_PITCH_MM or pitch_mm)
+    p, _ = fine.search(p0, c_t, c_n, FINE_BAND_MM, free * FINE_STEPS, FINAL_STEPS, FINE_EVALUATIONS,
+                       about_start=True)
     t_crop = _params_to_affine(p, c_t, c_n)
     iou = fine.iou(t_crop)
     ncc = fine.height_ncc(t_crop)
@@ -230,6 +365,6 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     if not (lo <= p[1] <= hi and lo <= p[2] <= hi):
         raise MorphError(f"{what}: scales {p[1]:.2f} x {p[2]:.2f} relative to the taught substrate are "
                          f"out of range {lo}..{hi}")
-    full = Affine2D.translation(*off_n).compose(t_crop).compose(Affine2D.translation(*(-off_t)))
+    full = Affine2D.translation(*off_n).compose(t_crop).compose(Affine2D.translation(*(-taught.offset_mm)))
     return Morph(full, wrap_deg(float(p[0])), float(p[1]), float(p[2]), (float(p[3]), float(p[4])),
                  float(p[5]), iou, ncc)

@@ -1,0 +1,162 @@
+# Numba kernels of morphing: soft footprint mismatch under the six-parameter model, and its search.
+"""Inner loops of morph.py, compiled (``njit(cache=True)``), so one evaluation costs microseconds, not a
+cv2.warpAffine of the whole crop plus the Python around it.
+
+Parameters p = (theta_deg, sx, sy, tx_mm, ty_mm, scale_axis_deg) define, from the taught frame to the new
+frame (both mm of one pyramid level's fine frame, see morph._Level),
+
+    x_new = c_new + t + R(theta) R(phi) diag(sx, sy) R(-phi) (x_taught - c_taught).
+
+Images at a level are block means of the fine grid: level pixel (i, j) centre at fine mm
+(i * pitch + d, j * pitch + d), d = the level's downsampling shift. The cost at new-level pixel (i, j)
+is |bilinear(taught, inverse map) - new| with the taught image 0 outside, as cv2.warpAffine with a
+constant 0 border (up to its 1/32-pixel fixed-point weights), summed over runs of pixels: the whole
+crop, or a band about the new outline beyond which both images agree whenever the fit is anywhere near.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+PAD_PX = 2   # zero border of the source image: a clamped bilinear read there is 0 at all four corners
+
+
+@numba.njit(cache=True)
+def inverse_map_px(p, c_t, c_n, pitch_mm, d_mm):
+    """(a00, a01, a10, a11, b0, b1): new-level pixel (i, j) -> taught-level pixel coordinates."""
+    th = math.radians(p[0])
+    ph = math.radians(p[5])
+    ct, st = math.cos(th), math.sin(th)
+    cp, sp = math.cos(ph), math.sin(ph)
+    # L^-1 = R(phi) diag(1/sx, 1/sy) R(-phi) R(-theta)
+    isx, isy = 1.0 / p[1], 1.0 / p[2]
+    m00 = cp * cp * isx + sp * sp * isy
+    m01 = cp * sp * (isx - isy)
+    m11 = sp * sp * isx + cp * cp * isy
+    a00 = m00 * ct - m01 * st
+    a01 = m00 * st + m01 * ct
+    a10 = m01 * ct - m11 * st
+    a11 = m01 * st + m11 * ct
+    # taught mm q = A (x - c_n - t) + c_t, with x = pixel * pitch + d, and pixel_t = (q - d) / pitch
+    ex = c_n[0] + p[3]
+    ey = c_n[1] + p[4]
+    bx = c_t[0] - (a00 * ex + a01 * ey)
+    by = c_t[1] - (a10 * ex + a11 * ey)
+    b0 = (a00 * d_mm + a01 * d_mm + bx - d_mm) / pitch_mm
+    b1 = (a10 * d_mm + a11 * d_mm + by - d_mm) / pitch_mm
+    return a00, a01, a10, a11, b0, b1
+
+
+@numba.njit(cache=True)
+def soft_mismatch(src, dst, spans, p, c_t, c_n, pitch_mm, d_mm):
+    """Sum over the dst pixels in ``spans`` of |warped src - dst| (float64).
+
+    ``src`` carries a border of PAD_PX zeros (pad_zero): source pixel (i, j) is its (i + PAD_PX, j + PAD_PX).
+    Coordinates are clamped into that border, where every bilinear corner reads 0, so no pixel needs a
+    bounds branch. ``spans`` rows are (i, j_start, j_stop) of dst.
+    """
+    a00, a01, a10, a11, b0, b1 = inverse_map_px(p, c_t, c_n, pitch_mm, d_mm)
+    u_max = src.shape[0] - 2.0
+    v_max = src.shape[1] - 2.0
+    total = 0.0
+    for k in range(spans.shape[0]):
+        i = spans[k, 0]
+        j = spans[k, 1]
+        u0 = a00 * i + b0 + PAD_PX
+        v0 = a10 * i + b1 + PAD_PX
+        row_total = np.float32(0.0)
+        for jj in range(j, spans[k, 2]):
+            u = min(max(u0 + a01 * jj, 0.0), u_max)
+            v = min(max(v0 + a11 * jj, 0.0), v_max)
+            i0 = int(u)
+            j0 = int(v)
+            fu = np.float32(u - i0)
+            fv = np.float32(v - j0)
+            s00 = src[i0, j0]
+            s01 = src[i0, j0 + 1]
+            s10 = src[i0 + 1, j0]
+            s11 = src[i0 + 1, j0 + 1]
+            top = s00 + fv * (s01 - s00)
+            bot = s10 + fv * (s11 - s10)
+            row_total += abs(top + fu * (bot - top) - dst[i, jj])
+        total += row_total
+    return total
+
+
+@numba.njit(cache=True)
+def score_many(src, dst, spans, params, c_t, c_n, pitch_mm, d_mm):
+    """soft_mismatch for each row of params [n, 6]."""
+    out = np.empty(params.shape[0])
+    for k in range(params.shape[0]):
+        out[k] = soft_mismatch(src, dst, spans, params[k], c_t, c_n, pitch_mm, d_mm)
+    return out
+
+
+@numba.njit(cache=True)
+def pattern_search(src, dst, spans, c_t, c_n, pitch_mm, d_mm, inv_area, p0, steps0, final_steps,
+                   budget):
+    """Compass search: each parameter up then down by its step, first improvement taken; a round without one
+    halves every step still above its final size. Stops when all steps are final or after ``budget``
+    evaluations. Returns (params, cost / area, evaluations)."""
+    p = p0.copy()
+    steps = steps0.copy()
+    best = soft_mismatch(src, dst, spans, p, c_t, c_n, pitch_mm, d_mm) * inv_area
+    evals = 1
+    q = p.copy()
+    while evals < budget:
+        active = False
+        for k in range(p.shape[0]):
+            if steps[k] > final_steps[k]:
+                active = True
+        if not active:
+            break
+        improved = False
+        for k in range(p.shape[0]):
+            if steps[k] <= final_steps[k]:
+                continue
+            for sign in (1.0, -1.0):
+                q[:] = p
+                q[k] += sign * steps[k]
+                c = soft_mismatch(src, dst, spans, q, c_t, c_n, pitch_mm, d_mm) * inv_area
+                evals += 1
+                if c < best - 1e-9:
+                    p[:] = q
+                    best = c
+                    improved = True
+                    break
+        if not improved:
+            for k in range(p.shape[0]):
+                if steps[k] > final_steps[k]:
+                    steps[k] *= 0.5
+    return p, best, evals
+
+
+def pad_zero(image: np.ndarray) -> np.ndarray:
+    """float32 copy with a border of PAD_PX zeros (soft_mismatch's source layout)."""
+    out = np.zeros((image.shape[0] + 2 * PAD_PX, image.shape[1] + 2 * PAD_PX), np.float32)
+    out[PAD_PX:-PAD_PX, PAD_PX:-PAD_PX] = image
+    return out
+
+
+def spans_of(mask: np.ndarray) -> np.ndarray:
+    """[n, 3] int64 (row, start, stop) runs of True in a 2-D mask."""
+    m = np.zeros((mask.shape[0], mask.shape[1] + 2), np.int8)
+    m[:, 1:-1] = mask
+    d = np.diff(m, axis=1)
+    ri, start = np.nonzero(d == 1)
+    _, stop = np.nonzero(d == -1)
+    return np.ascontiguousarray(np.stack([ri, start, stop], axis=1), dtype=np.int64)
+
+
+def warm_up() -> None:
+    """Compile or load every kernel (the daemon calls this before READY)."""
+    src = np.zeros((4, 4), np.float32)
+    src[1:3, 1:3] = 1.0
+    spans = spans_of(np.ones((4, 4), bool))
+    c = np.array([1.5, 1.5])
+    p = np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    score_many(pad_zero(src), src, spans, p[None, :], c, c, 1.0, 0.0)
+    pattern_search(pad_zero(src), src, spans, c, c, 1.0, 0.0, 0.25, p, np.full(6, 0.1), np.full(6, 0.01), 20)

@@ -1,11 +1,17 @@
 # Numba range-image filters: spike and island removal, shadow-gap filling along the belt, NaN-aware median.
 """Range-image repair filters (scanner frame, rows = x along the belt, NaN = no data).
 
-The camera looks at the laser line obliquely along the belt direction, so the surface at the foot of a rising
-or falling edge is hidden from it: shadows are NaN runs along x, one column at a time. They are filled per
-column when short (``max_gap_mm``) and bounded by data on both sides: if the two ends differ by more than
-``step_mm`` the hidden surface is the lower one (the shadow lies at the foot of the occluding edge), otherwise
-the surface is interpolated linearly. Larger holes stay NaN: guessing them would invent food.
+The camera looks at the laser line obliquely along the belt direction, so the belt behind a tall edge (on
+the far side from the camera) is hidden from it, and so is the part of a rounded edge falling away from it
+more steeply than its line of sight: shadows are NaN runs along x, one column at a time. They are filled
+per column when short (``max_gap_mm``) and bounded by data on both sides. If the two ends differ by more
+than ``step_mm`` and the run starts high on the camera's side, it is a shadow: its floor is the lower end,
+and the hidden part of the edge is estimated from the same column's front edge, which faces the camera and
+is seen whole, mirrored (see :func:`_fill_shadow_mirrored`; a vertical wall mirrors to nothing, a rounded
+edge to its rounding). Without this the footprint of a rounded 12 mm chicken piece loses the last 1-1.5 mm
+of its upstream end and its centroid moves ~0.7 mm downstream. A high-low run the other way round is not a
+shadow (lost returns on a rising edge) and is filled low as well; similar ends are interpolated linearly.
+Larger holes stay NaN: guessing them would invent food.
 
 Order in :func:`filter_scan`: spikes and isolated returns are removed first (so they cannot anchor a fill),
 then small valid islands inside missing data, then gaps are filled, then a median that ignores missing
@@ -25,6 +31,7 @@ import numpy as np
 from appliance.errors import ImagingError
 
 MAX_MEDIAN_SIZE = 7  # the insertion-sort buffer is fixed at 7 x 7
+CAMERA_SIDES = ("downstream", "upstream")
 
 
 @dataclass(frozen=True)
@@ -35,9 +42,16 @@ class FilterParams:
     min_neighbours: int = 2  # a return with fewer valid 8-neighbours is spurious
     max_island_px: int = 6  # valid 8-connected islands this small inside missing data are spurious
     median_size: int = 3  # denoising window (odd, <= 7); 1 = off
+    # Where the camera looks from along the belt: "downstream" of the laser puts shadows behind tall items at
+    # larger x (later rows), "upstream" at smaller x.
+    camera_side: str = "downstream"
+    max_front_mm: float = 400.0  # how far a shadow looks back along its column for the item's front edge
 
     def __post_init__(self) -> None:
-        for name in ("max_gap_mm", "step_mm", "spike_mm"):
+        if self.camera_side not in CAMERA_SIDES:
+            raise ImagingError(f"filter parameters: camera_side must be one of {CAMERA_SIDES}, got "
+                               f"{self.camera_side!r}")
+        for name in ("max_gap_mm", "step_mm", "spike_mm", "max_front_mm"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ImagingError(f"filter parameters: {name} must be a non-negative number, got {v!r}")
@@ -255,10 +269,138 @@ def _remove_islands(img, max_px):
     return removed
 
 
+EDGE_SEARCH_ROWS = 12  # rows either side searched in the neighbouring columns for the same edge
+MAX_STRETCH = 4.0  # bound on the ratio of the two edges' obliquities (grazing edges are poorly located)
+
+
 @numba.njit(cache=True)
-def _fill_gaps_x(img, max_gap_rows, step_mm):
+def _crossing(col, m0, m1, level):
+    """Fractional row where col rises through level between rows m0..m1 (nearest to their middle), or NaN.
+
+    Rising means toward larger rows; only complete, finite pairs count."""
+    mid = 0.5 * (m0 + m1)
+    best = np.nan
+    best_d = np.inf
+    for m in range(max(m0, 0), min(m1, col.shape[0] - 1)):
+        a = col[m]
+        b = col[m + 1]
+        if a == a and b == b and a <= level < b:
+            x = m + (level - a) / (b - a)
+            d = abs(x - mid)
+            if d < best_d:
+                best_d = d
+                best = x
+    return best
+
+
+@numba.njit(cache=True)
+def _last_before_gap(col, m0, m1, level):
+    """Row of a valid value above level followed by NaN, nearest to the middle of m0..m1, or NaN."""
+    mid = 0.5 * (m0 + m1)
+    best = np.nan
+    best_d = np.inf
+    for m in range(max(m0, 0), min(m1, col.shape[0] - 1)):
+        a = col[m]
+        if a == a and a > level and col[m + 1] != col[m + 1]:
+            d = abs(m - mid)
+            if d < best_d:
+                best_d = d
+                best = float(m)
+    return best
+
+
+@numba.njit(cache=True)
+def _edge_cos(pos_lo, pos_hi, n_cols_apart, row_per_col):
+    """cos of the angle between an edge's normal and x, from its row positions in two columns."""
+    if pos_lo != pos_lo or pos_hi != pos_hi or n_cols_apart == 0:
+        return np.nan
+    t = (pos_hi - pos_lo) / (n_cols_apart * row_per_col)
+    return 1.0 / math.sqrt(1.0 + t * t)
+
+
+@numba.njit(cache=True)
+def _fill_shadow_mirrored(img, orig, j, L, R, step_mm, max_front_rows, row_per_col):
+    """Fill the shadow img[L+1:R, j] behind the top at row L with this column's own front edge, mirrored.
+
+    The camera sees a convex edge falling away from it only down to the tangent point, where the edge is as
+    steep as the ray; the rest of the edge is hidden with the belt behind it. The front edge of the same
+    column faces the camera and is seen whole: its profile, mirrored and scaled to the heights at the two
+    ends of the shadow, is the estimate of the hidden part (nothing for a vertical wall, the rounding for a
+    rounded edge). The two edges may cross the column at different angles; profiles are compared across
+    each edge, so the front is read ``stretch = cos(back) / cos(front)`` times faster than the back is
+    written, and its tangent point is where h[m] - (k / stretch) * m is largest (k: the ray's drop per row,
+    from the shadow's own height and length; the angles from where the same edges lie in the neighbouring
+    columns of ``orig``, the unfilled image; row_per_col = y pitch / x pitch). The fill is clipped to the
+    chord from the last seen top to the first seen floor, below which any hidden surface must lie (a point
+    above the ray would have been seen). Returns False (nothing written) when the front edge is not found:
+    no floor as low as the far end within max_front_rows, or missing data on the way.
+    """
+    nc = img.shape[1]
+    a = img[L, j]
+    v = img[R, j]
+    floor_mm = v + np.float32(0.5) * step_mm
+    lo = max(L - max_front_rows, 0)
+    F = L - 1
+    while lo <= F:
+        h = img[F, j]
+        if h != h:
+            return False
+        if h <= floor_mm:
+            break
+        F -= 1
+    if lo > F:
+        return False
+    stretch = 1.0
+    if row_per_col > 0.0:
+        w = EDGE_SEARCH_ROWS
+        f_here = _crossing(img[:, j], F, F + 1, floor_mm)
+        jl = max(j - 1, 0)
+        jh = min(j + 1, nc - 1)
+        f_lo = f_here if jl == j else _crossing(orig[:, jl], F - w, F + w + 1, floor_mm)
+        f_hi = f_here if jh == j else _crossing(orig[:, jh], F - w, F + w + 1, floor_mm)
+        b_lo = float(L) if jl == j else _last_before_gap(orig[:, jl], L - w, L + w + 1, floor_mm)
+        b_hi = float(L) if jh == j else _last_before_gap(orig[:, jh], L - w, L + w + 1, floor_mm)
+        cf = _edge_cos(f_lo, f_hi, jh - jl, row_per_col)
+        cb = _edge_cos(b_lo, b_hi, jh - jl, row_per_col)
+        if cf == cf and cb == cb:
+            stretch = min(max(cb / cf, 1.0 / MAX_STRETCH), MAX_STRETCH)
+    k = (a - v) / np.float32(R - L)
+    kf = k / stretch
+    t = -1
+    best = -np.inf
+    for m in range(F + 1, L):
+        score = img[m, j] - kf * np.float32(m - F)
+        if score > best:
+            best = score
+            t = m
+    if t < 0:
+        return False
+    h_foot = img[F, j]
+    rise = img[t, j] - h_foot
+    if rise <= step_mm:
+        return False
+    scale = (a - v) / rise
+    gap = R - L - 1
+    for s in range(1, gap + 1):
+        src = t - s * stretch
+        if src <= F:
+            hs = h_foot
+        else:
+            m0 = math.floor(src)
+            fr = src - m0
+            hs = img[m0, j] * (1.0 - fr) + img[min(m0 + 1, L), j] * fr
+        est = v + (hs - h_foot) * scale
+        chord = a + (v - a) * (np.float32(s) / np.float32(gap + 1))
+        img[L + s, j] = max(min(est, chord), v)
+    return True
+
+
+@numba.njit(cache=True)
+def _fill_gaps_x(img, orig, max_gap_rows, step_mm, max_front_rows, row_per_col):
     """Fill NaN runs along x (per column) of at most max_gap_rows bounded by data, in place (see module doc).
-    Rows are scanned in memory order; only the gap pixels are written. Returns pixels filled."""
+    Rows are scanned in memory order, so a column's earlier gaps are filled before a later shadow mirrors
+    its front edge; only the gap pixels are written. The camera is on the low-row side: a run that starts
+    high and ends low is a shadow. Returns pixels filled."""
     nr, nc = img.shape
     last_i = np.full(nc, -1, dtype=np.int64)
     filled = 0
@@ -271,10 +413,16 @@ def _fill_gaps_x(img, max_gap_rows, step_mm):
             gap = i - L - 1
             if L >= 0 and 0 < gap <= max_gap_rows:
                 a = img[L, j]
-                if abs(v - a) > step_mm:
-                    low = min(a, v)
+                if a - v > step_mm:
+                    if not _fill_shadow_mirrored(img, orig, j, L, i, step_mm, max_front_rows, row_per_col):
+                        for k in range(L + 1, i):
+                            img[k, j] = v
+                elif v - a > step_mm:
+                    # Rising away from the camera: returns lost on the edge itself (gloss, dark skin), not a
+                    # shadow. Low, as a shadow's floor would be; on chicken this differs from a linear fill
+                    # by < 0.02 mm of centroid.
                     for k in range(L + 1, i):
-                        img[k, j] = low
+                        img[k, j] = a
                 else:
                     inv = np.float32(1.0 / (gap + 1))
                     for k in range(L + 1, i):
@@ -325,26 +473,49 @@ def remove_islands(range_mm: np.ndarray, max_island_px: int) -> np.ndarray:
     return img
 
 
-def fill_gaps_x(range_mm: np.ndarray, x_pitch_mm: float, max_gap_mm: float, step_mm: float) -> np.ndarray:
-    """Fill short NaN runs along x (rows) bounded by data on both sides (returns a copy)."""
+def fill_gaps_x(range_mm: np.ndarray, x_pitch_mm: float, max_gap_mm: float, step_mm: float, *,
+                camera_side: str = "downstream", max_front_mm: float = 400.0,
+                y_pitch_mm: float | None = None) -> np.ndarray:
+    """Fill short NaN runs along x (rows) bounded by data on both sides (returns a copy; module doc).
+
+    y_pitch_mm: the column pitch, which lets a shadow compare edges crossing the column at different angles;
+    None treats every edge as square to the belt."""
+    if camera_side not in CAMERA_SIDES:
+        raise ImagingError(f"fill_gaps_x: camera_side must be one of {CAMERA_SIDES}, got {camera_side!r}")
     img = _as_image(range_mm, "fill_gaps_x").copy()
-    max_rows = math.floor(max_gap_mm / x_pitch_mm + 1e-9)
-    if max_rows > 0:
-        _fill_gaps_x(img, max_rows, np.float32(step_mm))
+    _fill_gaps(img, x_pitch_mm, y_pitch_mm, max_gap_mm, step_mm, camera_side, max_front_mm)
     return img
 
 
-def filter_scan(range_mm: np.ndarray, x_pitch_mm: float, params: FilterParams | None = None) -> np.ndarray:
-    """The full repair chain in the scanner frame: despike, de-island, fill shadows, median (module doc)."""
+def _fill_gaps(img: np.ndarray, x_pitch_mm: float, y_pitch_mm: float | None, max_gap_mm: float,
+               step_mm: float, camera_side: str, max_front_mm: float) -> None:
+    """In place. The kernel has the camera on the low-row side; for an upstream camera it runs on the
+    image flipped along x."""
+    max_rows = math.floor(max_gap_mm / x_pitch_mm + 1e-9)
+    if max_rows <= 0:
+        return
+    front_rows = max(math.floor(max_front_mm / x_pitch_mm + 1e-9), 1)
+    if y_pitch_mm is not None and not (math.isfinite(y_pitch_mm) and y_pitch_mm > 0):
+        raise ImagingError(f"shadow fill: y_pitch_mm must be a positive number, got {y_pitch_mm!r}")
+    row_per_col = 0.0 if y_pitch_mm is None else float(y_pitch_mm) / float(x_pitch_mm)
+    work = img if camera_side == "downstream" else np.ascontiguousarray(img[::-1])
+    _fill_gaps_x(work, work.copy(), max_rows, np.float32(step_mm), front_rows, row_per_col)
+    if work is not img:
+        img[:] = work[::-1]
+
+
+def filter_scan(range_mm: np.ndarray, x_pitch_mm: float, params: FilterParams | None = None, *,
+                y_pitch_mm: float | None = None) -> np.ndarray:
+    """The full repair chain in the scanner frame: despike, de-island, fill shadows, median (module doc).
+
+    y_pitch_mm (the column pitch) lets the shadow fill allow for edges crossing the columns obliquely."""
     p = params or FilterParams()
     img = _as_image(range_mm, "filter_scan")
     work = np.empty_like(img)
     _median3_pass(img, work, np.float32(p.spike_mm), int(p.min_neighbours), True)
     if p.max_island_px > 0:
         _remove_islands(work, int(p.max_island_px))
-    max_rows = math.floor(p.max_gap_mm / x_pitch_mm + 1e-9)
-    if max_rows > 0:
-        _fill_gaps_x(work, max_rows, np.float32(p.step_mm))
+    _fill_gaps(work, x_pitch_mm, y_pitch_mm, p.max_gap_mm, p.step_mm, p.camera_side, p.max_front_mm)
     if p.median_size == 1:
         return work
     out = np.empty_like(work)

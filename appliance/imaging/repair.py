@@ -124,7 +124,8 @@ def repair_scan(scan: Scan, *, system_pitch_mm: float = DEFAULT_SYSTEM_PITCH_MM,
     on_grid = _same(scan.x_pitch_mm, system_pitch_mm) and _same(scan.y_pitch_mm, system_pitch_mm)
     if repaired and frame == "system" and on_grid:
         return scan
-    img = scan.range_mm if repaired else filter_scan(scan.range_mm, scan.x_pitch_mm, p.filters)
+    img = scan.range_mm if repaired else filter_scan(scan.range_mm, scan.x_pitch_mm, p.filters,
+                                                     y_pitch_mm=scan.y_pitch_mm)
     if not on_grid:
         img = resample_isotropic(img, scan.x_pitch_mm, scan.y_pitch_mm, system_pitch_mm,
                                  min_weight=p.min_weight)

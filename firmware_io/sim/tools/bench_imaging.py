@@ -9,6 +9,12 @@
     y_s = y_b - y_col0_mm.
 (b) shadow repair: natural bread with cucumber; RMS height error of the pixels the camera could not see
     and the repair filled, against the unoccluded truth (world.render at the system pixel centres).
+(d) tall items: centroid error against thickness. Artificial boxes (40 x 30 mm) and discs (35 mm) 5, 10, 15
+    and 20 mm thick, artificial and natural chicken pieces (10-15 mm, rounded edges), each alone on the bare
+    belt at a few orientations, same belt and scan as (a). The error of the footprint (height > half the
+    thickness) along x (the belt, where the shadows are) and y, raw (scanner frame) and repaired, against the
+    true footprint centroid; "ideal" is the same threshold applied to the true surface on the system grid,
+    i.e. what the threshold alone does to a tapered or domed piece.
 (c) throughput: profiles per second on one core through pairing, resampling, segmentation and the full
     repair (filters + system-frame resampling) for 1536-column profiles; and the CPU share of one core
     taken by the running acquire() coroutine at a 2 kHz profile rate (real time, paced inputs).
@@ -32,7 +38,7 @@ from appliance.scanfile import Scan
 from firmware_io.camera.base import CameraGeometry, ProfileBatch
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.sim.belt import Belt
-from firmware_io.sim.items import make_item
+from firmware_io.sim.items import Item, Material, make_item
 from firmware_io.sim.operator import arrange_on
 from firmware_io.sim.ranger import SimRanger
 from firmware_io.sim.world import World
@@ -42,6 +48,8 @@ ENCODER_CYCLE_S = 0.002  # the rig's CiA 406 cycle (6200h)
 CAN_DELAY_S = (50e-6, 400e-6)  # receive-stamp delay of an encoder frame, uniform
 PITCH_MM = 0.5
 T0_S = 1.765e9  # an arbitrary host epoch: the pipeline must not care
+TALL_THICKNESS_MM = (5.0, 10.0, 15.0, 20.0)
+TALL_SPACING_MM = 130.0  # between item centres on the belt: well apart for the segmenter
 TARGETS = {
     "centroid_err_mm": 0.3,
     "diameter_err_mm": 0.5,
@@ -210,6 +218,133 @@ def bench_shadow(seed: int = 0) -> dict:
     }
 
 
+# -- (d) tall items -----------------------------------------------------------------------------------------
+
+def box_item(length_mm: float, width_mm: float, thickness_mm: float, pitch_mm: float = 0.2) -> Item:
+    """A rigid matte slab with vertical walls (its edges halfway between local pixel centres)."""
+    nu, nv = round(length_mm / pitch_mm), round(width_mm / pitch_mm)
+    h = np.full((nu, nv), thickness_mm, np.float32)
+    return Item("box", pitch_mm, h, np.full((nu, nv), Material.MATTE, np.uint8),
+                (-(nu - 1) * pitch_mm / 2, -(nv - 1) * pitch_mm / 2), 2, True,
+                params={"thickness_mm": float(thickness_mm)})
+
+
+def disc_item(diameter_mm: float, thickness_mm: float, pitch_mm: float = 0.2) -> Item:
+    """A rigid matte cylinder with a vertical wall and a sub-pixel outline."""
+    n = math.ceil(diameter_mm / pitch_mm) + 4
+    a = (np.arange(n) - (n - 1) / 2) * pitch_mm
+    u, v = np.meshgrid(a, a, indexing="ij")
+    edge = (diameter_mm / 2 - np.hypot(u, v)).astype(np.float32)
+    inside = edge >= 0
+    h = np.where(inside, np.float32(thickness_mm), np.float32(0.0)).astype(np.float32)
+    ia, ib = np.nonzero(inside)
+    return Item("disc", pitch_mm, h, np.full(h.shape, Material.MATTE, np.uint8),
+                (-float(ia.mean()) * pitch_mm, -float(ib.mean()) * pitch_mm), 0, True,
+                edge_mm=np.clip(edge, -2 * pitch_mm, 2 * pitch_mm).astype(np.float32),
+                params={"thickness_mm": float(thickness_mm), "diameter_mm": float(diameter_mm)})
+
+
+def nominal_thickness_mm(item: Item) -> float:
+    p = item.params
+    if "thickness_mm" in p:
+        return float(p["thickness_mm"])
+    return 0.5 * (float(p["thickness_max_mm"]) + float(p["thickness_min_mm"]))
+
+
+def _mask_centroid(mask: np.ndarray, x_pitch_mm: float, y_pitch_mm: float) -> tuple[float, float]:
+    i, j = np.nonzero(mask)
+    if i.size == 0:
+        return math.nan, math.nan
+    return float(i.mean() * x_pitch_mm), float(j.mean() * y_pitch_mm)
+
+
+def tall_cases(seed: int = 0) -> list[tuple[str, Item, float]]:
+    """(label, item, theta_deg) for the tall-items figure."""
+    cases: list[tuple[str, Item, float]] = []
+    # Straight edges are kept off the row and column directions: an edge along a grid line is sampled at one
+    # phase everywhere, which shifts a centroid by up to a quarter pitch whatever the item's height.
+    for t in TALL_THICKNESS_MM:
+        for theta in (20.0, 110.0):
+            cases.append((f"box {t:.0f} mm", box_item(40.0, 30.0, t), theta))
+            cases.append((f"disc {t:.0f} mm", disc_item(35.0, t), theta))
+    rng = np.random.default_rng([seed, 0x5441])
+    for kind in ("chicken_diagonal", "chicken_strip"):
+        art = make_item(kind, rng, artificial=True)
+        for theta in (20.0, 110.0):
+            cases.append((f"{kind} artificial", art, theta))
+        for k in range(2):
+            nat = make_item(kind, rng)
+            for theta in (0.0, 30.0, 90.0, 200.0):
+                cases.append((f"{kind} natural", nat, theta + 17.0 * k))
+    return cases
+
+
+def measure_tall(cases: list[tuple[str, Item, float]], seed: int = 0, *, variation: float = 0.2
+                 ) -> list[dict]:
+    """Scan the cases one after another, each alone on the bare belt, and measure their centroids."""
+    speed = 150.0
+    belt = Belt(T0_S, speed, variation=variation, seed=seed)
+    world = World(belt)
+    placed = [world.place(item, 120.0 + k * TALL_SPACING_MM, 0.37 * (k % 5) - 3.0, theta)
+              for k, (_, item, theta) in enumerate(cases)]
+    cam = SimRanger(world, seed=seed, t_ref_s=T0_S)
+    x_end = placed[-1].x_b_mm + 80.0
+    t = T0_S + np.arange(0.0, 4.0 * x_end / speed, 1e-3)
+    t_end = float(t[min(int(np.searchsorted(np.asarray(belt.position_mm(t)), x_end)), t.size - 1)]) - T0_S
+    batches = cam.profiles_between(T0_S, T0_S + t_end)
+    samples = encoder_samples(belt, T0_S - 0.05, T0_S + t_end + 0.1, seed=seed)
+    items, stats = offline_acquire(merged_events(samples, batches), cam.geometry,
+                                   latency_floor_s=cam.model.latency_min_s)
+    if len(items) != len(placed):
+        raise RuntimeError(f"tall-items bench: expected {len(placed)} items, the acquisition gave "
+                           f"{len(items)} (stats {stats})")
+    out = []
+    for (label, item, theta), p, raw in zip(cases, placed, items, strict=True):
+        thick = nominal_thickness_mm(item)
+        x0 = float(raw.meta["belt_x0_mm"])
+        tx, ty = p.footprint_centroid_b_mm()
+        tx, ty = tx - x0, ty - cam.y_col0_mm
+        rep = repair_scan(raw)
+        rx, ry = _mask_centroid(np.nan_to_num(raw.range_mm, nan=0.0) > 0.5 * thick, raw.x_pitch_mm,
+                                raw.y_pitch_mm)
+        sx, sy = _mask_centroid(np.nan_to_num(rep.range_mm, nan=0.0) > 0.5 * thick, rep.x_pitch_mm,
+                                rep.y_pitch_mm)
+        nx, ny = rep.shape
+        truth = world.render(x0, x0 + (nx - 1) * rep.x_pitch_mm, cam.y_col0_mm,
+                             cam.y_col0_mm + (ny - 1) * rep.y_pitch_mm, rep.x_pitch_mm).height_mm
+        ix, iy = _mask_centroid(truth > 0.5 * thick, rep.x_pitch_mm, rep.y_pitch_mm)
+        out.append({
+            "item": label, "theta_deg": theta, "thickness_mm": thick,
+            "raw_dx_mm": rx - tx, "raw_dy_mm": ry - ty,
+            "repaired_dx_mm": sx - tx, "repaired_dy_mm": sy - ty,
+            "ideal_dx_mm": ix - tx, "ideal_dy_mm": iy - ty,
+            "centroid_err_mm": math.hypot(sx - tx, sy - ty),
+        })
+    return out
+
+
+def bench_tall(seed: int = 0) -> list[dict]:
+    """Per item kind (and thickness): mean and worst centroid errors over its orientations (see (d))."""
+    rows = measure_tall(tall_cases(seed), seed)
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(r["item"], []).append(r)
+    out = []
+    for label, rs in groups.items():
+        def col(key: str, rs: list[dict] = rs) -> np.ndarray:
+            return np.array([r[key] for r in rs])
+        out.append({
+            "item": label, "n": len(rs), "thickness_mm": float(col("thickness_mm").mean()),
+            "raw_dx_mean_mm": float(col("raw_dx_mm").mean()),
+            "repaired_dx_mean_mm": float(col("repaired_dx_mm").mean()),
+            "repaired_dy_mean_mm": float(col("repaired_dy_mm").mean()),
+            "ideal_dx_mean_mm": float(col("ideal_dx_mm").mean()),
+            "repaired_dx_max_mm": float(np.abs(col("repaired_dx_mm")).max()),
+            "centroid_err_mm": float(col("centroid_err_mm").max()),
+        })
+    return out
+
+
 # -- (c) throughput -----------------------------------------------------------------------------------------
 
 def synthetic_stream(n_profiles: int, *, n_cols: int = 1536, rate_hz: float = 35_000.0,
@@ -312,8 +447,8 @@ def bench_cpu(duration_s: float = 4.0, rate_hz: float = 2000.0, batch: int = 20,
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene, belt variation and sensor")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
-    parser.add_argument("--only", choices=["geometry", "shadow", "throughput", "cpu"], action="append",
-                        help="run only these parts (repeatable)")
+    parser.add_argument("--only", choices=["geometry", "shadow", "tall", "throughput", "cpu"],
+                        action="append", help="run only these parts (repeatable)")
     parser.add_argument("--profiles", type=int, default=60_000, help="profiles in the throughput run")
     parser.add_argument("--cpu-seconds", type=float, default=4.0, help="duration of the 2 kHz real-time run")
 
@@ -324,7 +459,7 @@ def _row(name: str, value: float, target: str, ok: bool | None, unit: str) -> st
 
 
 def run(args: argparse.Namespace) -> int:
-    parts = args.only or ["geometry", "shadow", "throughput", "cpu"]
+    parts = args.only or ["geometry", "shadow", "tall", "throughput", "cpu"]
     figures: dict[str, object] = {"seed": args.seed}
     lines: list[str] = []
     missed = 0
@@ -356,6 +491,17 @@ def run(args: argparse.Namespace) -> int:
         lines.append(_row("  ... away from height steps", sh["rms_filled_off_steps_mm"], "", None, "mm"))
         lines.append(_row("RMS error of all valid pixels", sh["rms_all_valid_mm"], "", None, "mm"))
         lines.append(_row("  ... away from height steps", sh["rms_all_valid_off_steps_mm"], "", None, "mm"))
+    if "tall" in parts:
+        tall = bench_tall(args.seed)
+        figures["tall"] = tall
+        lines.append("(d) tall items alone on the belt: centroid error of the footprint (height > half the")
+        lines.append("    thickness), mm: mean dx raw / repaired / ideal (threshold on the true surface),")
+        lines.append("    mean dy repaired, worst error repaired")
+        for g in tall:
+            lines.append(f"  {g['item']:<26} t {g['thickness_mm']:5.1f}  dx {g['raw_dx_mean_mm']:+.3f} / "
+                         f"{g['repaired_dx_mean_mm']:+.3f} / {g['ideal_dx_mean_mm']:+.3f}  dy "
+                         f"{g['repaired_dy_mean_mm']:+.3f}  (n {g['n']})")
+            check(f"  worst centroid error, {g['item']}", g["centroid_err_mm"], "centroid_err_mm", "mm")
     if "throughput" in parts:
         th = bench_throughput(args.profiles)
         figures["throughput"] = th

@@ -47,7 +47,7 @@ log = structlog.get_logger(__name__)
 FEED_LEAD_S = 0.5  # a fed substrate reaches the laser this long after it is put on the belt (nominal speed)
 FEED_GAP_MM = 60.0  # at least this much bare belt between consecutive substrates
 CLEAR_DOWNSTREAM_MM = 2500.0  # items this far past the laser have left the cell: removed from the world
-DEFAULT_FEED_INTERVAL_S = 8.0
+DEFAULT_FEED_INTERVAL_S = 10.0  # about what the arm needs for a product of three components
 BELT_PREROLL_S = 60.0  # the simulated belt started this long before the cell
 TARGET_SIGMA_XY_MM = 0.2  # calibration targets sit in a jig at the dispenser: little presentation variation
 TARGET_SIGMA_THETA_DEG = 0.2
@@ -258,34 +258,41 @@ class SimCell:
 
 
 LINE_WATCH_S = 0.25  # the line operator looks at the panel this often
-SOLID_GREEN_S = 1.2  # green steady (and nothing else lit) this long means ASSEMBLING
 
 
-def panel_shows_assembling(node: SimPanelNode | None, now_s: float) -> bool:
-    """Green steadily lit and every other LED dark for SOLID_GREEN_S (the ASSEMBLING display)."""
-    if node is None:
-        return True  # a cell without a panel: the line just runs
-    from firmware_io.panel.dio_frames import LedColour
+async def line_operator(sim: SimCell, interval_s: float = DEFAULT_FEED_INTERVAL_S) -> None:
+    """The person at a sim cell run by `appliance run`: reads the panel as a person would (teach_operator's
+    LedReader); when it asks for teaching (IDLE, no template) teaches the product once with the simulated
+    teach operator; while it shows ASSEMBLING puts a substrate on the belt every interval_s. Calibration and
+    target practice are left alone."""
+    from appliance.leds import Indication
+    from firmware_io.sim.teach_operator import LedReader, OperatorError, TeachOperator
 
-    frames = node.led_frames
-    if not frames:
-        return False
-    recent = [f for f in frames if f.t_s >= now_s - SOLID_GREEN_S]
-    last_before = next((f for f in reversed(frames) if f.t_s < now_s - SOLID_GREEN_S), None)
-    if last_before is None:
-        return False
-    others = [c for c in LedColour if c is not LedColour.GREEN]
-    return all(f.lit(LedColour.GREEN) and not any(f.lit(c) for c in others) for f in [last_before, *recent])
-
-
-async def feed_while_assembling(sim: SimCell, interval_s: float = DEFAULT_FEED_INTERVAL_S) -> None:
-    """The line operator of a sim cell under `appliance run`: puts a substrate on the belt every interval_s
-    while the panel shows ASSEMBLING (so calibration and teaching are not disturbed)."""
     loop = asyncio.get_running_loop()
     next_s = loop.time()
+    taught = False
+    node = sim.panel_node
+    reader = LedReader(node) if node is not None else None
+    product = sim.product
     while True:
         await asyncio.sleep(LINE_WATCH_S)
-        if loop.time() >= next_s and panel_shows_assembling(sim.panel_node, time.time()):
+        now = time.time()
+        if reader is None:
+            showing = Indication.ASSEMBLING  # a cell without a panel: the line just runs
+        else:
+            showing = reader.read((Indication.IDLE, Indication.ASSEMBLING), since_s=now - 3.0)
+        if showing is Indication.IDLE and not taught and product is not None and node is not None:
+            taught = True
+            rng = np.random.default_rng([sim.cell.sim.seed, 0x7EAC])
+            substrate = substrate_maker(product.substrate.kind)(rng)
+            comps = [make_item(product.component.type, rng) for _ in range(product.component.count)]
+            op = TeachOperator(sim.world, node, long_press_s=sim.cell.panel.long_press_s, rng=rng)
+            try:
+                report = await op.teach(substrate, comps)
+                log.info("sim.line_operator_taught", final=report.final.value)
+            except OperatorError as exc:
+                log.warning("sim.line_operator_gave_up", error=str(exc))
+        elif showing is Indication.ASSEMBLING and loop.time() >= next_s:
             sim.feeder.feed_one()
             next_s = loop.time() + interval_s
 
@@ -294,13 +301,13 @@ async def feed_while_assembling(sim: SimCell, interval_s: float = DEFAULT_FEED_I
 async def open_plant(cell: CellProfile, product: ProductProfile | None,
                      state_dir: Path | None = None) -> AsyncIterator[Endpoints]:
     """Plant provider for `appliance run` on a cell with "sim" backends (see appliance.daemon.devices): the
-    simulated cell, with a substrate fed every DEFAULT_FEED_INTERVAL_S while the daemon assembles. Its
-    dispenser starts with calibration targets when the state directory holds no calibration (the operator
-    would load the jig for a first calibration)."""
+    simulated cell with its line operator (line_operator: teaches once when asked, feeds a substrate every
+    DEFAULT_FEED_INTERVAL_S while the daemon assembles). Its dispenser starts with calibration targets when
+    the state directory holds no calibration (the operator would load the jig for a first calibration)."""
     calibrated = CalibrationStore(state_dir or cell.state_path).exists()
     targets = 0 if calibrated else cell.calibration.targets
     async with SimCell(cell, product, calibration_targets=targets) as sim:
-        line = asyncio.get_running_loop().create_task(feed_while_assembling(sim), name="sim-line")
+        line = asyncio.get_running_loop().create_task(line_operator(sim), name="sim-line")
         try:
             yield sim.endpoints
         finally:

@@ -29,7 +29,7 @@ from appliance.frames import Frames
 from appliance.motion.jobs import PickPlaceJob, job_for
 from appliance.motion.queue import MotionQueue
 from appliance.scanfile import Scan
-from appliance.teaching.planner import Placement, Plan, plan
+from appliance.teaching.planner import Placement, Plan, Planner
 from appliance.teaching.template import Template
 
 log = structlog.get_logger(__name__)
@@ -82,6 +82,11 @@ class Assembler:
         self.tracker = tracker
         self.stats = PipelineStats()
         self.records: list[ProductRecord] = []
+        # Built once per template: the taught substrate's preparation is not paid per item.
+        sym = product.component.symmetry
+        self.planner = Planner(template, method=product.matching.search,
+                               symmetry=None if sym == "auto" else int(sym),
+                               morph_scale=product.matching.morph_substrate)
 
     def last_profile_time_s(self, scan: Scan) -> float | None:
         x_last_mm = float(scan.meta["belt_x0_mm"]) + (scan.shape[0] - 1) * scan.x_pitch_mm
@@ -123,9 +128,7 @@ class Assembler:
                                float(scan.meta["belt_x0_mm"]), t_scan, self.last_profile_time_s(scan))
         self.records.append(record)
         try:
-            record.plan = await asyncio.to_thread(plan, self.template, scan,
-                                                  method=self.product.matching.search,
-                                                  what=f"item {record.item_index}")
+            record.plan = await asyncio.to_thread(self.planner.plan, scan, what=f"item {record.item_index}")
         except ApplianceError as exc:
             self.stats.plan_failed += 1
             record.error = str(exc)

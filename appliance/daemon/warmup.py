@@ -9,8 +9,8 @@ import numpy as np
 from appliance.imaging.acquisition import BeltResampler
 from appliance.imaging.repair import repair_scan
 from appliance.imaging.segment import ItemSegmenter
-from appliance.matching import api as matching
 from appliance.scanfile import Scan
+from appliance.teaching import planner
 from firmware_io.camera.base import CameraGeometry, ProfileBatch
 
 WARM_N_COLS = 40
@@ -43,8 +43,8 @@ def warm_up() -> dict[str, float]:
     _imaging()
     out["imaging_s"] = round(time.perf_counter() - t0, 3)
     t1 = time.perf_counter()
-    matching.warm_up()
-    out["matching_s"] = round(time.perf_counter() - t1, 3)
+    planner.warm_up()  # morphing and matching kernels
+    out["planning_s"] = round(time.perf_counter() - t1, 3)
     return out
 
 

@@ -270,7 +270,7 @@ def _remove_islands(img, max_px):
 
 
 EDGE_SEARCH_ROWS = 12  # rows either side searched in the neighbouring columns for the same edge
-MAX_STRETCH = 4.0  # bound on the ratio of the two edges' obliquities (grazing edges are poorly located)
+MAX_STRETCH = 2.0  # bound on the ratio of the two edges' obliquities (grazing edges are poorly located)
 
 
 @numba.njit(cache=True)
@@ -387,8 +387,15 @@ def _fill_shadow_mirrored(img, orig, j, L, R, step_mm, max_front_rows, row_per_c
             hs = h_foot
         else:
             m0 = math.floor(src)
-            fr = src - m0
-            hs = img[m0, j] * (1.0 - fr) + img[min(m0 + 1, L), j] * fr
+            h0 = img[m0, j]
+            h1 = img[m0 + 1, j]
+            if m0 + 1 == t and abs(h1 - h0) > step_mm:
+                # The tangent point is the top of a cliff: a wall, nothing rounded to mirror. Where it
+                # lies between the two rows is not known, and stretching that half row would move it.
+                hs = min(h0, h1)
+            else:
+                fr = src - m0
+                hs = h0 * (1.0 - fr) + h1 * fr
         est = v + (hs - h_foot) * scale
         chord = a + (v - a) * (np.float32(s) / np.float32(gap + 1))
         img[L + s, j] = max(min(est, chord), v)

@@ -44,7 +44,7 @@ COARSE_PITCH_MM = 2.0
 MEDIUM_PITCH_MM = 1.0
 FINE_PITCH_MM: float | None = 1.0    # None: the system pitch
 COARSE_STEP_DEG = 5.0
-N_CANDIDATES = 8                 # distinct coarse basins refined (a square has four, each may split)
+N_CANDIDATES = 6                 # distinct coarse basins refined (a square has four, each may split)
 SAME_BASIN_DEG = 3.0             # refined turns closer than this are one solution
 SCALE_LIMITS = (0.6, 1.6)        # beyond this the new item is not the taught kind of substrate
 MIN_IOU = 0.75                   # footprint overlap after morphing, below which we refuse
@@ -58,15 +58,15 @@ INITIAL_STEPS = (2.0, 0.02, 0.02, 1.0, 1.0, 8.0)
 MEDIUM_STEPS = (0.1, 0.002, 0.002, 0.1, 0.1, 1.0)
 FINE_STEPS = (0.2, 0.002, 0.002, 0.2, 0.2, 2.0)
 FINAL_STEPS = (0.01, 0.0002, 0.0002, 0.01, 0.01, 0.1)
-MEDIUM_EVALUATIONS = 200         # per candidate, on the 1 mm grid
-FINE_EVALUATIONS = 750           # for the chosen one, on the full grid
+MEDIUM_EVALUATIONS = 60          # per basin, on the 1 mm grid: enough to judge ties
+FINE_EVALUATIONS = 750           # for the chosen one, on the fine grid
 # Scored band about the new outline, per level (None: the whole crop); see _Level.
 COARSE_SCORE_BAND_MM: float | None = 12.0
-COARSE_BAND_MM: float | None = 8.0
-MEDIUM_BAND_MM: float | None = 6.0
+COARSE_BAND_MM: float | None = 6.0
+MEDIUM_BAND_MM: float | None = 4.0
 FINE_BAND_MM: float | None = 3.0
 COARSE_FINAL_STEPS = (0.5, 0.005, 0.005, 0.5, 0.5, 2.0)
-COARSE_EVALUATIONS = 120
+COARSE_EVALUATIONS = 60
 MEDIUM_START_STEPS = (0.5, 0.005, 0.005, 0.25, 0.25, 2.0)
 KEEP_FACTOR = 2.0                # coarse fits within this factor of the best (and KEEP_ABS) go on to the
 KEEP_ABS = 0.01                  # medium grid; TIE_FRACTION (0.5) decides among them there
@@ -206,15 +206,17 @@ class _Level:
         return self._spans[band_mm]
 
     def spans_about(self, band_mm: float, t: Affine2D) -> np.ndarray:
-        """Runs of pixels within ``band_mm`` of the new outline or of the taught one mapped by ``t``: where
-        the cost can differ from 0 while a search moves the taught outline less than ``band_mm`` from t,
-        however far the two outlines are apart (an unscaled fit inside a bigger substrate)."""
+        """Runs of pixels within ``band_mm`` of the new outline or of the taught one mapped by ``t``, or
+        between the two: where the cost can differ from 0 while a search moves the taught outline less than
+        ``band_mm`` from t, however far apart the outlines are (an unscaled fit inside a bigger substrate)."""
         self.spans(band_mm)
         warped = warp_soft(self.taught, self.local(t), self.new.shape, self.pitch_mm)
         warped = (warped >= 0.5).astype(np.uint8)
         d_in = cv2.distanceTransform(warped, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
         d_out = cv2.distanceTransform(1 - warped, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
         near = (np.where(warped > 0, d_in, d_out) * self.pitch_mm <= band_mm) | (self._dist <= band_mm)
+        # ... and wherever the two disagree at t, however wide that region (a gap all round)
+        near |= (warped > 0) != (self.new >= 0.5)
         return morph_kernels.spans_of(near)
 
     @property

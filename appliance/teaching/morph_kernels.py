@@ -59,29 +59,38 @@ def soft_mismatch(src, dst, spans, p, c_t, c_n, pitch_mm, d_mm):
     bounds branch. ``spans`` rows are (i, j_start, j_stop) of dst.
     """
     a00, a01, a10, a11, b0, b1 = inverse_map_px(p, c_t, c_n, pitch_mm, d_mm)
-    u_max = src.shape[0] - 2.0
-    v_max = src.shape[1] - 2.0
+    nc = src.shape[1]
+    flat = src.ravel()
+    u_max = np.float32(src.shape[0] - 2.0)
+    v_max = np.float32(src.shape[1] - 2.0)
+    zero = np.float32(0.0)
+    du = np.float32(a01)
+    dv = np.float32(a11)
     total = 0.0
     for k in range(spans.shape[0]):
         i = spans[k, 0]
         j = spans[k, 1]
-        u0 = a00 * i + b0 + PAD_PX
-        v0 = a10 * i + b1 + PAD_PX
-        row_total = np.float32(0.0)
+        # float32 from the run's start (not accumulated): within a few 1e-5 px over the crop
+        u_start = np.float32(a00 * i + a01 * j + b0 + PAD_PX)
+        v_start = np.float32(a10 * i + a11 * j + b1 + PAD_PX)
+        row = dst[i]
+        row_total = zero
         for jj in range(j, spans[k, 2]):
-            u = min(max(u0 + a01 * jj, 0.0), u_max)
-            v = min(max(v0 + a11 * jj, 0.0), v_max)
-            i0 = int(u)
-            j0 = int(v)
-            fu = np.float32(u - i0)
-            fv = np.float32(v - j0)
-            s00 = src[i0, j0]
-            s01 = src[i0, j0 + 1]
-            s10 = src[i0 + 1, j0]
-            s11 = src[i0 + 1, j0 + 1]
+            step = np.float32(jj - j)
+            uc = min(max(u_start + du * step, zero), u_max)
+            vc = min(max(v_start + dv * step, zero), v_max)
+            i0 = np.int32(uc)
+            j0 = np.int32(vc)
+            fu = uc - i0
+            fv = vc - j0
+            o = i0 * nc + j0
+            s00 = flat[o]
+            s01 = flat[o + 1]
+            s10 = flat[o + nc]
+            s11 = flat[o + nc + 1]
             top = s00 + fv * (s01 - s00)
             bot = s10 + fv * (s11 - s10)
-            row_total += abs(top + fu * (bot - top) - dst[i, jj])
+            row_total += abs(top + fu * (bot - top) - row[jj])
         total += row_total
     return total
 

@@ -1,7 +1,6 @@
 # Range-image filters against known truth: median, spikes, islands, shadow gaps, the full chain.
 from __future__ import annotations
 
-import time
 import warnings
 
 import numpy as np
@@ -134,17 +133,6 @@ def test_full_chain_restores_the_surface_within_noise():
     # the shadows were filled with the lower surface
     assert np.abs(out[142:156, 33:87]).max() < 0.5
     assert np.abs(out[111:113, 53:67] - 12.0).max() < 0.5
-
-
-def test_chain_is_fast_on_wide_profiles():
-    rng = np.random.default_rng(5)
-    img = rng.normal(5, 0.2, (1000, 1536)).astype(np.float32)
-    img[rng.random(img.shape) < 0.02] = np.nan
-    filter_scan(img[:20], 0.5)  # compile / load cache
-    t = time.perf_counter()
-    filter_scan(img, 0.5)
-    rows_per_s = 1000 / (time.perf_counter() - t)
-    assert rows_per_s > 3000  # the benchmark reports the real figure; this only catches a lost fast path
 
 
 def test_bad_inputs_are_refused():

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -201,7 +200,7 @@ def test_bad_requests_are_refused() -> None:
         World("belt")  # type: ignore[arg-type]
 
 
-def test_render_is_fast_enough() -> None:
+def test_render_of_a_crowded_belt_composes_every_item() -> None:
     w = _world()
     rng = _rng(8)
     w.place(I.bread_slice(rng), 80.0, -40.0, 12.0)
@@ -211,11 +210,11 @@ def test_render_is_fast_enough() -> None:
     w.place(I.lettuce_container(rng), 200.0, 40.0, 8.0)
     w.place(I.chicken_strip(rng), 200.0, 40.0, -20.0)
     w.render(0.0, 10.0, -10.0, 10.0, 0.2)  # compile or load the kernel
-    best_s = math.inf
-    for _ in range(3):
-        w.version += 1  # defeat the cache: measure composing, not looking up
-        t = time.perf_counter()
-        r = w.render(0.0, 300.0, -130.0, 130.0, 0.2)
-        best_s = min(best_s, time.perf_counter() - t)
+    # (render speed is a figure of `python -m firmware_io.sim.world_figures`, not a test)
+    r = w.render(0.0, 300.0, -130.0, 130.0, 0.2)
     assert r.height_mm.shape == (1501, 1301)
-    assert best_s < 0.3
+    for p in w.items:  # every item shows at its centroid: nothing was left out of the composition
+        i = round((p.x_b_mm - r.x0_mm) / r.pitch_mm)
+        j = round((p.y_b_mm - r.y0_mm) / r.pitch_mm)
+        assert r.height_mm[i, j] > 0.0, p.item.kind
+    assert np.any(r.opaque_mm < r.height_mm - 10.0)  # the container's glass walls stand above what they hide

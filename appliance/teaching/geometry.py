@@ -131,14 +131,22 @@ def warp_mask(mask: np.ndarray, src_to_dst: Affine2D, dst_shape: tuple[int, int]
     return warp_soft(mask.astype(np.float32), src_to_dst, dst_shape, pitch_mm) >= 0.5
 
 
-def warp_soft(image: np.ndarray, src_to_dst: Affine2D, dst_shape: tuple[int, int], pitch_mm: float,
-              ) -> np.ndarray:
-    """Bilinear resampling of a finite float image, 0 outside the source."""
+def warp_soft(image: np.ndarray, src_to_dst: Affine2D, dst_shape: tuple[int, int], pitch_mm: float, *,
+              outside: float = 0.0) -> np.ndarray:
+    """Bilinear resampling of a finite float image, ``outside`` beyond the source."""
     m = src_to_dst.inverse().to_cv(pitch_mm)
     return cv2.warpAffine(np.ascontiguousarray(image, dtype=np.float32), m,
                           (int(dst_shape[1]), int(dst_shape[0])),
                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=float(outside))
+
+
+def signed_distance_mm(mask: np.ndarray, pitch_mm: float) -> np.ndarray:
+    """float32 distance (mm) of each pixel to the mask's outline: positive inside, negative outside."""
+    inside = np.ascontiguousarray(mask, dtype=np.uint8)
+    d_in = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d_out = cv2.distanceTransform(1 - inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return (np.where(inside > 0, d_in, -d_out) * pitch_mm).astype(np.float32)
 
 
 def mask_centroid_mm(mask: np.ndarray, pitch_mm: float) -> np.ndarray:

@@ -35,6 +35,7 @@ from appliance.teaching.geometry import (
     downsample_shift,
     mask_moments_mm,
     rotation_matrix,
+    signed_distance_mm,
     warp_soft,
     wrap_deg,
 )
@@ -70,6 +71,7 @@ COARSE_EVALUATIONS = 60
 MEDIUM_START_STEPS = (0.5, 0.005, 0.005, 0.25, 0.25, 2.0)
 KEEP_FACTOR = 2.0                # coarse fits within this factor of the best (and KEEP_ABS) go on to the
 KEEP_ABS = 0.01                  # medium grid; TIE_FRACTION (0.5) decides among them there
+BAND_FAR_MM = 1e3                # outside the taught crop: far from its outline
 
 
 class MorphError(ImagingError):
@@ -101,11 +103,13 @@ class _TaughtLevel:
     image: np.ndarray        # float32, the footprint block-averaged to the level's grid and blurred
     padded: np.ndarray       # the same with the kernels' zero border
     heights: np.ndarray      # float32, filled heights block-averaged
+    signed_mm: np.ndarray    # float32, distance to the outline (positive inside), for search bands
 
     @classmethod
     def of(cls, fp: np.ndarray, heights: np.ndarray, f: int, pitch_mm: float) -> _TaughtLevel:
         image = _blurred(fp, f, pitch_mm)
-        return cls(image, morph_kernels.pad_zero(image), downsample(heights, f))
+        return cls(image, morph_kernels.pad_zero(image), downsample(heights, f),
+                   signed_distance_mm(image >= 0.5, pitch_mm * f))
 
 
 class _NewHeights:
@@ -183,6 +187,7 @@ class _Level:
         self.taught = tl.image
         self.taught_pad = tl.padded
         self.taught_h = tl.heights
+        self.taught_signed_mm = tl.signed_mm
         self.new = _blurred(new_fp, f, pitch_mm)
         self._new_h_source = new_h
         self._f = f
@@ -198,10 +203,7 @@ class _Level:
                 self._spans[band_mm] = morph_kernels.spans_of(np.ones(self.new.shape, bool))
             else:
                 if self._dist is None:
-                    inside = (self.new >= 0.5).astype(np.uint8)
-                    d_in = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-                    d_out = cv2.distanceTransform(1 - inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-                    self._dist = np.where(inside > 0, d_in, d_out) * self.pitch_mm
+                    self._dist = np.abs(signed_distance_mm(self.new >= 0.5, self.pitch_mm))
                 self._spans[band_mm] = morph_kernels.spans_of(self._dist <= band_mm)
         return self._spans[band_mm]
 
@@ -210,13 +212,13 @@ class _Level:
         between the two: where the cost can differ from 0 while a search moves the taught outline less than
         ``band_mm`` from t, however far apart the outlines are (an unscaled fit inside a bigger substrate)."""
         self.spans(band_mm)
-        warped = warp_soft(self.taught, self.local(t), self.new.shape, self.pitch_mm)
-        warped = (warped >= 0.5).astype(np.uint8)
-        d_in = cv2.distanceTransform(warped, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        d_out = cv2.distanceTransform(1 - warped, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        near = (np.where(warped > 0, d_in, d_out) * self.pitch_mm <= band_mm) | (self._dist <= band_mm)
+        # The taught outline's distance map carried along: one warp instead of two distance transforms (its
+        # mm are the taught ones, within the few per cent a natural scale changes them).
+        sd = warp_soft(self.taught_signed_mm, self.local(t), self.new.shape, self.pitch_mm,
+                       outside=-BAND_FAR_MM)
+        near = (np.abs(sd) <= band_mm) | (self._dist <= band_mm)
         # ... and wherever the two disagree at t, however wide that region (a gap all round)
-        near |= (warped > 0) != (self.new >= 0.5)
+        near |= (sd > 0) != (self.new >= 0.5)
         return morph_kernels.spans_of(near)
 
     @property

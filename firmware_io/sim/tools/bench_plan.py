@@ -181,8 +181,21 @@ def _pct(values: list[float], q: float) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
-    cpu = _pin(args.cpu)
-    warm_up()
+    # Pinning and thread counts are process-wide: put them back afterwards (run() may be called in-process).
+    saved = (os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None, cv2.getNumThreads(),
+             numba.get_num_threads())
+    try:
+        cpu = _pin(args.cpu)
+        warm_up()
+        return _run(args, cpu)
+    finally:
+        if saved[0] is not None:
+            os.sched_setaffinity(0, saved[0])
+        cv2.setNumThreads(saved[1])
+        numba.set_num_threads(saved[2])
+
+
+def _run(args: argparse.Namespace, cpu: int | None) -> int:
     products = [p.strip().upper() for p in args.products.split(",") if p.strip()]
     kinds = [False, True] if args.control else [False]
     rows = []

@@ -207,11 +207,12 @@ class Demo:
     # ---- scoring against the world's truth ------------------------------------------------------------
 
     def on_record(self, sim: SimCell, record: ProductRecord) -> None:
-        fed = [f.placed for f in sim.feeder.fed]
-        sub = min(fed, key=lambda p: abs(p.bbox_b_mm()[0] - record.belt_x0_mm), default=None)
-        if sub is not None and abs(sub.bbox_b_mm()[0] - record.belt_x0_mm) > MATCH_SCAN_MM:
-            sub = None  # not one of the fed substrates
-        self.scored[record.item_index] = Scored(record, sub)
+        x0 = record.belt_x0_mm
+        fed = min(sim.feeder.fed, key=lambda f: abs(f.placed.bbox_b_mm()[0] - x0), default=None)
+        if fed is None or abs(fed.placed.bbox_b_mm()[0] - record.belt_x0_mm) > MATCH_SCAN_MM:
+            self.scored[-record.item_index] = Scored(record, None)  # not one of the fed substrates
+            return
+        self.scored[fed.index] = Scored(record, fed.placed)  # products numbered in feeding order
 
     def targets_on(self, sub: PlacedItem) -> list[tuple[float, float, float]]:
         """The taught placements mapped onto this substrate: layout scaled by the size ratio, at its pose."""
@@ -235,7 +236,8 @@ class Demo:
             if sc.reported or sc.substrate is None:
                 if sc.substrate is None and not sc.reported:
                     sc.reported = True
-                    say(f"{self.stamp()} item {k}: not a fed substrate ({sc.record.error or 'ignored'})")
+                    say(f"{self.stamp()} scanned item {sc.record.item_index}: not a fed substrate "
+                        f"({sc.record.error or 'ignored'})")
                 continue
             x0, x1, y0, y1 = sc.substrate.bbox_b_mm()
             on_it = [p for p in sim.robot.placed

@@ -10,6 +10,8 @@ BENCHMARKS = {
     "match": ("firmware_io.sim.tools.bench_match", "matching: paper vs improved vs exhaustive vs OpenCV"),
     "scoring": ("firmware_io.sim.tools.scoring_agreement", "Table 1: inspection vs truth scores"),
     "robot": ("firmware_io.sim.robot_bench", "robot link and arm: move times, cycle, link latency"),
+    "daemon": ("firmware_io.sim.tools.bench_daemon", "daemon: latency, start to READY, memory, throughput"),
+    "plan": ("firmware_io.sim.tools.bench_plan", "planning: morph + match time and accuracy per product"),
     "encoder": ("firmware_io.sim.encoder_bench", "CAN encoder: tracking error, frame cost, recovery"),
 }
 

@@ -181,3 +181,14 @@ def test_bench_plan_runs_and_prints_figures(capsys):
     (row,) = out["rows"]
     assert row["product"] == "B" and row["plans"] == 1 and row["placements"] == 2 and not row["refused"]
     assert row["pos_mean_mm"] < 1.5 and row["p50_ms"] > 0
+
+
+def test_accelerated_search_finds_the_same_fit():
+    taught, lvl, c_n = _levels(1.0)
+    p0 = np.array([28.0, 1.0, 1.0, 1.0, -1.0, 0.0])
+    args = (lvl.taught_pad, lvl.new, lvl.spans(None), taught.centroid_mm, c_n, lvl.pitch_mm, lvl.d_mm,
+            lvl.inv_area, p0, np.array(morph_mod.INITIAL_STEPS), np.array(morph_mod.FINAL_STEPS), 3000)
+    p_plain, c_plain, _ = morph_kernels.pattern_search(*args, False)
+    p_fast, c_fast, _ = morph_kernels.pattern_search(*args, True)
+    assert c_fast == pytest.approx(c_plain, rel=0.02)
+    assert abs(p_fast[0] - p_plain[0]) < 0.3 and np.abs(p_fast[3:5] - p_plain[3:5]).max() < 0.3

@@ -71,6 +71,9 @@ COARSE_EVALUATIONS = 60
 MEDIUM_START_STEPS = (0.5, 0.005, 0.005, 0.25, 0.25, 2.0)
 KEEP_FACTOR = 2.0                # coarse fits within this factor of the best (and KEEP_ABS) go on to the
 KEEP_ABS = 0.01                  # medium grid; TIE_FRACTION (0.5) decides among them there
+# Hooke-Jeeves moves in the pattern searches, per stage (coarse, medium, fine): same fits, fewer evaluations;
+# not on the coarse grid, where on a flat fit (a gap all round) its big steps ride to the end of the slack.
+ACCELERATE = (False, True, True)
 BAND_FAR_MM = 1e3                # outside the taught crop: far from its outline
 
 
@@ -235,7 +238,8 @@ class _Level:
                                         self.pitch_mm, self.d_mm) * self.inv_area
 
     def search(self, p0: np.ndarray, c_t: np.ndarray, c_n: np.ndarray, band_mm: float | None, steps0,
-               final_steps, budget: int, *, about_start: bool = False) -> tuple[np.ndarray, float]:
+               final_steps, budget: int, *, about_start: bool = False, accelerate: bool = False,
+               ) -> tuple[np.ndarray, float]:
         """Pattern search from p0 on the band (``about_start``: also about the start's taught outline)."""
         if about_start and band_mm is not None:
             spans = self.spans_about(band_mm, _params_to_affine(p0, c_t, c_n))
@@ -244,7 +248,7 @@ class _Level:
         p, cost, _ = morph_kernels.pattern_search(
             self.taught_pad, self.new, spans, c_t, c_n, self.pitch_mm, self.d_mm,
             self.inv_area, np.asarray(p0, dtype=np.float64), np.asarray(steps0, dtype=np.float64),
-            np.asarray(final_steps, dtype=np.float64), int(budget))
+            np.asarray(final_steps, dtype=np.float64), int(budget), accelerate)
         return p, float(cost)
 
     def local(self, t: Affine2D) -> Affine2D:
@@ -334,14 +338,15 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     # Every start climbs first on the coarse grid (cheap); only distinct basins whose fit is anywhere near
     # the best go on to the medium grid, where ties are judged.
     climbed = sorted((coarse.search(p, c_t, c_n, COARSE_BAND_MM, free * INITIAL_STEPS, COARSE_FINAL_STEPS,
-                                         COARSE_EVALUATIONS)[::-1] for p in picked), key=lambda s: s[0])
+                                    COARSE_EVALUATIONS, accelerate=ACCELERATE[0])[::-1] for p in picked),
+                     key=lambda s: s[0])
     starts = _distinct_basins(climbed)
     starts = [(c, q) for c, q in starts if c <= starts[0][0] * KEEP_FACTOR + KEEP_ABS]
 
     medium = level(MEDIUM_PITCH_MM)
     refined = sorted((medium.search(q, c_t, c_n, MEDIUM_BAND_MM, free * MEDIUM_START_STEPS, MEDIUM_STEPS,
-                                    MEDIUM_EVALUATIONS, about_start=True)[::-1] for _, q in starts),
-                     key=lambda s: s[0])
+                                    MEDIUM_EVALUATIONS, about_start=True, accelerate=ACCELERATE[1])[::-1]
+                      for _, q in starts), key=lambda s: s[0])
     # Several coarse starts may climb into one basin: keep each basin once (its best), so a duplicate is
     # never mistaken for a rival turn.
     basins = _distinct_basins(refined)
@@ -359,7 +364,7 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
 
     fine = level(FINE_PITCH_MM or pitch_mm)
     p, _ = fine.search(p0, c_t, c_n, FINE_BAND_MM, free * FINE_STEPS, FINAL_STEPS, FINE_EVALUATIONS,
-                       about_start=True)
+                       about_start=True, accelerate=ACCELERATE[2])
     t_crop = _params_to_affine(p, c_t, c_n)
     iou = fine.iou(t_crop)
     ncc = fine.height_ncc(t_crop)

@@ -21,6 +21,8 @@ import math
 import numba
 import numpy as np
 
+# What counts as an improvement of the cost (mismatch / area), for compass and Hooke-Jeeves moves alike.
+MIN_GAIN = 1e-9
 PAD_PX = 2   # zero border of the source image: a clamped bilinear read there is 0 at all four corners
 
 
@@ -106,15 +108,18 @@ def score_many(src, dst, spans, params, c_t, c_n, pitch_mm, d_mm):
 
 @numba.njit(cache=True)
 def pattern_search(src, dst, spans, c_t, c_n, pitch_mm, d_mm, inv_area, p0, steps0, final_steps,
-                   budget):
+                   budget, accelerate=False):
     """Compass search: each parameter up then down by its step, first improvement taken; a round without one
     halves every step still above its final size. Stops when all steps are final or after ``budget``
-    evaluations. Returns (params, cost / area, evaluations)."""
+    evaluations. ``accelerate`` (Hooke-Jeeves): after an improving round, also try the same move again,
+    which follows a valley lying across the parameter axes in fewer evaluations.
+    Returns (params, cost / area, evaluations)."""
     p = p0.copy()
     steps = steps0.copy()
     best = soft_mismatch(src, dst, spans, p, c_t, c_n, pitch_mm, d_mm) * inv_area
     evals = 1
     q = p.copy()
+    before = p.copy()
     while evals < budget:
         active = False
         for k in range(p.shape[0]):
@@ -122,6 +127,7 @@ def pattern_search(src, dst, spans, c_t, c_n, pitch_mm, d_mm, inv_area, p0, step
                 active = True
         if not active:
             break
+        before[:] = p
         improved = False
         for k in range(p.shape[0]):
             if steps[k] <= final_steps[k]:
@@ -131,7 +137,7 @@ def pattern_search(src, dst, spans, c_t, c_n, pitch_mm, d_mm, inv_area, p0, step
                 q[k] += sign * steps[k]
                 c = soft_mismatch(src, dst, spans, q, c_t, c_n, pitch_mm, d_mm) * inv_area
                 evals += 1
-                if c < best - 1e-9:
+                if c < best - MIN_GAIN:
                     p[:] = q
                     best = c
                     improved = True
@@ -140,6 +146,16 @@ def pattern_search(src, dst, spans, c_t, c_n, pitch_mm, d_mm, inv_area, p0, step
             for k in range(p.shape[0]):
                 if steps[k] > final_steps[k]:
                     steps[k] *= 0.5
+        elif accelerate:
+            while evals < budget:
+                q[:] = 2.0 * p - before
+                c = soft_mismatch(src, dst, spans, q, c_t, c_n, pitch_mm, d_mm) * inv_area
+                evals += 1
+                if c >= best - MIN_GAIN:
+                    break
+                before[:] = p
+                p[:] = q
+                best = c
     return p, best, evals
 
 

@@ -352,8 +352,10 @@ def morph_substrate(taught_mm: np.ndarray, taught_fp: np.ndarray, new_mm: np.nda
     basins = _distinct_basins(refined)
     refined = basins
     best_cost = refined[0][0]
-    ties = [(medium.height_ncc(_params_to_affine(q, c_t, c_n)), c, q) for c, q in refined
-            if c <= best_cost * (1.0 + TIE_FRACTION) + 1e-3]
+    ties = [(c, q) for c, q in refined if c <= best_cost * (1.0 + TIE_FRACTION) + 1e-3]
+    # A lone fit needs no tie-breaker (whatever its heights say, it is the one taken).
+    ties = [(medium.height_ncc(_params_to_affine(q, c_t, c_n)) if len(ties) > 1 else 1.0, c, q)
+            for c, q in ties]
     ties.sort(key=lambda s: -s[0])
     decisive = ties[0][0] >= MIN_DECISIVE_NCC and (len(ties) == 1 or ties[0][0] - ties[1][0] >= NCC_MARGIN)
     if not decisive:

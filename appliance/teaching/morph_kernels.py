@@ -52,7 +52,8 @@ def inverse_map_px(p, c_t, c_n, pitch_mm, d_mm):
     return a00, a01, a10, a11, b0, b1
 
 
-@numba.njit(cache=True)
+# fastmath: lets LLVM reorder the row sums (vectorise); the inputs are finite by construction.
+@numba.njit(cache=True, fastmath=True)
 def soft_mismatch(src, dst, spans, p, c_t, c_n, pitch_mm, d_mm):
     """Sum over the dst pixels in ``spans`` of |warped src - dst| (float64).
 

@@ -265,10 +265,12 @@ class _Level:
         both = inside & (self.new > 0.99)
         if np.count_nonzero(both) < 16:
             return -1.0
-        new_h = self.new_h
-        a, b = warped[both] - warped[both].mean(), new_h[both] - new_h[both].mean()
-        den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
-        return float((a * b).sum()) / den if den > 0 else 0.0
+        a = warped[both].astype(np.float64)
+        b = self.new_h[both].astype(np.float64)
+        a -= a.mean()
+        b -= b.mean()
+        den = math.sqrt(float(a @ a) * float(b @ b))
+        return float(a @ b) / den if den > 0 else 0.0
 
 
 def _distinct_basins(fits: list[tuple[float, np.ndarray]]) -> list[tuple[float, np.ndarray]]:

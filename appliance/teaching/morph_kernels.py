@@ -185,4 +185,6 @@ def warm_up() -> None:
     c = np.array([1.5, 1.5])
     p = np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
     score_many(pad_zero(src), src, spans, p[None, :], c, c, 1.0, 0.0)
-    pattern_search(pad_zero(src), src, spans, c, c, 1.0, 0.0, 0.25, p, np.full(6, 0.1), np.full(6, 0.01), 20)
+    for accelerate in (False, True):  # passed explicitly, as morph.py does: one compiled signature
+        pattern_search(pad_zero(src), src, spans, c, c, 1.0, 0.0, 0.25, p, np.full(6, 0.1), np.full(6, 0.01),
+                       20, accelerate)

@@ -12,10 +12,12 @@ a new substrate arrives within LOADING_TURN_DEG of the taught one's pose (a near
 nothing cannot be oriented otherwise). Truth: each component's taught (u, v) on the substrate scaled by
 the new item's size ratio, turned with the substrate.
 
-Timing: the process is pinned to one CPU with Numba and OpenCV single-threaded; every timed plan counts
-(the machine is shared, so the p99 includes other people's load). Time covers Planner.plan(scan): repair to
-the system frame, segmentation, morphing and matching every stage: what the daemon spends between an
-item's last profile and its first queued motion, less the queueing itself.
+Timing: the process is pinned to one CPU with Numba and OpenCV single-threaded; every timed plan counts.
+Wall time (perf_counter) includes waiting while other processes hold the CPU, so on a shared machine its p99
+is theirs as much as ours; the thread's CPU time (thread_time) is what planning itself costs one core.
+Time covers Planner.plan(scan): repair to the system frame, segmentation, morphing and matching every
+stage: what the daemon spends between an item's last profile and its first queued motion, less the
+queueing itself. "plan() p50" is the one-off plan(template, scan), which also prepares the template.
 """
 from __future__ import annotations
 
@@ -201,7 +203,7 @@ def _run(args: argparse.Namespace, cpu: int | None) -> int:
     rows = []
     for name in products:
         for artificial in kinds:
-            times_ms, one_off_ms, pos_mm, rot_deg, failures = [], [], [], [], []
+            times_ms, cpu_ms, one_off_ms, pos_mm, rot_deg, failures = [], [], [], [], [], []
             for seed in range(args.seeds):
                 template, news = _case(name, seed, artificial, args.items)
                 planner = Planner(template)
@@ -211,7 +213,7 @@ def _run(args: argparse.Namespace, cpu: int | None) -> int:
                     one_off_ms.append((time.perf_counter() - t0) * 1e3)
                     result = None
                     for _ in range(max(1, args.repeats)):
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.thread_time()
                         try:
                             result = planner.plan(scan)
                         except Exception as exc:  # a refused item is a result of the benchmark, not a crash
@@ -219,6 +221,7 @@ def _run(args: argparse.Namespace, cpu: int | None) -> int:
                             result = None
                             break
                         times_ms.append((time.perf_counter() - t0) * 1e3)
+                        cpu_ms.append((time.thread_time() - c0) * 1e3)
                     if result is None:
                         continue
                     for p, (tx, ty, tth) in zip(result.placements, truth, strict=True):
@@ -230,6 +233,7 @@ def _run(args: argparse.Namespace, cpu: int | None) -> int:
                 "plans": len(times_ms), "placements": len(pos_mm), "refused": failures,
                 "p50_ms": _pct(times_ms, 50), "p99_ms": _pct(times_ms, 99),
                 "max_ms": max(times_ms) if times_ms else math.nan, "one_off_p50_ms": _pct(one_off_ms, 50),
+                "cpu_p50_ms": _pct(cpu_ms, 50), "cpu_p99_ms": _pct(cpu_ms, 99),
                 "pos_mean_mm": float(np.mean(pos_mm)) if pos_mm else math.nan,
                 "pos_max_mm": float(np.max(pos_mm)) if pos_mm else math.nan,
                 "rot_mean_deg": float(np.mean(rot_deg)) if rot_deg else math.nan,
@@ -240,12 +244,15 @@ def _run(args: argparse.Namespace, cpu: int | None) -> int:
         return 0
     print(f"planning a whole product with a Planner, one core (cpu {cpu}); "
           f"target p99 <= {TARGETS['p99_plan_ms']:.0f} ms")
+    print("wall: elapsed ms (includes waiting for other processes on the CPU); cpu: this thread's CPU ms")
     print(f"{'product':8s} {'kind':8s} {'plans':>5s} {'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} "
-          f"{'plan() p50':>10s} {'n':>4s} {'pos mean':>8s} {'pos max':>8s} {'rot mean':>8s} {'rot max':>8s}")
+          f"{'cpu p50':>7s} {'cpu p99':>7s} {'plan() p50':>10s} {'n':>4s} {'pos mean':>8s} {'pos max':>8s} "
+          f"{'rot mean':>8s} {'rot max':>8s}")
     for r in rows:
         print(f"{r['product']:8s} {r['kind']:8s} {r['plans']:5d} {r['p50_ms']:7.1f} {r['p99_ms']:7.1f} "
-              f"{r['max_ms']:7.1f} {r['one_off_p50_ms']:10.1f} {r['placements']:4d} {r['pos_mean_mm']:8.3f} "
-              f"{r['pos_max_mm']:8.3f} {r['rot_mean_deg']:8.2f} {r['rot_max_deg']:8.2f}")
+              f"{r['max_ms']:7.1f} {r['cpu_p50_ms']:7.1f} {r['cpu_p99_ms']:7.1f} {r['one_off_p50_ms']:10.1f} "
+              f"{r['placements']:4d} {r['pos_mean_mm']:8.3f} {r['pos_max_mm']:8.3f} {r['rot_mean_deg']:8.2f} "
+              f"{r['rot_max_deg']:8.2f}")
         for f in r["refused"]:
             print(f"  refused: {f}")
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import time
 
+import cv2
 import numpy as np
 
 from appliance.imaging.acquisition import BeltResampler
@@ -39,6 +40,9 @@ def _imaging() -> None:
 def warm_up() -> dict[str, float]:
     """Run every warm-up; returns seconds per part (for the log) and where the cache is."""
     out: dict[str, float] = {}
+    # The daemon runs its kernels one item at a time next to the event loop; OpenCV's own worker threads
+    # would only compete with it (and with the acquisition) for the box's two cores.
+    cv2.setNumThreads(1)
     t0 = time.perf_counter()
     _imaging()
     out["imaging_s"] = round(time.perf_counter() - t0, 3)

@@ -21,13 +21,17 @@ Robot frame
     (+1) or cw (-1) in the robot frame.
 
 Component grasp (paper 3.2, part acquisition)
-    During component learning the robot picks a component from the dispenser and places it with the tool at
-    a known robot pose at a known count; the component scan gives its reference point (footprint centroid).
-    From those, :func:`learn_grasp` derives where the reference point sits in the tool frame. Every later
-    pick is assumed to hold the component the same way (the dispenser presents it at a nearly constant
-    pose), so :func:`place_pose` turns "reference point at (x_s, y_s) in a new scan, turned by theta_deg
-    relative to how it lay in the component scan" into the tool pose for PlaceTrack, and
-    :func:`component_from_tool` is its inverse.
+    During component learning the robot picks components from the dispenser and places each with the tool
+    at a known robot pose at a known count; the scans give each one's reference point (footprint centroid)
+    and turn. From those, :func:`grasp_sample` derives where the reference point sat in the tool frame for
+    that pick, and :func:`average_grasp` the mean over the picks (in the tool frame; yaw on the circle).
+    The dispenser presents every component a little differently (the simulated one 1.5 mm / 2 deg, 1 sigma),
+    which no software removes per pick; what averaging removes is the bias a single learning pick would put
+    on every later placement. Later picks are assumed to hold the component the mean way, so
+    :func:`place_pose` turns "reference point at (x_s, y_s) in a new scan, turned by theta_deg relative to how
+    it lay in the component scan" into the tool pose for PlaceTrack, and :func:`component_from_tool` is its
+    inverse. Target-practice shots are further picks with a known tool pose and a measured result:
+    :func:`fold_samples` adds them to the running mean.
 
 Counts are the encoder counts shared by the host's encoder and the robot controller's tracking input.
 """
@@ -35,6 +39,7 @@ Counts are the encoder counts shared by the host's encoder and the robot control
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -237,18 +242,78 @@ class Frames:
 
 
 @dataclass(frozen=True)
+class GraspSample:
+    """One pick measured through the chain: where the component's reference point sat in the tool frame
+    (robot mm, x along the tool yaw) and the tool yaw that would have laid it as in the component scan."""
+
+    ref_tool_mm: tuple[float, float]
+    tool_yaw_deg: float
+    source: str = "learning"  # "learning" (component-learning stage), "practice" (a target-practice shot)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"ref_tool_mm": list(self.ref_tool_mm), "tool_yaw_deg": self.tool_yaw_deg,
+                "source": self.source}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> GraspSample:
+        ref = [float(v) for v in d["ref_tool_mm"]]
+        yaw = float(d["tool_yaw_deg"])
+        if len(ref) != 2 or not all(math.isfinite(v) for v in (*ref, yaw)):
+            raise FramesError(f"grasp sample: bad values {d!r}")
+        return cls((ref[0], ref[1]), yaw, str(d.get("source", "learning")))
+
+
+@dataclass(frozen=True)
 class ComponentGrasp:
     """How the gripper holds a component from the dispenser (learned once per component type).
 
     ref_tool_mm: the component's reference point in the tool frame (x along the tool yaw), robot mm.
     tool_yaw_deg: the tool yaw (robot frame) that lays the component as it lay in the component scan.
+    samples: the picks the estimate averages (see average_grasp); empty for a grasp given directly. The
+    dispenser presents every component a little differently, so one pick's offset is that pick's scatter;
+    the mean of n picks carries 1/sqrt(n) of it as a bias into every later placement.
+    symmetry: the component's rotational symmetry the yaw was averaged under (0: yaw carries no information).
     """
 
     ref_tool_mm: tuple[float, float]
     tool_yaw_deg: float
+    samples: tuple[GraspSample, ...] = ()
+    symmetry: int = 1
+
+    @property
+    def n_samples(self) -> int:
+        return max(1, len(self.samples))
+
+    @property
+    def spread_xy_mm(self) -> tuple[float, float] | None:
+        """Sample standard deviation of the samples' reference point along the tool x and y axes: the
+        dispenser's presentation repeatability (None with fewer than 2 samples)."""
+        if len(self.samples) < 2:
+            return None
+        ref = np.array([s.ref_tool_mm for s in self.samples])
+        sd = ref.std(axis=0, ddof=1)
+        return float(sd[0]), float(sd[1])
+
+    @property
+    def spread_deg(self) -> float | None:
+        """Sample standard deviation of the samples' yaw (modulo the symmetry period); None with fewer than
+        2 samples or for a circular component."""
+        period = _period_deg(self.symmetry)
+        if len(self.samples) < 2 or period == 0.0:
+            return None
+        d = np.array([_wrap_period(s.tool_yaw_deg - self.tool_yaw_deg, period) for s in self.samples])
+        return float(math.sqrt(float(np.sum(d * d)) / (len(d) - 1)))
+
+    def spread_summary(self) -> dict[str, Any]:
+        sxy, sdeg = self.spread_xy_mm, self.spread_deg
+        return {"samples": self.n_samples,
+                "spread_xy_mm": None if sxy is None else [round(v, 3) for v in sxy],
+                "spread_deg": None if sdeg is None else round(sdeg, 3)}
 
     def to_json(self) -> dict[str, Any]:
-        return {"ref_tool_mm": list(self.ref_tool_mm), "tool_yaw_deg": self.tool_yaw_deg}
+        return {"ref_tool_mm": list(self.ref_tool_mm), "tool_yaw_deg": self.tool_yaw_deg,
+                "symmetry": self.symmetry, **self.spread_summary(),
+                "sample_list": [s.to_json() for s in self.samples]}
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> ComponentGrasp:
@@ -256,7 +321,49 @@ class ComponentGrasp:
         yaw = float(d["tool_yaw_deg"])
         if len(ref) != 2 or not all(math.isfinite(v) for v in (*ref, yaw)):
             raise FramesError(f"component grasp: bad values {d!r}")
-        return cls((ref[0], ref[1]), yaw)
+        samples = tuple(GraspSample.from_json(s) for s in d.get("sample_list", ()))
+        symmetry = int(d.get("symmetry", 1))
+        if symmetry < 0:
+            raise FramesError(f"component grasp: symmetry must be >= 0, got {symmetry}")
+        return cls((ref[0], ref[1]), yaw, samples, symmetry)
+
+
+def _period_deg(symmetry: int) -> float:
+    return 0.0 if symmetry <= 0 else 360.0 / symmetry
+
+
+def _wrap_period(angle_deg: float, period_deg: float) -> float:
+    """Angle into [-period/2, period/2)."""
+    return (float(angle_deg) + 0.5 * period_deg) % period_deg - 0.5 * period_deg
+
+
+def average_grasp(samples: Sequence[GraspSample], *, symmetry: int) -> ComponentGrasp:
+    """The grasp as the mean of samples: reference points averaged in the tool frame, yaws averaged on the
+    circle modulo the symmetry period (a two-fold part at yaw 179 and -179 is one orientation, 180). For a
+    circular part (symmetry 0) the yaw says nothing about the part, so the first sample's yaw is kept."""
+    if not samples:
+        raise FramesError("component grasp: no samples to average")
+    if symmetry < 0:
+        raise FramesError(f"component grasp: symmetry must be >= 0, got {symmetry}")
+    ref = np.mean(np.array([s.ref_tool_mm for s in samples], dtype=float), axis=0)
+    period = _period_deg(symmetry)
+    yaw0 = samples[0].tool_yaw_deg
+    if period == 0.0:
+        yaw = yaw0
+    else:
+        k = 360.0 / period  # angles times k live on the full circle
+        z = np.mean([np.exp(1j * math.radians(k * s.tool_yaw_deg)) for s in samples])
+        if abs(z) < 1e-9:
+            raise FramesError("component grasp: the samples' yaws cancel out (no mean orientation)")
+        mean = math.degrees(math.atan2(z.imag, z.real)) / k
+        yaw = yaw0 + _wrap_period(mean - yaw0, period)  # the representative nearest the first sample
+    return ComponentGrasp((float(ref[0]), float(ref[1])), wrap_deg(yaw), tuple(samples), int(symmetry))
+
+
+def fold_samples(grasp: ComponentGrasp, more: Sequence[GraspSample]) -> ComponentGrasp:
+    """The running mean over the grasp's samples and `more` (a grasp given without samples counts as one)."""
+    base = grasp.samples or (GraspSample(grasp.ref_tool_mm, grasp.tool_yaw_deg, "given"),)
+    return average_grasp((*base, *more), symmetry=grasp.symmetry)
 
 
 @dataclass(frozen=True)
@@ -269,15 +376,24 @@ class ToolPose:
     count: int
 
 
+def grasp_sample(frames: Frames, tool: ToolPose, ref_xy_robot_mm: tuple[float, float],
+                 turn_scan_deg: float = 0.0, source: str = "learning") -> GraspSample:
+    """One grasp sample from a release: the tool let go at `tool`, and the chain then measured the
+    component's reference point at ref_xy_robot_mm (robot frame at tool.count) turned turn_scan_deg (scan
+    frame, ccw) from how it lay in the component scan."""
+    d = np.array(ref_xy_robot_mm, dtype=float) - np.array([tool.x_mm, tool.y_mm])
+    g = _rot(-tool.theta_deg) @ d
+    yaw = wrap_deg(tool.theta_deg - frames.orientation_sign * turn_scan_deg)
+    return GraspSample((float(g[0]), float(g[1])), yaw, source)
+
+
 def learn_grasp(frames: Frames, tool: ToolPose, ref_xy_scan_mm: tuple[float, float],
-                belt_x0_mm: float) -> ComponentGrasp:
+                belt_x0_mm: float, *, symmetry: int = 1) -> ComponentGrasp:
     """The grasp from the component-learning placement: the tool released the component at `tool` (robot
     pose at tool.count, belt stopped or tracked) and the component scan (starting at belt_x0_mm) put its
-    reference point at ref_xy_scan_mm."""
-    ref_r = np.array(frames.scan_to_robot(ref_xy_scan_mm[0], ref_xy_scan_mm[1], belt_x0_mm, tool.count))
-    d = ref_r - np.array([tool.x_mm, tool.y_mm])
-    g = _rot(-tool.theta_deg) @ d
-    return ComponentGrasp((float(g[0]), float(g[1])), wrap_deg(tool.theta_deg))
+    reference point at ref_xy_scan_mm. A grasp of one sample (see average_grasp for more)."""
+    ref_r = frames.scan_to_robot(ref_xy_scan_mm[0], ref_xy_scan_mm[1], belt_x0_mm, tool.count)
+    return average_grasp([grasp_sample(frames, tool, ref_r)], symmetry=symmetry)
 
 
 def place_pose(frames: Frames, grasp: ComponentGrasp, ref_xy_scan_mm: tuple[float, float],

@@ -17,14 +17,23 @@ Calibration (:func:`calibrate`)
     Frames.from_mount): nearest measured blob within MATCH_RADIUS_MM of where the guess puts a target.
 
 Component learning (:func:`learn_component_grasp`)
-    The same carry-back scan for one component placed from the dispenser at a known tool pose: the
-    component scan, the learned component and the grasp (appliance.frames.learn_grasp).
+    The same carry-back scan for ``samples`` components placed from the dispenser at known tool poses (the
+    first at the given pose, the others LEARN_SPACING_MM apart towards the laser, same yaw): the first one's
+    scan is the component scan (the learned component); every other one is found in its scan with the
+    matcher, as target practice finds its shots. Each gives a grasp sample (appliance.frames.grasp_sample);
+    the grasp is their mean, and their spread (the dispenser's repeatability) is logged and kept with it.
 
 Target practice (:func:`target_practice`, paper 3.2)
     The whole chain robot -> scanner -> system frame -> robot with a learned component: place a component
     with its reference point commanded at a robot point and turn, scan it, find it with the matcher (the
     footprint as the hole), map the result back into the robot frame at the placing count, and report the
     placement error. The daemon refuses assembly while ``report.acceptable(limit_mm)`` is false.
+
+Refining the grasp with target practice (:func:`refine_grasp`)
+    Each shot is one more pick with a known tool pose and a measured result, i.e. one more grasp sample, as
+    good as a learning sample: :func:`refine_grasp` folds them into the running mean (a shot whose sample
+    lies FOLD_OUTLIER_MM or more from the grasp is a mismatch and left out). The shots that were folded in
+    no longer test the grasp, so the daemon verifies the refined grasp with a new round of target practice.
 
 ``next_scan`` is an async callable returning the next item Scan from acquisition; ``latest_sample`` returns
 the encoder's newest EncoderSample (e.g. ``lambda: encoder.latest``); counts are only taken from fresh
@@ -47,7 +56,18 @@ import structlog
 
 from appliance.calibration.fit import Calibration, CalibrationError, fit
 from appliance.errors import ApplianceError
-from appliance.frames import ComponentGrasp, Frames, FramesError, ToolPose, learn_grasp, place_pose, wrap_deg
+from appliance.frames import (
+    ComponentGrasp,
+    Frames,
+    FramesError,
+    GraspSample,
+    ToolPose,
+    average_grasp,
+    fold_samples,
+    grasp_sample,
+    place_pose,
+    wrap_deg,
+)
 from appliance.imaging.repair import DEFAULT_SYSTEM_PITCH_MM, repair_scan
 from appliance.matching.api import angle_error_deg, match
 from appliance.scanfile import Scan
@@ -84,6 +104,9 @@ POLL_S = 0.005  # s between encoder polls while the belt travels
 ENCODER_FRESH_S = 0.1  # a sample older than this does not say where the belt is now
 ENCODER_WAIT_S = 2.0  # s to wait for a fresh sample before giving up
 MAX_PICK_ATTEMPTS = 3  # per target (NO_VACUUM / DROPPED retried from the dispenser)
+LEARN_SPACING_MM = 80.0  # learning samples this far apart along the belt: one item scan each (as practice)
+MAX_GRASP_SAMPLES = 20
+FOLD_OUTLIER_MM = 8.0  # a practice sample this far from the grasp (> 5 sigma of 1.5 mm) is a mismatch
 
 
 class ProcedureError(ApplianceError):
@@ -313,27 +336,80 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan
                                 latest_sample: LatestSample,
                                 rearm_scanner: Callable[[], Awaitable[None]] | None = None,
                                 symmetry: int | None = None, pitch_mm: float = DEFAULT_SYSTEM_PITCH_MM,
+                                samples: int = 1, spacing_mm: float = LEARN_SPACING_MM,
                                 reverse_speed_mm_s: float = REVERSE_SPEED_MM_S,
                                 scan_speed_mm_s: float = SCAN_SPEED_MM_S,
                                 ) -> tuple[Scan, LearnedComponent, ComponentGrasp]:
-    """Component learning with the robot: place one component from the dispenser at a known tool pose
-    (belt stopped), scan it, learn it and the grasp. Returns (component scan, component, grasp)."""
+    """Component learning with the robot: place `samples` components from the dispenser at known tool poses
+    (belt stopped; see module doc), scan them, learn the component from the first and the grasp from all.
+    Returns (component scan, component, grasp)."""
+    if not 1 <= samples <= MAX_GRASP_SAMPLES:
+        raise ProcedureError(f"component learning: samples must be 1..{MAX_GRASP_SAMPLES}, got {samples}")
+    if samples > 1 and not spacing_mm >= 2 * TARGET_RADIUS_MM:
+        raise ProcedureError(f"component learning: spacing_mm must be at least {2 * TARGET_RADIUS_MM:g} "
+                             f"(two component radii), got {spacing_mm}")
     await conveyor.stop()
     await wait_standstill(latest_sample)
-    x, y = tool_xy_robot
-    count = await _pick_and_place(robot, x, y, tool_theta_deg, await _count(latest_sample),
-                                  "component learning")
-    x_belt, _ = frames.robot_to_belt(x, y, count)
-    scans = await carry_back_and_scan(conveyor, next_scan, latest_sample,
-                                      x_belt_range_mm=(x_belt - TARGET_RADIUS_MM, x_belt + TARGET_RADIUS_MM),
+    u0, v0 = frames.robot_to_conveyor(*tool_xy_robot)
+    releases: list[tuple[ToolPose, float, float]] = []  # tool at release, belt point under the tool
+    for k in range(samples):
+        x, y = tool_xy_robot if k == 0 else frames.conveyor_to_robot(u0 - k * spacing_mm, v0)
+        what = "component learning" + (f" (sample {k + 1} of {samples})" if samples > 1 else "")
+        count = await _pick_and_place(robot, float(x), float(y), tool_theta_deg, await _count(latest_sample),
+                                      what)
+        x_belt, y_s = frames.robot_to_belt(x, y, count)
+        releases.append((ToolPose(float(x), float(y), tool_theta_deg, count), float(x_belt), float(y_s)))
+    xs = [r[1] for r in releases]
+    window = (min(xs) - TARGET_RADIUS_MM, max(xs) + TARGET_RADIUS_MM)
+    scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
                                       ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
                                       reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
-    scan = _nearest_scan(scans, x_belt, "component learning")
+    tool0, x_belt0, y_s0 = releases[0]
+    scan = _nearest_scan(scans, x_belt0, "component learning")
     comp = learn_component(repair_scan(scan, system_pitch_mm=pitch_mm).range_mm, pitch_mm, symmetry=symmetry,
                            what="component learning scan")
-    grasp = learn_grasp(frames, ToolPose(x, y, tool_theta_deg, count), comp.ref_xy_mm,
-                        float(scan.meta["belt_x0_mm"]))
+    x0 = float(scan.meta["belt_x0_mm"])
+    miss_mm = math.hypot(x0 + comp.ref_xy_mm[0] - x_belt0, comp.ref_xy_mm[1] - y_s0)
+    if miss_mm > MATCH_RADIUS_MM:
+        raise ProcedureError(f"component learning: the component scanned is {miss_mm:.0f} mm from where the "
+                             f"tool released it (more than {MATCH_RADIUS_MM:g} mm): not the one placed")
+    ref0 = frames.scan_to_robot(comp.ref_xy_mm[0], comp.ref_xy_mm[1], x0, tool0.count)
+    taken = [grasp_sample(frames, tool0, ref0)]
+    model = comp.model() if samples > 1 else None
+    for k, (tool, x_belt, y_s) in enumerate(releases[1:], 2):
+        what = f"component learning sample {k}"
+        ref_r, turn = _find_placed(scans, model, pitch_mm, frames, x_belt, y_s, tool.count, 0.0, what)
+        taken.append(grasp_sample(frames, tool, ref_r, turn))
+    grasp = average_grasp(taken, symmetry=comp.symmetry)
+    log.info("component.grasp_learned", ref_tool_mm=[round(v, 3) for v in grasp.ref_tool_mm],
+             tool_yaw_deg=round(grasp.tool_yaw_deg, 3), **grasp.spread_summary(),
+             sample_ref_tool_mm=[[round(v, 2) for v in t.ref_tool_mm] for t in taken],
+             sample_yaw_deg=[round(t.tool_yaw_deg, 2) for t in taken])
     return scan, comp, grasp
+
+
+def _find_placed(scans: Sequence[Scan], model: Any, pitch_mm: float, frames: Frames, x_belt_mm: float,
+                 y_s_mm: float, count: int, theta0_deg: float,
+                 what: str) -> tuple[tuple[float, float], float]:
+    """A placed component found with the matcher near belt point (x_belt_mm, y_s_mm): its reference point
+    in the robot frame at `count` and its turn (scan frame) relative to the component scan."""
+    scan = _nearest_scan(scans, x_belt_mm, what)
+    system = repair_scan(scan, system_pitch_mm=pitch_mm).range_mm
+    x0 = float(scan.meta["belt_x0_mm"])
+    hole = _footprint_near(system, pitch_mm, x_belt_mm - x0, y_s_mm, what)
+    try:
+        found = match(model, hole, theta0_deg=theta0_deg, hole_pitch_mm=pitch_mm)
+    except ApplianceError as exc:
+        raise ProcedureError(f"{what}: the component was not found: {exc}") from exc
+    mx, my = frames.belt_to_robot(x0 + found.x_mm, found.y_mm, count)
+    turn = 0.0 if model.symmetry == 0 else _near_turn(found.theta_deg, theta0_deg, model.symmetry)
+    return (float(mx), float(my)), turn
+
+
+def _near_turn(theta_deg: float, near_deg: float, symmetry: int) -> float:
+    """theta_deg's representative (modulo the symmetry period) nearest near_deg."""
+    period = 360.0 / symmetry
+    return near_deg + ((theta_deg - near_deg + 0.5 * period) % period - 0.5 * period)
 
 
 def _nearest_scan(scans: Sequence[Scan], x_belt_mm: float, what: str) -> Scan:
@@ -357,6 +433,7 @@ class PracticeShot:
     error_mm: float
     error_deg: float  # NaN for a circular component
     residual_frac: float  # matcher's mismatch of the found component
+    tool: ToolPose | None = None  # the PlaceTrack pose that released it (for refine_grasp)
 
 
 @dataclass(frozen=True)
@@ -413,13 +490,13 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
     model = component_model.model()
     await conveyor.stop()
     await wait_standstill(latest_sample)
-    placed: list[tuple[float, float, float, int, float]] = []  # x_r, y_r, theta, count, X
+    placed: list[tuple[float, float, float, int, float, ToolPose]] = []  # x_r, y_r, theta, count, X, tool
     for k, (x_r, y_r, theta) in enumerate(shots, 1):
         count = await _count(latest_sample)
         x_belt, y_s = frames.robot_to_belt(x_r, y_r, count)
         tool = place_pose(frames, grasp, (x_belt, y_s), 0.0, theta, count)
         await _pick_and_place(robot, tool.x_mm, tool.y_mm, tool.theta_deg, count, f"target practice shot {k}")
-        placed.append((x_r, y_r, theta, count, x_belt))
+        placed.append((x_r, y_r, theta, count, x_belt, tool))
     xs = [p[4] for p in placed]
     scans = await carry_back_and_scan(conveyor, next_scan, latest_sample,
                                       x_belt_range_mm=(min(xs) - TARGET_RADIUS_MM,
@@ -427,7 +504,7 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
                                       ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
                                       reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
     results = []
-    for k, (x_r, y_r, theta, count, x_belt) in enumerate(placed, 1):
+    for k, (x_r, y_r, theta, count, x_belt, tool) in enumerate(placed, 1):
         what = f"target practice shot {k}"
         scan = _nearest_scan(scans, x_belt, what)
         system = repair_scan(scan, system_pitch_mm=pitch).range_mm
@@ -441,7 +518,7 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
         err_deg = math.nan if model.symmetry == 0 else angle_error_deg(found.theta_deg, theta, model.symmetry)
         results.append(PracticeShot((x_r, y_r), theta, (float(mx), float(my)), wrap_deg(found.theta_deg),
                                     count, math.hypot(mx - x_r, my - y_r), err_deg,
-                                    float(found.residual_frac)))
+                                    float(found.residual_frac), tool))
     report = TargetPracticeReport(tuple(results), int(model.symmetry))
     log.info("target_practice.report", **report.summary())
     return report
@@ -467,3 +544,42 @@ def _footprint_near(system: np.ndarray, pitch_mm: float, x_mm: float, y_mm: floa
     if best == 0 or best_d > MATCH_RADIUS_MM:
         raise ProcedureError(f"{what}: nothing found within {MATCH_RADIUS_MM:g} mm of the commanded point")
     return labels == best
+
+
+# ---- refining the grasp ---------------------------------------------------------------------------------
+
+def practice_samples(frames: Frames, grasp: ComponentGrasp,
+                     report: TargetPracticeReport) -> tuple[list[GraspSample], list[int]]:
+    """The grasp samples of a target practice's shots (see module doc) and the numbers (1, 2, ...) of the
+    shots left out: no tool pose recorded, or a sample FOLD_OUTLIER_MM or more from the grasp."""
+    out: list[GraspSample] = []
+    left_out: list[int] = []
+    for k, shot in enumerate(report.shots, 1):
+        if shot.tool is None:
+            left_out.append(k)
+            continue
+        if report.symmetry == 0:
+            turn = shot.commanded_theta_deg  # a disc's turn is not measured; its yaw carries no information
+        else:
+            turn = _near_turn(shot.measured_theta_deg, shot.commanded_theta_deg, report.symmetry)
+        sample = grasp_sample(frames, shot.tool, shot.measured_xy_robot, turn, "practice")
+        if math.dist(sample.ref_tool_mm, grasp.ref_tool_mm) >= FOLD_OUTLIER_MM:
+            left_out.append(k)
+            continue
+        out.append(sample)
+    return out, left_out
+
+
+def refine_grasp(frames: Frames, grasp: ComponentGrasp,
+                 report: TargetPracticeReport) -> tuple[ComponentGrasp, dict[str, Any]]:
+    """The grasp with the practice shots folded into its running mean, and what changed (for the log)."""
+    more, left_out = practice_samples(frames, grasp, report)
+    refined = fold_samples(grasp, more) if more else grasp
+    moved = np.array(refined.ref_tool_mm) - np.array(grasp.ref_tool_mm)
+    info = {"folded": len(more), "left_out_shots": left_out, "samples": refined.n_samples,
+            "ref_tool_mm_before": [round(v, 3) for v in grasp.ref_tool_mm],
+            "ref_tool_mm_after": [round(v, 3) for v in refined.ref_tool_mm],
+            "moved_mm": round(float(np.hypot(*moved)), 3),
+            "yaw_moved_deg": round(wrap_deg(refined.tool_yaw_deg - grasp.tool_yaw_deg), 3),
+            **{f"after_{k}": v for k, v in refined.spread_summary().items() if k != "samples"}}
+    return refined, info

@@ -155,6 +155,7 @@ class DispenserSection:
     x_robot_mm: float = key(150.0, ge=-5000, le=5000)
     y_robot_mm: float = key(-420.0, ge=-5000, le=5000)
     theta_robot_deg: float = key(0.0, ge=-180, le=180)
+    grasp_samples: int = key(3, ge=1, le=20, doc="components placed and scanned to learn the grasp")
 
 
 @dataclass(frozen=True, kw_only=True)

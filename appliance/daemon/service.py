@@ -6,8 +6,10 @@ supervised device tasks (acquisition, motion, panel) and the scan router (planni
 READY=1 once acquisition and motion are alive. Then the *cell procedure* (a one-shot supervised task):
 
 1. calibration: load it from the state directory; when there is none, run the calibration and target
-   practice (appliance.calibration) and store both. Target practice over the product's
-   max_target_practice_error_mm refuses assembly (ASSEMBLY_REFUSED on the LEDs) until recalibrated;
+   practice (appliance.calibration) and store both. Target practice's shots are folded into the learned
+   grasp (procedure.refine_grasp) and a second round verifies the refined grasp; that round over the
+   product's max_target_practice_error_mm refuses assembly (ASSEMBLY_REFUSED on the LEDs) until
+   recalibrated;
 2. template: load the active product's template (and the learned grasp) from the state directory; without
    one the cell waits, IDLE, for the operator to teach it with the panel (teachflow.TeachFlow);
 3. assembly: every item scan goes through pipeline.Assembler to the motion queue.
@@ -302,23 +304,46 @@ class Service:
         centre_v = -self.cell.camera.y_col0_mm
         return [(*self.frames.conveyor_to_robot(u, centre_v + dv), th) for u, dv, th in PRACTICE_SHOTS]
 
+    async def _practice_round(self, procedure: Any, link: Any, conveyor: Any) -> Any:
+        assert self.template is not None and self.grasp is not None
+        try:
+            return await procedure.target_practice(
+                link, conveyor, self._procedure_scan, self.calibrations.load(), self.template.component,
+                self.grasp, latest_sample=self.latest_sample, shots=self.practice_shots(),
+                rearm_scanner=self.acquisition.rearm)
+        except ApplianceError as exc:
+            raise SafeStopRequest(f"target practice failed: {exc}", kind="target_practice") from exc
+
     async def _run_practice(self) -> None:
+        """Target practice; its shots (more picks with known poses and measured results) are folded into
+        the grasp's running mean, and a second round with new picks verifies the refined grasp: that second
+        round is the report assembly is judged by (the folded shots no longer test the grasp)."""
         from appliance.calibration import procedure
 
         assert self.template is not None and self.grasp is not None
         link, conveyor = self._robot_and_conveyor("target practice")
         self.assembling.clear()
         self.show(Indication.TARGET_PRACTICE, "target practice: robot -> scanner -> robot")
+        refined_info: dict[str, Any] | None = None
+        first: Any = None
         try:
-            report = await procedure.target_practice(
-                link, conveyor, self._procedure_scan, self.calibrations.load(), self.template.component,
-                self.grasp, latest_sample=self.latest_sample, shots=self.practice_shots(),
-                rearm_scanner=self.acquisition.rearm)
-        except ApplianceError as exc:
-            raise SafeStopRequest(f"target practice failed: {exc}", kind="target_practice") from exc
+            report = await self._practice_round(procedure, link, conveyor)
+            refined, info = procedure.refine_grasp(self.frames, self.grasp, report)
+            if info["folded"]:
+                first, refined_info = report, info
+                self.grasp = refined
+                self.save_grasp(refined)
+                self.motion.replace_frames()
+                log.info("daemon.grasp_refined", first_practice=report.summary(), **info)
+                self.show(Indication.TARGET_PRACTICE, "target practice: verifying the refined grasp")
+                report = await self._practice_round(procedure, link, conveyor)
         finally:
             await self.belt_forward()
-        self.practice = {**report.summary(), "product": self.product.label, "t_unix_s": time.time()}
+        self.practice = {**report.summary(), "product": self.product.label, "t_unix_s": time.time(),
+                         "grasp": self.grasp.spread_summary()}
+        if first is not None:
+            self.practice["before_refinement"] = first.summary()
+            self.practice["refinement"] = refined_info
         data = json.dumps(self.practice, indent=1).encode() + b"\n"
         atomic_write(self.practice_path(), lambda fh: fh.write(data))
 

@@ -5,10 +5,11 @@ appliance.teachflow.TeachFlow is the state machine; this module gives it its inp
 
 - events: the panel task's event queue (it outlives panel restarts);
 - next_scan: the service's scan router (a waiting procedure gets the next item scan);
-- learn_component: appliance.calibration.procedure.learn_component_grasp: the robot puts one component
-  from the dispenser on the stopped belt at a known tool pose, the belt carries it back upstream and scans
-  it on forward travel (the acquisition is re-armed in between); the grasp it learns is stored beside the
-  template once the flow has saved it, and target practice runs before assembly resumes.
+- learn_component: appliance.calibration.procedure.learn_component_grasp: the robot puts cell [dispenser]
+  grasp_samples components from the dispenser on the stopped belt at known tool poses, the belt carries them
+  back upstream and scans them on forward travel (the acquisition is re-armed in between); the first is the
+  component scan, the grasp is the mean over all of them. It is stored beside the template once the flow
+  has saved it, and target practice (which refines it further) runs before assembly resumes.
 """
 
 from __future__ import annotations
@@ -45,8 +46,9 @@ async def _events(queue: asyncio.Queue[PanelEvent]) -> AsyncIterator[PanelEvent]
 
 
 class ComponentLearner:
-    """learn_component() for the TeachFlow: appliance.calibration.procedure.learn_component_grasp at a tool
-    pose over the belt centre, LEARN_U_MM downstream of the laser; keeps the grasp for the template."""
+    """learn_component() for the TeachFlow: appliance.calibration.procedure.learn_component_grasp from a tool
+    pose over the belt centre, LEARN_U_MM downstream of the laser (further samples nearer the laser); keeps
+    the grasp for the template."""
 
     def __init__(self, service: Service) -> None:
         self.service = service
@@ -64,11 +66,13 @@ class ComponentLearner:
             scan, _, grasp = await procedure.learn_component_grasp(
                 link, conveyor, s._procedure_scan, s.frames, tool_xy_robot=(x_r, y_r),
                 tool_theta_deg=yaw, latest_sample=s.latest_sample, rearm_scanner=s.acquisition.rearm,
-                symmetry=symmetry)
+                symmetry=symmetry, samples=s.cell.dispenser.grasp_samples)
         finally:
             await s.belt_forward()
         self.grasp = grasp
-        log.info("teach.component_learned", grasp=grasp.to_json(), belt_x0_mm=float(scan.meta["belt_x0_mm"]))
+        log.info("teach.component_learned", ref_tool_mm=list(grasp.ref_tool_mm),
+                 tool_yaw_deg=grasp.tool_yaw_deg, **grasp.spread_summary(),
+                 belt_x0_mm=float(scan.meta["belt_x0_mm"]))
         return scan, RobotPose(float(x_r), float(y_r), 0.0, yaw)
 
 

@@ -14,6 +14,7 @@ from appliance.calibration.procedure import (
     PracticeShot,
     ProcedureError,
     TargetPracticeReport,
+    clear_of_shots,
     learn_component_grasp,
     practice_samples,
     refine_grasp,
@@ -213,6 +214,13 @@ async def test_learning_from_three_picks_and_refining_with_practice_on_the_sim()
                                        latest_sample=cell.latest_sample, shots=SHOTS,
                                        rearm_scanner=cell.rearm, **FAST)
         shot_items = list(cell.sim.placed[-len(SHOTS):])
+        # A second round with the refined grasp, the first round's parts left on the belt (as in the daemon).
+        refined, _ = refine_grasp(cal.frames, grasp, report)
+        await clear_of_shots(cell.conveyor, cell.latest_sample, cal.frames, report, speed_mm_s=800.0)
+        report2 = await target_practice(cell.link, cell.conveyor, cell.next_scan, cal, comp, refined,
+                                        latest_sample=cell.latest_sample, shots=SHOTS,
+                                        rearm_scanner=cell.rearm, **FAST)
+        items2 = list(cell.sim.placed[-len(SHOTS):])
     assert comp.symmetry == 2 and grasp.n_samples == n_learn
     # The learning tools: the first at the given pose, the others LEARN_SPACING_MM apart towards the laser,
     # all released while the belt stood at count_learn.
@@ -240,6 +248,9 @@ async def test_learning_from_three_picks_and_refining_with_practice_on_the_sim()
     print(f"refined {refined.ref_tool_mm}, truth mean of all {true_all.ref_tool_mm}; {info}")
     assert math.dist(refined.ref_tool_mm, true_all.ref_tool_mm) < 0.6
     assert abs(wrap_deg(refined.tool_yaw_deg - true_all.tool_yaw_deg)) < 3.0
+    # The second round measured its own parts, not the first round's: what it reports is the truth.
+    for shot, item in zip(report2.shots, items2, strict=True):
+        assert math.dist(shot.measured_xy_robot, _true_ref_robot(cell, item, shot.count)) < 0.8
 
 
 @pytest.mark.asyncio

@@ -107,6 +107,7 @@ MAX_PICK_ATTEMPTS = 3  # per target (NO_VACUUM / DROPPED retried from the dispen
 LEARN_SPACING_MM = 80.0  # learning samples this far apart along the belt: one item scan each (as practice)
 MAX_GRASP_SAMPLES = 20
 FOLD_OUTLIER_MM = 8.0  # a practice sample this far from the grasp (> 5 sigma of 1.5 mm) is a mismatch
+CLEAR_GAP_MM = 20.0  # bare belt between one practice round's components and the carry-back of the next
 
 
 class ProcedureError(ApplianceError):
@@ -547,6 +548,24 @@ def _footprint_near(system: np.ndarray, pitch_mm: float, x_mm: float, y_mm: floa
 
 
 # ---- refining the grasp ---------------------------------------------------------------------------------
+
+async def clear_of_shots(conveyor: ConveyorDrive, latest_sample: LatestSample, frames: Frames,
+                         report: TargetPracticeReport, *, speed_mm_s: float = SCAN_SPEED_MM_S) -> int:
+    """Run the belt forward until another round of the same shots, carried back and scanned, stays clear of
+    this round's components (they are left on the belt): they must stay downstream of the laser even while
+    the next round's carry-back runs the belt back. Returns the count at standstill."""
+    if not report.shots:
+        return await _count(latest_sample)
+    x_old = max(float(frames.robot_to_belt(*s.commanded_xy_robot, s.count)[0]) for s in report.shots)
+    u_max = max(float(frames.robot_to_conveyor(*s.commanded_xy_robot)[0]) for s in report.shots)
+    p_mm = x_old + u_max + 2 * TARGET_RADIUS_MM + UPSTREAM_CLEARANCE_MM + CLEAR_GAP_MM
+    target = math.ceil(p_mm * frames.ticks_per_mm)
+    now = await _count(latest_sample)
+    if now >= target:
+        return now
+    return await travel_to(conveyor, latest_sample, target, speed_mm_s, frames.ticks_per_mm,
+                           "clearing the practice shots")
+
 
 def practice_samples(frames: Frames, grasp: ComponentGrasp,
                      report: TargetPracticeReport) -> tuple[list[GraspSample], list[int]]:

@@ -74,7 +74,7 @@ class AcquisitionStats:
     extra: dict[str, float] = field(default_factory=dict)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _resample_rows(prof, pos, h_prev, p_prev, started, hw, pitch, max_bracket_mm, near_mm, out):
     """Rows beyond the high-water mark ``hw`` from consecutive profiles (see module doc).
 

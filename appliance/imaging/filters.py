@@ -65,7 +65,7 @@ class FilterParams:
 
 # -- small sorting helpers ----------------------------------------------------------------------------------
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _sort3(a, b, c):
     lo = min(a, b)
     hi = max(a, b)
@@ -73,12 +73,12 @@ def _sort3(a, b, c):
     return min(lo, c), mid, max(hi, c)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _med3(a, b, c):
     return max(min(a, b), min(max(a, b), c))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _median_of_valid(src, i, j, r, buf):
     """Median of the non-NaN values in the (2r+1)^2 window at (i, j), clipped to the image; (median, n)."""
     nr, nc = src.shape
@@ -101,7 +101,7 @@ def _median_of_valid(src, i, j, r, buf):
     return np.float32(0.5) * (buf[n // 2 - 1] + buf[n // 2]), n
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _cx(buf, a, b):
     x = buf[a]
     y = buf[b]
@@ -109,7 +109,7 @@ def _cx(buf, a, b):
     buf[b] = max(x, y)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _median9_partial(src, i, j, buf):
     """NaN-ignoring 3x3 median where some of the window is missing or outside the image; (median, n valid).
 
@@ -141,7 +141,7 @@ def _median9_partial(src, i, j, buf):
     return np.float32(0.5) * (buf[3] + buf[4]), n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _median3_pass(src, dst, spike_mm, min_neighbours, despike):
     """One 3x3 pass. despike=False: dst = NaN-ignoring median at valid pixels (NaN stays NaN).
     despike=True: dst = src, except NaN where |src - median| > spike_mm or fewer than min_neighbours of the 8
@@ -183,7 +183,7 @@ def _median3_pass(src, dst, spike_mm, min_neighbours, despike):
                 dst[i, j] = m
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _median_pass(src, dst, r):
     """NaN-ignoring (2r+1)^2 median at valid pixels (general size; slower than _median3_pass)."""
     nr, nc = src.shape
@@ -196,7 +196,7 @@ def _median_pass(src, dst, r):
                 dst[i, j] = _median_of_valid(src, i, j, r, buf)[0]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _remove_islands(img, max_px):
     """Set valid 8-connected components of at most max_px pixels to NaN, in place. Returns pixels removed.
 
@@ -273,7 +273,7 @@ EDGE_SEARCH_ROWS = 12  # rows either side searched in the neighbouring columns f
 MAX_STRETCH = 2.0  # bound on the ratio of the two edges' obliquities (grazing edges are poorly located)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _crossing(col, m0, m1, level):
     """Fractional row where col rises through level between rows m0..m1 (nearest to their middle), or NaN.
 
@@ -293,7 +293,7 @@ def _crossing(col, m0, m1, level):
     return best
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _last_before_gap(col, m0, m1, level):
     """Row of a valid value above level followed by NaN, nearest to the middle of m0..m1, or NaN."""
     mid = 0.5 * (m0 + m1)
@@ -309,7 +309,7 @@ def _last_before_gap(col, m0, m1, level):
     return best
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _edge_cos(pos_lo, pos_hi, n_cols_apart, row_per_col):
     """cos of the angle between an edge's normal and x, from its row positions in two columns."""
     if pos_lo != pos_lo or pos_hi != pos_hi or n_cols_apart == 0:
@@ -318,7 +318,7 @@ def _edge_cos(pos_lo, pos_hi, n_cols_apart, row_per_col):
     return 1.0 / math.sqrt(1.0 + t * t)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fill_shadow_mirrored(img, orig, j, L, R, step_mm, max_front_rows, row_per_col):
     """Fill the shadow img[L+1:R, j] behind the top at row L with this column's own front edge, mirrored.
 
@@ -402,7 +402,7 @@ def _fill_shadow_mirrored(img, orig, j, L, R, step_mm, max_front_rows, row_per_c
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fill_gaps_x(img, orig, max_gap_rows, step_mm, max_front_rows, row_per_col):
     """Fill NaN runs along x (per column) of at most max_gap_rows bounded by data, in place (see module doc).
     Rows are scanned in memory order, so a column's earlier gaps are filled before a later shadow mirrors

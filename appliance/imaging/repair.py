@@ -38,7 +38,7 @@ class RepairParams:
             raise ImagingError(f"repair parameters: min_weight must be in (0, 1], got {self.min_weight}")
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _bilinear_nan(src, x_pitch, y_pitch, pitch, nx, ny, min_weight, dst):
     nr, nc = src.shape
     j0s = np.empty(ny, dtype=np.int64)

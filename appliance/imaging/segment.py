@@ -66,7 +66,7 @@ class SegmenterParams:
                 f"({self.margin_mm})")
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _classify_rows(rows, threshold_mm, min_run, min_valid):
     """Per row: class (blank/occupied/unknown) and the number of pixels above the threshold."""
     n, nc = rows.shape

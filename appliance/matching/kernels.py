@@ -24,7 +24,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def transformed_box(h, w, cref_i, cref_j, theta_rad, scale, t_i, t_j, margin_px):
     """Integer bounding box (i0, i1, j0, j1 inclusive) of a component array [h, w] under a pose."""
     c = math.cos(theta_rad) * scale
@@ -45,7 +45,7 @@ def transformed_box(h, w, cref_i, cref_j, theta_rad, scale, t_i, t_j, margin_px)
     return (math.floor(lo_i), math.ceil(hi_i), math.floor(lo_j), math.ceil(hi_j))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def mismatch_count(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_area):
     """Exact |hole xor transformed component| in pixels (nearest neighbour inverse mapping)."""
     h, w = comp.shape
@@ -69,7 +69,7 @@ def mismatch_count(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_
     return hole_area + n_comp - 2 * n_both
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def render_nearest(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i, origin_j, out):
     """Rasterise the transformed component into out (bool); out[a, b] is pixel (origin + (a, b))."""
     h, w = comp.shape
@@ -115,7 +115,7 @@ def pad_field(comp: np.ndarray, smooth: bool = True) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _interval(q0, dq, lo, hi, n):
     """Indices k in [0, n) with lo <= q0 + k * dq < hi, as (k_first, k_last + 1)."""
     if abs(dq) < 1e-12:
@@ -131,7 +131,7 @@ def _interval(q0, dq, lo, hi, n):
     return k0, max(k0, k1)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _row_span(q0i, q0j, si, ci, hp, wp, n):
     # Samples inside [0.5, size - 1.5) of the padded field: the field is zero outside (1, size - 2), and
     # the half-pixel slack keeps floor() and floor() + 1 inside the array despite rounding.
@@ -142,7 +142,7 @@ def _row_span(q0i, q0j, si, ci, hp, wp, n):
     return k0, max(k0, k1)
 
 
-@numba.njit(cache=True, fastmath=_FAST)
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def _bilinear_unchecked(field, qi, qj):
     fi = math.floor(qi)
     fj = math.floor(qj)
@@ -155,7 +155,7 @@ def _bilinear_unchecked(field, qi, qj):
     return top + ai * (bot - top)
 
 
-@numba.njit(cache=True, fastmath=_FAST)
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def render_bilinear(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i, origin_j, out):
     """Render the transformed padded field into out (bilinear); returns the sum of squares.
 
@@ -181,7 +181,7 @@ def render_bilinear(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i,
     return s2
 
 
-@numba.njit(cache=True, fastmath=_FAST)
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, radius, cross,
                      out):
     """Soft cost sum (H - T)^2 for the pose and every integer shift (di, dj) in [-radius, radius]^2.
@@ -240,7 +240,7 @@ def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, ho
     return s2
 
 
-@numba.njit(cache=True, fastmath=_FAST)
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum):
     """Soft cost sum (H - T)^2 at one pose (padded field, no template buffer)."""
     hp, wp = field.shape
@@ -277,7 +277,7 @@ def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_s
     return hole_sq_sum + s2 - 2.0 * dot
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def block_mean(src, k, off_i, off_j, out):
     """Downsample by k: out[a, b] = mean of src[off + k*a : off + k*a + k, ...] (outside src counts 0)."""
     nh, nw = src.shape

@@ -26,7 +26,7 @@ MIN_GAIN = 1e-9
 PAD_PX = 2   # zero border of the source image: a clamped bilinear read there is 0 at all four corners
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def inverse_map_px(p, c_t, c_n, pitch_mm, d_mm):
     """(a00, a01, a10, a11, b0, b1): new-level pixel (i, j) -> taught-level pixel coordinates."""
     th = math.radians(p[0])
@@ -53,7 +53,7 @@ def inverse_map_px(p, c_t, c_n, pitch_mm, d_mm):
 
 
 # fastmath: lets LLVM reorder the row sums (vectorise); the inputs are finite by construction.
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def soft_mismatch(src, dst, spans, p, c_t, c_n, pitch_mm, d_mm):
     """Sum over the dst pixels in ``spans`` of |warped src - dst| (float64).
 
@@ -98,7 +98,7 @@ def soft_mismatch(src, dst, spans, p, c_t, c_n, pitch_mm, d_mm):
     return total
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def score_many(src, dst, spans, params, c_t, c_n, pitch_mm, d_mm):
     """soft_mismatch for each row of params [n, 6]."""
     out = np.empty(params.shape[0])
@@ -107,7 +107,7 @@ def score_many(src, dst, spans, params, c_t, c_n, pitch_mm, d_mm):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def pattern_search(src, dst, spans, c_t, c_n, pitch_mm, d_mm, inv_area, p0, steps0, final_steps,
                    budget, accelerate=False):
     """Compass search: each parameter up then down by its step, first improvement taken; a round without one

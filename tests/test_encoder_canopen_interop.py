@@ -18,10 +18,10 @@ import uuid
 import canopen
 import pytest
 from canopen import objectdictionary as od
+from encoder_helpers import collect
 
 from firmware_io.encoder import cia406
 from firmware_io.encoder.driver import CanEncoder, NodeResetFault
-from firmware_io.errors import EncoderFault
 
 NODE_ID = 9
 TICKS_PER_MM = 40.0
@@ -155,19 +155,6 @@ async def run_firmware(peer: LocalNodeEncoder) -> None:
     while True:
         peer.update_position()
         await asyncio.sleep(POSITION_UPDATE_S)
-
-
-async def collect(stream, duration_s: float) -> tuple[list, list]:
-    samples, faults = [], []
-    deadline = time.monotonic() + duration_s
-    while (remaining := deadline - time.monotonic()) > 0:
-        try:
-            samples.append(await asyncio.wait_for(stream.__anext__(), remaining))
-        except TimeoutError:
-            break
-        except EncoderFault as fault:
-            faults.append(fault)
-    return samples, faults
 
 
 def mismatches(peer: LocalNodeEncoder, samples: list, offset_ticks: int) -> list:

@@ -9,6 +9,7 @@ import uuid
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
+from encoder_helpers import collect
 
 from firmware_io.encoder import cia406
 from firmware_io.encoder.base import EncoderSample
@@ -20,7 +21,7 @@ from firmware_io.encoder.driver import (
     SdoAbortError,
     StaleEncoderFault,
 )
-from firmware_io.errors import DeviceInitError, DeviceTimeoutError, EncoderFault
+from firmware_io.errors import DeviceInitError, DeviceTimeoutError
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.encoder_node import SimEncoderNode
 
@@ -75,21 +76,6 @@ async def make_pair(*, speed_mm_s: float = 100.0, encoder_cls: type[CanEncoder] 
 async def close(node: SimEncoderNode, enc: CanEncoder) -> None:
     await enc.stop()
     await node.stop()
-
-
-async def collect(stream, duration_s: float) -> tuple[list[EncoderSample], list[EncoderFault]]:
-    """Samples and faults (in stream order) for duration_s; the stream is re-entered after each fault."""
-    samples: list[EncoderSample] = []
-    faults: list[EncoderFault] = []
-    deadline = time.monotonic() + duration_s
-    while (remaining := deadline - time.monotonic()) > 0:
-        try:
-            samples.append(await asyncio.wait_for(stream.__anext__(), remaining))
-        except TimeoutError:
-            break
-        except EncoderFault as fault:
-            faults.append(fault)
-    return samples, faults
 
 
 def offsets_to_truth(node: SimEncoderNode, samples: list[EncoderSample]) -> set[int]:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import sys
@@ -62,7 +63,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "demo", help="the daemon on the simulated cell: calibrate, teach product A by panel, assemble, score",
         description=__doc__.split("\n\n")[1] if __doc__ else None)
     p.add_argument("--products", type=int, default=DEFAULT_PRODUCTS, help="products to assemble (default 5)")
-    p.add_argument("--seed", type=int, default=1, help="seed of the simulated cell's natural variation")
+    p.add_argument("--seed", type=int, default=1, help="seed of the simulated plant (replaces [sim] seed)")
     p.add_argument("--state-dir", type=Path, default=None,
                    help="state directory (default: a fresh temporary one; a second run on the same "
                         "directory resumes without calibrating or teaching)")
@@ -91,7 +92,9 @@ class Scored:
 class Demo:
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
-        self.cell = load_cell_profile(PROFILES_DIR / CELL_PROFILE)
+        cell = load_cell_profile(PROFILES_DIR / CELL_PROFILE)
+        # --seed drives the whole simulated plant (dispenser, belt, camera noise, feeder), not only teaching.
+        self.cell = dataclasses.replace(cell, sim=dataclasses.replace(cell.sim, seed=args.seed))
         self.product = load_product_profile(PROFILES_DIR / f"product_{DEMO_PRODUCT}.toml")
         self.state_dir = args.state_dir or Path(tempfile.mkdtemp(prefix="appliance-demo-"))
         self.rng = np.random.default_rng([args.seed, 77])

@@ -259,6 +259,15 @@ def _finish(
     return Item(kind, pitch_mm, h, m, origin, symmetry, artificial, opaque_mm=o, edge_mm=e, params=params)
 
 
+def _artificial_slab(kind: str, pitch_mm: float, edge: np.ndarray, thickness_mm: float, *, symmetry: int,
+                     params: dict[str, Any]) -> Item:
+    """A rigid control item: flat top of thickness_mm over the outline given by edge (> 0 inside), MATTE."""
+    height = np.full(edge.shape, thickness_mm, np.float32)
+    mat = np.full(edge.shape, Material.MATTE, np.uint8)
+    params = {**params, "thickness_mm": thickness_mm}
+    return _finish(kind, pitch_mm, edge, height, mat, symmetry=symmetry, artificial=True, params=params)
+
+
 def _check_pitch(pitch_mm: float) -> float:
     if not (math.isfinite(pitch_mm) and MIN_PITCH_MM <= pitch_mm <= MAX_PITCH_MM):
         raise ItemError(f"item pitch_mm must be in [{MIN_PITCH_MM}, {MAX_PITCH_MM}], got {pitch_mm!r}")
@@ -291,11 +300,8 @@ def bread_slice(
         r = 12.0
         u, v = S.grid(su / 2, sv / 2, p)
         sdf = S.rounded_rect_sdf(u, v, su / 2, sv / 2, r)
-        edge = -sdf
-        height = np.full(edge.shape, 12.0, np.float32)
-        mat = np.full(edge.shape, Material.MATTE, np.uint8)
-        params = {"size_u_mm": su, "size_v_mm": sv, "corner_mm": r, "thickness_mm": 12.0, "symmetry_ideal": 4}
-        return _finish("bread_slice", p, edge, height, mat, symmetry=1, artificial=True, params=params)
+        params = {"size_u_mm": su, "size_v_mm": sv, "corner_mm": r, "symmetry_ideal": 4}
+        return _artificial_slab("bread_slice", p, -sdf, 12.0, symmetry=1, params=params)
     scale = rng.uniform(0.96, 1.04)
     aspect = rng.uniform(-0.01, 0.01)
     su, sv = 100.0 * scale * (1 + aspect), 100.0 * scale * (1 - aspect)
@@ -344,10 +350,8 @@ def cucumber_slice(
         d = 35.0
         u, v = S.grid(d / 2, d / 2, p)
         edge = d / 2 - np.sqrt(u * u + v * v)
-        height = np.full(edge.shape, 5.0, np.float32)
-        mat = np.full(edge.shape, Material.MATTE, np.uint8)
-        params = {"diameter_mm": d, "major_mm": d, "minor_mm": d, "thickness_mm": 5.0}
-        return _finish("cucumber_slice", p, edge, height, mat, symmetry=0, artificial=True, params=params)
+        params = {"diameter_mm": d, "major_mm": d, "minor_mm": d}
+        return _artificial_slab("cucumber_slice", p, edge, 5.0, symmetry=0, params=params)
     d = rng.uniform(32.0, 38.0)
     e = rng.uniform(0.0, 0.03)
     a, b = d / 2 * (1 + e), d / 2 * (1 - e)
@@ -380,11 +384,8 @@ def sausage_slice(
     if artificial:
         a, b, t = 20.0, 12.5, 5.0
         u, v = S.grid(a, b, p)
-        edge = -S.ellipse_sdf(u, v, a, b)
-        height = np.full(edge.shape, t, np.float32)
-        mat = np.full(edge.shape, Material.MATTE, np.uint8)
-        params = {"major_mm": 2 * a, "minor_mm": 2 * b, "thickness_mm": t}
-        return _finish("sausage_slice", p, edge, height, mat, symmetry=2, artificial=True, params=params)
+        params = {"major_mm": 2 * a, "minor_mm": 2 * b}
+        return _artificial_slab("sausage_slice", p, -S.ellipse_sdf(u, v, a, b), t, symmetry=2, params=params)
     a = 20.0 * rng.uniform(0.94, 1.06)
     b = 12.5 * rng.uniform(0.94, 1.06)
     coeffs = S.fourier_outline(rng, rng.uniform(0.05, 0.2), 3, 6)
@@ -438,11 +439,7 @@ def chicken_diagonal(
     sdf = S.convex_polygon_sdf(u, v, verts) - r
     params: dict[str, Any] = {"length_mm": length, "width_mm": width, "slant_mm": slant, "corner_mm": r}
     if artificial:
-        edge = -sdf
-        height = np.full(edge.shape, 12.0, np.float32)
-        mat = np.full(edge.shape, Material.MATTE, np.uint8)
-        params["thickness_mm"] = 12.0
-        return _finish("chicken_diagonal", p, edge, height, mat, symmetry=1, artificial=True, params=params)
+        return _artificial_slab("chicken_diagonal", p, -sdf, 12.0, symmetry=1, params=params)
     coeffs = S.fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 6)
     d_edge = S.outline_offset(u, v, coeffs) - sdf
     inside = d_edge >= 0
@@ -472,11 +469,7 @@ def chicken_strip(
     sdf = S.rounded_rect_sdf(u, v, hl, hw, r)
     params: dict[str, Any] = {"length_mm": length, "width_mm": width, "corner_mm": r}
     if artificial:
-        edge = -sdf
-        height = np.full(edge.shape, 12.0, np.float32)
-        mat = np.full(edge.shape, Material.MATTE, np.uint8)
-        params["thickness_mm"] = 12.0
-        return _finish("chicken_strip", p, edge, height, mat, symmetry=2, artificial=True, params=params)
+        return _artificial_slab("chicken_strip", p, -sdf, 12.0, symmetry=2, params=params)
     coeffs = S.fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 6)
     d_edge = S.outline_offset(u, v, coeffs) - sdf
     inside = d_edge >= 0

@@ -63,6 +63,7 @@ from firmware_io.errors import (
     DeviceTimeoutError,
     FrameError,
 )
+from firmware_io.tasks import cancel_and_wait
 
 __all__ = [
     "CanEncoder", "EncoderFaultEvent", "FaultRecord", "HeartbeatFault", "NodeResetFault", "ReceivePathFault",
@@ -305,11 +306,7 @@ class CanEncoder:
         self._running = False
         current = asyncio.current_task()
         tasks = [t for t in self._tasks if t is not current]
-        for task in tasks:
-            task.cancel()
-        for task in tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        await cancel_and_wait(tasks, swallow_errors=True)
         await self._close_rx()
         for stream in list(self._subs):
             stream.close()

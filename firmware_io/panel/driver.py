@@ -25,6 +25,7 @@ from firmware_io.errors import DeviceInitError, DeviceOperationError, FrameError
 from firmware_io.panel import dio_frames as f
 from firmware_io.panel.dio_frames import Button, LedColour, NmtCommand, NmtState
 from firmware_io.panel.leds import Display, LedPattern, display_bits, display_next_edge_s
+from firmware_io.tasks import cancel_and_wait
 
 log = structlog.get_logger(__name__)
 
@@ -216,11 +217,7 @@ class PanelDriver:
 
     async def stop(self) -> None:
         """Stop the tasks and timers and switch the LEDs off (best effort); events already queued remain."""
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_and_wait(self._tasks)
         self._tasks = []
         for contact in self._contacts.values():
             for handle in (contact.confirm, contact.long_timer):

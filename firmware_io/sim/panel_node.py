@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import itertools
 import random
 import time
@@ -23,6 +22,7 @@ import structlog
 from firmware_io.errors import FrameError
 from firmware_io.panel import dio_frames as f
 from firmware_io.panel.dio_frames import Button, LedColour, NmtCommand, NmtState
+from firmware_io.tasks import cancel_and_wait
 
 log = structlog.get_logger(__name__)
 
@@ -79,11 +79,7 @@ class SimPanelNode:
                        asyncio.create_task(self._cyclic_loop(), name=f"simpanel{self.node_id}-tpdo")]
 
     async def stop(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_and_wait(self._tasks)
         self._tasks = []
         if self._notifier is not None:
             await asyncio.to_thread(self._notifier.stop)

@@ -41,7 +41,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -58,6 +57,7 @@ from appliance.scanfile import Scan
 from appliance.teaching.store import TemplateStore
 from appliance.teaching.teach import teach
 from appliance.teaching.template import Template
+from firmware_io import clock
 from firmware_io.errors import DeviceError
 from firmware_io.panel.dio_frames import Button
 from firmware_io.panel.driver import PanelEvent, PanelEventKind
@@ -263,8 +263,8 @@ class TeachFlow:
     async def _hold_result(self) -> None:
         """Keep the result shown for result_hold_s; a new press ends it early and then counts in IDLE. The
         release of the press that ended the session (e.g. CANCEL's) does not."""
-        deadline_s = time.monotonic() + self.result_hold_s
-        while (left_s := deadline_s - time.monotonic()) > 0:
+        deadline_s = clock.monotonic_s() + self.result_hold_s
+        while (left_s := deadline_s - clock.monotonic_s()) > 0:
             event = await self._wait_event(timeout_s=left_s)
             if event is None:
                 return
@@ -439,9 +439,9 @@ class TeachFlow:
                              ) -> tuple[T | None, str | None] | None:
         """Wait for ``work`` while handling panel events: None if an event ended the state (cancel, fault);
         else (result, None), or (None, reason) when the work failed with ``catch`` or timed out."""
-        deadline_s = None if timeout_s is None else time.monotonic() + timeout_s
+        deadline_s = None if timeout_s is None else clock.monotonic_s() + timeout_s
         while True:
-            left_s = None if deadline_s is None else max(0.0, deadline_s - time.monotonic())
+            left_s = None if deadline_s is None else max(0.0, deadline_s - clock.monotonic_s())
             event = await self._wait_event(work, timeout_s=left_s)
             if event is not None:
                 if self._common(event):

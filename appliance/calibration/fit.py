@@ -21,7 +21,6 @@ would be undetermined across the line.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,6 +28,7 @@ import numpy as np
 
 from appliance.errors import ApplianceError
 from appliance.frames import Frames, FramesError, wrap_deg
+from firmware_io import clock
 
 MIN_TARGETS = 3
 MIN_SPREAD_MM = 15.0  # 1-sigma spread of the targets across their best-fit line must exceed this
@@ -186,5 +186,5 @@ def fit(conveyor_uv_mm: Any, robot_xy_mm: Any, *, ticks_per_mm: float, model: st
         robot_xy_mm=tuple((float(p[0]), float(p[1])) for p in xy),
         residuals_mm=tuple(float(r) for r in res), rms_mm=float(np.sqrt((res**2).mean())),
         max_mm=float(res.max()), rigid=_rigid(q, s), dof=2 * n - n_params, loo_mm=tuple(loo),
-        created_unix_s=time.time(),
+        created_unix_s=clock.now_s(),
         source=dict(source or {}))

@@ -45,7 +45,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -76,6 +75,7 @@ from appliance.teaching.difference import MIN_RISE_MM
 from appliance.teaching.geometry import disc_kernel, fill_holes
 from appliance.teaching.registration import CLOSE_RADIUS_MM
 from appliance.teaching.template import LearnedComponent
+from firmware_io import clock
 from firmware_io.conveyor.base import ConveyorDrive
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.errors import DeviceError
@@ -118,13 +118,13 @@ class ProcedureError(ApplianceError):
 
 async def _count(latest: LatestSample) -> int:
     """The current count from a fresh sample (a stale one would misplace everything by the travel since)."""
-    t_end = time.monotonic() + ENCODER_WAIT_S
+    t_end = clock.monotonic_s() + ENCODER_WAIT_S
     while True:
         s = latest()
-        if s is not None and time.time() - s.t_s <= ENCODER_FRESH_S:
+        if s is not None and clock.now_s() - s.t_s <= ENCODER_FRESH_S:
             return int(s.count)
-        if time.monotonic() > t_end:
-            age = "none yet" if s is None else f"newest {time.time() - s.t_s:.2f} s old"
+        if clock.monotonic_s() > t_end:
+            age = "none yet" if s is None else f"newest {clock.now_s() - s.t_s:.2f} s old"
             raise ProcedureError(f"no fresh encoder sample within {ENCODER_WAIT_S:g} s ({age}): "
                                  "is the encoder running?")
         await asyncio.sleep(POLL_S)
@@ -132,12 +132,12 @@ async def _count(latest: LatestSample) -> int:
 
 async def wait_standstill(latest: LatestSample, *, timeout_s: float = STOP_TIMEOUT_S) -> int:
     """The count once it has not changed for STANDSTILL_S (fresh samples only)."""
-    deadline = time.monotonic() + timeout_s
-    last, since = await _count(latest), time.monotonic()
+    deadline = clock.monotonic_s() + timeout_s
+    last, since = await _count(latest), clock.monotonic_s()
     while True:
         await asyncio.sleep(POLL_S * 4)
         c = await _count(latest)
-        now = time.monotonic()
+        now = clock.monotonic_s()
         if c != last:
             last, since = c, now
         elif now - since >= STANDSTILL_S:
@@ -156,13 +156,13 @@ async def travel_to(conveyor: ConveyorDrive, latest_sample: LatestSample, target
     dist_mm = abs(target_count - start) / ticks_per_mm
     timeout_s = TRAVEL_TIMEOUT_FACTOR * dist_mm / speed_mm_s + TRAVEL_SLACK_S
     await conveyor.set_speed(speed_mm_s if forward else -speed_mm_s)
-    t_end = time.monotonic() + timeout_s
+    t_end = clock.monotonic_s() + timeout_s
     try:
         while True:
             c = await _count(latest_sample)
             if (c >= target_count) if forward else (c <= target_count):
                 break
-            if time.monotonic() > t_end:
+            if clock.monotonic_s() > t_end:
                 raise ProcedureError(f"{what}: the belt did not travel {dist_mm:.0f} mm within "
                                      f"{timeout_s:.1f} s "
                                      f"(count {c}, wanted {target_count})")

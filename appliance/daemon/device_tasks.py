@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from appliance.imaging.acquisition import AcquisitionStats, acquire
 from appliance.leds import Indication, display_for
 from appliance.motion.queue import MotionQueue
 from appliance.scanfile import Scan
+from firmware_io import clock
 from firmware_io.camera.base import ProfileBatch
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.errors import DeviceError
@@ -156,13 +156,13 @@ class AcquisitionTask:
 
     async def _encoder_tap(self, samples: AsyncIterator[EncoderSample]) -> AsyncIterator[EncoderSample]:
         async for s in samples:
-            self._last_enc_s = time.monotonic()
+            self._last_enc_s = clock.monotonic_s()
             self.tracker.push(s.t_s, s.count)
             yield s
 
     async def _camera_tap(self, batches: AsyncIterator[ProfileBatch]) -> AsyncIterator[ProfileBatch]:
         async for b in batches:
-            self._last_batch_s = time.monotonic()
+            self._last_batch_s = clock.monotonic_s()
             yield b
 
     async def run(self) -> None:
@@ -179,7 +179,7 @@ class AcquisitionTask:
                 await camera.start()
             except DeviceError as exc:
                 raise DeviceTaskError("camera", f"camera did not start: {exc}") from exc
-            now = time.monotonic()
+            now = clock.monotonic_s()
             self._last_enc_s = self._last_batch_s = now
             acq = self._start(encoder, camera)
             log.info("daemon.acquisition_started", run=self.runs)
@@ -199,7 +199,7 @@ class AcquisitionTask:
                     if exc is not None:
                         raise DeviceTaskError("camera", f"acquisition stopped: {exc}") from exc
                     raise DeviceTaskError("camera", "the camera stream ended")
-                now = time.monotonic()
+                now = clock.monotonic_s()
                 enc_silent_s = now - self._last_enc_s
                 cam_silent_s = now - self._last_batch_s
                 if enc_silent_s > self.timeouts.encoder_silent_s:
@@ -264,7 +264,7 @@ class MotionTask:
             down_since: float | None = None
             while True:
                 await asyncio.sleep(MONITOR_PERIOD_S)
-                now = time.monotonic()
+                now = clock.monotonic_s()
                 if link.connected:
                     down_since = None
                     self.heartbeats.beat("motion")

@@ -17,7 +17,6 @@ the laser, from the encoder history) to its first job being queued.
 from __future__ import annotations
 
 import asyncio
-import time
 from dataclasses import dataclass, field
 
 import structlog
@@ -31,6 +30,7 @@ from appliance.motion.queue import MotionQueue
 from appliance.scanfile import Scan
 from appliance.teaching.planner import Placement, Plan, Planner
 from appliance.teaching.template import Template
+from firmware_io import clock
 
 log = structlog.get_logger(__name__)
 
@@ -122,7 +122,7 @@ class Assembler:
 
     async def handle(self, scan: Scan, queue: MotionQueue | None) -> ProductRecord:
         """Plan one scan and queue its jobs; errors of planning are recorded and logged, never raised."""
-        t_scan = time.time()
+        t_scan = clock.now_s()
         self.stats.scans += 1
         record = ProductRecord(int(scan.meta.get("item_index", self.stats.scans)),
                                float(scan.meta["belt_x0_mm"]), t_scan, self.last_profile_time_s(scan))
@@ -149,7 +149,7 @@ class Assembler:
             await queue.put(job)
             self.stats.jobs_queued += 1
             if k == 0:
-                record.t_first_queued_s = time.time()
+                record.t_first_queued_s = clock.now_s()
                 if record.latency_s is not None and len(self.stats.latencies_s) < LATENCIES_KEPT:
                     self.stats.latencies_s.append(record.latency_s)
         log.info("assembly.planned", item=record.item_index, belt_x0_mm=round(record.belt_x0_mm, 1),

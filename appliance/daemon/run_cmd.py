@@ -17,6 +17,7 @@ from appliance.daemon.sdnotify import Notifier
 from appliance.daemon.service import Service, ServiceOptions, check_products
 from appliance.daemon.supervisor import DaemonError
 from appliance.teaching.store import TemplateStore
+from firmware_io import clock
 
 log = structlog.get_logger(__name__)
 
@@ -88,4 +89,4 @@ def run(args: argparse.Namespace) -> int:
     product = pick_product(cell, products, state_dir, args.product)
     log.info("daemon.starting", cell=cell.cell.name, profile=str(cell.source), product=product.label,
              state_dir=str(state_dir), pid=os.getpid())
-    return asyncio.run(serve(cell, product, state_dir, exit_on_safe_stop=args.exit_on_safe_stop))
+    return clock.run(serve(cell, product, state_dir, exit_on_safe_stop=args.exit_on_safe_stop))

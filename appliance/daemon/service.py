@@ -29,7 +29,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +58,7 @@ from appliance.leds import Indication, safe_stop_for
 from appliance.scanfile import Scan
 from appliance.teaching.store import TemplateStore
 from appliance.teaching.template import Template
+from firmware_io import clock
 from firmware_io.encoder.base import EncoderSample
 
 log = structlog.get_logger(__name__)
@@ -123,7 +123,7 @@ class Service:
         self._scan_waiters: list[asyncio.Future[Scan]] = []
         self.on_record: Callable[[ProductRecord], None] | None = None  # progress hook (the demo's lines)
         self.ready_s: float | None = None  # start -> READY
-        self.t_start_s = time.monotonic()
+        self.t_start_s = clock.monotonic_s()
         self.teachflow: Any = None
 
     # ---- state shown to the operator ------------------------------------------------------------------
@@ -343,7 +343,7 @@ class Service:
                 report = await self._practice_round(procedure, link, conveyor)
         finally:
             await self.belt_forward()
-        self.practice = {**report.summary(), "product": self.product.label, "t_unix_s": time.time(),
+        self.practice = {**report.summary(), "product": self.product.label, "t_unix_s": clock.now_s(),
                          "grasp": self.grasp.spread_summary()}
         if first is not None:
             self.practice["before_refinement"] = first.summary()
@@ -434,9 +434,9 @@ class Service:
                 if not (stop.done() or safe.done()):
                     stale = sup.heartbeats.stale(("acquisition", "motion"))
                     await sup.safe_stop(Fault("daemon", "start", f"devices not alive within "
-                                              f"{READY_TIMEOUT_S} s (stale: {stale})", time.time()))
+                                              f"{READY_TIMEOUT_S} s (stale: {stale})", clock.now_s()))
             else:
-                self.ready_s = time.monotonic() - self.t_start_s
+                self.ready_s = clock.monotonic_s() - self.t_start_s
                 self.notifier.ready(status=self.status_text)
                 log.info("daemon.ready", start_to_ready_s=round(self.ready_s, 3))
                 sup.add("cell", self._cell_procedure, device=False)

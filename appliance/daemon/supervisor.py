@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
 from collections.abc import Awaitable, Callable, Coroutine, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,6 +36,7 @@ import structlog
 
 from appliance.daemon.sdnotify import Notifier
 from appliance.errors import ApplianceError
+from firmware_io import clock
 
 log = structlog.get_logger(__name__)
 
@@ -87,7 +87,7 @@ class _Spec:
 class Heartbeats:
     """Last-alive times of named tasks on a monotonic clock."""
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, clock: Callable[[], float] = clock.monotonic_s) -> None:
         self._clock = clock
         self._last: dict[str, float] = {}
 
@@ -119,7 +119,7 @@ class Supervisor:
     STOP_TIMEOUT_S = STOP_TIMEOUT_S
 
     def __init__(self, *, on_safe_stop: Callable[[Fault], Awaitable[None]] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = clock.monotonic_s) -> None:
         self._on_safe_stop = on_safe_stop
         self._clock = clock
         self._specs: dict[str, _Spec] = {}
@@ -194,7 +194,7 @@ class Supervisor:
                     return  # a one-shot task finished, or a device task stopped because we stop
                 error = TaskEnded(f"{spec.name} ended while the daemon was running")
             fault = Fault(spec.name, getattr(error, "kind", type(error).__name__), str(error) or repr(error),
-                          time.time())
+                          clock.now_s())
             self.faults.append(fault)
             if self._stop.is_set():
                 log.info("daemon.task_failed_while_stopping", task=spec.name, error=repr(error))

@@ -13,7 +13,6 @@ all stages share one frame, and registration errors do not accumulate along the 
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 
 import cv2
@@ -28,6 +27,7 @@ from appliance.teaching.difference import stage_difference
 from appliance.teaching.geometry import Affine2D, bbox_slices, disc_kernel, warp_heights, warp_mask
 from appliance.teaching.registration import CHANGE_DILATE_MM, register_rigid, substrate_footprint
 from appliance.teaching.template import StageTemplate, Template
+from firmware_io import clock
 
 DEFAULT_SYSTEM_PITCH_MM = 0.5
 TEMPLATE_MARGIN_MM = 15.0       # kept around the substrate (and any overhanging component) in the template
@@ -107,4 +107,4 @@ def teach(product: str, substrate: Scan, stages: Sequence[Scan], component: Scan
                     substrate_mm=np.ascontiguousarray(s0[rows, cols], dtype=np.float32),
                     substrate_mask=np.ascontiguousarray(fp0[rows, cols]),
                     substrate_origin_mm=(float(origin[0]), float(origin[1])), stages=stage_templates,
-                    component=comp, method=method, created_unix_s=time.time(), source=source)
+                    component=comp, method=method, created_unix_s=clock.now_s(), source=source)

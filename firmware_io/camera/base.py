@@ -36,7 +36,7 @@ class ProfileBatch:
     seq:      uint32[n], the camera's profile counter (a gap means profiles were dropped).
     t_cam_s:  float64[n], exposure time of each profile on the camera's own clock.
     range_mm: float32[n, n_cols], height above the belt, NaN = no data.
-    t_rx_s:   host time (the python-can timestamp base, time.time()) at which the batch arrived.
+    t_rx_s:   host time (the python-can timestamp base, clock.now_s()) at which the batch arrived.
     """
 
     seq: np.ndarray

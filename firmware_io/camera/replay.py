@@ -7,7 +7,7 @@ File format (.npz written with numpy, read with allow_pickle=False):
 - ``seq``: uint32 [N], the camera's profile counters; ``t_cam_s``: float64 [N], camera-clock exposure times.
 - ``counts``: uint16 [N, n_cols], the wire heights (0 = no data), decoded with the geometry below.
 - ``batch_start``: int64 [B], index of each batch's first profile (0 first, strictly increasing, < N);
-  ``t_rx_s``: float64 [B], host receive time of each batch (time.time() base, non-decreasing).
+  ``t_rx_s``: float64 [B], host receive time of each batch (clock.now_s() base, non-decreasing).
 - ``n_cols`` (int), ``y_pitch_mm``, ``z_mm_per_count`` (float), ``z_offset_count`` (int): CameraGeometry.
 
 ReplayCamera plays the batches back in order with their recorded stamps. realtime=True paces them by the
@@ -21,12 +21,12 @@ import contextlib
 import math
 import os
 import tempfile
-import time
 from collections.abc import AsyncIterator, Iterable
 from pathlib import Path
 
 import numpy as np
 
+from firmware_io import clock
 from firmware_io.camera.base import CameraGeometry, ProfileBatch, RangeCamera, decode_counts, encode_heights
 from firmware_io.errors import CameraError
 from firmware_io.npz_safe import NpzProblem, load_npz
@@ -193,12 +193,12 @@ class ReplayCamera(RangeCamera):
         """The recorded batches in order; realtime mode waits out the recorded receive-time gaps."""
         if not self._started:
             raise CameraError(f"{self.path}: ReplayCamera.batches(): call start() first")
-        wall0 = time.monotonic()
+        wall0 = clock.monotonic_s()
         t_rx0 = self._batches[0].t_rx_s if self._batches else 0.0
         for b in self._batches:
             if self._stopped.is_set():
                 return
-            delay_s = (wall0 + (b.t_rx_s - t_rx0) - time.monotonic()) if self.realtime else 0.0
+            delay_s = (wall0 + (b.t_rx_s - t_rx0) - clock.monotonic_s()) if self.realtime else 0.0
             if delay_s > 0:
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._stopped.wait(), timeout=delay_s)

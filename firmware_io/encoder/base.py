@@ -8,7 +8,7 @@ from dataclasses import dataclass
 class EncoderSample:
     """One position report.
 
-    t_s:   host timestamp of the frame (python-can's Message.timestamp base: time.time() on the virtual bus,
+    t_s:   host timestamp of the frame (python-can's Message.timestamp base: clock.now_s() on the virtual bus,
            the kernel receive time on socketcan).
     count: position in encoder ticks, unwrapped past the measuring range into a continuous count (it falls
            when the belt runs backwards).

@@ -37,13 +37,13 @@ import asyncio
 import contextlib
 import math
 import threading
-import time
 from collections import deque
 from typing import Any
 
 import can
 import structlog
 
+from firmware_io import clock
 from firmware_io.encoder import cia406
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.encoder.stream import (
@@ -602,7 +602,7 @@ class CanEncoder:
     # --------------------------------------------------------------------------------------------- faults
 
     def _raise_fault(self, kind: str, message: str) -> None:
-        record = FaultRecord(kind, message, time.time(), None if self._latest is None else self._latest.t_s)
+        record = FaultRecord(kind, message, clock.now_s(), None if self._latest is None else self._latest.t_s)
         self._stats[f"faults_{kind}"] += 1
         self._active_faults.add(kind)
         self.recent_faults.append(record)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
@@ -21,6 +20,7 @@ from enum import Enum
 import can
 import structlog
 
+from firmware_io import clock
 from firmware_io.errors import DeviceInitError, DeviceOperationError, FrameError
 from firmware_io.panel import dio_frames as f
 from firmware_io.panel.dio_frames import Button, LedColour, NmtCommand, NmtState
@@ -319,7 +319,7 @@ class PanelDriver:
         s.malformed_frames += 1
         s.last_malformed = reason
         s._malformed_since_log += 1
-        now_s = time.monotonic()
+        now_s = clock.monotonic_s()
         if now_s - s._malformed_logged_s >= MALFORMED_LOG_INTERVAL_S:
             log.warning("panel_malformed_frame", node_id=self.node_id, reason=reason,
                         count_since_last_warning=s._malformed_since_log, total=s.malformed_frames)
@@ -382,7 +382,7 @@ class PanelDriver:
     def _call_at_host_time(self, t_s: float, callback: Callable[..., None],
                            *args: object) -> asyncio.TimerHandle:
         assert self._loop is not None
-        return self._loop.call_later(max(0.0, t_s - time.time()), callback, *args)
+        return self._loop.call_later(max(0.0, t_s - clock.now_s()), callback, *args)
 
     def _confirm(self, button: Button, raw_since_s: float) -> None:
         contact = self._contacts[button]
@@ -422,7 +422,7 @@ class PanelDriver:
         contact = self._contacts[button]
         if not contact.stable or contact.long_sent or contact.suppressed or not contact.raw:
             return   # released, already sent, or a release is being debounced (_confirm decides)
-        held_s = time.time() - contact.stable_since_s
+        held_s = clock.now_s() - contact.stable_since_s
         if held_s + _EDGE_EPS_S < self.long_press_s:
             return
         contact.long_sent = True
@@ -456,7 +456,7 @@ class PanelDriver:
         return True
 
     def _send_nmt_start(self, *, force: bool = False) -> None:
-        now_s = time.monotonic()
+        now_s = clock.monotonic_s()
         if not force and now_s - self._last_nmt_start_s < NMT_RETRY_S:
             return
         self._last_nmt_start_s = now_s
@@ -491,7 +491,7 @@ class PanelDriver:
         while self._fault is None:
             deadline_s += period_s
             await asyncio.sleep(max(0.0, deadline_s - loop.time()))
-            now_s = time.time()
+            now_s = clock.now_s()
             silent_s = now_s - self._last_heartbeat_s
             if silent_s > self.heartbeat_timeout_s:
                 self._set_fault(f"no heartbeat for {silent_s:.2f} s (timeout {self.heartbeat_timeout_s:g} s)")
@@ -508,4 +508,4 @@ class PanelDriver:
         self._fault = PanelFault(f"panel node {self.node_id}: {detail}")
         self._fault_event.set()
         log.error("panel_fault", node_id=self.node_id, detail=detail)
-        self._emit(PanelEvent(PanelEventKind.FAULT, None, time.time(), detail=detail))
+        self._emit(PanelEvent(PanelEventKind.FAULT, None, clock.now_s(), detail=detail))

@@ -30,7 +30,7 @@ class Belt:
     nominal speed is 0: a stopped belt does not creep). Because both factors are closed-form, the position
     is integrated analytically, which keeps it exact and fast for arrays of times.
 
-    Times are host seconds (time.time() base). Position is 0 at t0_s. Before t0_s the belt is extrapolated
+    Times are host seconds (clock.now_s() base). Position is 0 at t0_s. Before t0_s the belt is extrapolated
     at its initial nominal speed (with the same smooth variation).
     """
 

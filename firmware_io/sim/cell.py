@@ -20,7 +20,6 @@ import contextlib
 import itertools
 import math
 import os
-import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ import structlog
 from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import CellProfile, ProductProfile
 from appliance.daemon.devices import Endpoints
+from firmware_io import clock
 from firmware_io.camera.base import CameraGeometry
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.conveyor import SimConveyorDrive
@@ -108,7 +108,7 @@ class SubstrateFeeder:
     def feed_one(self, *, lead_s: float = FEED_LEAD_S, theta_deg: float | None = None,
                  y_b_mm: float | None = None) -> FedSubstrate:
         item = self.make(self.rng)
-        now = time.time()
+        now = clock.now_s()
         half_mm = 0.5 * math.hypot(*item.height_mm.shape) * item.pitch_mm
         x_b = float(self.world.belt.position_mm(now)) + lead_s * self.speed_mm_s + half_mm
         if self.fed:
@@ -162,7 +162,7 @@ class SimCell:
         self.product = product
         # The belt has been running for a while, so belt positions stay positive even after a carry-back
         # (item scans at negative belt positions come out wrong: reported to the acquisition's owner).
-        self.t0_s = time.time() - BELT_PREROLL_S if t0_s is None else t0_s
+        self.t0_s = clock.now_s() - BELT_PREROLL_S if t0_s is None else t0_s
         self.belt = Belt(self.t0_s, cell.belt.speed_mm_s, variation=s.belt_variation, seed=s.seed)
         self.world = World(self.belt)
         self.channel = f"{cell.can.channel}-{os.getpid()}-{next(_channels)}"
@@ -251,7 +251,7 @@ class SimCell:
         PlacedItem records stay with the feeder and the robot for scoring)."""
         while True:
             await asyncio.sleep(1.0)
-            p = float(self.belt.position_mm(time.time()))
+            p = float(self.belt.position_mm(clock.now_s()))
             for placed in self.world.items:
                 if placed.bbox_b_mm()[1] < p - CLEAR_DOWNSTREAM_MM:
                     self.world.remove(placed.id)
@@ -276,7 +276,7 @@ async def line_operator(sim: SimCell, interval_s: float = DEFAULT_FEED_INTERVAL_
     product = sim.product
     while True:
         await asyncio.sleep(LINE_WATCH_S)
-        now = time.time()
+        now = clock.now_s()
         if reader is None:
             showing = Indication.ASSEMBLING  # a cell without a panel: the line just runs
         else:

@@ -22,6 +22,7 @@ import uuid
 import can
 from can.interfaces.virtual import VirtualBus
 
+from firmware_io import clock
 from firmware_io.encoder import cia406
 from firmware_io.encoder.driver import CanEncoder, NodeResetFault, ReceivePathFault
 from firmware_io.errors import EncoderFault
@@ -55,11 +56,11 @@ class _BenchEncoder(CanEncoder):
 
 async def _recovery_s(stream, t_s: float, fault_cls: type[EncoderFault], timeout_s: float = 5.0) -> float:
     """From t_s to the first sample that follows a fault of fault_cls in the stream."""
-    deadline = time.monotonic() + timeout_s
+    deadline = clock.monotonic_s() + timeout_s
     seen = False
-    while time.monotonic() < deadline:
+    while clock.monotonic_s() < deadline:
         try:
-            sample = await asyncio.wait_for(stream.__anext__(), deadline - time.monotonic())
+            sample = await asyncio.wait_for(stream.__anext__(), deadline - clock.monotonic_s())
         except TimeoutError:
             break
         except EncoderFault as fault:  # raised in band
@@ -86,7 +87,7 @@ def _handler_cost_s(enc: CanEncoder) -> float:
 
 async def measure(seconds: float, cycle_ms: int) -> dict[str, float]:
     channel = f"bench-{uuid.uuid4().hex[:8]}"
-    belt = Belt(time.time(), 100.0, variation=0.2, seed=1)
+    belt = Belt(clock.now_s(), 100.0, variation=0.2, seed=1)
     node = SimEncoderNode(belt, channel, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, measuring_range=RANGE,
                           cycle_ms=cycle_ms, heartbeat_ms=100)
     await node.start()
@@ -98,22 +99,22 @@ async def measure(seconds: float, cycle_ms: int) -> dict[str, float]:
     try:
         stream = enc.samples()
         samples = []
-        t_end = time.monotonic() + seconds
-        cpu0_s, wall0_s = time.process_time(), time.monotonic()
-        while time.monotonic() < t_end:
+        t_end = clock.monotonic_s() + seconds
+        cpu0_s, wall0_s = time.process_time(), clock.monotonic_s()
+        while clock.monotonic_s() < t_end:
             samples.append(await stream.__anext__())
         # Sim node, virtual bus, reader thread and driver together: an upper bound for the driver alone.
-        figures["process_cpu_pct"] = 100.0 * (time.process_time() - cpu0_s) / (time.monotonic() - wall0_s)
+        figures["process_cpu_pct"] = 100.0 * (time.process_time() - cpu0_s) / (clock.monotonic_s() - wall0_s)
         offset = samples[0].count - node.true_count_at(samples[0].t_s)
         figures["samples_per_s"] = len(samples) / (samples[-1].t_s - samples[0].t_s)
         errors = [abs(s.count - offset - node.true_count_at(s.t_s)) for s in samples]
         figures["max_abs_error_ticks"] = max(errors)
         figures["wraps"] = enc.stats["wraps_forward"] + enc.stats["wraps_backward"]
 
-        t_reset = time.time()
+        t_reset = clock.now_s()
         node.reset()
         figures["reset_to_first_sample_s"] = await _recovery_s(stream, t_reset, NodeResetFault)
-        t_fail = time.time()
+        t_fail = clock.now_s()
         enc.buses[-1].fail_recv = True
         figures["dead_reader_to_first_sample_s"] = await _recovery_s(stream, t_fail, ReceivePathFault)
         stream.close()

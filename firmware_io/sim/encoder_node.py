@@ -1,7 +1,7 @@
 # Simulated CiA 406 conveyor encoder node on python-can's virtual bus, driven by the belt; injects faults.
 """SimEncoderNode: a CANopen node that measures a simulated belt and talks like a CiA 406 encoder.
 
-It runs as an asyncio task in real time (time.time()): NMT slave (operational only after NMT start; boot-up
+It runs as an asyncio task in real time (clock.now_s()): NMT slave (operational only after NMT start; boot-up
 heartbeat at power-on and after a reset), expedited SDO server for 1017h, 6002h, 6004h and 6200h, TPDO1 with
 the position value every cyclic-timer period while operational, and a periodic heartbeat. A TPDO1 carries
 the belt position at the instant it is sent, and is stamped with that instant (the bus keeps the sender's
@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
 from typing import Protocol
 
 import can
 import numpy as np
 import structlog
 
+from firmware_io import clock
 from firmware_io.encoder import cia406
 from firmware_io.errors import FrameError
 
@@ -111,7 +111,7 @@ class SimEncoderNode:
         if self._task is not None:
             raise RuntimeError(f"sim encoder node {self.node_id} already started")
         self._bus = can.Bus(channel=self.channel, interface=self.interface, preserve_timestamps=True)
-        self._boot(time.time())  # at once, so a host started right after finds the node pre-operational
+        self._boot(clock.now_s())  # at once, so a host started right after finds the node pre-operational
         self._task = asyncio.get_running_loop().create_task(self._run(), name=f"sim-encoder-{self.node_id}")
 
     async def stop(self) -> None:
@@ -133,7 +133,7 @@ class SimEncoderNode:
 
     def silence(self, duration_s: float, *, heartbeats: bool = False) -> None:
         """Transmit nothing for duration_s from now (heartbeats=True: only the TPDO1 stops)."""
-        self._silent_until_s = time.time() + duration_s
+        self._silent_until_s = clock.now_s() + duration_s
         self._silence_keeps_heartbeat = heartbeats
 
     def send_wrong_dlc(self, n_frames: int = 1, dlc: int = 3) -> None:
@@ -156,13 +156,13 @@ class SimEncoderNode:
 
     def send_frame(self, cob_id: int, data: bytes) -> None:
         """Put any frame on the bus now (for malformed-frame tests)."""
-        self._tx(cob_id, data, time.time(), force=True)
+        self._tx(cob_id, data, clock.now_s(), force=True)
 
     def reset(self, *, keep_position: bool | None = None) -> None:
         """Node reset: silent while booting, then boot-up heartbeat and pre-operational with power-on
         settings. keep_position False (default: reset_keeps_position) makes the position value restart
         at 0."""
-        now = time.time()
+        now = clock.now_s()
         keep = self.reset_keeps_position if keep_position is None else keep_position
         if not keep:
             self._offset_ticks = self.true_count_at(now)
@@ -177,7 +177,7 @@ class SimEncoderNode:
 
     async def _run(self) -> None:
         while True:
-            now = time.time()
+            now = clock.now_s()
             self._drain_rx(now)
             if self._boot_at_s is not None and now >= self._boot_at_s:
                 self._boot(now)
@@ -196,7 +196,7 @@ class SimEncoderNode:
                 wake = min(wake, self._next_hb_s)
             if self._boot_at_s is not None:
                 wake = min(wake, self._boot_at_s)
-            await asyncio.sleep(max(0.0, wake - time.time()))
+            await asyncio.sleep(max(0.0, wake - clock.now_s()))
 
     def _boot(self, now: float) -> None:
         self._boot_at_s = None

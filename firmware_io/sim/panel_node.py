@@ -12,13 +12,13 @@ from __future__ import annotations
 import asyncio
 import itertools
 import random
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import can
 import structlog
 
+from firmware_io import clock
 from firmware_io.errors import FrameError
 from firmware_io.panel import dio_frames as f
 from firmware_io.panel.dio_frames import Button, LedColour, NmtCommand, NmtState
@@ -36,7 +36,7 @@ NOTIFIER_POLL_S = 0.1        # reader thread's bus.recv timeout: how long stop()
 
 @dataclass(frozen=True, slots=True)
 class LedFrame:
-    """One RPDO1 the panel received: t_s is the frame's timestamp (sender's time.time())."""
+    """One RPDO1 the panel received: t_s is the frame's timestamp (sender's clock.now_s())."""
 
     t_s: float
     leds: int
@@ -109,22 +109,22 @@ class SimPanelNode:
 
     async def press(self, duration_s: float, button: Button = Button.TEACH, *, bounce: bool = True) -> None:
         """Press `button` for duration_s (from first contact to the start of the release), with bounce."""
-        t0_s = time.time()
+        t0_s = clock.now_s()
         await self._edge_burst(button, True, t0_s, bounce)
         await self._sleep_until(t0_s + duration_s)
         await self._edge_burst(button, False, t0_s + duration_s, bounce)
 
     async def hold(self, button: Button = Button.TEACH, *, bounce: bool = True) -> None:
         """Close the contact and leave it closed (until release())."""
-        await self._edge_burst(button, True, time.time(), bounce)
+        await self._edge_burst(button, True, clock.now_s(), bounce)
 
     async def release(self, button: Button = Button.TEACH, *, bounce: bool = True) -> None:
-        await self._edge_burst(button, False, time.time(), bounce)
+        await self._edge_burst(button, False, clock.now_s(), bounce)
 
     async def bounce_noise(self, button: Button = Button.TEACH, duration_s: float = 0.2, *,
                            pulses: int = 8) -> None:
         """Spurious closures (vibration, a brushed contact), each shorter than NOISE_PULSE_MAX_S: no press."""
-        t0_s = time.time()
+        t0_s = clock.now_s()
         gap_s = duration_s / max(1, pulses)
         for k in range(pulses):
             start_s = t0_s + k * gap_s + self._rng.uniform(0.0, gap_s / 2)
@@ -168,7 +168,7 @@ class SimPanelNode:
     def send_raw(self, msg: can.Message) -> None:
         """Put any frame on the bus (malformed-frame tests); it is stamped now."""
         if self._bus is not None:
-            msg.timestamp = time.time()
+            msg.timestamp = clock.now_s()
             self._bus.send(msg)
 
     # ------------------------------------------------------------ what the panel received
@@ -201,19 +201,22 @@ class SimPanelNode:
         if self._bus is None:
             return
         self._bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
-                                   timestamp=time.time() if t_s is None else t_s))
+                                   timestamp=clock.now_s() if t_s is None else t_s))
 
     def _on_message(self, msg: can.Message) -> None:
+        # Stamped on receipt by the node's own clock: the sender's stamp is the host's (the virtual bus stamps
+        # an ordinary bus's frames with the unscaled time.time()).
+        t_s = clock.now_s()
         try:
             if msg.arbitration_id == f.NMT_COB_ID:
                 command, target = f.decode_nmt(msg.data)
                 if target in (0, self.node_id):
-                    self._on_nmt(command, msg.timestamp)
+                    self._on_nmt(command, t_s)
             elif msg.arbitration_id == f.rpdo1_cob_id(self.node_id):
                 outputs = f.decode_outputs(msg.data)
                 if self.state is NmtState.OPERATIONAL:
                     self.outputs = outputs
-                    self.led_frames.append(LedFrame(msg.timestamp, outputs.leds, outputs.aux))
+                    self.led_frames.append(LedFrame(t_s, outputs.leds, outputs.aux))
         except FrameError as exc:
             self.malformed_received += 1
             log.warning("sim_panel_malformed_frame", node_id=self.node_id, reason=str(exc))
@@ -252,7 +255,7 @@ class SimPanelNode:
 
     @staticmethod
     async def _sleep_until(t_s: float) -> None:
-        delay_s = t_s - time.time()
+        delay_s = t_s - clock.now_s()
         if delay_s > 0:
             await asyncio.sleep(delay_s)
 

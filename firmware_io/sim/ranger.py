@@ -2,7 +2,7 @@
 """SimRanger, a RangeCamera backend for the simulated cell (optics in ranger_optics.py).
 
 Clock. The camera runs on its own free-running clock: profile k (k = 0, 1, ...) is exposed at camera time
-t_cam = clock_offset_s + k / rate_hz. The camera clock relates to true time (time.time()) as
+t_cam = clock_offset_s + k / rate_hz. The camera clock relates to true time (clock.now_s()) as
 t_cam = (t_true - t_ref_s) * (1 + drift_ppm * 1e-6) + clock_offset_s, so a profile's true time is
 t_ref_s + k / (rate_hz * (1 + drift)). Profiles are not triggered by the encoder. seq = (seq_start + k) mod
 2**32; a dropped profile leaves a gap in seq. Profiles k in [b * batch_size, (b + 1) * batch_size) form
@@ -26,11 +26,11 @@ import asyncio
 import contextlib
 import dataclasses
 import math
-import time
 from collections.abc import AsyncIterator
 
 import numpy as np
 
+from firmware_io import clock
 from firmware_io.camera.base import CameraGeometry, ProfileBatch, RangeCamera, decode_counts, encode_heights
 from firmware_io.errors import CameraError
 from firmware_io.sim.ranger_optics import RangerOptics, SensorModel, uniforms_kernel
@@ -163,13 +163,13 @@ class SimRanger(RangeCamera):
         """Drop `n_profiles` consecutive profiles from the first one exposed at or after true time t_s."""
         if int(n_profiles) != n_profiles or n_profiles < 1:
             raise ValueError(f"drop_burst n_profiles must be an integer >= 1, got {n_profiles!r}")
-        self._drop_bursts.append((time.time() if t_s is None else float(t_s), int(n_profiles)))
+        self._drop_bursts.append((clock.now_s() if t_s is None else float(t_s), int(n_profiles)))
 
     def stall(self, duration_s: float, t_s: float | None = None) -> None:
         """Hold back delivery from true time t_s for duration_s; held batches then arrive together."""
         if not math.isfinite(duration_s) or duration_s <= 0:
             raise ValueError(f"stall duration_s must be a positive number, got {duration_s!r}")
-        t0 = time.time() if t_s is None else float(t_s)
+        t0 = clock.now_s() if t_s is None else float(t_s)
         self._stalls.append((t0, t0 + float(duration_s)))
 
     # ---- profile synthesis ---------------------------------------------------------------------------
@@ -250,10 +250,10 @@ class SimRanger(RangeCamera):
     # ---- realtime mode -------------------------------------------------------------------------------
 
     async def start(self) -> None:
-        """Start the free-running stream on the wall clock (time.time() is true time)."""
+        """Start the free-running stream on the wall clock (clock.now_s() is true time)."""
         if self._task is not None and not self._task.done():
             raise CameraError("SimRanger.start(): already running")
-        self._ensure_ref(time.time())
+        self._ensure_ref(clock.now_s())
         self._queue = asyncio.Queue(maxsize=self.queue_maxsize + 1)  # +1: room for the end marker
         self._task = asyncio.create_task(self._produce(), name="sim-ranger")
 
@@ -281,7 +281,7 @@ class SimRanger(RangeCamera):
     async def _produce(self) -> None:
         try:
             n_b = self.batch_size
-            k = self._k_at_or_after(time.time())
+            k = self._k_at_or_after(clock.now_s())
             b = k // n_b
             last_rx_s = -math.inf
             while True:
@@ -293,7 +293,7 @@ class SimRanger(RangeCamera):
                 last_rx_s = plan.t_rx_s
                 # One wake-up per batch, at its arrival: the world is sampled then, 0.3-3 ms after the
                 # exposures, so an item placed meanwhile is seen as a real camera would see it.
-                await asyncio.sleep(max(plan.t_rx_s - time.time(), 0.0))
+                await asyncio.sleep(max(plan.t_rx_s - clock.now_s(), 0.0))
                 p_mm = self.world.belt.position_mm(plan.t_true_s)
                 if self.optics.needs_render(p_mm):
                     # A render takes tens of ms: keep it off the event loop (World is thread-safe).

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from firmware_io import clock
 from firmware_io.sim import items
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.ranger import SimRanger
@@ -49,7 +50,7 @@ def offline(rate_hz: float, seconds: float) -> tuple[float, int]:
 
 
 async def realtime(rate_hz: float, batch_size: int, seconds: float) -> dict[str, float]:
-    now = time.time()
+    now = clock.now_s()
     world = build_world(now, 100.0, 100.0 * seconds + 500.0)
     cam = SimRanger(world, rate_hz=rate_hz, batch_size=batch_size)
     SimRanger(world, rate_hz=rate_hz, t_ref_s=now).profiles_between(now, now + 0.05)  # warm the kernels
@@ -62,9 +63,9 @@ async def realtime(rate_hz: float, batch_size: int, seconds: float) -> dict[str,
 
     await cam.start()
     task = asyncio.create_task(consume())
-    c0, w0 = time.process_time(), time.time()
+    c0, w0 = time.process_time(), clock.now_s()
     await asyncio.sleep(seconds)
-    cpu_s, wall_s = time.process_time() - c0, time.time() - w0
+    cpu_s, wall_s = time.process_time() - c0, clock.now_s() - w0
     await cam.stop()
     await task
     return {"cpu_fraction": cpu_s / wall_s, "profiles_per_s": n_profiles / wall_s,

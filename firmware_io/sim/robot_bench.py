@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from firmware_io import clock
 from firmware_io.robot.link import RobotLink
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.items import cucumber_slice
@@ -39,7 +40,7 @@ def model_figures() -> list[str]:
 
 
 async def measure(cycles: int, speed: float, n_status: int) -> list[str]:
-    world = World(Belt(time.time(), 100.0))
+    world = World(Belt(clock.now_s(), 100.0))
     with tempfile.TemporaryDirectory() as tmp:
         sim = SimRobot(world, cucumber_slice, speed_factor=speed, link_dir=tmp, seed=1)
         await sim.start()
@@ -57,7 +58,7 @@ async def measure(cycles: int, speed: float, n_status: int) -> list[str]:
             for _ in range(cycles):
                 t0 = time.perf_counter()
                 await link.pick()
-                count = sim.encoder_count(time.time())
+                count = sim.encoder_count(clock.now_s())
                 await link.place(-100.0, 450.0, 0.0, count)
                 cycle_s.append(time.perf_counter() - t0)
                 want = sim.mount.to_belt(-100.0, 450.0, 0.0, count / sim.encoder_ticks_per_mm)

@@ -25,7 +25,6 @@ import asyncio
 import bisect
 import itertools
 import math
-import time
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 
@@ -33,6 +32,7 @@ import numpy as np
 import structlog
 
 from appliance.leds import LED_TABLE, Indication, lit_colours
+from firmware_io import clock
 from firmware_io.panel.dio_frames import Button
 from firmware_io.panel.leds import display_bits, display_next_edge_s
 from firmware_io.sim.belt import Belt
@@ -123,7 +123,7 @@ class LedReader:
         disagree with it must be within what late edges explain (EDGE_TOLERANCE_S per edge), and every
         rival must disagree by READ_MARGIN_S more: one late edge cannot turn a fast blink into a double one.
         """
-        now_s = time.time() if now_s is None else now_s
+        now_s = clock.now_s() if now_s is None else now_s
         end_s = now_s - READ_LAG_S
         # Only frames from since_s on matter: a display that began earlier does not count.
         frames = [f for f in self.panel.led_frames if f.t_s >= max(since_s, now_s - READ_HISTORY_S)]
@@ -145,12 +145,12 @@ class LedReader:
 
     async def wait_for(self, candidates: Collection[Indication], *, since_s: float,
                        timeout_s: float = PROMPT_TIMEOUT_S) -> Indication:
-        deadline_s = time.monotonic() + timeout_s
+        deadline_s = clock.monotonic_s() + timeout_s
         while True:
             ind = self.read(candidates, since_s=since_s)
             if ind is not None:
                 return ind
-            if time.monotonic() > deadline_s:
+            if clock.monotonic_s() > deadline_s:
                 raise OperatorError(f"none of {sorted(c.name for c in candidates)} showed within "
                                     f"{timeout_s:g} s")
             await asyncio.sleep(LOOK_EVERY_S)
@@ -217,11 +217,11 @@ class TeachOperator:
         report = TeachReport(final=Indication.IDLE, layout_uv=layout)
         pose = (0.0, self.y_home_mm, float(self.rng.uniform(-10.0, 10.0)))
         added = 0          # components on the substrate
-        since_s = time.time() - READ_HISTORY_S   # not started by us: the prompt may already be showing
+        since_s = clock.now_s() - READ_HISTORY_S   # not started by us: the prompt may already be showing
         if start:
             if ready is not None:
                 shown = await self.reader.wait_for(ready, since_s=since_s, timeout_s=timeout_s)
-                report.seen.append((time.time(), shown))
+                report.seen.append((clock.now_s(), shown))
             since_s = await self._press(self.long_press_s + LONG_PRESS_MARGIN_S, report)
         wanted = {Indication.TEACH_WAIT_SUBSTRATE}
         while True:
@@ -229,7 +229,7 @@ class TeachOperator:
             if cancel_at is not None:
                 look_for.add(cancel_at)
             ind = await self.reader.wait_for(look_for, since_s=since_s, timeout_s=timeout_s)
-            report.seen.append((time.time(), ind))
+            report.seen.append((clock.now_s(), ind))
             log.info("sim_operator.sees", indication=ind.value, components_added=added)
             if ind in TERMINAL:
                 report.final = ind
@@ -264,7 +264,7 @@ class TeachOperator:
     # ------------------------------------------------------------ hands
 
     async def _press(self, duration_s: float, report: TeachReport, button: Button = Button.TEACH) -> float:
-        t0_s = time.time()
+        t0_s = clock.now_s()
         await self.panel.press(duration_s, button)
         report.presses += 1
         log.info("sim_operator.pressed", button=button.name, duration_s=round(duration_s, 3))
@@ -285,7 +285,7 @@ class TeachOperator:
         belt = self.world.belt
         _, y, th = pose
         half_mm = 0.5 * math.hypot(*substrate.height_mm.shape) * substrate.pitch_mm
-        x = (float(belt.position_mm(time.time())) + LEAD_MM + half_mm
+        x = (float(belt.position_mm(clock.now_s())) + LEAD_MM + half_mm
              + float(self.rng.uniform(0.0, 2 * REPLACE_XY_MM)))
         sub = self.world.place(substrate, x, y, th)
         placed = [sub]

@@ -29,7 +29,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +38,7 @@ from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import load_cell_profile, load_product_profile
 from appliance.daemon.service import Service, ServiceOptions
 from appliance.teaching.store import TemplateStore
+from firmware_io import clock
 from firmware_io.sim.cell import SimCell
 from firmware_io.sim.tools import demo_run
 
@@ -92,14 +92,14 @@ def start_to_ready_s(cell_path: Path, tmp: Path) -> float:
         rx.bind(sock_path)
         rx.settimeout(READY_TIMEOUT_S)
         env = {**os.environ, "NOTIFY_SOCKET": sock_path}
-        t0 = time.monotonic()
+        t0 = clock.monotonic_s()
         proc = subprocess.Popen([sys.executable, "-m", "appliance.cli", "run", "--cell", str(cell_path)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
         try:
             while True:
                 msg = rx.recv(4096).decode()
                 if "READY=1" in msg.split("\n"):
-                    ready_s = time.monotonic() - t0
+                    ready_s = clock.monotonic_s() - t0
                     break
         finally:
             proc.terminate()
@@ -125,17 +125,17 @@ async def assembling_figures(args: argparse.Namespace, state_dir: Path) -> dict:
     async with SimCell(cell, product) as sim:
         svc = Service(cell, product, sim.endpoints, options=ServiceOptions(state_dir=state_dir))
         run = asyncio.create_task(svc.run())
-        deadline = time.monotonic() + 120.0
+        deadline = clock.monotonic_s() + 120.0
         while svc.indication.value != "assembling":
-            if svc.supervisor.safe_stopped or time.monotonic() > deadline:
+            if svc.supervisor.safe_stopped or clock.monotonic_s() > deadline:
                 raise demo_run.DemoError(f"the daemon did not reach assembling: {svc.status_text}")
             await asyncio.sleep(0.1)
         rss_idle = rss_mb()
         # Phase 1, latency: the arm keeps up.
         sim.feeder.start(args.latency_interval, args.latency_products)
         n_records = 0
-        phase_end = time.monotonic() + args.latency_interval * (args.latency_products + 1) + 10.0
-        while time.monotonic() < phase_end and n_records < args.latency_products:
+        phase_end = clock.monotonic_s() + args.latency_interval * (args.latency_products + 1) + 10.0
+        while clock.monotonic_s() < phase_end and n_records < args.latency_products:
             await asyncio.sleep(0.2)
             n_records = len([r for r in (svc.assembler.records if svc.assembler else [])
                              if r.t_first_queued_s is not None or r.error])
@@ -150,14 +150,14 @@ async def assembling_figures(args: argparse.Namespace, state_dir: Path) -> dict:
         stats0 = svc.motion.queue.stats.as_dict() if svc.motion.queue else {}
         fed0 = len(sim.feeder.fed)
         sim.feeder.start(args.interval)
-        t0 = time.monotonic()
+        t0 = clock.monotonic_s()
         samples = starved = 0
         starved_runs = 0
         run_len = longest = 0
         was_starved = False
         rss: list[float] = []
         next_rss = t0
-        while time.monotonic() - t0 < args.duration:
+        while clock.monotonic_s() - t0 < args.duration:
             await asyncio.sleep(SAMPLE_S)
             q = svc.motion.queue
             controller_idle = robot._running is None and not robot._queue  # sim truth
@@ -171,10 +171,10 @@ async def assembling_figures(args: argparse.Namespace, state_dir: Path) -> dict:
             run_len = run_len + 1 if now_starved else 0
             longest = max(longest, run_len)
             was_starved = now_starved
-            if time.monotonic() >= next_rss:
+            if clock.monotonic_s() >= next_rss:
                 rss.append(rss_mb())
                 next_rss += RSS_SAMPLE_S
-        elapsed_s = time.monotonic() - t0
+        elapsed_s = clock.monotonic_s() - t0
         await sim.feeder.stop()
         placed = len(robot.placed) - placed0
         stats1 = svc.motion.queue.stats.as_dict() if svc.motion.queue else {}

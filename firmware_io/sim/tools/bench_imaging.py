@@ -35,6 +35,7 @@ from appliance.imaging.acquisition import AcquisitionStats, BeltResampler, ItemS
 from appliance.imaging.clocksync import CameraClockTracker
 from appliance.imaging.repair import repair_scan, resample_isotropic
 from appliance.scanfile import Scan
+from firmware_io import clock
 from firmware_io.camera.base import CameraGeometry, ProfileBatch
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.sim.belt import Belt
@@ -407,7 +408,7 @@ def bench_throughput(n_profiles: int = 60_000, mm_per_profile: float = 0.1, repe
 
 async def _paced(items: list, stamps: list[float], t_offset_s: float):
     for obj, t in zip(items, stamps, strict=True):
-        delay = t + t_offset_s - time.time()
+        delay = t + t_offset_s - clock.now_s()
         if delay > 0:
             await asyncio.sleep(delay)
         yield obj
@@ -421,12 +422,12 @@ async def _cpu_share(duration_s: float, rate_hz: float, batch: int, n_cols: int)
     samples = [s for s in samples if s.t_s >= 0.0]
     samples = samples[::2]  # a 2 ms encoder cycle
     out: asyncio.Queue[Scan] = asyncio.Queue(maxsize=64)
-    t_offset = time.time() + 0.2
+    t_offset = clock.now_s() + 0.2
     cam_batches = [ProfileBatch(b.seq, b.t_cam_s, b.range_mm, b.t_rx_s + t_offset) for b in batches]
     enc_samples = [EncoderSample(s.t_s + t_offset, s.count) for s in samples]
     enc = _paced(enc_samples, [s.t_s - t_offset for s in enc_samples], t_offset)
     cam = _paced(cam_batches, [b.t_rx_s - t_offset for b in cam_batches], t_offset)
-    await asyncio.sleep(max(0.0, t_offset - time.time()))  # measure from the first profile on
+    await asyncio.sleep(max(0.0, t_offset - clock.now_s()))  # measure from the first profile on
     wall0, cpu0 = time.perf_counter(), time.thread_time()
     stats = await acquire(enc, cam, geom, out, ticks_per_mm=TICKS_PER_MM)
     cpu, wall = time.thread_time() - cpu0, time.perf_counter() - wall0

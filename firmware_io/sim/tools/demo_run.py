@@ -24,7 +24,6 @@ import logging
 import math
 import sys
 import tempfile
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +36,7 @@ from appliance.daemon.service import Service, ServiceOptions
 from appliance.errors import ApplianceError
 from appliance.leds import Indication
 from appliance.matching.api import angle_error_deg
+from firmware_io import clock
 from firmware_io.sim.cell import SimCell, substrate_maker
 from firmware_io.sim.items import Item, make_item
 from firmware_io.sim.teach_operator import OperatorError, TeachOperator
@@ -71,6 +71,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help=f"seconds between substrates (default {FEED_INTERVAL_S:g})")
     p.add_argument("--robot-speed", type=float, default=None,
                    help="simulated arm speed factor (default: the cell profile's)")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="run the simulated cell this many times faster than real time (1-50; default 1): "
+                        "honest only while the machine keeps up, see firmware_io/clock.py")
     p.add_argument("--log", action="store_true", help="also print the daemon's log events on stderr")
     p.set_defaults(func=run)
 
@@ -101,18 +104,18 @@ class Demo:
         self.taught_substrate: Item | None = None
         self.layout_uv: list[tuple[float, float, float]] = []
         self.scored: dict[int, Scored] = {}
-        self.t0 = time.monotonic()
+        self.t0 = clock.monotonic_s()
 
     def stamp(self) -> str:
-        return f"[{time.monotonic() - self.t0:6.1f} s]"
+        return f"[{clock.monotonic_s() - self.t0:6.1f} s]"
 
     async def wait_indication(self, svc: Service, wanted: set[Indication], timeout_s: float,
                               what: str) -> None:
-        deadline = time.monotonic() + timeout_s
+        deadline = clock.monotonic_s() + timeout_s
         while svc.indication not in wanted:
             if svc.supervisor.safe_stopped:
                 raise DemoError(f"{what}: the daemon stopped safely: {svc.status_text}")
-            if time.monotonic() > deadline:
+            if clock.monotonic_s() > deadline:
                 raise DemoError(f"{what}: not done within {timeout_s:g} s (showing {svc.indication.value}: "
                                 f"{svc.status_text})")
             await asyncio.sleep(POLL_S)
@@ -177,7 +180,7 @@ class Demo:
         say(f"{self.stamp()} assembling {a.products} products, one substrate every {a.interval:g} s at "
             f"{self.cell.belt.speed_mm_s:g} mm/s")
         sim.feeder.start(a.interval, a.products)
-        deadline = time.monotonic() + a.products * a.interval + PHASE_TIMEOUT_S
+        deadline = clock.monotonic_s() + a.products * a.interval + PHASE_TIMEOUT_S
         while True:
             self.update(sim, svc)
             done = [s for s in self.scored.values() if s.reported]
@@ -185,7 +188,7 @@ class Demo:
                 break
             if run.done() or svc.supervisor.safe_stopped:
                 raise DemoError(f"the daemon stopped while assembling: {svc.status_text}")
-            if time.monotonic() > deadline:
+            if clock.monotonic_s() > deadline:
                 raise DemoError(f"only {len(done)} of {a.products} products finished in time")
             await asyncio.sleep(POLL_S)
 
@@ -233,7 +236,7 @@ class Demo:
         return out
 
     def update(self, sim: SimCell, svc: Service) -> None:
-        p_now = float(sim.belt.position_mm(time.time()))
+        p_now = float(sim.belt.position_mm(clock.now_s()))
         for k in sorted(self.scored):
             sc = self.scored[k]
             if sc.reported or sc.substrate is None:
@@ -299,7 +302,7 @@ def run(args: argparse.Namespace) -> int:
         raise DemoError(f"--interval must be positive, got {args.interval}")
     logs.configure(level=logging.INFO if args.log else logging.CRITICAL)
     try:
-        return asyncio.run(Demo(args).main())
+        return clock.run(Demo(args).main(), time_scale=args.time_scale)
     except DemoError as exc:
         print(f"appliance demo: {exc}", file=sys.stderr)
         return 1

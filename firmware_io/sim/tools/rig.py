@@ -14,10 +14,10 @@ import asyncio
 import contextlib
 import itertools
 import os
-import time
 
 from appliance.imaging.acquisition import AcquisitionStats, acquire
 from appliance.scanfile import Scan
+from firmware_io import clock
 from firmware_io.encoder.driver import CanEncoder
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.encoder_node import SimEncoderNode
@@ -39,7 +39,7 @@ class ScanRig:
 
     def __init__(self, *, speed_mm_s: float = 150.0, variation: float = 0.0, seed: int = 0,
                  ticks_per_mm: float = 40.0, cycle_ms: int = 2, camera_kw: dict | None = None) -> None:
-        self.t0_s = time.time()
+        self.t0_s = clock.now_s()
         self.belt = Belt(self.t0_s, speed_mm_s, variation=variation, seed=seed)
         self.world = World(self.belt)
         self.speed_mm_s = float(speed_mm_s)
@@ -87,7 +87,7 @@ class ScanRig:
     def place_ahead(self, item: Item, *, y_b_mm: float = 0.0, theta_deg: float = 0.0,
                     lead_s: float = LEAD_S) -> PlacedItem:
         """Put an item on the belt upstream of the laser so that it arrives there in about lead_s."""
-        now = time.time()
+        now = clock.now_s()
         half_mm = 0.5 * max(item.height_mm.shape) * item.pitch_mm
         x_b = float(self.belt.position_mm(now)) + lead_s * self.speed_mm_s + half_mm
         return self.world.place(item, x_b, y_b_mm, theta_deg)
@@ -95,7 +95,7 @@ class ScanRig:
     def eta_s(self, placed: PlacedItem) -> float:
         """Seconds (at nominal speed) until the item has passed the laser completely."""
         x_max = placed.bbox_b_mm()[1]
-        return max(0.0, (x_max - float(self.belt.position_mm(time.time()))) / self.speed_mm_s)
+        return max(0.0, (x_max - float(self.belt.position_mm(clock.now_s()))) / self.speed_mm_s)
 
     async def next_scan(self, timeout_s: float) -> Scan:
         """The next item scan the acquisition hands on; TimeoutError if none within timeout_s."""

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import math
 import sys
@@ -14,6 +13,7 @@ from appliance.atomic import atomic_write
 from appliance.errors import ApplianceError
 from appliance.imaging.repair import repair_scan
 from appliance.scanfile import Scan, write_scan
+from firmware_io import clock
 from firmware_io.sim.items import make_item
 from firmware_io.sim.operator import ArrangementError, arrange_on
 from firmware_io.sim.tools.rig import ScanRig
@@ -109,7 +109,7 @@ async def scan_once(args: argparse.Namespace) -> tuple[Scan, dict]:
 
 
 def run(args: argparse.Namespace) -> int:
-    raw, truth = asyncio.run(scan_once(args))
+    raw, truth = clock.run(scan_once(args))
     repaired = repair_scan(raw)
     raw_out = raw_path_for(args.out)
     write_scan(raw_out, raw)

@@ -1,0 +1,134 @@
+# The cell's one clock: host time and the event loop's monotonic time, at real time or faster for a sim cell.
+"""Every part of the appliance and of the simulated plant reads time here, never from `time` directly:
+
+    now_s()        host time in seconds since the epoch: the base of python-can timestamps, encoder samples,
+                   camera batches and the motion queue's deadlines (time.time() on a real cell)
+    monotonic_s()  for durations and timeouts (time.monotonic() on a real cell); the event loop's time()
+
+A real cell runs at scale 1 and these are exactly time.time() and time.monotonic(). A simulated cell can run
+`time_scale` times faster than real time (`appliance trial`, `appliance demo --time-scale`): host time then
+advances k seconds per wall second, and `run()` gives asyncio a loop whose time() is the same scaled clock and
+whose selector waits 1/k of each timeout, so asyncio.sleep(1.0), call_later and wait_for all last one scaled
+second. Everything on the loop, the simulated robot's moves, the belt, the encoder and camera streams and the
+daemon's supervision, then agrees on one time base.
+
+What a time scale cannot speed up is computation: planning, imaging and the event loop's own work take the
+same wall time, hence k times as long in scaled seconds. A scale is only honest while the machine keeps up;
+`load()` reports the loop's measured lag so a caller can check it. CPU timings (benchmarks) use
+time.perf_counter(), which is never scaled.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import selectors
+import time
+from collections.abc import Coroutine
+from typing import Any, TypeVar
+
+from firmware_io.tasks import cancel_and_wait
+
+T = TypeVar("T")
+MAX_TIME_SCALE = 50.0
+
+
+class _Scale:
+    k = 1.0
+    anchor_s = 0.0  # time.monotonic() when the scale was set: scaled time starts there at real time
+    wall0_s = 0.0   # time.time() at the anchor
+
+
+def time_scale() -> float:
+    """Scaled seconds per wall second (1.0 on a real cell)."""
+    return _Scale.k
+
+
+def now_s() -> float:
+    """Host time (epoch seconds), scaled."""
+    if _Scale.k == 1.0:
+        return time.time()
+    return _Scale.wall0_s + (time.monotonic() - _Scale.anchor_s) * _Scale.k
+
+
+def monotonic_s() -> float:
+    """Monotonic seconds, scaled (the event loop's time under run())."""
+    if _Scale.k == 1.0:
+        return time.monotonic()
+    return _Scale.anchor_s + (time.monotonic() - _Scale.anchor_s) * _Scale.k
+
+
+def set_time_scale(k: float) -> None:
+    """Process-wide, and only while no event loop runs (a running loop's timers would jump). Scaled time
+    starts at the real time of the call; going back to 1 returns to real time."""
+    k = float(k)
+    if not 1.0 <= k <= MAX_TIME_SCALE:
+        raise ValueError(f"time scale must be between 1 and {MAX_TIME_SCALE:g}, got {k:g}")
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        pass
+    else:
+        raise RuntimeError("set_time_scale() called inside a running event loop")
+    _Scale.k, _Scale.anchor_s, _Scale.wall0_s = k, time.monotonic(), time.time()
+
+
+class _ScaledSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
+    """Waits 1/k of the loop's timeout: the loop computes timeouts in scaled seconds."""
+
+    def select(self, timeout: float | None = None) -> list[Any]:
+        if timeout is not None and timeout > 0:
+            timeout = timeout / _Scale.k
+        return super().select(timeout)
+
+
+class ScaledEventLoop(asyncio.SelectorEventLoop):
+    def __init__(self) -> None:
+        super().__init__(_ScaledSelector())
+
+    def time(self) -> float:
+        return monotonic_s()
+
+
+def run(main: Coroutine[Any, Any, T], *, time_scale: float = 1.0) -> T:
+    """asyncio.run() on the cell's clock: the default loop at scale 1, a ScaledEventLoop otherwise."""
+    if time_scale == 1.0 and _Scale.k == 1.0:
+        return asyncio.run(main)
+    set_time_scale(time_scale)
+    try:
+        with asyncio.Runner(loop_factory=ScaledEventLoop) as runner:
+            return runner.run(main)
+    finally:
+        set_time_scale(1.0)
+
+
+class LoopLagMonitor:
+    """Measures how late the loop wakes a sleeper, in wall seconds: the figure that says whether a time scale
+    was honest (a lag of L wall seconds is L*k scaled seconds of delay the plant would not have had)."""
+
+    def __init__(self, period_s: float = 0.1) -> None:
+        self.period_s = period_s
+        self.lags_wall_s: list[float] = []
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._run(), name="loop-lag")
+
+    async def stop(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            await cancel_and_wait([task])
+
+    async def _run(self) -> None:
+        while True:
+            t0 = time.monotonic()
+            await asyncio.sleep(self.period_s)
+            wall = time.monotonic() - t0
+            self.lags_wall_s.append(max(0.0, wall - self.period_s / _Scale.k))
+
+    def summary(self) -> dict[str, float]:
+        lags = sorted(self.lags_wall_s)
+        if not lags:
+            return {"p50_ms": 0.0, "p99_ms": 0.0, "max_ms": 0.0}
+        return {"p50_ms": round(1000 * lags[len(lags) // 2], 1),
+                "p99_ms": round(1000 * lags[min(len(lags) - 1, int(0.99 * len(lags)))], 1),
+                "max_ms": round(1000 * lags[-1], 1)}

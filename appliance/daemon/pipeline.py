@@ -10,8 +10,19 @@ enough ahead: back-pressure).
 
 Planning runs in a worker thread (the matcher takes tens of ms); the loop keeps serving the devices.
 
+Pick ahead: the first component comes from the dispenser whatever the plan says, so as soon as a scan
+arrives (before planning starts) its Pick is queued (MotionQueue.put_pick, with a deadline estimated from
+the item's leading edge at the middle of the scan's width), and planning runs meanwhile; the item's first
+job then goes to that pick (PickAhead.place) and the others are put() as before. If the plan fails, every
+placement is refused or no job can be made, the pick ahead is cancelled and the motion queue carries a part
+it already picked to the reject bin (beside the belt, off the edge nearer the robot: motion.jobs.
+reject_point_mm) and counts it (MotionStats.discarded). A product without stages, or a cell with no
+reachable reject point, gets no pick ahead.
+
 Latency (a benchmark figure): from the item's last profile (when the belt carried its last scan row past
-the laser, from the encoder history) to its first job being queued.
+the laser, from the encoder history) to its first motion command being queued in the motion queue: the
+pick ahead (ProductRecord.t_pick_queued_s), or its first job when there is no pick ahead. The time until its
+first job is queued (the plan is in: ProductRecord.t_first_queued_s, place_latency_s) is kept as well.
 """
 
 from __future__ import annotations
@@ -25,12 +36,13 @@ from appliance.config.profiles import CellProfile, ProductProfile
 from appliance.daemon.device_tasks import BeltTracker
 from appliance.errors import ApplianceError
 from appliance.frames import Frames
-from appliance.motion.jobs import PickPlaceJob, job_for
-from appliance.motion.queue import MotionQueue
+from appliance.motion.jobs import PickPlaceJob, job_for, reject_point_mm
+from appliance.motion.queue import MotionQueue, PickAhead
 from appliance.scanfile import Scan
 from appliance.teaching.planner import Placement, Plan, Planner
 from appliance.teaching.template import Template
 from firmware_io import clock
+from firmware_io.robot.base import RobotPose
 
 log = structlog.get_logger(__name__)
 
@@ -51,10 +63,24 @@ class ProductRecord:
     jobs: list[PickPlaceJob] = field(default_factory=list)
     refused: list[tuple[int, str]] = field(default_factory=list)  # (stage, why)
     error: str = ""
-    t_first_queued_s: float | None = None
+    t_first_queued_s: float | None = None  # its first job queued (the plan was in)
+    t_pick_queued_s: float | None = None  # its pick ahead queued (before the plan), if any
+
+    @property
+    def picked_ahead(self) -> bool:
+        return self.t_pick_queued_s is not None
 
     @property
     def latency_s(self) -> float | None:
+        """Last profile -> first motion command queued: the pick ahead, else the first job."""
+        t = self.t_pick_queued_s if self.t_pick_queued_s is not None else self.t_first_queued_s
+        if t is None or self.t_last_profile_s is None:
+            return None
+        return t - self.t_last_profile_s
+
+    @property
+    def place_latency_s(self) -> float | None:
+        """Last profile -> first job queued (its place: the plan was in)."""
         if self.t_first_queued_s is None or self.t_last_profile_s is None:
             return None
         return self.t_first_queued_s - self.t_last_profile_s
@@ -67,7 +93,10 @@ class PipelineStats:
     plan_failed: int = 0
     refused_placements: int = 0
     jobs_queued: int = 0
-    latencies_s: list[float] = field(default_factory=list)
+    picks_ahead: int = 0
+    picks_ahead_cancelled: int = 0  # plan failed or refused after its pick was queued
+    latencies_s: list[float] = field(default_factory=list)  # last profile -> first motion command queued
+    place_latencies_s: list[float] = field(default_factory=list)  # last profile -> first place queued
 
 
 class Assembler:
@@ -87,6 +116,18 @@ class Assembler:
         self.planner = Planner(template, method=product.matching.search,
                                symmetry=None if sym == "auto" else int(sym),
                                morph_scale=product.matching.morph_substrate)
+        self.reject_pose = self._reject_pose()
+
+    def _reject_pose(self) -> RobotPose | None:
+        cell = self.cell
+        xy = reject_point_mm(self.frames, centre_y_s_mm=-cell.camera.y_col0_mm,
+                             half_width_mm=cell.belt.half_width_mm, reach_min_mm=cell.robot.reach_min_mm,
+                             reach_max_mm=cell.robot.reach_max_mm)
+        if xy is None:
+            log.warning("assembly.no_reject_point",
+                        reason="no point beside the belt within reach: no pick ahead")
+            return None
+        return RobotPose(xy[0], xy[1], cell.robot.z_travel_mm, cell.dispenser.theta_robot_deg)
 
     def last_profile_time_s(self, scan: Scan) -> float | None:
         x_last_mm = float(scan.meta["belt_x0_mm"]) + (scan.shape[0] - 1) * scan.x_pitch_mm
@@ -120,6 +161,25 @@ class Assembler:
                                 reach_margin_mm=REACH_MARGIN_MM, stage=p.stage))
         return jobs
 
+    def _pick_ahead_deadline_s(self, record: ProductRecord, scan: Scan) -> float | None:
+        """When the item's leading edge (its most downstream scan row) at the middle of the scan's width
+        leaves reach: the pick ahead's own check, before any placement is known."""
+        latest = self.tracker.latest
+        if latest is None:
+            return None
+        speed = self.tracker.speed_mm_s()
+        if speed < MIN_SPEED_MM_S:
+            speed = self.cell.belt.speed_mm_s
+        job = job_for(self.frames, item_id=record.item_index, x_belt_mm=record.belt_x0_mm,
+                      y_s_mm=0.5 * (scan.shape[1] - 1) * scan.y_pitch_mm, theta_deg=0.0, count=latest[1],
+                      t_count_s=latest[0], speed_mm_s=speed, reach_max_mm=self.cell.robot.reach_max_mm,
+                      reach_margin_mm=REACH_MARGIN_MM)
+        return job.deadline_s
+
+    def _keep_latency(self, record: ProductRecord) -> None:
+        if record.latency_s is not None and len(self.stats.latencies_s) < LATENCIES_KEPT:
+            self.stats.latencies_s.append(record.latency_s)
+
     async def handle(self, scan: Scan, queue: MotionQueue | None) -> ProductRecord:
         """Plan one scan and queue its jobs; errors of planning are recorded and logged, never raised."""
         t_scan = clock.now_s()
@@ -127,33 +187,65 @@ class Assembler:
         record = ProductRecord(int(scan.meta.get("item_index", self.stats.scans)),
                                float(scan.meta["belt_x0_mm"]), t_scan, self.last_profile_time_s(scan))
         self.records.append(record)
+        planning = asyncio.ensure_future(asyncio.to_thread(self.planner.plan, scan,
+                                                           what=f"item {record.item_index}"))
+        ticket: PickAhead | None = None
         try:
-            record.plan = await asyncio.to_thread(self.planner.plan, scan, what=f"item {record.item_index}")
+            deadline = self._pick_ahead_deadline_s(record, scan)
+            if (queue is not None and self.reject_pose is not None and self.template.stages
+                    and deadline is not None):
+                ticket = await queue.put_pick(record.item_index, deadline_s=deadline,
+                                              reject_pose=self.reject_pose)
+                record.t_pick_queued_s = clock.now_s()
+                self.stats.picks_ahead += 1
+                self._keep_latency(record)
+            await self._plan_and_queue(record, planning, queue, ticket)
+        except BaseException:
+            planning.cancel()  # the thread finishes on its own; nobody waits for its result
+            raise
+        finally:
+            if ticket is not None and not ticket.resolved:
+                why = record.error or ("every placement refused" if record.plan is not None
+                                       else "no placement for it")
+                ticket.cancel(why)
+                self.stats.picks_ahead_cancelled += 1
+                log.warning("assembly.pick_ahead_cancelled", item=record.item_index, reason=why)
+        return record
+
+    async def _plan_and_queue(self, record: ProductRecord, planning: asyncio.Future[Plan],
+                              queue: MotionQueue | None, ticket: PickAhead | None) -> None:
+        try:
+            record.plan = await planning
         except ApplianceError as exc:
             self.stats.plan_failed += 1
             record.error = str(exc)
             log.warning("assembly.plan_failed", item=record.item_index, error=str(exc))
-            return record
+            return
         self.stats.planned += 1
         if queue is None:
             record.error = "the robot is not ready (no motion queue)"
             log.warning("assembly.no_motion", item=record.item_index)
-            return record
+            return
         try:
             record.jobs = self.jobs_for(record, record.plan.placements)
         except ApplianceError as exc:
             record.error = str(exc)
             log.warning("assembly.jobs_failed", item=record.item_index, error=str(exc))
-            return record
+            return
         for k, job in enumerate(record.jobs):
-            await queue.put(job)
+            # The first job goes to the part picked ahead, unless that was given up (hold timeout).
+            if not (k == 0 and ticket is not None and ticket.place(job)):
+                await queue.put(job)
             self.stats.jobs_queued += 1
             if k == 0:
                 record.t_first_queued_s = clock.now_s()
-                if record.latency_s is not None and len(self.stats.latencies_s) < LATENCIES_KEPT:
-                    self.stats.latencies_s.append(record.latency_s)
+                if not record.picked_ahead:
+                    self._keep_latency(record)
+                if record.place_latency_s is not None and len(self.stats.place_latencies_s) < LATENCIES_KEPT:
+                    self.stats.place_latencies_s.append(record.place_latency_s)
         log.info("assembly.planned", item=record.item_index, belt_x0_mm=round(record.belt_x0_mm, 1),
-                 jobs=len(record.jobs), refused=len(record.refused),
+                 jobs=len(record.jobs), refused=len(record.refused), picked_ahead=record.picked_ahead,
                  latency_ms=None if record.latency_s is None else round(1000 * record.latency_s, 1),
+                 place_latency_ms=None if record.place_latency_s is None
+                 else round(1000 * record.place_latency_s, 1),
                  placements=[q.to_json() for q in record.plan.placements])
-        return record

@@ -88,3 +88,38 @@ def job_for(frames: Frames, *, item_id: int, x_belt_mm: float, y_s_mm: float, th
         dl = deadline_s(frames, x_belt_mm, count=count, t_count_s=t_count_s, speed_mm_s=speed_mm_s,
                         u_max_mm=u_max)
     return PickPlaceJob(item_id, x_belt_mm, y_s_mm, theta_deg, count, dl, stage)
+
+
+REJECT_BEYOND_EDGE_MM = 60.0  # the reject bin's drop point: this far off the belt's edge
+REJECT_REACH_MARGIN_MM = 40.0  # ... and at least this far inside the arm's reach limits
+
+
+def reject_point_mm(frames: Frames, *, centre_y_s_mm: float, half_width_mm: float, reach_min_mm: float,
+                    reach_max_mm: float) -> tuple[float, float] | None:
+    """Robot-frame (x, y) of the reject bin's drop point: beside the belt, REJECT_BEYOND_EDGE_MM off the
+    edge nearer the robot's shoulder, opposite the shoulder if that is within reach, else moved downstream
+    along the belt until it is (never upstream, towards the scanner). None if no such point is within
+    reach on either side. Off the belt, so a part released there never lands on an item."""
+    lo = reach_min_mm + REJECT_REACH_MARGIN_MM
+    hi = reach_max_mm - REJECT_REACH_MARGIN_MM
+    if lo > hi:
+        return None
+    d = frames.matrix[:, 0]
+    best: tuple[float, tuple[float, float]] | None = None
+    for side in (1.0, -1.0):
+        v = centre_y_s_mm + side * (half_width_mm + REJECT_BEYOND_EDGE_MM)
+        c = frames.matrix[:, 1] * v + frames.translation
+        dd = float(d @ d)
+        u0 = -float(d @ c) / dd  # closest approach to the shoulder along this line
+        closest = float(np.linalg.norm(u0 * d + c))
+        if closest > hi:
+            continue
+        u = u0 if closest >= lo else u0 + math.sqrt((lo * lo - closest * closest) / dd)
+        u = max(u, 0.0)
+        point = u * d + c
+        r = float(np.linalg.norm(point))
+        if not lo - 1e-6 <= r <= hi + 1e-6:
+            continue
+        if best is None or closest < best[0]:
+            best = (closest, (float(point[0]), float(point[1])))
+    return None if best is None else best[1]

@@ -22,8 +22,22 @@ task collects the results. A pick without vacuum (NO_VACUUM) is retried
 from the dispenser, with the same deadline check, up to MAX_PICK_ATTEMPTS. The place queued behind a failed
 pick finishes with NOT_HOLDING; that is expected and not counted as a failure.
 
+Pick ahead: ``await put_pick(item_id, deadline_s=..., reject_pose=...)`` queues the Pick of an item's first
+component before that item's plan exists (the component comes from the dispenser whatever the plan says) and
+returns a :class:`PickAhead`; the producer later either hands it the item's first job (``place(job)``) or
+gives up on it (``cancel(why)``: plan refused or failed). The runner submits the Pick when it reaches the
+entry (if the item's ``deadline_s`` estimate still leaves time for a whole job; otherwise it picks nothing
+and runs the job normally once it comes), then waits for the plan, holding the part, and submits the
+PlaceTrack as soon as the job is there (after the usual deadline check with the job's own deadline). A part
+that will not be placed is never left on the gripper: when the pick ahead is cancelled, its job comes too
+late for its deadline, no job comes within ``hold_timeout_s``, or the queue is stopped, the arm carries it
+to ``reject_pose`` (the reject bin, at travel height) and releases it there (counted ``discarded``, logged
+``motion.part_discarded``). A held part is never kept for a later item: it would sit on the gripper for a
+whole item period, and one component is cheaper than that uncertainty.
+
 Counts (MotionStats): done, skipped_late, pick_retries, dropped (DROPPED: vacuum lost in transit), failed
-(any other error, OUT_OF_REACH included), cancelled (queued but never submitted when stopped).
+(any other error, OUT_OF_REACH included), cancelled (queued but never submitted when stopped); picks_ahead
+(Picks submitted before their plan), discarded (parts carried to the reject bin).
 
 ``drain()`` waits until everything queued is finished; ``stop(finish_current=True)`` (SIGTERM) refuses new
 jobs, cancels what was not yet submitted and waits for the motions in hand to finish.
@@ -34,7 +48,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections import deque
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
@@ -45,8 +58,9 @@ import structlog
 from appliance.errors import ApplianceError
 from appliance.frames import ComponentGrasp, Frames, place_pose
 from appliance.motion.jobs import PickPlaceJob
+from firmware_io import clock as cell_clock
 from firmware_io.errors import DeviceError
-from firmware_io.robot.base import MotionHandle, Pick, PlaceTrack, Robot
+from firmware_io.robot.base import MotionHandle, Move, Pick, PlaceTrack, Release, Robot, RobotPose
 from firmware_io.robot.errors import DroppedError, NotHoldingError, NoVacuumError
 
 log = structlog.get_logger(__name__)
@@ -58,6 +72,7 @@ JOB_TIME_EWMA = 0.3  # weight of the newest measured job duration in the estimat
 DEADLINE_MARGIN_S = 0.3  # s a job must be estimated to finish before its item leaves reach
 MAX_PICK_ATTEMPTS = 3  # picks per job (NO_VACUUM retries from the dispenser)
 BACKPRESSURE_POLL_S = 0.05  # s between re-checks of the time ahead while put() waits
+HOLD_TIMEOUT_S = 10.0  # s a picked-ahead part waits on the gripper for its job before it is discarded
 
 
 class MotionQueueClosed(ApplianceError):
@@ -75,9 +90,46 @@ class MotionStats:
     failed: int = 0
     cancelled: int = 0
     backpressure_waits: int = 0  # put() calls that had to wait for the arm
+    picks_ahead: int = 0  # Picks submitted before their item's plan was ready
+    discarded: int = 0  # picked parts carried to the reject bin instead of placed (see module doc)
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
+
+
+class PickAhead:
+    """A Pick queued before its item's plan; the producer resolves it once: place(job) or cancel(why)."""
+
+    def __init__(self, item_id: int, deadline_s: float, reject_pose: RobotPose) -> None:
+        self.item_id = item_id
+        self.deadline_s = deadline_s  # estimate for the item (before its plan), for the pick's own check
+        self.reject_pose = reject_pose
+        self.job: PickPlaceJob | None = None
+        self.reason = ""
+        self.picked = False  # the runner submitted the Pick ahead of the plan
+        self._resolved = asyncio.Event()
+
+    @property
+    def resolved(self) -> bool:
+        return self._resolved.is_set()
+
+    def place(self, job: PickPlaceJob) -> bool:
+        """The item's first job. False if too late (already cancelled, e.g. by the hold timeout): then the
+        job was not taken and the caller queues it with put() like any other."""
+        if self.resolved:
+            return False
+        self.job = job
+        self._resolved.set()
+        return True
+
+    def cancel(self, reason: str) -> None:
+        """No job will come (plan refused or failed): a part picked for it goes to the reject bin."""
+        if not self.resolved:
+            self.reason = reason
+            self._resolved.set()
+
+    async def wait(self) -> None:
+        await self._resolved.wait()
 
 
 @dataclass
@@ -92,7 +144,8 @@ class MotionQueue:
     def __init__(self, robot: Robot, frames: Frames, *, grasp: ComponentGrasp | None = None,
                  buffer_time_high_s: float = BUFFER_TIME_HIGH_S, max_jobs: int = DEFAULT_MAX_JOBS,
                  job_time_s: float = DEFAULT_JOB_TIME_S, deadline_margin_s: float = DEADLINE_MARGIN_S,
-                 max_pick_attempts: int = MAX_PICK_ATTEMPTS, clock: Callable[[], float] = time.time) -> None:
+                 max_pick_attempts: int = MAX_PICK_ATTEMPTS, hold_timeout_s: float = HOLD_TIMEOUT_S,
+                 clock: Callable[[], float] = cell_clock.now_s) -> None:
         if not (buffer_time_high_s > 0 and max_jobs >= 1 and job_time_s > 0 and max_pick_attempts >= 1):
             raise ValueError(f"motion queue: buffer_time_high_s={buffer_time_high_s} and job_time_s="
                              f"{job_time_s} must be > 0, max_jobs={max_jobs} and max_pick_attempts="
@@ -105,9 +158,10 @@ class MotionQueue:
         self.job_time_s = float(job_time_s)
         self.deadline_margin_s = float(deadline_margin_s)
         self.max_pick_attempts = int(max_pick_attempts)
+        self.hold_timeout_s = float(hold_timeout_s)
         self.clock = clock
         self.stats = MotionStats()
-        self._jobs: deque[PickPlaceJob] = deque()
+        self._jobs: deque[PickPlaceJob | PickAhead] = deque()
         self._tails: deque[_Tail] = deque()  # submitted commands, oldest first, until finished
         self._changed = asyncio.Event()  # a job arrived, a command was ACKed or finished, or stop()
         self._watchers: set[asyncio.Task[None]] = set()
@@ -123,6 +177,17 @@ class MotionQueue:
 
     async def put(self, job: PickPlaceJob) -> None:
         """Queue a job; waits while the arm is more than buffer_time_high_s ahead or max_jobs are queued."""
+        await self._enqueue(job)
+
+    async def put_pick(self, item_id: int, *, deadline_s: float, reject_pose: RobotPose) -> PickAhead:
+        """Queue the Pick of an item's first component before its plan (see module doc); same waits as put().
+        ``deadline_s``: when the item is estimated to leave reach; ``reject_pose``: where an unplaced part
+        is released (robot frame, off the belt)."""
+        ticket = PickAhead(item_id, deadline_s, reject_pose)
+        await self._enqueue(ticket)
+        return ticket
+
+    async def _enqueue(self, job: PickPlaceJob | PickAhead) -> None:
         waited = False
         while True:
             if self._closed:
@@ -156,6 +221,9 @@ class MotionQueue:
         submitted (the controller runs them anyway; there is no abort command) so the arm ends at rest."""
         self._closed = True
         self.stats.cancelled += len(self._jobs)
+        for entry in self._jobs:
+            if isinstance(entry, PickAhead):
+                entry.cancel("motion queue stopped")
         self._jobs.clear()
         self._changed.set()
         if self._runner is not None:
@@ -211,25 +279,102 @@ class MotionQueue:
     # ---- runner -----------------------------------------------------------------------------------------
 
     def _fits(self, job: PickPlaceJob) -> bool:
+        return self._fits_by(job.deadline_s)
+
+    def _fits_by(self, deadline: float) -> bool:
         finish_s = self.clock() + self.ahead_s() + self.job_time_s + self.deadline_margin_s
-        return finish_s <= job.deadline_s
+        return finish_s <= deadline
 
     async def _run(self) -> None:
         while True:
             while not self._jobs:
                 self._changed.clear()
                 await self._changed.wait()
-            job = self._jobs.popleft()
+            entry = self._jobs.popleft()
             self._changed.set()  # room for a producer waiting on max_jobs
-            if not self._fits(job):
-                self._skip(job, attempt=1)
-                continue
-            self.stats.submitted += 1
-            place = self._submit(job, attempt=1)
-            # The next job's deadline check wants the controller's estimate for this one, which comes with
-            # the ACK (and waits for a credit when the controller's queue is full: back-pressure too).
-            with contextlib.suppress(Exception):
-                await place.accepted()
+            if isinstance(entry, PickAhead):
+                await self._run_pick_ahead(entry)
+            else:
+                await self._run_job(entry)
+
+    async def _run_job(self, job: PickPlaceJob) -> None:
+        if not self._fits(job):
+            self._skip(job, attempt=1)
+            return
+        self.stats.submitted += 1
+        place = self._submit(job, attempt=1)
+        # The next job's deadline check wants the controller's estimate for this one, which comes with
+        # the ACK (and waits for a credit when the controller's queue is full: back-pressure too).
+        with contextlib.suppress(Exception):
+            await place.accepted()
+
+    async def _run_pick_ahead(self, ticket: PickAhead) -> None:
+        pick: MotionHandle | None = None
+        t_submit = self.clock()
+        if not ticket.resolved and self._fits_by(ticket.deadline_s):
+            pick = self.robot.submit(Pick())
+            self._track(pick)
+            ticket.picked = True
+            self.stats.picks_ahead += 1
+        try:
+            await asyncio.wait_for(ticket.wait(), self.hold_timeout_s)
+        except TimeoutError:
+            ticket.cancel(f"no plan within {self.hold_timeout_s:g} s")
+        except asyncio.CancelledError:
+            ticket.cancel("motion queue stopped")
+            if pick is not None:
+                self._discard(ticket, pick)
+            raise
+        job = ticket.job
+        if pick is None:  # nothing picked ahead: an ordinary job, if any
+            if job is not None:
+                await self._run_job(job)
+            return
+        if job is None:
+            self._discard(ticket, pick)
+            return
+        if not self._fits(job):
+            self._skip(job, attempt=1)
+            ticket.reason = "its job would finish after its deadline"
+            self._discard(ticket, pick)
+            return
+        self.stats.submitted += 1
+        place = self._submit_place(job, attempt=1, pick=pick, t_submit_s=t_submit)
+        with contextlib.suppress(Exception):
+            await place.accepted()
+
+    def _discard(self, ticket: PickAhead, pick: MotionHandle) -> None:
+        """The part picked for ticket will not be placed: carry it to the reject bin and release it."""
+        r = ticket.reject_pose
+        move = self.robot.submit(Move(r.x_mm, r.y_mm, r.z_mm, r.theta_deg))
+        self._track(move)
+        release = self.robot.submit(Release())
+        self._track(release)
+
+        async def watch() -> None:
+            try:
+                await pick.result()
+            except NoVacuumError:
+                held = False  # nothing came off the dispenser: the trip to the bin drops nothing
+            except DeviceError as exc:
+                held = False
+                self.stats.failed += 1
+                log.warning("motion.pick_error", item_id=ticket.item_id, error=str(exc))
+            else:
+                held = True
+            try:
+                await move.result()
+                await release.result()
+            except DeviceError as exc:
+                self.stats.failed += 1
+                log.error("motion.discard_failed", item_id=ticket.item_id, error=str(exc))
+                return
+            if held:
+                self.stats.discarded += 1
+                log.warning("motion.part_discarded", item_id=ticket.item_id, reason=ticket.reason,
+                            reject_pose=[round(r.x_mm, 1), round(r.y_mm, 1), round(r.z_mm, 1)])
+
+        self._spawn(watch())
 
     def _skip(self, job: PickPlaceJob, attempt: int) -> None:
         self.stats.skipped_late += 1
@@ -237,13 +382,17 @@ class MotionQueue:
                  deadline_in_s=round(job.deadline_s - self.clock(), 3), ahead_s=round(self.ahead_s(), 3))
 
     def _submit(self, job: PickPlaceJob, attempt: int) -> MotionHandle:
-        tool = place_pose(self.frames, self.grasp, (job.x_belt_mm, job.y_s_mm), 0.0, job.theta_deg, job.count)
         t_submit = self.clock()
         pick = self.robot.submit(Pick())
         self._track(pick)
+        return self._submit_place(job, attempt, pick=pick, t_submit_s=t_submit)
+
+    def _submit_place(self, job: PickPlaceJob, attempt: int, *, pick: MotionHandle, t_submit_s: float,
+                      ) -> MotionHandle:
+        tool = place_pose(self.frames, self.grasp, (job.x_belt_mm, job.y_s_mm), 0.0, job.theta_deg, job.count)
         place = self.robot.submit(PlaceTrack(tool.x_mm, tool.y_mm, tool.theta_deg, tool.count))
         self._track(place)
-        self._spawn(self._watch(job, attempt, pick, place, t_submit))
+        self._spawn(self._watch(job, attempt, pick, place, t_submit_s))
         return place
 
     async def _watch(self, job: PickPlaceJob, attempt: int, pick: MotionHandle, place: MotionHandle,

@@ -24,14 +24,11 @@ from appliance.teaching.component import learn_component
 from firmware_io.sim import items
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.tools.scoring import ComponentOutcome, TargetPose, score_assembly
+from firmware_io.sim.tools.trial_inspect import noisy_scan
 from firmware_io.sim.world import PlacedItem, World
 
 PITCH_MM = 0.5
 WINDOW_B = (0.0, 259.5, -125.0, 124.5)    # x_b_min, x_b_max, y_b_min, y_b_max of every scan
-NOISE_MM = 0.12
-DROPOUT_FRAC = 0.002
-DARK_DROPOUT = 0.5
-WALL_SEEN = 0.7
 LOST_FRAC = 0.05                          # components lost between pick and inspection
 
 
@@ -55,15 +52,8 @@ PRODUCTS = {
 
 
 def scan_of(world: World, rng: np.random.Generator) -> Scan:
-    """An unrepaired scanner-frame scan: opaque top, transparent walls seen at their top edge, noise, gaps."""
-    r = world.render(*WINDOW_B, PITCH_MM)
-    h = np.array(r.opaque_mm, dtype=np.float32)
-    walls = r.height_mm > r.opaque_mm + 1.0
-    h[walls] = np.where(rng.random(np.count_nonzero(walls)) < WALL_SEEN, r.height_mm[walls], np.nan)
-    h = h + rng.normal(0.0, NOISE_MM, h.shape).astype(np.float32)
-    h[rng.random(h.shape) < DROPOUT_FRAC] = np.nan
-    h[(r.material == items.Material.DARK) & (rng.random(h.shape) < DARK_DROPOUT)] = np.nan
-    return Scan(h, PITCH_MM, PITCH_MM, {"frame": "scanner", "repaired": False, "belt_x0_mm": WINDOW_B[0]})
+    """An unrepaired scanner-frame scan of WINDOW_B with the inspection scanner's noise and gaps."""
+    return noisy_scan(world, WINDOW_B, PITCH_MM, rng)
 
 
 def _pose_on(sub: PlacedItem, u: float, v: float, a: float) -> tuple[float, float, float]:

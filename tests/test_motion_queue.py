@@ -10,6 +10,7 @@ import pytest
 
 from appliance.frames import ComponentGrasp, Frames, place_pose
 from appliance.motion import MotionQueue, MotionQueueClosed, PickPlaceJob, deadline_s, job_for, reach_u_max_mm
+from appliance.motion.jobs import reject_point_mm
 from firmware_io.robot.base import (
     MotionHandle,
     MotionResult,
@@ -17,6 +18,7 @@ from firmware_io.robot.base import (
     PickResult,
     PlaceResult,
     PlaceTrack,
+    Release,
     Robot,
     RobotCommand,
     RobotPose,
@@ -122,6 +124,8 @@ class FakeRobot(Robot):
             else:
                 h._res.set_exception(command_error("PLACE_TRACK", h.seq, outcome))
         else:
+            if isinstance(h.command, Release):
+                self._holding = False
             h._res.set_result(MotionResult(h.seq, POSE))
 
     async def status(self) -> RobotStatus:
@@ -314,6 +318,144 @@ async def test_stop_finishes_the_motion_in_hand_and_refuses_more():
     await robot.close()
 
 
+# ---- pick ahead: the Pick before the plan, the Place when it comes, the reject bin otherwise -------------
+
+REJECT = RobotPose(144.0, 240.0, 100.0, 0.0)
+
+
+def _kinds(robot: FakeRobot) -> list[str]:
+    return [type(c).__name__ for c in robot.sent]
+
+
+@pytest.mark.asyncio
+async def test_pick_ahead_is_sent_before_its_job_and_the_place_follows_the_job():
+    robot = FakeRobot()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0)
+    q.start()
+    ticket = await q.put_pick(1, deadline_s=FAR_S, reject_pose=REJECT)
+    await robot.acked.wait()
+    await asyncio.sleep(0.02)
+    assert _kinds(robot) == ["Pick"] and ticket.picked  # no plan yet, the arm already goes to the dispenser
+    job = _job(1)
+    assert ticket.place(job)
+    await q.put(_job(2))
+    await q.drain()
+    assert _kinds(robot) == ["Pick", "PlaceTrack", "Pick", "PlaceTrack"]
+    want = place_pose(FRAMES, q.grasp, (job.x_belt_mm, job.y_s_mm), 0.0, job.theta_deg, job.count)
+    assert robot.places()[0].x_mm == pytest.approx(want.x_mm)
+    assert (q.stats.done, q.stats.picks_ahead, q.stats.discarded, q.stats.submitted) == (2, 1, 0, 2)
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_a_cancelled_pick_ahead_takes_its_part_to_the_reject_bin_and_the_next_job_goes_on():
+    robot = FakeRobot()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0)
+    q.start()
+    ticket = await q.put_pick(1, deadline_s=FAR_S, reject_pose=REJECT)
+    await asyncio.sleep(0.02)
+    ticket.cancel("plan refused")
+    assert not ticket.place(_job(1))  # resolved once
+    await q.put(_job(2))
+    await q.drain()
+    assert _kinds(robot) == ["Pick", "Move", "Release", "Pick", "PlaceTrack"]
+    move = robot.sent[1]
+    assert (move.x_mm, move.y_mm, move.z_mm) == (REJECT.x_mm, REJECT.y_mm, REJECT.z_mm)
+    assert (q.stats.discarded, q.stats.done, q.stats.failed) == (1, 1, 0)
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_a_part_held_past_the_hold_timeout_is_discarded_and_its_late_job_runs_as_any_other():
+    robot = FakeRobot()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0, hold_timeout_s=0.05)
+    q.start()
+    ticket = await q.put_pick(1, deadline_s=FAR_S, reject_pose=REJECT)
+    await asyncio.sleep(0.2)
+    assert ticket.resolved and "no plan within" in ticket.reason
+    assert not ticket.place(_job(1))
+    await q.put(_job(1))
+    await q.drain()
+    assert _kinds(robot) == ["Pick", "Move", "Release", "Pick", "PlaceTrack"]
+    assert (q.stats.discarded, q.stats.done) == (1, 1)
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_a_job_too_late_for_its_picked_part_is_skipped_and_the_part_discarded():
+    robot = FakeRobot()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0, job_time_s=1.0)
+    q.start()
+    ticket = await q.put_pick(1, deadline_s=FAR_S, reject_pose=REJECT)
+    await asyncio.sleep(0.02)
+    ticket.place(_job(1, deadline=time.time() + 0.5))
+    await q.drain()
+    assert _kinds(robot) == ["Pick", "Move", "Release"]
+    assert (q.stats.skipped_late, q.stats.discarded, q.stats.done) == (1, 1, 0)
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_no_pick_ahead_when_the_item_is_already_too_late_then_its_job_is_checked_as_usual():
+    robot = FakeRobot()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0, job_time_s=1.0)
+    q.start()
+    ticket = await q.put_pick(1, deadline_s=time.time() + 0.5, reject_pose=REJECT)
+    await asyncio.sleep(0.02)
+    assert robot.sent == [] and not ticket.picked
+    ticket.place(_job(1))  # the placements' own deadlines are later than the estimate
+    await q.drain()
+    assert _kinds(robot) == ["Pick", "PlaceTrack"] and q.stats.picks_ahead == 0 and q.stats.done == 1
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_a_pick_ahead_without_vacuum_is_retried_when_its_job_comes():
+    robot = FakeRobot()
+    robot.pick_outcomes.extend(["NO_VACUUM", "ok"])
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0)
+    q.start()
+    ticket = await q.put_pick(1, deadline_s=FAR_S, reject_pose=REJECT)
+    await asyncio.sleep(0.05)
+    ticket.place(_job(1))
+    await q.drain()
+    assert _kinds(robot) == ["Pick", "PlaceTrack", "Pick", "PlaceTrack"]
+    assert (q.stats.done, q.stats.pick_retries, q.stats.discarded) == (1, 1, 0)
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+async def test_stop_while_holding_a_picked_ahead_part_discards_it():
+    robot = FakeRobot()
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0)
+    q.start()
+    ticket = await q.put_pick(1, deadline_s=FAR_S, reject_pose=REJECT)
+    waiting = await q.put_pick(2, deadline_s=FAR_S, reject_pose=REJECT)  # behind it, never picked
+    await asyncio.sleep(0.02)
+    stats = await asyncio.wait_for(q.stop(finish_current=True), 5.0)
+    assert _kinds(robot) == ["Pick", "Move", "Release"]
+    assert ticket.resolved and waiting.resolved and not waiting.picked
+    assert stats.discarded == 1 and stats.cancelled == 1
+    await robot.close()
+
+
+def test_the_reject_point_is_beside_the_belt_within_reach():
+    xy = reject_point_mm(FRAMES, centre_y_s_mm=125.0, half_width_mm=150.0, reach_min_mm=240.0,
+                         reach_max_mm=790.0)
+    assert xy is not None
+    u, v = FRAMES.robot_to_conveyor(*xy)
+    assert abs(v - 125.0) > 150.0 + 50.0 and u >= 0.0  # off the belt, downstream of the laser
+    assert 240.0 < math.hypot(*xy) < 790.0
+    assert reject_point_mm(FRAMES, centre_y_s_mm=125.0, half_width_mm=150.0, reach_min_mm=240.0,
+                           reach_max_mm=300.0) is None  # a reach band this narrow has no room for it
+
+
 def test_reach_and_deadline_from_the_frames():
     # Sim mount: the shoulder axis is 700 mm downstream of the laser, 450 mm beside the belt centre line.
     y_s = 125.0  # belt centre line
@@ -373,3 +515,40 @@ async def test_jobs_on_the_moving_belt_land_where_they_were_aimed(tmp_path):
         assert math.hypot(item.x_b_mm - x_belt, item.y_b_mm - (y_s - 125.0)) < 0.8
         turn = (item.theta_deg - 180.0 - theta + 90.0) % 180.0 - 90.0  # tool yaw 0 lays it at 180 deg
         assert abs(turn) < 0.5
+
+
+@pytest.mark.asyncio
+async def test_a_part_picked_ahead_for_a_refused_plan_never_lands_on_the_belt(tmp_path):
+    from firmware_io.robot.link import RobotLink
+    from firmware_io.sim.belt import Belt
+    from firmware_io.sim.items import sausage_slice
+    from firmware_io.sim.robot import SimRobot
+    from firmware_io.sim.world import World
+
+    belt = Belt(time.time(), 100.0)
+    world = World(belt)
+    sim = SimRobot(world, lambda rng: sausage_slice(rng, artificial=True), speed_factor=20.0,
+                   link_dir=tmp_path, seed=3)
+    await sim.start()
+    link = await RobotLink.connect(sim.port_path)
+    try:
+        await link.home()
+        await link.set_belt(*FRAMES.set_belt_args())
+        q = MotionQueue(link, FRAMES, buffer_time_high_s=1.0)
+        q.start()
+        xy = reject_point_mm(FRAMES, centre_y_s_mm=125.0, half_width_mm=150.0, reach_min_mm=240.0,
+                             reach_max_mm=790.0)
+        ticket = await q.put_pick(1, deadline_s=math.inf, reject_pose=RobotPose(*xy, 100.0, 0.0))
+        for _ in range(200):  # until the part is on the gripper
+            await asyncio.sleep(0.01)
+            if sim.held is not None:
+                break
+        assert sim.held is not None
+        ticket.cancel("plan refused")
+        await asyncio.wait_for(q.drain(), 30.0)
+        stats = await q.stop()
+    finally:
+        await link.close()
+        await sim.close()
+    assert stats.discarded == 1 and stats.done == 0
+    assert sim.held is None and world.items == [] and sim.placed == []

@@ -168,6 +168,7 @@ class MotionQueue:
         self._runner: asyncio.Task[None] | None = None
         self._closed = False
         self._robot_free_at_s = -math.inf  # when the last place finished (to measure job durations)
+        self._holding_for: PickAhead | None = None  # the runner waits for this pick ahead's job
 
     # ---- life cycle -------------------------------------------------------------------------------------
 
@@ -208,7 +209,7 @@ class MotionQueue:
 
     async def drain(self) -> None:
         """Wait until every queued job is finished (done, skipped or failed)."""
-        while self._jobs or self._watchers:
+        while self._jobs or self._watchers or self._holding_for is not None:
             if self._runner is not None and self._runner.done():
                 self._runner.result()  # re-raise a runner crash instead of waiting forever
                 return
@@ -316,6 +317,7 @@ class MotionQueue:
             self._track(pick)
             ticket.picked = True
             self.stats.picks_ahead += 1
+        self._holding_for = ticket
         try:
             await asyncio.wait_for(ticket.wait(), self.hold_timeout_s)
         except TimeoutError:
@@ -325,6 +327,9 @@ class MotionQueue:
             if pick is not None:
                 self._discard(ticket, pick)
             raise
+        finally:
+            self._holding_for = None
+            self._changed.set()
         job = ticket.job
         if pick is None:  # nothing picked ahead: an ordinary job, if any
             if job is not None:

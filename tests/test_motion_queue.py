@@ -344,6 +344,7 @@ async def test_pick_ahead_is_sent_before_its_job_and_the_place_follows_the_job()
     want = place_pose(FRAMES, q.grasp, (job.x_belt_mm, job.y_s_mm), 0.0, job.theta_deg, job.count)
     assert robot.places()[0].x_mm == pytest.approx(want.x_mm)
     assert (q.stats.done, q.stats.picks_ahead, q.stats.discarded, q.stats.submitted) == (2, 1, 0, 2)
+    assert q.stats.waited_for_plan == 1  # the fake pick is over in 2 ms: the arm waited for this "plan"
     await q.stop()
     await robot.close()
 

@@ -37,7 +37,8 @@ whole item period, and one component is cheaper than that uncertainty.
 
 Counts (MotionStats): done, skipped_late, pick_retries, dropped (DROPPED: vacuum lost in transit), failed
 (any other error, OUT_OF_REACH included), cancelled (queued but never submitted when stopped); picks_ahead
-(Picks submitted before their plan), discarded (parts carried to the reject bin).
+(Picks submitted before their plan), discarded (parts carried to the reject bin), waited_for_plan (picks
+ahead already finished when their job came: the arm held the part still, waiting for the planner).
 
 ``drain()`` waits until everything queued is finished; ``stop(finish_current=True)`` (SIGTERM) refuses new
 jobs, cancels what was not yet submitted and waits for the motions in hand to finish.
@@ -92,6 +93,7 @@ class MotionStats:
     backpressure_waits: int = 0  # put() calls that had to wait for the arm
     picks_ahead: int = 0  # Picks submitted before their item's plan was ready
     discarded: int = 0  # picked parts carried to the reject bin instead of placed (see module doc)
+    waited_for_plan: int = 0  # picks ahead that had finished before their job came: the arm held still
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -331,6 +333,8 @@ class MotionQueue:
             self._holding_for = None
             self._changed.set()
         job = ticket.job
+        if pick is not None and job is not None and pick.done():
+            self.stats.waited_for_plan += 1
         if pick is None:  # nothing picked ahead: an ordinary job, if any
             if job is not None:
                 await self._run_job(job)

@@ -12,10 +12,10 @@ Planning runs in a worker thread (the matcher takes tens of ms); the loop keeps 
 
 Pick ahead: the first component comes from the dispenser whatever the plan says, so as soon as a scan
 arrives (before planning starts) its Pick is queued (MotionQueue.put_pick, with a deadline estimated from
-the item's leading edge at the middle of the scan's width), and planning runs meanwhile; the item's first
-job then goes to that pick (PickAhead.place) and the others are put() as before. If the plan fails, every
-placement is refused or no job can be made, the pick ahead is cancelled and the motion queue carries a part
-it already picked to the reject bin (beside the belt, off the edge nearer the robot: motion.jobs.
+the item's leading edge at the sides of what stands on the belt), and planning runs meanwhile; the item's
+first job then goes to that pick (PickAhead.place) and the others are put() as before. If the plan fails,
+every placement is refused or no job can be made, the pick ahead is cancelled and the motion queue carries a
+part it already picked to the reject bin (beside the belt, off the edge nearer the robot: motion.jobs.
 reject_point_mm) and counts it (MotionStats.discarded). A product without stages, or a cell with no
 reachable reject point, gets no pick ahead.
 
@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 from dataclasses import dataclass, field
 
+import numpy as np
 import structlog
 
 from appliance.config.profiles import CellProfile, ProductProfile
@@ -49,6 +50,7 @@ log = structlog.get_logger(__name__)
 REACH_MARGIN_MM = 20.0  # jobs are due before their point comes this close to the edge of reach
 MIN_SPEED_MM_S = 1.0  # below this the belt counts as stopped for deadlines (nominal speed is used)
 LATENCIES_KEPT = 10_000
+ITEM_MIN_HEIGHT_MM = 3.0  # above the belt: part of the item, for the pick ahead's deadline estimate
 
 
 @dataclass
@@ -162,19 +164,24 @@ class Assembler:
         return jobs
 
     def _pick_ahead_deadline_s(self, record: ProductRecord, scan: Scan) -> float | None:
-        """When the item's leading edge (its most downstream scan row) at the middle of the scan's width
-        leaves reach: the pick ahead's own check, before any placement is known."""
+        """When the item is estimated to start leaving reach, before any placement is known (the pick ahead's
+        own check): the earliest deadline of its leading edge (most downstream scan row) at either side of
+        what stands above the belt in the scan (columns with a height over ITEM_MIN_HEIGHT_MM; the whole
+        scan width if none). Earlier than any placement's deadline, so a part is seldom picked for a job
+        that then comes too late."""
         latest = self.tracker.latest
         if latest is None:
             return None
         speed = self.tracker.speed_mm_s()
         if speed < MIN_SPEED_MM_S:
             speed = self.cell.belt.speed_mm_s
-        job = job_for(self.frames, item_id=record.item_index, x_belt_mm=record.belt_x0_mm,
-                      y_s_mm=0.5 * (scan.shape[1] - 1) * scan.y_pitch_mm, theta_deg=0.0, count=latest[1],
-                      t_count_s=latest[0], speed_mm_s=speed, reach_max_mm=self.cell.robot.reach_max_mm,
-                      reach_margin_mm=REACH_MARGIN_MM)
-        return job.deadline_s
+        with np.errstate(invalid="ignore"):
+            cols = np.flatnonzero(np.any(scan.range_mm > ITEM_MIN_HEIGHT_MM, axis=0))
+        j0, j1 = (int(cols[0]), int(cols[-1])) if cols.size else (0, scan.shape[1] - 1)
+        return min(job_for(self.frames, item_id=record.item_index, x_belt_mm=record.belt_x0_mm,
+                           y_s_mm=j * scan.y_pitch_mm, theta_deg=0.0, count=latest[1], t_count_s=latest[0],
+                           speed_mm_s=speed, reach_max_mm=self.cell.robot.reach_max_mm,
+                           reach_margin_mm=REACH_MARGIN_MM).deadline_s for j in (j0, j1))
 
     def _keep_latency(self, record: ProductRecord) -> None:
         if record.latency_s is not None and len(self.stats.latencies_s) < LATENCIES_KEPT:

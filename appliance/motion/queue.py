@@ -282,10 +282,10 @@ class MotionQueue:
     # ---- runner -----------------------------------------------------------------------------------------
 
     def _fits(self, job: PickPlaceJob) -> bool:
-        return self._fits_by(job.deadline_s)
+        return self._fits_by(job.deadline_s, self.job_time_s)
 
-    def _fits_by(self, deadline: float) -> bool:
-        finish_s = self.clock() + self.ahead_s() + self.job_time_s + self.deadline_margin_s
+    def _fits_by(self, deadline: float, job_time_s: float) -> bool:
+        finish_s = self.clock() + self.ahead_s() + job_time_s + self.deadline_margin_s
         return finish_s <= deadline
 
     async def _run(self) -> None:
@@ -314,7 +314,7 @@ class MotionQueue:
     async def _run_pick_ahead(self, ticket: PickAhead) -> None:
         pick: MotionHandle | None = None
         t_submit = self.clock()
-        if not ticket.resolved and self._fits_by(ticket.deadline_s):
+        if not ticket.resolved and self._fits_by(ticket.deadline_s, self.job_time_s):
             pick = self.robot.submit(Pick())
             self._track(pick)
             ticket.picked = True
@@ -342,7 +342,8 @@ class MotionQueue:
         if job is None:
             self._discard(ticket, pick)
             return
-        if not self._fits(job):
+        # Its pick is submitted (in the time ahead already): what is left is the place, half a job.
+        if not self._fits_by(job.deadline_s, 0.5 * self.job_time_s):
             self._skip(job, attempt=1)
             ticket.reason = "its job would finish after its deadline"
             self._discard(ticket, pick)

@@ -368,3 +368,35 @@ async def test_follows_the_world_belt_through_variation_stop_and_reversal() -> N
         assert enc.stats["wraps_forward"] >= 1 and enc.stats["wraps_backward"] >= 1
     finally:
         await close(node, enc)
+
+
+def test_every_cycle_arrives_under_a_time_scale() -> None:
+    """At time scale 10 the node wakes once per 2 ms of wall time and sends the ten TPDO1s due meanwhile, each
+    stamped with its own due instant and carrying the belt position then: the stream the driver hands out is
+    the one a punctual node would send (a real Belt, so positions come from one query per burst)."""
+    import numpy as np
+
+    from firmware_io import clock
+
+    async def main() -> tuple[SimEncoderNode, Belt, list[EncoderSample]]:
+        ch = channel()
+        belt = Belt(clock.now_s() - 5.0, 150.0, variation=0.05, seed=2)
+        node = SimEncoderNode(belt, ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM)
+        await node.start()
+        enc = FastEncoder(ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, stale_periods=500)
+        await enc.start()
+        try:
+            async with enc.samples(raise_faults=False) as stream:
+                samples, _ = await collect(stream, 0.3)  # wall seconds: 3 simulated seconds
+        finally:
+            await close(node, enc)
+        return node, belt, samples
+
+    node, belt, samples = clock.run(main(), time_scale=10.0)
+    assert len(samples) > 500
+    t = np.array([s.t_s for s in samples])
+    steps = np.diff(t) / 0.002
+    assert np.all(np.abs(steps - np.rint(steps)) < 1e-3) and np.all(np.rint(steps) >= 1)  # on the 2 ms grid
+    truth = np.rint(np.asarray(belt.position_mm(t)) * TICKS_PER_MM)
+    assert len(set((np.array([s.count for s in samples]) - truth).tolist())) == 1  # exact positions
+    assert node.stats["tpdo_sent"] >= len(samples)

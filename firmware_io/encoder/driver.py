@@ -92,16 +92,33 @@ class _RxListener(can.Listener):
     (socketcan) with loop.add_reader, where a raising recv() only reaches asyncio's exception handler, again
     on every readable event. A reader thread on every backend keeps the failure mode uniform and supervised.
     Tagged with a generation so frames from a replaced notifier are ignored.
+
+    Frames go through a deque, and the loop is woken (call_soon_threadsafe, a write to its self-pipe) only
+    when the deque was empty: frames that arrive while the loop is busy are handled in one call, in order.
+    The thread appends before it looks at the flag and the loop clears the flag before it drains, so a frame
+    is never left behind (at worst a drain finds nothing).
     """
 
     def __init__(self, driver: CanEncoder, loop: asyncio.AbstractEventLoop, generation: int) -> None:
         self._driver = driver
         self._loop = loop
         self._generation = generation
+        self._pending: deque[can.Message] = deque()
+        self._scheduled = False
 
     def on_message_received(self, msg: can.Message) -> None:
+        self._pending.append(msg)
+        if self._scheduled:
+            return
+        self._scheduled = True
         with contextlib.suppress(RuntimeError):  # loop already closed at shutdown
-            self._loop.call_soon_threadsafe(self._driver._on_frame, msg, self._generation)
+            self._loop.call_soon_threadsafe(self._drain)
+
+    def _drain(self) -> None:
+        self._scheduled = False
+        pending, on_frame, generation = self._pending, self._driver._on_frame, self._generation
+        while pending:
+            on_frame(pending.popleft(), generation)
 
     def on_error(self, exc: Exception) -> None:
         with contextlib.suppress(RuntimeError):

@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -25,6 +24,7 @@ import serial
 import serial_asyncio_fast
 import structlog
 
+from firmware_io.clock import now_s
 from firmware_io.errors import DeviceInitError, DeviceOperationError, DeviceTimeoutError
 from firmware_io.robot import protocol as P
 from firmware_io.robot.base import (
@@ -146,7 +146,7 @@ class RobotLink(Robot):
     READ_CHUNK = 4096
 
     def __init__(self, port: str | Callable[[], str], *, baudrate: int | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = now_s) -> None:
         self._port = port if callable(port) else (lambda: port)
         self.baudrate = baudrate or self.BAUDRATE
         self.clock = clock

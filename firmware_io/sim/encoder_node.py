@@ -13,8 +13,17 @@ restart at 0.
 
 Faults: random TPDO loss (loss_probability) and explicit bursts (lose_next), a silent period (silence),
 wrong DLC TPDOs (send_wrong_dlc), garbage frames on unknown COB-IDs (send_garbage), any raw frame
-(send_frame), and a node reset (reset). If the task is late (CPU load) it sends one frame with the current
-position and re-aligns its schedule instead of bursting the missed ones, as a real node's timer would.
+(send_frame), and a node reset (reset).
+
+Cost. A real node's timer is never late, but the simulated one is an asyncio task: a wake-up per 2 ms cycle is
+500 wake-ups per simulated second, and under a time scale k (firmware_io.clock) the loop would have to wake
+every 2/k ms of wall time, which it cannot. So the node wakes at most every BURST_WALL_S of wall time and then
+sends every TPDO1 that fell due since the last wake-up, each stamped with its own due instant and carrying
+the belt position at that instant (one vectorised belt query per burst): the frames on the bus are the ones a
+punctual node would have sent, only handed over together (as a USB CAN adapter hands frames over per USB
+frame). At scale 1 BURST_WALL_S equals the default cycle, so nothing is bunched. Only a task late by more
+than MAX_CATCH_UP_S (a stalled process) re-aligns its schedule to now, sending one frame, as a node
+restarted by its watchdog would.
 """
 
 from __future__ import annotations
@@ -30,16 +39,35 @@ import structlog
 from firmware_io import clock
 from firmware_io.encoder import cia406
 from firmware_io.errors import FrameError
+from firmware_io.sim.belt import Belt
 
 log = structlog.get_logger(__name__)
 
 RX_POLL_S = 0.002  # how often the node looks at its receive queue when it has nothing to send
+BURST_WALL_S = 0.002  # wall seconds: the task wakes at most this often (frames due meanwhile go together)
+MAX_CATCH_UP_S = 0.1  # a task later than this re-aligns its TPDO1 schedule instead of sending what it missed
 BOOT_TIME_S = 0.01  # from a reset to the boot-up message
 INITIALISING = None  # node state while booting: it sends nothing
 
 
 class BeltLike(Protocol):
     def position_mm(self, t_s: float) -> float: ...
+
+
+class _Frame(can.Message):
+    """A frame whose copy is cheap: python-can's virtual bus deep-copies every sent frame once per receiver,
+    and can.Message.__deepcopy__ copies its data bytearray through copy's generic reduce protocol, the
+    dearest part of sending on the simulated bus. The receivers get the same plain can.Message copy."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, object] | None) -> can.Message:
+        return can.Message(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
+                           is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,
+                           is_error_frame=self.is_error_frame, channel=self.channel, dlc=self.dlc,
+                           data=bytearray(self.data), is_fd=self.is_fd, is_rx=self.is_rx,
+                           bitrate_switch=self.bitrate_switch,
+                           error_state_indicator=self.error_state_indicator)
 
 
 class SimEncoderNode:
@@ -90,7 +118,7 @@ class SimEncoderNode:
         self._silence_keeps_heartbeat = False
         self.stats: dict[str, int] = dict.fromkeys(
             ("tpdo_sent", "tpdo_lost", "tpdo_wrong_dlc", "heartbeats_sent", "sdo_answered", "sdo_aborted",
-             "nmt_received", "resets", "rx_malformed", "garbage_sent", "silenced_frames"),
+             "nmt_received", "resets", "rx_malformed", "garbage_sent", "silenced_frames", "tpdo_realigned"),
             0,
         )
 
@@ -184,8 +212,7 @@ class SimEncoderNode:
             wake = now + RX_POLL_S
             if self.state is cia406.NmtState.OPERATIONAL and self.cycle_ms > 0:
                 if now >= self._next_pdo_s:
-                    self._send_tpdo(now)
-                    self._next_pdo_s = _next_deadline(self._next_pdo_s, self.cycle_ms / 1000.0, now)
+                    self._send_due_tpdos(now)
                 wake = min(wake, self._next_pdo_s)
             if self.state is not INITIALISING and self.heartbeat_ms > 0:
                 if now >= self._next_hb_s:
@@ -196,7 +223,27 @@ class SimEncoderNode:
                 wake = min(wake, self._next_hb_s)
             if self._boot_at_s is not None:
                 wake = min(wake, self._boot_at_s)
-            await asyncio.sleep(max(0.0, wake - clock.now_s()))
+            now = clock.now_s()
+            await asyncio.sleep(max(wake - now, BURST_WALL_S * clock.time_scale(), 0.0))
+
+    def _send_due_tpdos(self, now: float) -> None:
+        """Every TPDO1 due at or before now, each at its own due instant (see the module docstring)."""
+        period_s = self.cycle_ms / 1000.0
+        if now - self._next_pdo_s > MAX_CATCH_UP_S:
+            self.stats["tpdo_realigned"] += 1
+            self._next_pdo_s = now
+        n = int((now - self._next_pdo_s) / period_s) + 1
+        due_s = self._next_pdo_s + period_s * np.arange(n)
+        due_s = due_s[due_s <= now]  # rounding of the division
+        if due_s.size == 0:
+            due_s = np.array([self._next_pdo_s])
+        if due_s.size > 1 and isinstance(self.belt, Belt):  # one query for the burst
+            p_mm = np.asarray(self.belt.position_mm(due_s), np.float64).tolist()
+        else:  # any BeltLike: one scalar query per frame
+            p_mm = [float(self.belt.position_mm(t)) for t in due_s.tolist()]
+        for t_s, mm in zip(due_s.tolist(), p_mm, strict=True):
+            self._send_tpdo(t_s, (round(mm * self.ticks_per_mm) - self._offset_ticks) % self.measuring_range)
+        self._next_pdo_s = float(due_s[-1]) + period_s
 
     def _boot(self, now: float) -> None:
         self._boot_at_s = None
@@ -205,8 +252,7 @@ class SimEncoderNode:
         self.state = cia406.NmtState.PRE_OPERATIONAL
         self._next_hb_s = now + self.heartbeat_ms / 1000.0
 
-    def _send_tpdo(self, now: float) -> None:
-        raw = self.raw_count_at(now)
+    def _send_tpdo(self, now: float, raw: int) -> None:
         if self._lose_next > 0 or (self.loss_probability > 0 and self._rng.random() < self.loss_probability):
             self._lose_next = max(0, self._lose_next - 1)
             self.stats["tpdo_lost"] += 1
@@ -228,7 +274,7 @@ class SimEncoderNode:
         if silent and not force:
             self.stats["silenced_frames"] += 1
             return False
-        bus.send(can.Message(timestamp=t_s, arbitration_id=cob_id, data=data, is_extended_id=False))
+        bus.send(_Frame(timestamp=t_s, arbitration_id=cob_id, data=data, is_extended_id=False))
         return True
 
     # -------------------------------------------------------------------------------------- NMT and SDO

@@ -99,6 +99,30 @@ class Item:
             if arr is not None:
                 arr.flags.writeable = False
 
+    # ---- releasing the rasters of an item that has left the cell -------------------------------------
+
+    @property
+    def released(self) -> bool:
+        """True once release_rasters() dropped the rasters (only the truth summaries below remain)."""
+        return self.height_mm is None
+
+    def release_rasters(self) -> int:
+        """Drop the rasters, keeping the truth summaries (area, moments, axes, outline, hull, bbox): for an
+        item that has left the cell but whose record is kept for scoring, so a plant running for hours does
+        not keep every item's rasters (a few MB each). Returns the bytes released. A released item can no
+        longer be placed or rendered (World.place refuses it)."""
+        if self.released:
+            return 0
+        for name in ("area_mm2", "moments_uv", "major_axis_uv_deg", "ellipse_axes_mm", "outline_uv_mm",
+                     "hull_uv_mm", "bbox_uv_mm"):
+            getattr(self, name)  # computed now, while the raster is still there (cached properties)
+        arrays = {id(a): a for a in (self.height_mm, self.material, self.opaque_mm, self.edge_mm,
+                                     self.__dict__.get("edge")) if a is not None}
+        self.height_mm = self.material = None  # type: ignore[assignment]
+        self.opaque_mm = self.edge_mm = None
+        self.__dict__.pop("edge", None)
+        return sum(a.nbytes for a in arrays.values())
+
     # ---- truth derived from the raster (cached: items are immutable) ---------------------------------
 
     @property

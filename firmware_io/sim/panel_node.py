@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import random
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -32,6 +33,8 @@ BOUNCE_S = 0.004             # how long a contact chatters when it closes or ope
 BOUNCE_EDGES = 5             # edges in one bounce burst (odd: it ends in the new state)
 NOISE_PULSE_MAX_S = 0.003    # longest spurious closure in bounce_noise()
 NOTIFIER_POLL_S = 0.1        # reader thread's bus.recv timeout: how long stop() may take
+LED_FRAMES_KEPT = 20_000     # received LED frames remembered (hours of refreshes; a long run must not grow)
+NMT_LOG_KEPT = 1_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,8 +65,8 @@ class SimPanelNode:
         self.state = NmtState.BOOT_UP
         self.inputs = 0
         self.outputs = f.Outputs(0, 0)
-        self.led_frames: list[LedFrame] = []
-        self.nmt_log: list[tuple[float, NmtCommand]] = []
+        self.led_frames: deque[LedFrame] = deque(maxlen=LED_FRAMES_KEPT)
+        self.nmt_log: deque[tuple[float, NmtCommand]] = deque(maxlen=NMT_LOG_KEPT)
         self.malformed_received = 0
         self.heartbeat_muted = False
         self._bursts_pending = 0   # cyclic TPDOs wait while an edge burst is being timed
@@ -71,7 +74,12 @@ class SimPanelNode:
     # ------------------------------------------------------------ lifecycle
 
     async def start(self) -> None:
-        self._bus = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True)
+        # Only the frames addressed to the panel: the bus also carries the encoder's 500 TPDOs a second, and
+        # the filter drops them in the reader thread instead of waking the event loop for each.
+        self._bus = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True,
+                            can_filters=[{"can_id": f.NMT_COB_ID, "can_mask": 0x7FF, "extended": False},
+                                         {"can_id": f.rpdo1_cob_id(self.node_id), "can_mask": 0x7FF,
+                                          "extended": False}])
         self._notifier = can.Notifier(self._bus, [self._on_message], timeout=NOTIFIER_POLL_S,
                                       loop=asyncio.get_running_loop())
         self._boot()
@@ -204,9 +212,10 @@ class SimPanelNode:
                                    timestamp=clock.now_s() if t_s is None else t_s))
 
     def _on_message(self, msg: can.Message) -> None:
-        # Stamped on receipt by the node's own clock: the sender's stamp is the host's (the virtual bus stamps
-        # an ordinary bus's frames with the unscaled time.time()).
-        t_s = clock.now_s()
+        # The host's drivers send without preserve_timestamps: the virtual bus stamps each frame with the
+        # unscaled time.time() as it is sent, which is when the host put it on the wire (our reader thread
+        # may see it later). In cell time, as everything else here.
+        t_s = clock.from_wall_s(msg.timestamp)
         try:
             if msg.arbitration_id == f.NMT_COB_ID:
                 command, target = f.decode_nmt(msg.data)

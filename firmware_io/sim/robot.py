@@ -15,7 +15,6 @@ import asyncio
 import contextlib
 import os
 import tempfile
-import time
 import tty
 from collections import OrderedDict, deque
 from collections.abc import Callable
@@ -26,6 +25,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from firmware_io.clock import now_s
 from firmware_io.robot import protocol as P
 from firmware_io.robot.errors import RobotFrameError
 from firmware_io.sim.robot_arm import ArmGeometry, ReachError
@@ -82,7 +82,7 @@ class SimRobot(ArmCell):
         queue_slots: int = 4,
         seed: int = 0,
         link_dir: str | os.PathLike[str] | None = None,
-        clock: Callable[[], float] = time.time,
+        clock: Callable[[], float] = now_s,
     ) -> None:
         super().__init__(world, make_component, geometry=geometry, mount=mount, supply=supply,
                          speed_factor=speed_factor, pick_fail_rate=pick_fail_rate, drop_rate=drop_rate,

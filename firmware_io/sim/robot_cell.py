@@ -20,7 +20,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from firmware_io.clock import now_s
 from firmware_io.robot import protocol as P
 from firmware_io.sim.robot_arm import (
     ArmGeometry,
@@ -117,7 +117,7 @@ class ArmCell:
         encoder_ticks_per_mm: float = 40.0,
         belt_half_width_mm: float = 150.0,
         seed: int = 0,
-        clock: Callable[[], float] = time.time,
+        clock: Callable[[], float] = now_s,
     ) -> None:
         for name, rate in (("pick_fail_rate", pick_fail_rate), ("drop_rate", drop_rate)):
             if not 0.0 <= rate <= 1.0:

@@ -217,6 +217,8 @@ class World:
         """Put an item with its centroid at (x_b_mm, y_b_mm), turned by theta_deg, on what is beneath it."""
         if not isinstance(item, Item):
             raise WorldError(f"place: expected an Item, got {type(item).__name__}")
+        if item.released:
+            raise WorldError(f"place: the {item.kind} item's rasters were released (it left the cell)")
         _check_pose("place", x_b_mm, y_b_mm, theta_deg)
         with self._lock:
             placed = PlacedItem(self._next_id, item, float(x_b_mm), float(y_b_mm), float(theta_deg))
@@ -241,6 +243,17 @@ class World:
             self._get(item_id, "remove")
             del self._items[item_id]
             self.version += 1
+
+    def retire(self, item_id: int) -> int:
+        """An item has left the cell: take it off the belt and release its rasters (Item.release_rasters),
+        unless the same Item is still on the belt under another id. Records kept elsewhere for scoring (a
+        feeder's, a robot's) keep the pose and the truth summaries. Returns the bytes released."""
+        with self._lock:
+            placed = self._get(item_id, "retire")
+            del self._items[item_id]
+            self.version += 1
+            still_placed = any(p.item is placed.item for p in self._items.values())
+        return 0 if still_placed else placed.item.release_rasters()
 
     def clear(self) -> None:
         """Remove every item."""

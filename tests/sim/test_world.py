@@ -218,3 +218,27 @@ def test_render_of_a_crowded_belt_composes_every_item() -> None:
         j = round((p.y_b_mm - r.y0_mm) / r.pitch_mm)
         assert r.height_mm[i, j] > 0.0, p.item.kind
     assert np.any(r.opaque_mm < r.height_mm - 10.0)  # the container's glass walls stand above what they hide
+
+
+def test_retire_releases_the_rasters_but_keeps_the_truth() -> None:
+    world = World(Belt(0.0, 150.0))
+    rng = np.random.default_rng(4)
+    bread = world.place(I.bread_slice(rng), 300.0, 5.0, 20.0)
+    shared = I.cucumber_slice(rng)
+    a = world.place(shared, 300.0, 0.0, 0.0)
+    b = world.place(shared, 340.0, 0.0, 0.0)  # the same Item twice (teaching re-places items)
+    box, outline, area = bread.bbox_b_mm(), bread.outline_b_mm(), bread.area_mm2
+    axis, orientation = bread.major_axis_b_deg(), bread.orientation_b_deg()
+    released = world.retire(bread.id)
+    assert released > 1_000_000 and bread.item.released
+    assert [p.id for p in world.items] == [a.id, b.id]
+    # What scoring reads from a record of an item that has left the cell is unchanged.
+    assert bread.bbox_b_mm() == box and bread.area_mm2 == area
+    assert np.array_equal(bread.outline_b_mm(), outline)
+    assert bread.major_axis_b_deg() == axis and bread.orientation_b_deg() == orientation
+    assert bread.footprint_centroid_b_mm() == pytest.approx((300.0, 5.0), abs=0.01)
+    with pytest.raises(WorldError, match="released"):
+        world.place(bread.item, 0.0, 0.0, 0.0)
+    assert world.retire(a.id) == 0 and not shared.released  # still on the belt as b
+    assert world.retire(b.id) > 0 and shared.released
+    assert world.items == [] and bread.item.release_rasters() == 0

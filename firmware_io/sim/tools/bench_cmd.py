@@ -13,6 +13,7 @@ BENCHMARKS = {
     "daemon": ("firmware_io.sim.tools.bench_daemon", "daemon: latency, start to READY, memory, throughput"),
     "plan": ("firmware_io.sim.tools.bench_plan", "planning: morph + match time and accuracy per product"),
     "encoder": ("firmware_io.sim.encoder_bench", "CAN encoder: tracking error, frame cost, recovery"),
+    "plant": ("firmware_io.sim.tools.bench_plant", "daemon + sim plant: CPU per simulated second, memory"),
 }
 
 

@@ -252,8 +252,8 @@ def run(args: argparse.Namespace) -> int:
     expected = f["substrates_fed"] * product_components()
     if f["components_placed"] < 0.5 * expected:
         print(f"  WARNING: {f['components_placed']} components placed for {f['substrates_fed']} substrates "
-              f"fed (~{expected} expected): the cell did not keep up (planning takes wall time), so this is less "
-              f"than the CPU of assembling at this time scale")
+              f"fed (~{expected} expected): the cell did not keep up (planning takes wall time), so this "
+              f"is less than the CPU of assembling at this time scale")
     print("  by thread: " + ", ".join(f"{k} {v:.3f}" for k, v in f["cpu_per_sim_s_by_thread"].items()))
     loop_share = f["cpu_per_sim_s_by_thread"].get("event loop", math.nan)
     print(f"  a time scale k needs k * {f['cpu_per_sim_s']:.3f} cores in all and k * {loop_share:.3f} of the "

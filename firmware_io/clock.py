@@ -34,8 +34,10 @@ MAX_TIME_SCALE = 50.0
 
 class _Scale:
     k = 1.0
-    anchor_s = 0.0  # time.monotonic() when the scale was set: scaled time starts there at real time
-    wall0_s = 0.0   # time.time() at the anchor
+    anchor_s = 0.0       # time.monotonic() at the last change of scale
+    mono_at_anchor = 0.0  # monotonic_s() then
+    wall_anchor_s = 0.0  # time.time() then
+    now_at_anchor = 0.0  # now_s() then
 
 
 def time_scale() -> float:
@@ -45,31 +47,49 @@ def time_scale() -> float:
 
 def now_s() -> float:
     """Host time (epoch seconds), scaled."""
-    if _Scale.k == 1.0:
+    if _Scale.k == 1.0 and _Scale.anchor_s == 0.0:
         return time.time()
-    return _Scale.wall0_s + (time.monotonic() - _Scale.anchor_s) * _Scale.k
+    return _Scale.now_at_anchor + (time.monotonic() - _Scale.anchor_s) * _Scale.k
 
 
 def monotonic_s() -> float:
     """Monotonic seconds, scaled (the event loop's time under run())."""
-    if _Scale.k == 1.0:
+    if _Scale.k == 1.0 and _Scale.anchor_s == 0.0:
         return time.monotonic()
-    return _Scale.anchor_s + (time.monotonic() - _Scale.anchor_s) * _Scale.k
+    return _Scale.mono_at_anchor + (time.monotonic() - _Scale.anchor_s) * _Scale.k
+
+
+def from_wall_s(t_wall_s: float) -> float:
+    """Host time of an event stamped with the unscaled time.time() (python-can's virtual bus stamps a frame
+    so when it is sent from a bus without preserve_timestamps; a kernel CAN timestamp is also time.time()).
+    Exact for events since the last change of scale."""
+    if _Scale.k == 1.0 and _Scale.anchor_s == 0.0:
+        return t_wall_s
+    return _Scale.now_at_anchor + (t_wall_s - _Scale.wall_anchor_s) * _Scale.k
 
 
 def set_time_scale(k: float) -> None:
-    """Process-wide, and only while no event loop runs (a running loop's timers would jump). Scaled time
-    starts at the real time of the call; going back to 1 returns to real time."""
+    """Process-wide. Scaled time stays continuous across a change, so timers already set on a running
+    ScaledEventLoop keep their deadlines and only run faster or slower; a loop that is not a ScaledEventLoop
+    (asyncio's own) must not be running unless k stays 1."""
     k = float(k)
     if not 1.0 <= k <= MAX_TIME_SCALE:
         raise ValueError(f"time scale must be between 1 and {MAX_TIME_SCALE:g}, got {k:g}")
     try:
-        asyncio.get_running_loop()
+        loop = asyncio.get_running_loop()
     except RuntimeError:
-        pass
-    else:
-        raise RuntimeError("set_time_scale() called inside a running event loop")
-    _Scale.k, _Scale.anchor_s, _Scale.wall0_s = k, time.monotonic(), time.time()
+        loop = None
+    if loop is not None and not isinstance(loop, ScaledEventLoop) and k != _Scale.k:
+        raise RuntimeError("set_time_scale() inside a running event loop that is not a ScaledEventLoop "
+                           "(start it with clock.run())")
+    mono, now = monotonic_s(), now_s()
+    _Scale.anchor_s, _Scale.wall_anchor_s = time.monotonic(), time.time()
+    _Scale.mono_at_anchor, _Scale.now_at_anchor, _Scale.k = mono, now, k
+
+
+def reset() -> None:
+    """Back to real time (after a run): time.time() and time.monotonic() again."""
+    _Scale.k, _Scale.anchor_s = 1.0, 0.0
 
 
 class _ScaledSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
@@ -93,12 +113,13 @@ def run(main: Coroutine[Any, Any, T], *, time_scale: float = 1.0) -> T:
     """asyncio.run() on the cell's clock: the default loop at scale 1, a ScaledEventLoop otherwise."""
     if time_scale == 1.0 and _Scale.k == 1.0:
         return asyncio.run(main)
+    reset()
     set_time_scale(time_scale)
     try:
         with asyncio.Runner(loop_factory=ScaledEventLoop) as runner:
             return runner.run(main)
     finally:
-        set_time_scale(1.0)
+        reset()
 
 
 class LoopLagMonitor:

@@ -54,3 +54,29 @@ def test_loop_lag_monitor_reports_a_blocked_loop():
 
     s = clock.run(main())
     assert s["max_ms"] >= 150.0
+
+
+def test_wall_stamps_map_onto_the_scaled_clock():
+    assert clock.from_wall_s(123.0) == 123.0  # real time: the identity
+
+    async def main():
+        t_wall = time.time()
+        return clock.from_wall_s(t_wall), clock.now_s()
+
+    mapped, now = clock.run(main(), time_scale=8.0)
+    assert abs(mapped - now) < 0.05
+
+
+def test_scale_changes_inside_a_scaled_loop_keep_time_continuous():
+    async def main():
+        loop = asyncio.get_running_loop()
+        before = loop.time()
+        clock.set_time_scale(2.0)
+        after = loop.time()
+        wall0, t0 = time.monotonic(), loop.time()
+        await asyncio.sleep(0.5)                      # half a scaled second at 2x
+        return after - before, loop.time() - t0, time.monotonic() - wall0
+
+    step, slept, wall = clock.run(main(), time_scale=10.0)
+    assert abs(step) < 0.01                           # no jump at the change
+    assert slept >= 0.5 and abs(slept - 2.0 * wall) < 0.05  # and the new rate applies

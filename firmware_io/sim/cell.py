@@ -40,6 +40,7 @@ from firmware_io.sim.panel_node import SimPanelNode
 from firmware_io.sim.ranger import SimRanger
 from firmware_io.sim.robot import RobotMount, SimRobot, SupplyStation
 from firmware_io.sim.robot_arm import ArmGeometry
+from firmware_io.sim.trial_setups import Substrate, to_belt
 from firmware_io.sim.world import PlacedItem, World
 
 log = structlog.get_logger(__name__)
@@ -67,8 +68,10 @@ class Dispenser:
     ahead, so the presentation variation switches back when the first component is made (after the last
     target was presented)."""
 
-    def __init__(self, component_kind: str, targets: int) -> None:
+    def __init__(self, component_kind: str, targets: int,
+                 make_component: Callable[[np.random.Generator], Item] | None = None) -> None:
         self.component_kind = component_kind
+        self.make_component = make_component or (lambda rng: make_item(component_kind, rng))
         self.targets = targets
         self.made = 0
         self.robot: SimRobot | None = None
@@ -80,7 +83,7 @@ class Dispenser:
             return make_item("cucumber_slice", rng, artificial=True)
         if self.made == self.targets + 1 and self.robot is not None and self.supply_normal is not None:
             self.robot.supply = self.supply_normal
-        return make_item(self.component_kind, rng)
+        return self.make_component(rng)
 
 
 @dataclass
@@ -88,6 +91,11 @@ class FedSubstrate:
     placed: PlacedItem
     t_s: float  # when it was put on the belt
     index: int  # 1, 2, ... in feeding order
+    layers: list[PlacedItem] = field(default_factory=list)  # items already on it (product B: A's cucumbers)
+
+    @property
+    def parts(self) -> list[PlacedItem]:
+        return [self.placed, *self.layers]
 
 
 @dataclass
@@ -96,7 +104,7 @@ class SubstrateFeeder:
     closer than FEED_GAP_MM to the previous one."""
 
     world: World
-    make: Callable[[np.random.Generator], Item]
+    make: Callable[[np.random.Generator], Item | Substrate]
     speed_mm_s: float
     seed: int = 0
     fed: list[FedSubstrate] = field(default_factory=list)
@@ -107,7 +115,9 @@ class SubstrateFeeder:
 
     def feed_one(self, *, lead_s: float = FEED_LEAD_S, theta_deg: float | None = None,
                  y_b_mm: float | None = None) -> FedSubstrate:
-        item = self.make(self.rng)
+        made = self.make(self.rng)
+        spec = made if isinstance(made, Substrate) else Substrate(made)
+        item = spec.base
         now = clock.now_s()
         half_mm = 0.5 * math.hypot(*item.height_mm.shape) * item.pitch_mm
         x_b = float(self.world.belt.position_mm(now)) + lead_s * self.speed_mm_s + half_mm
@@ -117,7 +127,10 @@ class SubstrateFeeder:
         theta = float(self.rng.uniform(-25.0, 25.0)) if theta_deg is None else float(theta_deg)
         y_b = float(self.rng.normal(0.0, 8.0)) if y_b_mm is None else float(y_b_mm)
         placed = self.world.place(item, x_b, y_b, theta)
-        fed = FedSubstrate(placed, now, len(self.fed) + 1)
+        layers = [self.world.place(layer.item, *to_belt((x_b, y_b, theta),
+                                                        (layer.u_mm, layer.v_mm, layer.theta_deg)))
+                  for layer in spec.layers]
+        fed = FedSubstrate(placed, now, len(self.fed) + 1, layers)
         self.fed.append(fed)
         log.info("sim.substrate_fed", index=fed.index, kind=item.kind, x_b_mm=round(x_b, 1),
                  y_b_mm=round(y_b, 1), theta_deg=round(theta, 1))
@@ -156,7 +169,13 @@ class SimCell:
 
     def __init__(self, cell: CellProfile, product: ProductProfile | None = None, *,
                  speed_factor: float | None = None, calibration_targets: int = 0,
-                 t0_s: float | None = None) -> None:
+                 t0_s: float | None = None,
+                 make_substrate: Callable[[np.random.Generator], Item | Substrate] | None = None,
+                 make_component: Callable[[np.random.Generator], Item] | None = None,
+                 nest: bool = False) -> None:
+        """make_substrate / make_component replace the product profile's kinds (the trial's test
+        conditions); nest: components come from a nest with the calibration jig's repeatability instead of
+        the dispenser plate's [sim] variation (rigid artificial parts)."""
         s = cell.sim
         self.cell = cell
         self.product = product
@@ -181,11 +200,11 @@ class SimCell:
         r = cell.robot
         component_kind = product.component.type if product is not None else "cucumber_slice"
         d = cell.dispenser
-        self.dispenser = Dispenser(component_kind, calibration_targets)
-        supply = SupplyStation(d.x_robot_mm, d.y_robot_mm, d.theta_robot_deg, s.dispenser_sigma_xy_mm,
-                               s.dispenser_sigma_theta_deg)
+        self.dispenser = Dispenser(component_kind, calibration_targets, make_component)
         jig = SupplyStation(d.x_robot_mm, d.y_robot_mm, d.theta_robot_deg, TARGET_SIGMA_XY_MM,
                             TARGET_SIGMA_THETA_DEG)
+        supply = jig if nest else SupplyStation(d.x_robot_mm, d.y_robot_mm, d.theta_robot_deg,
+                                                s.dispenser_sigma_xy_mm, s.dispenser_sigma_theta_deg)
         self.robot = SimRobot(
             self.world, self.dispenser,
             geometry=ArmGeometry(l1_mm=r.link1_mm, l2_mm=r.link2_mm, q1_limit_deg=r.joint1_limit_deg,
@@ -198,7 +217,8 @@ class SimCell:
         self.dispenser.robot, self.dispenser.supply_normal = self.robot, supply
         self.conveyor = SimConveyorDrive(self.belt)
         kind = product.substrate.kind if product is not None else "bread_slice"
-        self.feeder = SubstrateFeeder(self.world, substrate_maker(kind), cell.belt.speed_mm_s, seed=s.seed)
+        self.feeder = SubstrateFeeder(self.world, make_substrate or substrate_maker(kind),
+                                      cell.belt.speed_mm_s, seed=s.seed)
         self._started: list[object] = []
         self._reaper: asyncio.Task[None] | None = None
 
@@ -254,7 +274,7 @@ class SimCell:
             p = float(self.belt.position_mm(clock.now_s()))
             for placed in self.world.items:
                 if placed.bbox_b_mm()[1] < p - CLEAR_DOWNSTREAM_MM:
-                    self.world.remove(placed.id)
+                    self.world.retire(placed.id)  # frees its rasters; scoring facts stay
 
 
 LINE_WATCH_S = 0.25  # the line operator looks at the panel this often

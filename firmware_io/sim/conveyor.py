@@ -1,9 +1,9 @@
 # The simulated conveyor drive: speed commands applied to the simulated belt at the moment they are given.
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 
+from firmware_io import clock as cell_clock
 from firmware_io.conveyor.base import ConveyorDrive, check_speed
 from firmware_io.sim.belt import Belt
 
@@ -11,7 +11,7 @@ from firmware_io.sim.belt import Belt
 class SimConveyorDrive(ConveyorDrive):
     """Commands Belt.set_speed(now, speed); the belt ramps at its own accel_mm_s2."""
 
-    def __init__(self, belt: Belt, *, clock: Callable[[], float] = time.time) -> None:
+    def __init__(self, belt: Belt, *, clock: Callable[[], float] = cell_clock.now_s) -> None:
         self.belt = belt
         self.clock = clock
         self._commanded_mm_s = float(belt.speed_mm_s(clock()))

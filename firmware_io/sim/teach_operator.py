@@ -205,15 +205,24 @@ class TeachOperator:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.y_home_mm = y_b_mm
         self._on_belt: list[int] = []
+        self._fixtures: list[tuple[Item, Pose]] = []
 
     async def teach(self, substrate: Item, components: Sequence[Item], *, start: bool = True,
                     ready: Collection[Indication] | None = READY_TO_TEACH,
                     cancel_at: Indication | None = None, cancel_stage: int | None = None,
-                    theta_deg: list[float] | None = None, timeout_s: float = PROMPT_TIMEOUT_S) -> TeachReport:
+                    theta_deg: list[float] | None = None, timeout_s: float = PROMPT_TIMEOUT_S,
+                    layout: Sequence[Pose] | None = None, fixtures: Sequence[tuple[Item, Pose]] = ()
+                    ) -> TeachReport:
         """One teaching session. start: hold TEACH first, once the panel shows one of ``ready`` (None: at
         once); start=False when the daemon was asked to teach. cancel_at: press CANCEL when that display
-        shows (for a component prompt, at the cancel_stage-th component if given)."""
-        layout = plan_layout(substrate, components, self.rng, theta_deg)
+        shows (for a component prompt, at the cancel_stage-th component if given). layout: where the
+        components go, (u, v, angle) on the substrate (default: the operator arranges them). fixtures:
+        items already on the substrate when it comes to this station (product B: A's cucumbers)."""
+        layout = (plan_layout(substrate, components, self.rng, theta_deg) if layout is None
+                  else [tuple(map(float, p)) for p in layout])
+        if len(layout) != len(components):
+            raise OperatorError(f"layout has {len(layout)} spots for {len(components)} components")
+        self._fixtures = list(fixtures)
         report = TeachReport(final=Indication.IDLE, layout_uv=layout)
         pose = (0.0, self.y_home_mm, float(self.rng.uniform(-10.0, 10.0)))
         added = 0          # components on the substrate
@@ -289,6 +298,8 @@ class TeachOperator:
              + float(self.rng.uniform(0.0, 2 * REPLACE_XY_MM)))
         sub = self.world.place(substrate, x, y, th)
         placed = [sub]
+        for item, local in self._fixtures:
+            placed.append(self.world.place(item, *_belt_pose((x, y, th), local)))
         for item, local in zip(components[:n], layout[:n], strict=True):
             placed.append(self.world.place(item, *_belt_pose((x, y, th), local)))
         self._on_belt = [p.id for p in placed]

@@ -28,6 +28,7 @@ first job is queued (the plan is in: ProductRecord.t_first_queued_s, place_laten
 from __future__ import annotations
 
 import asyncio
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,6 +51,7 @@ log = structlog.get_logger(__name__)
 REACH_MARGIN_MM = 20.0  # jobs are due before their point comes this close to the edge of reach
 MIN_SPEED_MM_S = 1.0  # below this the belt counts as stopped for deadlines (nominal speed is used)
 LATENCIES_KEPT = 10_000
+RECORDS_KEPT = 1_000  # the most recent ProductRecords (a plant runs for days: older ones are dropped)
 ITEM_MIN_HEIGHT_MM = 3.0  # above the belt: part of the item, for the pick ahead's deadline estimate
 
 
@@ -112,7 +114,7 @@ class Assembler:
         self.frames = frames
         self.tracker = tracker
         self.stats = PipelineStats()
-        self.records: list[ProductRecord] = []
+        self.records: deque[ProductRecord] = deque(maxlen=RECORDS_KEPT)  # the most recent, oldest first
         # Built once per template: the taught substrate's preparation is not paid per item.
         sym = product.component.symmetry
         self.planner = Planner(template, method=product.matching.search,

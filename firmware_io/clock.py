@@ -59,6 +59,16 @@ def monotonic_s() -> float:
     return _Scale.mono_at_anchor + (time.monotonic() - _Scale.anchor_s) * _Scale.k
 
 
+def watchdog_s(timeout_s: float) -> float:
+    """A supervision window in cell seconds that keeps its wall-time length under a time scale.
+
+    Watchdogs that declare a device dead after silence (encoder stale, heartbeats, the robot line) guard
+    against stalls of the host and the wire, which are wall time: at k times real time the host's few ms of
+    scheduling lag last k times as long in cell seconds, so these windows stretch with the scale. On a real
+    cell (scale 1) this is the identity."""
+    return timeout_s * _Scale.k
+
+
 def from_wall_s(t_wall_s: float) -> float:
     """Host time of an event stamped with the unscaled time.time() (python-can's virtual bus stamps a frame
     so when it is sent from a bus without preserve_timestamps; a kernel CAN timestamp is also time.time()).

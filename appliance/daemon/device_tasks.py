@@ -202,10 +202,10 @@ class AcquisitionTask:
                 now = clock.monotonic_s()
                 enc_silent_s = now - self._last_enc_s
                 cam_silent_s = now - self._last_batch_s
-                if enc_silent_s > self.timeouts.encoder_silent_s:
+                if enc_silent_s > clock.watchdog_s(self.timeouts.encoder_silent_s):
                     raise DeviceTaskError("encoder", f"no encoder position for {enc_silent_s:.1f} s "
                                           f"(faults: {sorted(encoder.active_faults)})")
-                if cam_silent_s > self.timeouts.camera_silent_s:
+                if cam_silent_s > clock.watchdog_s(self.timeouts.camera_silent_s):
                     raise DeviceTaskError("camera", f"no camera profiles for {cam_silent_s:.1f} s")
                 self.heartbeats.beat("acquisition")
         finally:
@@ -270,7 +270,7 @@ class MotionTask:
                     self.heartbeats.beat("motion")
                     continue
                 down_since = now if down_since is None else down_since
-                if now - down_since > self.timeouts.robot_outage_s:
+                if now - down_since > clock.watchdog_s(self.timeouts.robot_outage_s):
                     raise DeviceTaskError("robot", f"robot link down for {now - down_since:.1f} s "
                                           f"(port {self.devices.robot_port})")
         finally:

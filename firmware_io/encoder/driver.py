@@ -650,7 +650,7 @@ class CanEncoder:
                 await self._reconnect(dead)
                 continue
             wake = now + self.SUPERVISION_MAX_SLEEP_S
-            stale_deadline = self._last_position_mono + self.stale_timeout_s
+            stale_deadline = self._last_position_mono + clock.watchdog_s(self.stale_timeout_s)
             if "stale" not in self._active_faults:
                 if now >= stale_deadline:
                     gap_s = now - self._last_position_mono
@@ -659,7 +659,7 @@ class CanEncoder:
                 else:
                     wake = min(wake, stale_deadline)
             if self.heartbeat_timeout_s is not None and "heartbeat" not in self._active_faults:
-                hb_deadline = self._last_heartbeat_mono + self.heartbeat_timeout_s
+                hb_deadline = self._last_heartbeat_mono + clock.watchdog_s(self.heartbeat_timeout_s)
                 if now >= hb_deadline:
                     gap_s = now - self._last_heartbeat_mono
                     self._raise_fault("heartbeat", f"encoder node {self.node_id}: no heartbeat for "

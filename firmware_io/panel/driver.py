@@ -493,7 +493,7 @@ class PanelDriver:
             await asyncio.sleep(max(0.0, deadline_s - loop.time()))
             now_s = clock.now_s()
             silent_s = now_s - self._last_heartbeat_s
-            if silent_s > self.heartbeat_timeout_s:
+            if silent_s > clock.watchdog_s(self.heartbeat_timeout_s):
                 self._set_fault(f"no heartbeat for {silent_s:.2f} s (timeout {self.heartbeat_timeout_s:g} s)")
             elif (self._not_operational_since_s is not None
                   and now_s - self._not_operational_since_s > NOT_OPERATIONAL_FAULT_S):

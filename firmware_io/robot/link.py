@@ -24,7 +24,7 @@ import serial
 import serial_asyncio_fast
 import structlog
 
-from firmware_io.clock import now_s
+from firmware_io.clock import now_s, watchdog_s
 from firmware_io.errors import DeviceInitError, DeviceOperationError, DeviceTimeoutError
 from firmware_io.robot import protocol as P
 from firmware_io.robot.base import (
@@ -224,7 +224,7 @@ class RobotLink(Robot):
         self._last_rx_s = self.clock()
         rx = asyncio.get_running_loop().create_task(self._read_loop(reader), name="robot-link-reader")
         try:
-            async with asyncio.timeout(self.HANDSHAKE_TIMEOUT_S):
+            async with asyncio.timeout(watchdog_s(self.HANDSHAKE_TIMEOUT_S)):
                 fields = await self._ping()
             self._on_handshake(fields)
         except (TimeoutError, _LinkLost, KeyError, ValueError) as exc:
@@ -504,7 +504,7 @@ class RobotLink(Robot):
                 req.fail(DeviceTimeoutError(f"robot did not acknowledge {req.frame.verb} seq {req.seq} after "
                                             f"{self.MAX_SENDS} sends {self.ACK_TIMEOUT_S} s apart"))
                 return
-            req.due_s = now + self.ACK_TIMEOUT_S
+            req.due_s = now + watchdog_s(self.ACK_TIMEOUT_S)
         else:
             req.due_s = now + self.DONE_POLL_S
         await self._write(req.line)
@@ -543,6 +543,6 @@ class RobotLink(Robot):
             next_s += self.HEARTBEAT_INTERVAL_S
             await asyncio.sleep(max(0.0, next_s - self.clock()))
             silent_s = self.clock() - self._last_rx_s
-            if silent_s > self.SILENCE_TIMEOUT_S:
+            if silent_s > watchdog_s(self.SILENCE_TIMEOUT_S):
                 raise _LinkLost(f"robot silent for {silent_s:.1f} s")
             await self._send_ping()

@@ -58,6 +58,9 @@ ON_SUBSTRATE_MARGIN_MM = 5.0
 # Seconds between substrates: what the arm needs per product (about 3 s per component at speed 1), with a
 # margin so the robot, not the feeder, sets the pace.
 FEED_S_PER_COMPONENT = 4.0
+TRIAL_ENCODER_CYCLE_MS = 10
+TRIAL_CAMERA_RATE_HZ = 500.0
+TRIAL_CAMERA_BATCH = 25
 TEACH_TIME_SCALE = 2.0      # the cell's time scale while the operator reads the panel (see _phases)
 SAMPLE_PICTURES = 6          # products pictured whole for the report
 
@@ -120,14 +123,16 @@ def trial_cell(opts: TrialOptions) -> CellProfile:
     cell = load_cell_profile(PROFILES_DIR / CELL_PROFILE)
     sim = dataclasses.replace(cell.sim, seed=opts.seed, pick_fail_rate=opts.pick_fail_rate,
                               drop_rate=cell.sim.drop_rate if opts.drop_rate is None else opts.drop_rate)
-    # Under a time scale k the host's scheduling jitter (a few ms of wall time) lasts k times as long in
-    # scaled seconds; the supervision windows that watch for a silent device keep their wall-time length.
-    k = opts.time_scale
-    e = cell.encoder
-    enc = dataclasses.replace(e, stale_periods=math.ceil(e.stale_periods * k),
-                              heartbeat_timeout_ms=e.heartbeat_timeout_ms * k)
-    panel = dataclasses.replace(cell.panel, heartbeat_timeout_ms=cell.panel.heartbeat_timeout_ms * k)
-    return dataclasses.replace(cell, sim=sim, encoder=enc, panel=panel)
+    # The trial's cell: the same arm, belt, camera geometry and dispenser as cell_sim.toml, with a cheaper
+    # sampling that the algorithms do not notice: the encoder sends its position every 10 ms instead of 2
+    # (linear interpolation between 1 mm steps of a belt at 100 mm/s), the camera takes 500 profiles per
+    # second instead of 1000 (still 2.5 per 0.5 mm row) in batches of 25. Each costs the host CPU per cell
+    # second, which is what a time scale multiplies.
+    enc = dataclasses.replace(cell.encoder, cycle_ms=TRIAL_ENCODER_CYCLE_MS,
+                              stale_periods=max(1, cell.encoder.stale_periods * cell.encoder.cycle_ms
+                                                // TRIAL_ENCODER_CYCLE_MS))
+    cam = dataclasses.replace(cell.camera, rate_hz=TRIAL_CAMERA_RATE_HZ, batch_size=TRIAL_CAMERA_BATCH)
+    return dataclasses.replace(cell, sim=sim, encoder=enc, camera=cam)
 
 
 def trial_product(setup: TrialSetup) -> ProductProfile:

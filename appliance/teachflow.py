@@ -417,6 +417,7 @@ class TeachFlow:
         pose = self._component_pose
         # The pose the robot placed the learned component at ties its scan to the robot frame.
         source = {**template.source, "taught_with": "panel",
+                  "substrate_belt_x0_mm": float(self._substrate.meta.get("belt_x0_mm", float("nan"))),
                   "component_placed_robot_pose": {"x_mm": pose.x_mm, "y_mm": pose.y_mm, "z_mm": pose.z_mm,
                                                   "theta_deg": pose.theta_deg}}
         return dataclasses.replace(template, source=source)

@@ -69,10 +69,10 @@ GRASP_FILE = "grasp_{label}.json"
 PRACTICE_FILE = "target_practice.json"
 PROCEDURE_SCAN_WAIT_S = 3600.0  # procedures bound their own waits; a scan wait never times out by itself
 REACH_SLACK_MM = 30.0  # calibration targets stay this far inside the planning reach
-TARGET_U_MM = (200.0, 420.0)  # calibration targets this far downstream of the laser (short carry-back)
+TARGET_U_MM = (200.0, 900.0)  # calibration targets this far downstream of the laser: across the placing area
 TARGET_V_SPREAD_MM = 60.0  # ... zig-zag this far either side of the belt centre line
 # Target practice shots: (u mm downstream of the laser, v offset from the belt centre mm, turn deg)
-PRACTICE_SHOTS = ((250.0, -40.0, 0.0), (330.0, 40.0, 45.0), (410.0, 0.0, 90.0))
+PRACTICE_SHOTS = ((250.0, -40.0, 0.0), (550.0, 40.0, 45.0), (850.0, 0.0, 90.0))
 EXIT_OK = 0
 EXIT_SAFE_STOP = 3
 

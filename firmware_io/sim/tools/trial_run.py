@@ -38,7 +38,7 @@ from appliance.inspection.table1 import ScoreResult
 from appliance.leds import Indication
 from firmware_io import clock
 from firmware_io.sim.cell import FedSubstrate, SimCell
-from firmware_io.sim.teach_operator import OperatorError, TeachOperator
+from firmware_io.sim.teach_operator import OperatorError, TeachOperator, TeachReport, truth_in_substrate_scan
 from firmware_io.sim.tools.scoring import ComponentOutcome, TargetPose, score_assembly
 from firmware_io.sim.tools.trial_inspect import inspection_summary, missing_count
 from firmware_io.sim.tools.trial_pictures import component_crop, product_picture
@@ -183,6 +183,7 @@ class Trial:
         self.inspection: Any = None
         self.layout: list[Pose] = []
         self.taught: Substrate | None = None
+        self.teach_report: TeachReport | None = None
         self.assemblies: dict[int, Assembly] = {}
         self.unmatched_records = 0
         self.phase_s: dict[str, float] = {}
@@ -215,7 +216,10 @@ class Trial:
                     svc.request_stop("trial finished")
                     await task
                 summary = self._summary(sim, svc)
-                template = svc.templates.load(self.product.product.label) if self.opts.pictures else None
+                template = svc.templates.load(self.product.product.label)
+                summary["taught_errors"] = self.taught_errors(template)
+                if not self.opts.pictures:
+                    template = None
         finally:
             await self.lag.stop()
         summary.update(wall_s=round(time.perf_counter() - wall0, 1),
@@ -293,6 +297,23 @@ class Trial:
             raise TrialError(f"teaching: the operator gave up: {exc} (daemon: {svc.status_text})") from exc
         if report.final is not Indication.TEACH_DONE:
             raise TrialError(f"teaching did not complete ({report.final.value}): {svc.status_text}")
+        self.teach_report = report
+
+    def taught_errors(self, template: Any) -> list[dict[str, float]]:
+        """How far each taught placement (the template's stage, in its bare-substrate scan) lies from where
+        the operator really put the component, in the substrate's frame: the teaching's own error."""
+        x0 = float(template.source.get("substrate_belt_x0_mm", math.nan))
+        if self.teach_report is None or not math.isfinite(x0):
+            return []
+        truth = truth_in_substrate_scan(self.teach_report, x0, self.cell.camera.y_col0_mm)
+        ox, oy = template.substrate_origin_mm
+        th = math.radians(self.teach_report.substrate_poses[0][2])
+        c, s = math.cos(th), math.sin(th)
+        out = []
+        for k, (st, (x, y, _)) in enumerate(zip(template.stages, truth, strict=True), 1):
+            dx, dy = st.x_mm + ox - x, st.y_mm + oy - y
+            out.append({"stage": k, "du_mm": round(c * dx + s * dy, 3), "dv_mm": round(-s * dx + c * dy, 3)})
+        return out
 
     # ---- following the products ------------------------------------------------------------------------
 
@@ -405,6 +426,26 @@ class Trial:
             seen += [r.score for r in res.results]
             miss_truth += sum(c.placed is None for c in a.components)
             miss_seen += missing_count(res)
+        # Per stage: the mean error vector in the substrate's own frame (u, v) and the scatter about it. A
+        # mean far from 0 is systematic (teaching, grasp, calibration); the scatter is per-pick.
+        per_stage: dict[int, list[tuple[float, float]]] = {}
+        for a in done:
+            th = math.radians(a.fed.placed.theta_deg)
+            c, s_ = math.cos(th), math.sin(th)
+            for comp in a.components:
+                if comp.placed is None:
+                    continue
+                tx, ty = PlacedItem(-1, comp.placed.item, comp.target.x_b_mm, comp.target.y_b_mm,
+                                    comp.target.theta_deg).footprint_centroid_b_mm()
+                px, py = comp.placed.footprint_centroid_b_mm()
+                dx, dy = px - tx, py - ty
+                per_stage.setdefault(comp.index, []).append((c * dx + s_ * dy, -s_ * dx + c * dy))
+        stage_bias = []
+        for k in sorted(per_stage):
+            e = np.array(per_stage[k])
+            m = e.mean(axis=0)
+            stage_bias.append({"stage": k, "du_mm": round(float(m[0]), 3), "dv_mm": round(float(m[1]), 3),
+                               "scatter_mm": round(float(np.sqrt(((e - m) ** 2).sum(axis=1).mean())), 3)})
         inspection = None
         if truth:
             inspection = {**inspection_summary(truth, seen, miss_truth, miss_seen),
@@ -427,5 +468,6 @@ class Trial:
             "calibration_rms_mm": cal.get("rms_mm"),
             "unmatched_scans": self.unmatched_records,
             "inspection": inspection,
+            "stage_errors_uv": stage_bias,
             "paper": PAPER_ROWS.get((self.opts.product, self.opts.test)),
         }

@@ -6,8 +6,11 @@ substrate every --interval s, at --time-scale k (firmware_io.clock.run). Figures
   that says which time scale a machine can keep up with: k_max ~ cores available / cpu_per_sim_s (and one
   thread, the event loop, must itself stay below 1 / k per simulated second);
 - the same split by thread (event loop, planner / render workers, python-can Notifier readers, Numba);
-- resident memory: after the imports, after the plant was built, after the daemon reached assembling, and
-  its growth while assembling (sampled every few simulated seconds, max and last);
+- resident memory (the whole process: daemon and plant): after the imports, after the plant was built, after
+  the daemon reached assembling, and while assembling its exact peak (VmHWM, reset when the measurement
+  starts), the samples' max split into anonymous and file-backed pages, and its growth (least-squares slope
+  of VmRSS sampled every few simulated seconds, also over the second half: a plateau or a leak), with the
+  glibc arena limit in effect and the Numba compilations (cache loads included) while assembling;
 - --profile FILE: cProfile of the event-loop thread while assembling (pstats dump, top entries printed);
 - --tracemalloc: the largest growth of Python allocations while assembling, by source line.
 
@@ -47,6 +50,7 @@ WARMUP_S = 10.0  # simulated seconds of assembly before the measurement (first r
 RSS_SAMPLE_S = 2.0  # simulated seconds
 ASSEMBLING_TIMEOUT_S = 180.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+MEMORY_FIELDS = ("VmRSS", "VmHWM", "RssAnon", "RssFile")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -68,12 +72,81 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
 
 
-def rss_mb() -> float:
+def memory_mb() -> dict[str, float]:
+    """This process's VmRSS (resident now), VmHWM (its peak since start or the last reset_peak_rss()), and
+    RssAnon / RssFile (the resident set's anonymous and file-backed parts), MB, from /proc/self/status."""
+    out = dict.fromkeys(MEMORY_FIELDS, math.nan)
     with open("/proc/self/status") as fh:
         for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return math.nan
+            key = line.split(":", 1)[0]
+            if key in out:
+                out[key] = int(line.split()[1]) / 1024.0
+    return out
+
+
+def rss_mb() -> float:
+    return memory_mb()["VmRSS"]
+
+
+def reset_peak_rss() -> bool:
+    """Reset VmHWM to the current VmRSS (writing 5 to /proc/self/clear_refs, Linux >= 4.0), so that VmHWM
+    then gives the exact peak from now on, not just the samples' max. False when the kernel refused."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        return False
+    return True
+
+
+class NumbaCompiles:
+    """Counts Numba dispatcher compilations (a cache load included) while installed: zero while assembling
+    means every kernel was compiled or loaded before READY and the LLVM compiler sat idle."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.names: list[str] = []
+        self._listener = None
+
+    def __enter__(self) -> NumbaCompiles:
+        from numba.core import event
+
+        outer = self
+
+        class _Listener(event.Listener):
+            def on_start(self, ev: event.Event) -> None:
+                outer.count += 1
+                if len(outer.names) < 10:
+                    outer.names.append(str(getattr(ev.data.get("dispatcher"), "__qualname__", "?")))
+
+            def on_end(self, ev: event.Event) -> None:
+                pass
+
+        self._listener = _Listener()
+        event.register("numba:compile", self._listener)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        from numba.core import event
+
+        event.unregister("numba:compile", self._listener)
+
+
+def arena_note() -> str:
+    """How glibc malloc's arenas are limited in this process (MALLOC_ARENA_MAX, read by glibc at start)."""
+    value = os.environ.get("MALLOC_ARENA_MAX")
+    return f"MALLOC_ARENA_MAX={value}" if value else "MALLOC_ARENA_MAX unset (glibc: up to 8 arenas per core)"
+
+
+def growth_mb_per_min(series: list[tuple[float, float]]) -> float:
+    """Least-squares slope of (seconds, MB) samples, MB per minute (NaN with fewer than 3 samples)."""
+    if len(series) < 3:
+        return math.nan
+    t = [a for a, _ in series]
+    y = [b for _, b in series]
+    tm, ym = sum(t) / len(t), sum(y) / len(y)
+    var = sum((a - tm) ** 2 for a in t)
+    return 60.0 * sum((a - tm) * (b - ym) for a, b in zip(t, y, strict=True)) / var if var > 0 else math.nan
 
 
 def process_cpu_s() -> float:
@@ -162,21 +235,26 @@ async def measure(args: argparse.Namespace, state_dir: Path, rss_imports_mb: flo
             tracemalloc.start(8)
             snap0 = tracemalloc.take_snapshot()
         placed0, fed0 = len(sim.robot.placed), len(sim.feeder.fed)
+        peak_reset = reset_peak_rss()
+        compiles = NumbaCompiles().__enter__()
         threads0 = thread_cpu_s()
         cpu0, wall0, sim0 = process_cpu_s(), time.perf_counter(), loop.time()
         if prof is not None:
             prof.enable()  # the loop thread only: cProfile follows the thread that enabled it
-        rss: list[float] = []
+        series: list[tuple[float, dict[str, float]]] = []  # (simulated s since the start, memory_mb())
         held = (math.nan, math.nan)
+        at_max = memory_mb()
         while loop.time() - sim0 < args.duration:
             await asyncio.sleep(RSS_SAMPLE_S)
-            rss.append(rss_mb())
-            if rss[-1] >= max(rss):
-                held = retained_rasters_mb(sim)
+            series.append((loop.time() - sim0, memory_mb()))
+            if series[-1][1]["VmRSS"] >= max(m["VmRSS"] for _, m in series):
+                held, at_max = retained_rasters_mb(sim), series[-1][1]
         held_last = retained_rasters_mb(sim)
         if prof is not None:
             prof.disable()
         cpu1, wall1, sim1 = process_cpu_s(), time.perf_counter(), loop.time()
+        mem_end = memory_mb()
+        compiles.__exit__(None, None, None)
         threads1 = thread_cpu_s()
         top_growth: list[str] = []
         if args.tracemalloc:
@@ -191,6 +269,8 @@ async def measure(args: argparse.Namespace, state_dir: Path, rss_imports_mb: flo
         svc.request_stop("bench done")
         await run
     sim_s = sim1 - sim0
+    rss_t = [(t, m["VmRSS"]) for t, m in series]
+    rss = [v for _, v in rss_t]
     figures = {
         "time_scale": clock.time_scale() if args.time_scale == 1.0 else args.time_scale,
         "sim_s": round(sim_s, 2),
@@ -206,12 +286,21 @@ async def measure(args: argparse.Namespace, state_dir: Path, rss_imports_mb: flo
         "rss_assembling_start_mb": round(rss_ready, 1),
         "rss_after_warmup_mb": round(rss_warm, 1),
         "rss_max_mb": round(max(rss), 1) if rss else math.nan,
+        "rss_peak_mb": round(mem_end["VmHWM"], 1) if peak_reset else math.nan,
         "rss_last_mb": round(rss[-1], 1) if rss else math.nan,
+        "rss_anon_at_max_mb": round(at_max["RssAnon"], 1),
+        "rss_file_at_max_mb": round(at_max["RssFile"], 1),
+        "rss_growth_mb_per_sim_min": round(growth_mb_per_min(rss_t), 2),
+        "rss_growth_second_half_mb_per_sim_min": round(growth_mb_per_min(rss_t[len(rss_t) // 2:]), 2),
+        "rss_anon_growth_mb_per_sim_min": round(growth_mb_per_min(
+            [(t, m["RssAnon"]) for t, m in series]), 2),
+        "rss_series_mb": [[round(t), round(v, 1)] for t, v in rss_t[::max(1, len(rss_t) // 12)]],
         "item_rasters_on_belt_at_max_mb": round(held[0], 1),
         "item_rasters_left_cell_at_max_mb": round(held[1], 1),
         "item_rasters_left_cell_last_mb": round(held_last[1], 1),
-        "rss_growth_mb_per_sim_min": round((rss[-1] - rss[0]) / max(sim_s - RSS_SAMPLE_S, 1e-9) * 60, 2)
-        if len(rss) > 1 else math.nan,
+        "numba_compiles_while_assembling": compiles.count,
+        "numba_compiled_while_assembling": compiles.names,
+        "malloc_arenas": arena_note(),
     }
     if top_growth:
         figures["tracemalloc_top_growth"] = top_growth
@@ -259,12 +348,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"  a time scale k needs k * {f['cpu_per_sim_s']:.3f} cores in all and k * {loop_share:.3f} of the "
           f"event loop's one core (k <= {1 / loop_share if loop_share > 0 else math.inf:.1f} for the loop "
           f"alone); loop lag (wall) {f['loop_lag_wall_ms']}")
-    print(f"resident memory: {f['rss_after_imports_mb']:.0f} MB after imports, "
-          f"{f['rss_plant_built_mb']:.0f} MB with the plant built, "
-          f"{f['rss_assembling_start_mb']:.0f} MB when the daemon began assembling, "
-          f"{f['rss_after_warmup_mb']:.0f} MB after {args.warmup:g} s; while assembling max "
-          f"{f['rss_max_mb']:.0f} MB, last {f['rss_last_mb']:.0f} MB "
-          f"(growth {f['rss_growth_mb_per_sim_min']:+.2f} MB per simulated minute)")
+    print(f"resident memory of the process (daemon + simulated plant; {f['malloc_arenas']}): "
+          f"{f['rss_after_imports_mb']:.0f} MB after imports, {f['rss_plant_built_mb']:.0f} MB with the "
+          f"plant built, {f['rss_assembling_start_mb']:.0f} MB when the daemon began assembling, "
+          f"{f['rss_after_warmup_mb']:.0f} MB after {args.warmup:g} s; while assembling peak "
+          f"{f['rss_peak_mb']:.0f} MB (VmHWM), sampled max {f['rss_max_mb']:.0f} MB "
+          f"({f['rss_anon_at_max_mb']:.0f} anonymous + {f['rss_file_at_max_mb']:.0f} file-backed), last "
+          f"{f['rss_last_mb']:.0f} MB")
+    print(f"  growth (least-squares slope of VmRSS every {RSS_SAMPLE_S:g} simulated s): "
+          f"{f['rss_growth_mb_per_sim_min']:+.2f} MB per simulated minute, "
+          f"{f['rss_growth_second_half_mb_per_sim_min']:+.2f} over the second half, anonymous memory "
+          f"{f['rss_anon_growth_mb_per_sim_min']:+.2f}; VmRSS over time (s, MB): "
+          + " ".join(f"{t}:{v:.0f}" for t, v in f["rss_series_mb"]))
+    print(f"  Numba dispatchers compiled or loaded from cache while assembling: "
+          f"{f['numba_compiles_while_assembling']}" + (f" ({', '.join(f['numba_compiled_while_assembling'])})"
+                                                       if f["numba_compiled_while_assembling"] else ""))
     print(f"  the plant's growing share: item rasters of items that left the world, kept for scoring by "
           f"the feeder's and the robot's records: {f['item_rasters_left_cell_at_max_mb']:.1f} MB at the "
           f"max, {f['item_rasters_left_cell_last_mb']:.1f} MB at the end (on the belt: "

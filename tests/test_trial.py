@@ -1,0 +1,424 @@
+# `appliance trial` (issue 5): test conditions, row sharing, CLI checks, table, progress; Table 2 end to end.
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import queue
+import re
+
+import numpy as np
+import pytest
+from trial_helpers import ROW_KEYS, covered, footprint_points, outline_points, parse_trial, run_cli
+
+from appliance.cli import main as cli_main
+from firmware_io.sim import items
+from firmware_io.sim.tools import trial_cmd
+from firmware_io.sim.tools.trial_cmd import RowJob, TrialCommandError, _jobs, _share
+from firmware_io.sim.tools.trial_progress import Progress
+from firmware_io.sim.tools.trial_table import format_table
+from firmware_io.sim.trial_setups import (
+    A_NOMINAL_MM,
+    COMPONENT,
+    HAND_SIGMA_THETA_DEG,
+    HAND_SIGMA_XY_MM,
+    LAYOUTS,
+    PAPER_ROWS,
+    SetupError,
+    all_rows,
+    make_setup,
+)
+
+ROWS = all_rows()
+TWO_FOLD = {("B", t) for t in ("ctrl", "i", "ii", "iii")} | {("C", "iii")}
+E2E_TIMEOUT_S = 900
+SHORT_ROW_TIMEOUT_S = 300
+
+
+def _nominal_substrate(product: str) -> tuple[items.Item, np.ndarray]:
+    """The product's nominal (artificial) substrate and the mask components may lie on: the bread's
+    footprint, or the container's bed inside its walls."""
+    rng = np.random.default_rng(0)
+    if product == "C":
+        box = items.lettuce_container(rng, artificial=True)
+        return box, box.opaque_mm > 0
+    bread = items.bread_slice(rng, artificial=True)
+    return bread, bread.footprint
+
+
+# ---- trial_setups ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("product", ["A", "B", "C"])
+def test_every_layout_component_lies_on_its_nominal_substrate(product):
+    sub, allowed = _nominal_substrate(product)
+    kinds = {COMPONENT[product]} | ({"chicken_strip"} if product == "C" else set())
+    for kind in kinds:
+        comp = items.make_item(kind, np.random.default_rng(1), artificial=True)
+        for pose in LAYOUTS[product]:
+            pts = footprint_points(comp, pose)
+            off = int(np.count_nonzero(~covered(sub, allowed, pts)))
+            assert off == 0, f"{product}: {kind} at {pose} has {off} pixels off the substrate"
+
+
+@pytest.mark.parametrize("product", ["A", "B", "C"])
+def test_layout_components_do_not_overlap_each_other_or_what_lies_there(product):
+    rng = np.random.default_rng(2)
+    comp = items.make_item(COMPONENT[product], rng, artificial=True)
+    laid = [(comp, pose) for pose in LAYOUTS[product]]
+    if product == "B":  # A's cucumbers already lie on B's substrate
+        laid += [(items.cucumber_slice(rng, artificial=True), pose) for pose in LAYOUTS["A"]]
+    for (i, (a, pa)), (j, (b, pb)) in itertools.combinations(enumerate(laid), 2):
+        ob, oa = outline_points(b, pb), outline_points(a, pa)
+        gap = float(np.min(np.hypot(ob[:, None, 0] - oa[None, :, 0], ob[:, None, 1] - oa[None, :, 1])))
+        assert gap > 2.0, f"{product}: items {i} and {j} of the layout are {gap:.2f} mm apart"
+
+
+@pytest.mark.parametrize("test", ["ctrl", "i", "ii", "iii"])
+def test_b_substrates_carry_three_cucumbers_at_a_layout(test):
+    setup = make_setup("B", test, seed=3)
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        sub = setup.substrate(rng)
+        assert sub.base.kind == "bread_slice"
+        assert len(sub.layers) == 3
+        su = sub.base.params["size_u_mm"] / A_NOMINAL_MM
+        sv = sub.base.params["size_v_mm"] / A_NOMINAL_MM
+        for layer, (u, v, a) in zip(sub.layers, LAYOUTS["A"], strict=True):
+            assert layer.item.kind == "cucumber_slice"
+            assert layer.item.artificial == (test != "iii")
+            tol = 1e-9 if test == "ctrl" else 2.5  # the A station's 0.5 mm scatter, 5 sigma
+            assert abs(layer.u_mm - u * su) <= tol and abs(layer.v_mm - v * sv) <= tol
+            assert layer.theta_deg == a
+
+
+@pytest.mark.parametrize("product", ["A", "C"])
+def test_a_and_c_substrates_carry_nothing(product):
+    setup = make_setup(product, "ii", seed=3)
+    assert setup.substrate(np.random.default_rng(5)).layers == ()
+
+
+@pytest.mark.parametrize("product", ["A", "B"])
+def test_test_i_gives_the_same_substrate_every_time(product):
+    setup = make_setup(product, "i", seed=7)
+    subs = [setup.substrate(np.random.default_rng(k)) for k in range(3)]
+    taught, _, _ = setup.teach_example(np.random.default_rng(99))
+    subs.append(taught)  # the example is made on that same slice
+    first = subs[0]
+    for s in subs[1:]:
+        assert s.base is not first.base  # a copy per trip: the world frees the rasters of an item gone by
+        assert s.base.params == first.base.params
+        np.testing.assert_array_equal(s.base.height_mm, first.base.height_mm)
+        np.testing.assert_array_equal(s.base.material, first.base.material)
+        assert [(la.u_mm, la.v_mm, la.theta_deg) for la in s.layers] == \
+               [(la.u_mm, la.v_mm, la.theta_deg) for la in first.layers]
+        for la, lb in zip(s.layers, first.layers, strict=True):
+            np.testing.assert_array_equal(la.item.height_mm, lb.item.height_mm)
+    # another seed is another slice; test ii draws a new slice every time
+    other = make_setup(product, "i", seed=8).substrate(np.random.default_rng(0))
+    assert other.base.params != first.base.params
+    ii = make_setup(product, "ii", seed=7)
+    rng = np.random.default_rng(0)
+    assert ii.substrate(rng).base.params != ii.substrate(rng).base.params
+
+
+@pytest.mark.parametrize("product", ["A", "B", "C"])
+def test_ctrl_teaches_exactly_on_the_marks(product):
+    setup = make_setup(product, "ctrl", seed=1)
+    sub, comps, layout = setup.teach_example(np.random.default_rng(11))
+    assert layout == LAYOUTS[product]
+    assert sub.base.artificial
+    assert len(comps) == len(LAYOUTS[product])
+    assert all(c.artificial and c.kind == COMPONENT[product] for c in comps)
+
+
+@pytest.mark.parametrize("product,test", [r for r in ROWS if r[1] != "ctrl"])
+def test_other_tests_teach_by_hand_near_the_marks(product, test):
+    setup = make_setup(product, test, seed=1)
+    _, comps, layout = setup.teach_example(np.random.default_rng(12))
+    assert layout != LAYOUTS[product]
+    for (u, v, a), (u0, v0, a0) in zip(layout, LAYOUTS[product], strict=True):
+        assert math.hypot(u - u0, v - v0) <= 6 * HAND_SIGMA_XY_MM
+        assert abs(a - a0) <= 6 * HAND_SIGMA_THETA_DEG
+    assert all(c.artificial == (test != "iii") for c in comps)
+
+
+def test_targets_uv_scales_a_bread_layout_by_the_size_ratio():
+    setup = make_setup("A", "ii", seed=1)
+    rng = np.random.default_rng(13)
+    taught, _, layout = setup.teach_example(rng)
+    other = setup.substrate(rng).base
+    assert setup.targets_uv(other, layout) == layout  # nothing taught yet: no reference size
+    setup.remember_taught(taught)
+    ru = other.params["size_u_mm"] / taught.base.params["size_u_mm"]
+    rv = other.params["size_v_mm"] / taught.base.params["size_v_mm"]
+    assert abs(ru - 1.0) > 1e-4  # natural slices differ in size
+    got = setup.targets_uv(other, layout)
+    for (u, v, a), (tu, tv, ta) in zip(layout, got, strict=True):
+        assert tu == pytest.approx(u * ru) and tv == pytest.approx(v * rv) and ta == a
+    assert setup.targets_uv(taught.base, layout) == layout  # ratio 1 on the taught slice
+
+
+def test_targets_uv_keeps_a_container_layout_unscaled():
+    setup = make_setup("C", "ii", seed=1)
+    rng = np.random.default_rng(14)
+    taught, _, layout = setup.teach_example(rng)
+    setup.remember_taught(taught)
+    bigger = items.lettuce_container(rng, container_seed=12345)
+    assert bigger.params["size_u_mm"] != taught.base.params["size_u_mm"]
+    assert setup.targets_uv(bigger, layout) == layout
+
+
+def test_c_i_is_refused_with_the_reason():
+    with pytest.raises(SetupError, match=r"product C has no test i .*salad beds vary"):
+        make_setup("C", "i", seed=1)
+
+
+@pytest.mark.parametrize("product,test,match", [("D", "ii", "unknown product 'D'"),
+                                                ("A", "iv", "unknown test 'iv'"),
+                                                ("a", "ctrl", "unknown product")])
+def test_unknown_product_or_test_is_refused(product, test, match):
+    with pytest.raises(SetupError, match=match):
+        make_setup(product, test, seed=1)
+
+
+@pytest.mark.parametrize("product,test", ROWS)
+def test_components_of_each_row(product, test):
+    s = make_setup(product, test, seed=1)
+    kind = "chicken_strip" if (product, test) == ("C", "iii") else COMPONENT[product]
+    assert s.component_kind == kind
+    assert s.component_artificial == (test != "iii") and s.nest == (test != "iii")
+    assert s.scaled_layout == (product != "C")
+    comp = s.component(np.random.default_rng(0))
+    assert comp.kind == kind and comp.artificial == s.component_artificial
+    assert comp.symmetry == s.component_symmetry
+    assert (comp.symmetry == 2) == ((product, test) in TWO_FOLD)
+    assert (comp.symmetry == 0) == (product == "A")
+
+
+def test_all_rows_are_table_2():
+    assert len(ROWS) == 11 and ("C", "i") not in ROWS
+    assert list(PAPER_ROWS) == ROWS
+
+
+# ---- trial_cmd: sharing rows between workers, argument checks -------------------------------------------
+
+def _cost(j: RowJob) -> float:
+    return trial_cmd.ROW_FIXED_S + trial_cmd.ROW_S_PER_COMPONENT * j.n * len(LAYOUTS[j.product])
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3, 4, 11, 20])
+@pytest.mark.parametrize("n", [None, 1])
+def test_share_keeps_every_row_once_and_balances(workers, n):
+    jobs = [RowJob(p, t, n or row["assemblies"]) for (p, t), row in PAPER_ROWS.items()]
+    shares = _share(jobs, workers)
+    assert len(shares) == min(workers, len(jobs)) and all(shares)
+    flat = [j for s in shares for j in s]
+    assert sorted(flat, key=jobs.index) == jobs  # each row exactly once
+    for s in shares:
+        assert s == sorted(s, key=jobs.index)  # Table 2 order within a worker
+    loads = [sum(_cost(j) for j in s) for s in shares]
+    assert max(loads) - min(loads) <= max(_cost(j) for j in jobs) + 1e-9
+
+
+def test_share_of_one_row_is_one_worker():
+    assert _share([RowJob("A", "ctrl", 3)], 4) == [[RowJob("A", "ctrl", 3)]]
+
+
+def test_jobs_of_all_and_of_one_row():
+    jobs = _jobs(parse_trial(["--all"]))
+    assert [(j.product, j.test) for j in jobs] == ROWS
+    assert [j.n for j in jobs] == [PAPER_ROWS[r]["assemblies"] for r in ROWS]
+    assert {j.n for j in _jobs(parse_trial(["--all", "-n", "2"]))} == {2}
+    assert _jobs(parse_trial(["--product", "B", "--test", "ii"])) == [RowJob("B", "ii", 50)]
+    assert _jobs(parse_trial(["--product", "B", "--test", "ii", "-n", "4"])) == [RowJob("B", "ii", 4)]
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--all", "--product", "A"], "--all runs every row: leave out --product and --test"),
+    (["--all", "--test", "ii"], "--all runs every row"),
+    (["--product", "A"], "give --product and --test"),
+    (["--test", "ii"], "give --product and --test"),
+    ([], "give --product and --test"),
+])
+def test_jobs_refuses_incomplete_or_mixed_selections(argv, match):
+    with pytest.raises(TrialCommandError, match=re.escape(match)):
+        _jobs(parse_trial(argv))
+
+
+def test_jobs_refuses_c_i():
+    with pytest.raises(SetupError, match="no test i"):
+        _jobs(parse_trial(["--product", "C", "--test", "i"]))
+
+
+@pytest.mark.parametrize("extra,match", [
+    (["-n", "0"], "-n must be at least 1, got 0"),
+    (["-n", "-3"], "-n must be at least 1, got -3"),
+    (["--time-scale", "0.5"], "--time-scale must be between 1 and 50, got 0.5"),
+    (["--time-scale", "51"], "--time-scale must be between 1 and 50, got 51"),
+    (["--time-scale", "nan"], "--time-scale must be between 1 and 50, got nan"),
+    (["--workers", "0"], "--workers must be at least 1, got 0"),
+    (["--pick-fail-rate", "1"], "--pick-fail-rate must be in [0, 1), got 1"),
+    (["--pick-fail-rate", "-0.1"], "--pick-fail-rate must be in [0, 1), got -0.1"),
+    (["--drop-rate", "1.5"], "--drop-rate must be in [0, 1), got 1.5"),
+    (["--drop-rate", "nan"], "--drop-rate must be in [0, 1), got nan"),
+])
+def test_run_refuses_bad_numbers_before_starting_a_cell(extra, match):
+    args = parse_trial(["--product", "A", "--test", "ctrl", "--no-progress", *extra])
+    with pytest.raises(TrialCommandError, match=re.escape(match)):
+        trial_cmd.run(args)
+
+
+def test_cli_reports_a_refusal_as_an_error_line(capsys):
+    assert cli_main(["trial", "--product", "A", "--test", "ctrl", "-n", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "appliance trial: error: -n must be at least 1, got 0" in err
+
+
+@pytest.mark.xfail(strict=True, reason="SetupError is a ValueError, not an ApplianceError: the CLI shows "
+                                       "a traceback for C i instead of the reason (reported to the lead)")
+def test_cli_refuses_c_i_with_the_reason(capsys):
+    assert cli_main(["trial", "--product", "C", "--test", "i", "--no-progress"]) == 2
+    assert "has no test i" in capsys.readouterr().err
+
+
+# ---- the table and the progress bar ---------------------------------------------------------------------
+
+def _row(product="B", test="i", **kw):
+    row = {"product": product, "test": test, "assemblies": 3, "components_per_assembly": 2,
+           "pos_err_mean_mm": 1.234, "pos_err_max_mm": 2.5, "rot_err_mean_deg": 3.21, "rot_err_max_deg": 9.0,
+           "scores": [1, 0, 0, 0, 0, 0, 1, 2, 2], "dropped": 1, "paper": PAPER_ROWS.get((product, test))}
+    row.update(kw)
+    return row
+
+
+def test_format_table_shows_our_row_and_the_papers():
+    text = format_table([_row(), _row("A", "ctrl", components_per_assembly=3, rot_err_mean_deg=None,
+                                      rot_err_max_deg=None, scores=[0] * 8 + [9], dropped=0)])
+    lines = text.splitlines()
+    ours = [ln for ln in lines if re.match(r"B i\s+ours", ln)]
+    paper = [lines[lines.index(ours[0]) + 1]]
+    assert len(ours) == 1 and paper[0].split()[0] == "paper"
+    assert "3 x 2" in ours[0] and "1.23" in ours[0] and "3.21" in ours[0] and "83.3%" in ours[0]
+    assert " ".join(f"{c:>3}" for c in [1, 0, 0, 0, 0, 0, 1, 2, 2]) in ours[0]
+    p = PAPER_ROWS[("B", "i")]
+    assert "25 x 2" in paper[0] and "2.21" in paper[0] and "10.00" in paper[0]
+    assert " ".join(f"{c:>3}" for c in p["scores"]) in paper[0]
+    # A ctrl: circular components have no rotation error; the paper gives no scores for the row
+    a_ours = next(ln for ln in lines if re.match(r"A ctrl\s+ours", ln))
+    a_paper = lines[lines.index(a_ours) + 1]
+    assert "100.0%" in a_ours and a_ours.split().count("-") == 2
+    assert "40 x 3" in a_paper and "1.44" in a_paper and "7.00" in a_paper
+
+
+def test_format_table_shows_a_failed_row_with_its_error():
+    failed_row = {"product": "C", "test": "ii", "error": "assembly refused: practice missed"}
+    text = format_table([_row(), failed_row])
+    failed = [ln for ln in text.splitlines() if ln.startswith("C ii")]
+    assert failed == [f"{'C ii':<9}{'ours':<7}failed: assembly refused: practice missed"]
+    assert any(ln.startswith("B i") for ln in text.splitlines())
+
+
+def test_format_table_of_a_row_without_components():
+    text = format_table([_row(assemblies=0, scores=[0] * 9, pos_err_mean_mm=None, pos_err_max_mm=None,
+                              rot_err_mean_deg=None, rot_err_max_deg=None, dropped=0)])
+    assert "0 x 2" in text
+
+
+def test_progress_counts_products_and_good_components():
+    with Progress(5, enabled=False) as p:
+        assert p.sink() is p
+        p.put(("phase", "A", "ctrl", "calibrated"))
+        p.put(("product", "A", "ctrl", [8, 7, 0]))
+        p.put(("product", "A", "ctrl", [6, 5, 8]))
+        assert (p.products, p.components, p.good) == (2, 6, 4)
+        q: queue.Queue = queue.Queue()
+        for ev in (("product", "B", "ii", [8, 8]), ("error", "C", "ii", "refused"),
+                   ("phase", "A", "ctrl", "assembled")):
+            q.put(ev)
+        p.drain(q)
+        p.drain(q)  # an empty queue is fine
+        assert (p.products, p.components, p.good) == (3, 8, 6)
+        assert p.rows == {("A", "ctrl"): "assembled", ("C", "ii"): "failed: refused"}
+        assert p.total == 5
+
+
+# ---- through the daemon on the simulated cell -------------------------------------------------------------
+
+def _check_row(row: dict, product: str, test: str, n: int) -> None:
+    where = f"{product} {test}"
+    assert "error" not in row, f"{where} failed: {row.get('error')}"
+    missing = [k for k in ROW_KEYS if k not in row]
+    assert not missing, f"{where}: keys missing: {missing}"
+    k = len(LAYOUTS[product])
+    assert (row["product"], row["test"]) == (product, test)
+    assert row["assemblies"] == n and row["components_per_assembly"] == k
+    sc = row["scores"]
+    assert len(sc) == 9 and all(type(c) is int and c >= 0 for c in sc), f"{where}: scores {sc}"
+    assert sum(sc) == n * k, f"{where}: scores {sc} for {n} x {k} components"
+    assert type(row["dropped"]) is int and row["dropped"] >= 0
+    assert 0 <= row["missing"] <= n * k
+    assert sc[0] >= row["missing"], f"{where}: a missing component scores 0"
+    assert row["paper"] == PAPER_ROWS[(product, test)]
+    placed = row["missing"] < n * k
+    assert placed, f"{where}: nothing reached the product (motion: {row.get('motion')})"
+    assert (row["pos_err_mean_mm"] is not None) == placed
+    assert (row["pos_err_max_mm"] is not None) == placed
+    if placed:
+        assert 0.0 <= row["pos_err_mean_mm"] <= row["pos_err_max_mm"]
+    oriented = placed and product != "A"  # A's cucumber slices are circular
+    for key in ("rot_err_mean_deg", "rot_err_max_deg"):
+        assert (row[key] is not None) == oriented, f"{where}: {key} = {row[key]}"
+    if oriented:
+        limit = 90.0 if (product, test) in TWO_FOLD else 180.0  # modulo the component's symmetry
+        assert 0.0 <= row["rot_err_mean_deg"] <= row["rot_err_max_deg"] <= limit
+
+
+@pytest.fixture(scope="module")
+def short_row(tmp_path_factory):
+    """One short row with --report (pictures on) and --json: one daemon run for the two tests below."""
+    report = tmp_path_factory.mktemp("trial-report")
+    proc = run_cli(["trial", "--product", "B", "--test", "ctrl", "-n", "1", "--json", "--no-progress",
+                    "--report", str(report)], timeout_s=SHORT_ROW_TIMEOUT_S - 20)
+    return proc, report
+
+
+@pytest.mark.timeout(SHORT_ROW_TIMEOUT_S)
+def test_one_row_prints_one_json_object(short_row):
+    proc, _ = short_row
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = json.loads(proc.stdout)
+    assert isinstance(row, dict)
+    _check_row(row, "B", "ctrl", 1)
+    assert row["time_scale"] == trial_cmd.DEFAULT_TIME_SCALE and row["seed"] == 1
+    assert set(row["loop_lag"]) == {"p50_ms", "p99_ms", "max_ms"}
+    assert list(row["phases_s"]) == ["calibrated", "taught", "target_practice", "assembled"]
+    assert row["inspection"] is not None and row["inspection"]["n"] == 2
+    json.dumps(row, allow_nan=False)  # strict JSON
+
+
+@pytest.mark.timeout(SHORT_ROW_TIMEOUT_S)
+def test_a_report_run_writes_an_html_page_with_pictures(short_row):
+    proc, report = short_row
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    page = report / "index.html"
+    assert page.is_file() and f"report written to {page}" in proc.stderr
+    html = page.read_text(encoding="utf-8")
+    imgs = re.findall(r"<img\b[^>]*>", html)
+    assert imgs, "no pictures in the report"
+    assert all('src="' in i for i in imgs)
+    assert "B" in html and "ctrl" in html
+
+
+@pytest.mark.timeout(E2E_TIMEOUT_S)
+def test_every_row_of_table_2_runs_end_to_end_through_the_daemon():
+    """`appliance trial --all -n 1`: every row of Table 2 on two simulated cells (the parallel path)."""
+    proc = run_cli(["trial", "--all", "-n", "1", "--workers", "2", "--json", "--no-progress"],
+                   timeout_s=E2E_TIMEOUT_S - 30)
+    rows = json.loads(proc.stdout)
+    assert isinstance(rows, list) and len(rows) == len(ROWS)
+    assert [(r["product"], r["test"]) for r in rows] == ROWS
+    errors = {f"{r['product']} {r['test']}": r["error"] for r in rows if "error" in r}
+    assert not errors, f"{len(errors)} of {len(ROWS)} rows failed: {json.dumps(errors, indent=1)}"
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for row, (product, test) in zip(rows, ROWS, strict=True):
+        _check_row(row, product, test, 1)

@@ -33,6 +33,7 @@ import tempfile
 import threading
 import time
 import tracemalloc
+from collections.abc import Mapping
 from pathlib import Path
 
 from appliance import logs
@@ -51,6 +52,9 @@ RSS_SAMPLE_S = 2.0  # simulated seconds
 ASSEMBLING_TIMEOUT_S = 180.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 MEMORY_FIELDS = ("VmRSS", "VmHWM", "RssAnon", "RssFile")
+# systemd/appliance.service runs the daemon with Environment=MALLOC_ARENA_MAX=2 (tests check they agree).
+UNIT_MALLOC_ARENA_MAX = "2"
+REEXEC_MARK = "APPLIANCE_BENCH_REEXEC"  # set in the environment of a bench that re-executed itself
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -70,6 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tracemalloc", action="store_true",
                    help="trace Python allocations while assembling (slows everything down)")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    add_arena_argument(p)
 
 
 def memory_mb() -> dict[str, float]:
@@ -135,7 +140,39 @@ class NumbaCompiles:
 def arena_note() -> str:
     """How glibc malloc's arenas are limited in this process (MALLOC_ARENA_MAX, read by glibc at start)."""
     value = os.environ.get("MALLOC_ARENA_MAX")
-    return f"MALLOC_ARENA_MAX={value}" if value else "MALLOC_ARENA_MAX unset (glibc: up to 8 arenas per core)"
+    if not value:
+        return "MALLOC_ARENA_MAX unset (glibc: up to 8 arenas per core)"
+    how = "set by the bench, as systemd/appliance.service runs the daemon" if os.environ.get(REEXEC_MARK) \
+        else "from the environment"
+    return f"MALLOC_ARENA_MAX={value}, {how}"
+
+
+def unit_malloc_env(environ: Mapping[str, str], *, glibc_default: bool) -> dict[str, str] | None:
+    """The environment to re-execute a bench in so that the daemon in it allocates as under systemd
+    (MALLOC_ARENA_MAX as the unit sets it), or None when this process already does (or the variable was
+    set by the caller, who chose, or glibc_default asks for glibc's own arenas)."""
+    if glibc_default or "MALLOC_ARENA_MAX" in environ:
+        return None
+    return {**environ, "MALLOC_ARENA_MAX": UNIT_MALLOC_ARENA_MAX, REEXEC_MARK: "1"}
+
+
+def run_as_the_unit(args: argparse.Namespace) -> None:
+    """glibc reads MALLOC_ARENA_MAX once, at the first malloc: set it means starting again. Re-execute this
+    command line with it (once: the new process finds it set), saying so."""
+    env = unit_malloc_env(os.environ, glibc_default=getattr(args, "glibc_arenas", False))
+    if env is None:
+        return
+    print(f"re-executing with MALLOC_ARENA_MAX={UNIT_MALLOC_ARENA_MAX}, as systemd/appliance.service runs "
+          f"the daemon (--glibc-arenas: without it)", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os.execve(sys.executable, sys.orig_argv, env)
+
+
+def add_arena_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--glibc-arenas", action="store_true",
+                   help="run with glibc's default malloc arenas instead of MALLOC_ARENA_MAX="
+                        f"{UNIT_MALLOC_ARENA_MAX} as the systemd unit sets (a MALLOC_ARENA_MAX in the "
+                        "environment is always kept)")
 
 
 def growth_mb_per_min(series: list[tuple[float, float]]) -> float:
@@ -318,6 +355,7 @@ def product_components() -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    run_as_the_unit(args)
     logs.configure(level=50)
     rss_imports = rss_mb()
     tmp = Path(tempfile.mkdtemp(prefix="appliance-bench-"))

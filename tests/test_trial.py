@@ -274,8 +274,6 @@ def test_cli_reports_a_refusal_as_an_error_line(capsys):
     assert "appliance trial: error: -n must be at least 1, got 0" in err
 
 
-@pytest.mark.xfail(strict=True, reason="SetupError is a ValueError, not an ApplianceError: the CLI shows "
-                                       "a traceback for C i instead of the reason (reported to the lead)")
 def test_cli_refuses_c_i_with_the_reason(capsys):
     assert cli_main(["trial", "--product", "C", "--test", "i", "--no-progress"]) == 2
     assert "has no test i" in capsys.readouterr().err

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from appliance.errors import ApplianceError
 from firmware_io.sim import items
 from firmware_io.sim.items import Item
 
@@ -73,7 +74,7 @@ PAPER_ROWS: dict[tuple[str, str], dict] = {
 }
 
 
-class SetupError(ValueError):
+class SetupError(ApplianceError, ValueError):
     """A product/test combination the protocol does not have (e.g. C i, as in the paper)."""
 
 

@@ -96,14 +96,20 @@ def _forget_product(state_dir: Path, label: str) -> None:
 
 
 def run_rows(jobs: list[RowJob], cfg: RunConfig, progress: Any = None) -> list[dict[str, Any]]:
-    """Runs in a worker process (or in this one): every job on one cell, one state directory."""
+    """Runs in a worker process (or in this one): every job on one cell, one state directory (removed at
+    the end: the trial's templates are of no use afterwards)."""
     from appliance import logs
+
+    logs.configure(level=logging.INFO if cfg.log else logging.CRITICAL)
+    with tempfile.TemporaryDirectory(prefix="appliance-trial-cell-") as tmp:
+        return _run_rows_in(Path(tmp), jobs, cfg, progress)
+
+
+def _run_rows_in(state_dir: Path, jobs: list[RowJob], cfg: RunConfig, progress: Any) -> list[dict[str, Any]]:
     from firmware_io import clock
     from firmware_io.sim.tools.trial_inspect import InspectionStation
     from firmware_io.sim.tools.trial_run import Trial, TrialError, TrialOptions
 
-    logs.configure(level=logging.INFO if cfg.log else logging.CRITICAL)
-    state_dir = Path(tempfile.mkdtemp(prefix="appliance-trial-cell-"))
     out = []
     for job in jobs:
         _forget_product(state_dir, job.product)

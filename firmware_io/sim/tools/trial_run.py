@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import CellProfile, ProductProfile, load_cell_profile, load_product_profile
 from appliance.daemon.pipeline import ProductRecord
 from appliance.daemon.service import Service, ServiceOptions
@@ -55,10 +56,10 @@ PRODUCT_DONE_U_MM = 1400.0   # a substrate this far past the laser has left the 
 POLL_S = 0.25
 MATCH_SCAN_MM = 60.0         # a scan starting this close to a fed substrate's upstream edge is that substrate
 ON_SUBSTRATE_MARGIN_MM = 5.0
-# Seconds between substrates: what the arm needs per product (about 3 s per component at speed 1), with a
-# margin so the robot, not the feeder, sets the pace.
-FEED_S_PER_COMPONENT = 4.0
-TRIAL_ENCODER_CYCLE_MS = 10
+# Seconds between substrates per component: the arm needs about 2.0 s per pick and place from the dispenser
+# beside the belt; the rest is room for a pick retry (no vacuum) without a late, skipped job.
+FEED_S_PER_COMPONENT = 2.6
+TRIAL_ENCODER_CYCLE_MS = 20
 TRIAL_CAMERA_RATE_HZ = 500.0
 TRIAL_CAMERA_BATCH = 25
 TEACH_TIME_SCALE = 2.0      # the cell's time scale while the operator reads the panel (see _phases)
@@ -124,8 +125,9 @@ def trial_cell(opts: TrialOptions) -> CellProfile:
     sim = dataclasses.replace(cell.sim, seed=opts.seed, pick_fail_rate=opts.pick_fail_rate,
                               drop_rate=cell.sim.drop_rate if opts.drop_rate is None else opts.drop_rate)
     # The trial's cell: the same arm, belt, camera geometry and dispenser as cell_sim.toml, with a cheaper
-    # sampling that the algorithms do not notice: the encoder sends its position every 10 ms instead of 2
-    # (linear interpolation between 1 mm steps of a belt at 100 mm/s), the camera takes 500 profiles per
+    # sampling that the algorithms do not notice: the encoder sends its position every 20 ms instead of 2
+    # (linear interpolation between 2 mm steps of a belt whose speed varies smoothly over seconds; during a
+    # 500 mm/s^2 ramp it is 0.03 mm off), the camera takes 500 profiles per
     # second instead of 1000 (still 2.5 per 0.5 mm row) in batches of 25. Each costs the host CPU per cell
     # second, which is what a time scale multiplies.
     enc = dataclasses.replace(cell.encoder, cycle_ms=TRIAL_ENCODER_CYCLE_MS,
@@ -186,14 +188,18 @@ class Trial:
         self.teach_report: TeachReport | None = None
         self.assemblies: dict[int, Assembly] = {}
         self.unmatched_records = 0
+        self.scoring_cpu_s = 0.0   # wall seconds spent scoring, inspecting and picturing (in threads)
         self.phase_s: dict[str, float] = {}
         self.lag = clock.LoopLagMonitor()
         self._t_phase = clock.monotonic_s()
+        self.phase_cpu_s: dict[str, float] = {}
+        self._cpu_phase = time.process_time()
 
     def _phase(self, name: str) -> None:
-        now = clock.monotonic_s()
+        now, cpu = clock.monotonic_s(), time.process_time()
         self.phase_s[name] = round(now - self._t_phase, 1)
-        self._t_phase = now
+        self.phase_cpu_s[name] = round(cpu - self._cpu_phase, 1)
+        self._t_phase, self._cpu_phase = now, cpu
         self.on_phase(name)
 
     # ---- the run ---------------------------------------------------------------------------------------
@@ -203,7 +209,9 @@ class Trial:
         self.lag.start()
         interval = self.opts.interval_s or FEED_S_PER_COMPONENT * self.product.component.count
         try:
-            async with SimCell(self.cell, self.product, calibration_targets=self.cell.calibration.targets,
+            # The jig's calibration targets come first out of the dispenser only when the cell will calibrate.
+            targets = 0 if CalibrationStore(self.state_dir).exists() else self.cell.calibration.targets
+            async with SimCell(self.cell, self.product, calibration_targets=targets,
                                make_substrate=self._feed, make_component=self.setup.component,
                                nest=self.setup.nest) as sim:
                 svc = Service(self.cell, self.product, sim.endpoints,
@@ -224,7 +232,8 @@ class Trial:
             await self.lag.stop()
         summary.update(wall_s=round(time.perf_counter() - wall0, 1),
                        cpu_s=round(time.process_time() - cpu0, 1), time_scale=self.opts.time_scale,
-                       loop_lag=self.lag.summary(), phases_s=self.phase_s)
+                       loop_lag=self.lag.summary(), phases_s=self.phase_s,
+                       phases_cpu_s=self.phase_cpu_s)
         return TrialResult(summary, [self.assemblies[k] for k in sorted(self.assemblies)], template)
 
     def _feed(self, rng: np.random.Generator) -> Substrate:
@@ -360,6 +369,13 @@ class Trial:
         await asyncio.to_thread(self._score, sim, a, on_it)
 
     def _score(self, sim: SimCell, a: Assembly, on_it: list[PlacedItem]) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._score_product(sim, a, on_it)
+        finally:
+            self.scoring_cpu_s += time.perf_counter() - t0
+
+    def _score_product(self, sim: SimCell, a: Assembly, on_it: list[PlacedItem]) -> None:
         targets = self._targets(a.fed)
         chosen = _assign(on_it, targets)
         outcomes = [ComponentOutcome(c, t) for c, t in zip(chosen, targets, strict=True)]
@@ -453,6 +469,7 @@ class Trial:
         return {
             "product": self.opts.product, "test": self.opts.test,
             "assemblies": len(done), "components_per_assembly": self.product.component.count,
+            "component": self.setup.component_kind, "component_symmetry": self.setup.component_symmetry,
             "pos_err_mean_mm": round(float(np.mean(pos)), 3) if pos else None,
             "pos_err_max_mm": round(float(np.max(pos)), 3) if pos else None,
             "rot_err_mean_deg": round(float(np.mean(rot)), 3) if oriented and rot else None,
@@ -467,6 +484,7 @@ class Trial:
             "target_practice_mean_mm": practice.get("mean_error_mm"),
             "calibration_rms_mm": cal.get("rms_mm"),
             "unmatched_scans": self.unmatched_records,
+            "scoring_s": round(self.scoring_cpu_s, 1),
             "inspection": inspection,
             "stage_errors_uv": stage_bias,
             "paper": PAPER_ROWS.get((self.opts.product, self.opts.test)),

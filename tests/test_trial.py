@@ -336,7 +336,9 @@ def test_progress_counts_products_and_good_components():
         p.drain(q)
         p.drain(q)  # an empty queue is fine
         assert (p.products, p.components, p.good) == (3, 8, 6)
-        assert p.rows == {("A", "ctrl"): "assembled", ("C", "ii"): "failed: refused"}
+        assert p.rows == {("A", "ctrl"): "done", ("C", "ii"): "failed"}
+        p.put(("phase", "B", "i", "target_practice"))
+        assert p.rows[("B", "i")] == "assembling"   # what the row does now, not the phase that ended
         assert p.total == 5
 
 

@@ -91,7 +91,7 @@ REVERSE_SPEED_MM_S = 300.0  # belt speed carrying targets back upstream
 SCAN_SPEED_MM_S = 200.0  # belt speed scanning them (well under pitch x camera rate)
 UPSTREAM_CLEARANCE_MM = 70.0  # the belt stops this far past the furthest target (radius + segment margin)
 FORWARD_PAST_MM = 90.0  # forward travel past the last target before the scans are complete
-TARGET_RADIUS_MM = 25.0  # largest target/component radius the windows allow for
+TARGET_RADIUS_MM = 50.0  # largest target/component radius the windows allow for (food up to 100 mm long)
 MATCH_RADIUS_MM = 40.0  # a measured blob this close to a target's guessed position is that target
 MIN_BLOB_AREA_MM2 = 150.0  # smaller blobs are debris or noise, not a 35 mm disc
 MAX_BLOB_AREA_MM2 = 5000.0
@@ -104,7 +104,8 @@ POLL_S = 0.005  # s between encoder polls while the belt travels
 ENCODER_FRESH_S = 0.1  # a sample older than this does not say where the belt is now
 ENCODER_WAIT_S = 2.0  # s to wait for a fresh sample before giving up
 MAX_PICK_ATTEMPTS = 3  # per target (NO_VACUUM / DROPPED retried from the dispenser)
-LEARN_SPACING_MM = 80.0  # learning samples this far apart along the belt: one item scan each (as practice)
+LEARN_SPACING_MM = 130.0  # learning samples this far apart along the belt: one item scan each, even for
+#                           components 100 mm long lying along it (a chicken strip is 80 mm)
 MAX_GRASP_SAMPLES = 20
 FOLD_OUTLIER_MM = 8.0  # a practice sample this far from the grasp (> 5 sigma of 1.5 mm) is a mismatch
 CLEAR_GAP_MM = 20.0  # bare belt between one practice round's components and the carry-back of the next
@@ -121,7 +122,7 @@ async def _count(latest: LatestSample) -> int:
     t_end = clock.monotonic_s() + ENCODER_WAIT_S
     while True:
         s = latest()
-        if s is not None and clock.now_s() - s.t_s <= ENCODER_FRESH_S:
+        if s is not None and clock.now_s() - s.t_s <= clock.watchdog_s(ENCODER_FRESH_S):
             return int(s.count)
         if clock.monotonic_s() > t_end:
             age = "none yet" if s is None else f"newest {clock.now_s() - s.t_s:.2f} s old"

@@ -32,6 +32,7 @@ from appliance.errors import AcquisitionError
 from appliance.imaging.clocksync import CameraClockTracker
 from appliance.imaging.segment import ItemSegmenter, RowBlock, SegmenterParams
 from appliance.scanfile import Scan
+from firmware_io import clock
 from firmware_io.camera.base import CameraGeometry, ProfileBatch
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.errors import DeviceError
@@ -262,7 +263,9 @@ class BeltResampler:
             last_enc = self._enc_t[n_enc - 1] if n_enc else -math.inf
             n_cov = int(np.searchsorted(t_host, last_enc, side="right"))
             # Profiles still uncovered long after they were taken: the encoder is stale for them.
-            n_stale = int(np.searchsorted(t_host, self._now_s - self.encoder_wait_s, side="right"))
+            # (how long to wait for the encoder's frames is a host-latency guard: wall time, clock.watchdog_s)
+            wait_s = clock.watchdog_s(self.encoder_wait_s)
+            n_stale = int(np.searchsorted(t_host, self._now_s - wait_s, side="right"))
             n_take = max(n_cov, n_stale)
             if n_take == 0:
                 self._first_pending_host = float(t_host[0])

@@ -45,7 +45,8 @@ log = structlog.get_logger(__name__)
 
 RX_POLL_S = 0.002  # how often the node looks at its receive queue when it has nothing to send
 BURST_WALL_S = 0.002  # wall seconds: the task wakes at most this often (frames due meanwhile go together)
-MAX_CATCH_UP_S = 0.1  # a task later than this re-aligns its TPDO1 schedule instead of sending what it missed
+MAX_CATCH_UP_S = 1.0  # wall s: a task later than this re-aligns its TPDO1 schedule instead of sending
+#                       what it missed (a suspended process; shorter host stalls lose no frame)
 BOOT_TIME_S = 0.01  # from a reset to the boot-up message
 INITIALISING = None  # node state while booting: it sends nothing
 
@@ -229,7 +230,7 @@ class SimEncoderNode:
     def _send_due_tpdos(self, now: float) -> None:
         """Every TPDO1 due at or before now, each at its own due instant (see the module docstring)."""
         period_s = self.cycle_ms / 1000.0
-        if now - self._next_pdo_s > MAX_CATCH_UP_S:
+        if now - self._next_pdo_s > clock.watchdog_s(MAX_CATCH_UP_S):  # a host stall: wall time
             self.stats["tpdo_realigned"] += 1
             self._next_pdo_s = now
         n = int((now - self._next_pdo_s) / period_s) + 1

@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import multiprocessing as mp
+import os
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -256,6 +257,10 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_parallel(jobs: list[RowJob], cfg: RunConfig, workers: int, progress: Any) -> list[dict[str, Any]]:
     ctx = mp.get_context("spawn")  # a fresh interpreter per cell: no event loop or threads inherited
+    # One BLAS/OpenMP thread per cell: the cells already fill the cores, extra math threads only contend
+    # with the event loops (the spawned interpreters read these before importing numpy).
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     manager = ctx.Manager()
     try:
         queue = manager.Queue()

@@ -7,6 +7,10 @@ from typing import Any
 
 from tqdm import tqdm
 
+# A row reports each phase as it ends; the bar shows what it is doing now.
+DOING_AFTER = {"calibrated": "teaching", "taught": "target practice", "target_practice": "assembling",
+               "assembled": "done"}
+
 
 class Progress:
     """Counts products as their scores arrive, from this process (sink()) or from workers (drain(queue)).
@@ -37,9 +41,9 @@ class Progress:
             self.good += sum(s >= 6 for s in data)
             self.bar.update(1)
         else:
-            self.rows[(product, test)] = data if kind == "phase" else f"failed: {data}"
+            self.rows[(product, test)] = DOING_AFTER.get(data, data) if kind == "phase" else "failed"
         share = 100.0 * self.good / self.components if self.components else 0.0
-        active = " ".join(f"{p}/{t}:{s}" for (p, t), s in self.rows.items() if s != "assembled")
+        active = " ".join(f"{p}/{t} {s}" for (p, t), s in self.rows.items() if s != "done")
         self.bar.set_postfix_str(f">=6 {share:.1f}% {active}", refresh=False)
 
     def sink(self) -> Progress:

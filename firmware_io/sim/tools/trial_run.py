@@ -485,6 +485,11 @@ class Trial:
             "calibration_rms_mm": cal.get("rms_mm"),
             "unmatched_scans": self.unmatched_records,
             "scoring_s": round(self.scoring_cpu_s, 1),
+            "acquisition": {k: v for k, v in dataclasses.asdict(svc.acq_stats).items() if k != "extra"},
+            "camera": {"dropped_profiles": sim.camera.dropped_profiles,
+                       "overflow_batches": sim.camera.overflow_batches},
+            "encoder_node": {k: sim.encoder_node.stats[k] for k in ("tpdo_sent", "tpdo_realigned")
+                             if k in sim.encoder_node.stats},
             "inspection": inspection,
             "stage_errors_uv": stage_bias,
             "paper": PAPER_ROWS.get((self.opts.product, self.opts.test)),

@@ -104,8 +104,8 @@ POLL_S = 0.005  # s between encoder polls while the belt travels
 ENCODER_FRESH_S = 0.1  # a sample older than this does not say where the belt is now
 ENCODER_WAIT_S = 2.0  # s to wait for a fresh sample before giving up
 MAX_PICK_ATTEMPTS = 3  # per target (NO_VACUUM / DROPPED retried from the dispenser)
-LEARN_SPACING_MM = 130.0  # learning samples this far apart along the belt: one item scan each, even for
-#                           components 100 mm long lying along it (a chicken strip is 80 mm)
+LEARN_SPACING_MM = 110.0  # learning samples this far apart along the belt: one item scan each, even for
+#                           components 90 mm long lying along it (a chicken strip is 80 mm)
 MAX_GRASP_SAMPLES = 20
 FOLD_OUTLIER_MM = 8.0  # a practice sample this far from the grasp (> 5 sigma of 1.5 mm) is a mismatch
 CLEAR_GAP_MM = 20.0  # bare belt between one practice round's components and the carry-back of the next

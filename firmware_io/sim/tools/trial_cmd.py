@@ -30,7 +30,7 @@ from typing import Any
 
 from appliance.errors import ApplianceError
 
-DEFAULT_TIME_SCALE = 6.0
+DEFAULT_TIME_SCALE = 5.0
 DEFAULT_WORKERS = 2
 # Rough cell seconds per row, for sharing rows between workers: teaching + target practice, then the robot.
 ROW_FIXED_S = 90.0

@@ -47,7 +47,8 @@ log = structlog.get_logger(__name__)
 
 FEED_LEAD_S = 0.5  # a fed substrate reaches the laser this long after it is put on the belt (nominal speed)
 FEED_GAP_MM = 60.0  # at least this much bare belt between consecutive substrates
-CLEAR_DOWNSTREAM_MM = 2500.0  # items this far past the laser have left the cell: removed from the world
+CLEAR_DOWNSTREAM_MM = 1900.0  # items this far past the laser have left the cell (the arm reaches 1350 mm;
+#                              scoring is done by 1400 mm): their rasters are freed
 DEFAULT_FEED_INTERVAL_S = 10.0  # about what the arm needs for a product of three components
 BELT_PREROLL_S = 60.0  # the simulated belt started this long before the cell
 TARGET_SIGMA_XY_MM = 0.2  # calibration targets sit in a jig at the dispenser: little presentation variation

@@ -78,6 +78,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+async def wait_indication(svc: Service, wanted: set[Indication], timeout_s: float, what: str,
+                          error: type[Exception]) -> None:
+    """Until the daemon shows one of `wanted` (cell seconds); `error` names the phase if it stops safely or
+    takes longer than timeout_s."""
+    deadline = clock.monotonic_s() + timeout_s
+    while svc.indication not in wanted:
+        if svc.supervisor.safe_stopped:
+            raise error(f"{what}: the daemon stopped safely: {svc.status_text}")
+        if clock.monotonic_s() > deadline:
+            raise error(f"{what}: not done within {timeout_s:g} s (showing {svc.indication.value}: "
+                        f"{svc.status_text})")
+        await asyncio.sleep(POLL_S)
+
+
 def say(text: str) -> None:
     print(text, flush=True)
 
@@ -111,14 +125,7 @@ class Demo:
 
     async def wait_indication(self, svc: Service, wanted: set[Indication], timeout_s: float,
                               what: str) -> None:
-        deadline = clock.monotonic_s() + timeout_s
-        while svc.indication not in wanted:
-            if svc.supervisor.safe_stopped:
-                raise DemoError(f"{what}: the daemon stopped safely: {svc.status_text}")
-            if clock.monotonic_s() > deadline:
-                raise DemoError(f"{what}: not done within {timeout_s:g} s (showing {svc.indication.value}: "
-                                f"{svc.status_text})")
-            await asyncio.sleep(POLL_S)
+        await wait_indication(svc, wanted, timeout_s, what, DemoError)
 
     async def watch_states(self, svc: Service) -> None:
         last = None
@@ -302,7 +309,7 @@ def run(args: argparse.Namespace) -> int:
         raise DemoError(f"--interval must be positive, got {args.interval}")
     logs.configure(level=logging.INFO if args.log else logging.CRITICAL)
     try:
-        return clock.run(Demo(args).main(), time_scale=args.time_scale)
+        return clock.run(Demo(args).main(), time_scale=getattr(args, "time_scale", 1.0))
     except DemoError as exc:
         print(f"appliance demo: {exc}", file=sys.stderr)
         return 1

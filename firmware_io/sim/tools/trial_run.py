@@ -40,6 +40,7 @@ from appliance.leds import Indication
 from firmware_io import clock
 from firmware_io.sim.cell import FedSubstrate, SimCell
 from firmware_io.sim.teach_operator import OperatorError, TeachOperator, TeachReport, truth_in_substrate_scan
+from firmware_io.sim.tools.demo_run import wait_indication
 from firmware_io.sim.tools.scoring import ComponentOutcome, TargetPose, score_assembly
 from firmware_io.sim.tools.trial_inspect import inspection_summary, missing_count
 from firmware_io.sim.tools.trial_pictures import component_crop, product_picture
@@ -240,14 +241,7 @@ class Trial:
         return self.setup.substrate(rng)
 
     async def _wait(self, svc: Service, wanted: set[Indication], timeout_s: float, what: str) -> None:
-        deadline = clock.monotonic_s() + timeout_s
-        while svc.indication not in wanted:
-            if svc.supervisor.safe_stopped:
-                raise TrialError(f"{what}: the daemon stopped safely: {svc.status_text}")
-            if clock.monotonic_s() > deadline:
-                raise TrialError(f"{what}: not done within {timeout_s:g} s (showing {svc.indication.value}: "
-                                 f"{svc.status_text})")
-            await asyncio.sleep(POLL_S)
+        await wait_indication(svc, wanted, timeout_s, what, TrialError)
 
     async def _phases(self, sim: SimCell, svc: Service, task: asyncio.Task, interval_s: float) -> None:
         ready = {Indication.IDLE, Indication.ASSEMBLING, Indication.ASSEMBLY_REFUSED}

@@ -50,9 +50,23 @@ def test_messages_arrive_as_datagrams(tmp_path, abstract):
         rx.close()
 
 
+def test_the_sent_log_keeps_only_the_newest_messages(tmp_path):
+    rx, value = _receiver(tmp_path, False)
+    try:
+        n = Notifier({"NOTIFY_SOCKET": value})
+        for _ in range(sdnotify.SENT_KEPT + 5):
+            assert n.watchdog()
+            rx.recv(64)
+        assert n.status("assembling A")
+        assert len(n.sent) == sdnotify.SENT_KEPT and n.sent[-1] == "STATUS=assembling A"
+        n.close()
+    finally:
+        rx.close()
+
+
 def test_disabled_without_socket_and_failure_is_not_an_exception(tmp_path):
     n = Notifier({})
-    assert not n.enabled and not n.ready() and n.sent == []
+    assert not n.enabled and not n.ready() and list(n.sent) == []
     gone = Notifier({"NOTIFY_SOCKET": str(tmp_path / "nobody-listens.sock")})
     assert gone.enabled
     assert not gone.watchdog()

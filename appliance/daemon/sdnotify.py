@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import socket
+from collections import deque
 from collections.abc import Mapping
 
 import structlog
@@ -59,6 +60,9 @@ def _clean_status(text: str) -> str:
     return one_line[:MAX_STATUS_CHARS]
 
 
+SENT_KEPT = 1000
+
+
 class Notifier:
     """Sends notifications when started under systemd; does nothing (enabled False) otherwise."""
 
@@ -68,7 +72,9 @@ class Notifier:
         self.address: str | bytes | None = socket_address(path) if path else None
         self.watchdog_interval_s = watchdog_interval_s(env)
         self._sock: socket.socket | None = None
-        self.sent: list[str] = []  # every message sent, in order (for tests and the log)
+        # the last SENT_KEPT messages, in order (for tests and the log): a watchdog ping every few seconds
+        # for days must not grow the daemon
+        self.sent: deque[str] = deque(maxlen=SENT_KEPT)
         self.failures = 0
         self.last_status = ""
 

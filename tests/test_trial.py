@@ -411,8 +411,11 @@ def test_a_report_run_writes_an_html_page_with_pictures(short_row):
 
 @pytest.mark.timeout(E2E_TIMEOUT_S)
 def test_every_row_of_table_2_runs_end_to_end_through_the_daemon():
-    """`appliance trial --all -n 1`: every row of Table 2 on two simulated cells (the parallel path)."""
-    proc = run_cli(["trial", "--all", "-n", "1", "--workers", "2", "--json", "--no-progress"],
+    """`appliance trial --all -n 1`: every row of Table 2 on two simulated cells (the parallel path), at a
+    time scale of 3 rather than the default 5: a CI machine may be busier than the one the default was chosen
+    on, and this test is about every row running through the daemon, not about speed."""
+    proc = run_cli(["trial", "--all", "-n", "1", "--workers", "2", "--time-scale", "3", "--json",
+                    "--no-progress"],
                    timeout_s=E2E_TIMEOUT_S - 30)
     rows = json.loads(proc.stdout)
     assert isinstance(rows, list) and len(rows) == len(ROWS)

@@ -14,7 +14,7 @@ daemon's supervision, then agrees on one time base.
 
 What a time scale cannot speed up is computation: planning, imaging and the event loop's own work take the
 same wall time, hence k times as long in scaled seconds. A scale is only honest while the machine keeps up;
-`load()` reports the loop's measured lag so a caller can check it. CPU timings (benchmarks) use
+LoopLagMonitor measures the loop's lag so a caller can check it. CPU timings (benchmarks) use
 time.perf_counter(), which is never scaled.
 """
 

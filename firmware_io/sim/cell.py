@@ -40,8 +40,7 @@ from firmware_io.sim.panel_node import SimPanelNode
 from firmware_io.sim.ranger import SimRanger
 from firmware_io.sim.robot import RobotMount, SimRobot, SupplyStation
 from firmware_io.sim.robot_arm import ArmGeometry
-from firmware_io.sim.trial_setups import Substrate, to_belt
-from firmware_io.sim.world import PlacedItem, World
+from firmware_io.sim.world import PlacedItem, World, compose_pose
 
 log = structlog.get_logger(__name__)
 
@@ -87,6 +86,24 @@ class Dispenser:
         return self.make_component(rng)
 
 
+@dataclass(frozen=True)
+class Layer:
+    """An item lying on the substrate when it reaches this station, in the substrate's frame."""
+
+    item: Item
+    u_mm: float
+    v_mm: float
+    theta_deg: float
+
+
+@dataclass(frozen=True)
+class Substrate:
+    """What the feeder (or the teaching operator) puts on the belt: a base item and what lies on it."""
+
+    base: Item
+    layers: tuple[Layer, ...] = ()
+
+
 @dataclass
 class FedSubstrate:
     placed: PlacedItem
@@ -128,8 +145,8 @@ class SubstrateFeeder:
         theta = float(self.rng.uniform(-25.0, 25.0)) if theta_deg is None else float(theta_deg)
         y_b = float(self.rng.normal(0.0, 8.0)) if y_b_mm is None else float(y_b_mm)
         placed = self.world.place(item, x_b, y_b, theta)
-        layers = [self.world.place(layer.item, *to_belt((x_b, y_b, theta),
-                                                        (layer.u_mm, layer.v_mm, layer.theta_deg)))
+        layers = [self.world.place(layer.item, *compose_pose((x_b, y_b, theta),
+                                                             (layer.u_mm, layer.v_mm, layer.theta_deg)))
                   for layer in spec.layers]
         fed = FedSubstrate(placed, now, len(self.fed) + 1, layers)
         self.fed.append(fed)

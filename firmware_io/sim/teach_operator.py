@@ -39,7 +39,7 @@ from firmware_io.sim.belt import Belt
 from firmware_io.sim.items import Item
 from firmware_io.sim.operator import arrange_on
 from firmware_io.sim.panel_node import LedFrame, SimPanelNode
-from firmware_io.sim.world import World
+from firmware_io.sim.world import Pose, World, compose_pose
 
 log = structlog.get_logger(__name__)
 
@@ -173,14 +173,6 @@ class TeachReport:
         return [ind for _, ind in self.seen]
 
 
-Pose = tuple[float, float, float]   # x_b_mm, y_b_mm, theta_deg (or u, v, angle on the substrate)
-
-
-def _belt_pose(sub: Pose, local: Pose) -> Pose:
-    x0, y0, th0 = sub
-    u, v, a = local
-    c, s = math.cos(math.radians(th0)), math.sin(math.radians(th0))
-    return x0 + c * u - s * v, y0 + s * u + c * v, th0 + a
 
 
 def plan_layout(substrate: Item, components: Sequence[Item], rng: np.random.Generator,
@@ -299,9 +291,9 @@ class TeachOperator:
         sub = self.world.place(substrate, x, y, th)
         placed = [sub]
         for item, local in self._fixtures:
-            placed.append(self.world.place(item, *_belt_pose((x, y, th), local)))
+            placed.append(self.world.place(item, *compose_pose((x, y, th), local)))
         for item, local in zip(components[:n], layout[:n], strict=True):
-            placed.append(self.world.place(item, *_belt_pose((x, y, th), local)))
+            placed.append(self.world.place(item, *compose_pose((x, y, th), local)))
         self._on_belt = [p.id for p in placed]
         report.substrate_poses.append((x, y, th))
         log.info("sim_operator.put_on_belt", components=n, x_b_mm=round(x, 1), y_b_mm=round(y, 1),
@@ -321,7 +313,7 @@ def truth_in_substrate_scan(report: TeachReport, belt_x0_mm: float, y_col0_mm: f
     first = report.substrate_poses[0]
     out = []
     for local in report.layout_uv:
-        x, y, th = _belt_pose(first, local)
+        x, y, th = compose_pose(first, local)
         out.append((x - belt_x0_mm, y - y_col0_mm, th))
     return out
 

@@ -27,16 +27,16 @@ variation. Nothing here reads the appliance's template or plan.
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from appliance.errors import ApplianceError
 from firmware_io.sim import items
+from firmware_io.sim.cell import Layer, Substrate
 from firmware_io.sim.items import Item
+from firmware_io.sim.world import Pose
 
-Pose = tuple[float, float, float]  # x, y (or u, v) in mm, angle in degrees
 PRODUCTS = ("A", "B", "C")
 TESTS = ("ctrl", "i", "ii", "iii")
 # (u, v, angle) of each component in the substrate's own frame, mm and degrees. A: three cucumber slices on a
@@ -76,24 +76,6 @@ PAPER_ROWS: dict[tuple[str, str], dict] = {
 
 class SetupError(ApplianceError, ValueError):
     """A product/test combination the protocol does not have (e.g. C i, as in the paper)."""
-
-
-@dataclass(frozen=True)
-class Layer:
-    """An item lying on the substrate when it reaches this station, in the substrate's frame."""
-
-    item: Item
-    u_mm: float
-    v_mm: float
-    theta_deg: float
-
-
-@dataclass(frozen=True)
-class Substrate:
-    """What the feeder (or the teaching operator) puts on the belt: a base item and what lies on it."""
-
-    base: Item
-    layers: tuple[Layer, ...] = ()
 
 
 @dataclass
@@ -182,14 +164,6 @@ class TrialSetup:
         """The taught layout mapped onto a substrate with this base item, in its own frame."""
         su, sv = self._size_ratio(base)
         return [(u * su, v * sv, a) for u, v, a in layout]
-
-
-def to_belt(pose_b: Pose, local: Pose) -> Pose:
-    """A pose in a substrate's frame to the belt frame, the substrate lying at pose_b."""
-    x0, y0, th0 = pose_b
-    u, v, a = local
-    c, s = math.cos(math.radians(th0)), math.sin(math.radians(th0))
-    return x0 + c * u - s * v, y0 + s * u + c * v, th0 + a
 
 
 def make_setup(product: str, test: str, seed: int) -> TrialSetup:

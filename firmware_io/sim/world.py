@@ -382,6 +382,23 @@ def _window(what: str, x_min: float, x_max: float, y_min: float, y_max: float, p
     return float(x_min), float(y_min), nx, ny
 
 
+Pose = tuple[float, float, float]  # x, y (or u, v) in mm, angle in degrees
+
+
+def compose_pose(base: Pose, local: Pose) -> Pose:
+    """A pose given in the frame of something lying at `base` (belt frame), as a belt-frame pose."""
+    x0, y0, th0 = base
+    u, v, a = local
+    c, s = math.cos(math.radians(th0)), math.sin(math.radians(th0))
+    return x0 + c * u - s * v, y0 + s * u + c * v, th0 + a
+
+
+def vector_in_frame(dx_mm: float, dy_mm: float, theta_deg: float) -> tuple[float, float]:
+    """A belt-frame displacement in the frame of something turned by theta_deg (its u, v axes)."""
+    c, s = math.cos(math.radians(theta_deg)), math.sin(math.radians(theta_deg))
+    return c * dx_mm + s * dy_mm, -s * dx_mm + c * dy_mm
+
+
 def _wrap_half_turn(angle_deg: float) -> float:
     a = (angle_deg + 90.0) % 180.0 - 90.0
     return 90.0 if a == -90.0 else a

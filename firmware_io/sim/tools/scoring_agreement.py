@@ -25,7 +25,7 @@ from firmware_io.sim import items
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.tools.scoring import ComponentOutcome, TargetPose, score_assembly
 from firmware_io.sim.tools.trial_inspect import noisy_scan
-from firmware_io.sim.world import PlacedItem, World
+from firmware_io.sim.world import PlacedItem, World, compose_pose
 
 PITCH_MM = 0.5
 WINDOW_B = (0.0, 259.5, -125.0, 124.5)    # x_b_min, x_b_max, y_b_min, y_b_max of every scan
@@ -57,8 +57,7 @@ def scan_of(world: World, rng: np.random.Generator) -> Scan:
 
 
 def _pose_on(sub: PlacedItem, u: float, v: float, a: float) -> tuple[float, float, float]:
-    c, s = math.cos(math.radians(sub.theta_deg)), math.sin(math.radians(sub.theta_deg))
-    return sub.x_b_mm + c * u - s * v, sub.y_b_mm + s * u + c * v, sub.theta_deg + a
+    return compose_pose((sub.x_b_mm, sub.y_b_mm, sub.theta_deg), (u, v, a))
 
 
 def _error(rng: np.random.Generator, oriented: bool) -> tuple[float, float, float]:

@@ -155,7 +155,7 @@ def _row_report(result: Any) -> Any:
             dropped = c.placed is None
             placements.append(PlacementRecord(
                 a.index, c.index, int(c.score), None if dropped else c.pos_err_mm,
-                None if dropped else c.rot_err_deg, dropped, "dropped" if dropped else c.reason, c.picture))
+                None if dropped else c.rot_err_deg, dropped, c.reason, c.picture))
     # Only the worst placements' crops travel back to the report (the report shows those).
     ranked = sorted(placements, key=lambda p: (p.score, -(p.pos_err_mm if p.pos_err_mm is not None
                                                           else math.inf)))

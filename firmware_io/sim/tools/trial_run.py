@@ -44,8 +44,8 @@ from firmware_io.sim.tools.demo_run import wait_indication
 from firmware_io.sim.tools.scoring import ComponentOutcome, TargetPose, score_assembly
 from firmware_io.sim.tools.trial_inspect import inspection_summary, missing_count
 from firmware_io.sim.tools.trial_pictures import component_crop, product_picture
-from firmware_io.sim.trial_setups import PAPER_ROWS, Pose, Substrate, TrialSetup, make_setup, to_belt
-from firmware_io.sim.world import PlacedItem
+from firmware_io.sim.trial_setups import PAPER_ROWS, TrialSetup, make_setup
+from firmware_io.sim.world import PlacedItem, Pose, compose_pose, vector_in_frame
 
 log = structlog.get_logger(__name__)
 
@@ -109,7 +109,6 @@ class Assembly:
     scoring: asyncio.Task | None = None
     before: asyncio.Task | None = None  # the inspection's scan of the bare substrate
     inspection: Any = None            # the inspection's InspectionResult
-    inspection_error: str = ""
     picture: Any = None               # trial_report.Picture of the product (the first SAMPLE_PICTURES)
 
 
@@ -118,7 +117,6 @@ class TrialResult:
     summary: dict[str, Any]
     assemblies: list[Assembly]
     taught: Any = None            # the Template, when pictures are kept
-    pictures: dict[str, Any] = field(default_factory=dict)
 
 
 def trial_cell(opts: TrialOptions) -> CellProfile:
@@ -185,11 +183,10 @@ class Trial:
         self.inspection_factory = inspection
         self.inspection: Any = None
         self.layout: list[Pose] = []
-        self.taught: Substrate | None = None
         self.teach_report: TeachReport | None = None
         self.assemblies: dict[int, Assembly] = {}
         self.unmatched_records = 0
-        self.scoring_cpu_s = 0.0   # wall seconds spent scoring, inspecting and picturing (in threads)
+        self.scoring_wall_s = 0.0  # spent scoring, inspecting and picturing (in threads)
         self.phase_s: dict[str, float] = {}
         self.lag = clock.LoopLagMonitor()
         self._t_phase = clock.monotonic_s()
@@ -213,7 +210,7 @@ class Trial:
             # The jig's calibration targets come first out of the dispenser only when the cell will calibrate.
             targets = 0 if CalibrationStore(self.state_dir).exists() else self.cell.calibration.targets
             async with SimCell(self.cell, self.product, calibration_targets=targets,
-                               make_substrate=self._feed, make_component=self.setup.component,
+                               make_substrate=self.setup.substrate, make_component=self.setup.component,
                                nest=self.setup.nest) as sim:
                 svc = Service(self.cell, self.product, sim.endpoints,
                               options=ServiceOptions(state_dir=self.state_dir))
@@ -236,9 +233,6 @@ class Trial:
                        loop_lag=self.lag.summary(), phases_s=self.phase_s,
                        phases_cpu_s=self.phase_cpu_s)
         return TrialResult(summary, [self.assemblies[k] for k in sorted(self.assemblies)], template)
-
-    def _feed(self, rng: np.random.Generator) -> Substrate:
-        return self.setup.substrate(rng)
 
     async def _wait(self, svc: Service, wanted: set[Indication], timeout_s: float, what: str) -> None:
         await wait_indication(svc, wanted, timeout_s, what, TrialError)
@@ -290,7 +284,7 @@ class Trial:
             raise TrialError("the trial teaches through the panel, and the cell has none")
         sub, comps, layout = self.setup.teach_example(self.rng)
         self.setup.remember_taught(sub)
-        self.taught, self.layout = sub, layout
+        self.layout = layout
         op = TeachOperator(sim.world, sim.panel_node, long_press_s=self.cell.panel.long_press_s, rng=self.rng)
         fixtures = [(la.item, (la.u_mm, la.v_mm, la.theta_deg)) for la in sub.layers]
         try:
@@ -310,12 +304,11 @@ class Trial:
             return []
         truth = truth_in_substrate_scan(self.teach_report, x0, self.cell.camera.y_col0_mm)
         ox, oy = template.substrate_origin_mm
-        th = math.radians(self.teach_report.substrate_poses[0][2])
-        c, s = math.cos(th), math.sin(th)
+        th = self.teach_report.substrate_poses[0][2]
         out = []
         for k, (st, (x, y, _)) in enumerate(zip(template.stages, truth, strict=True), 1):
-            dx, dy = st.x_mm + ox - x, st.y_mm + oy - y
-            out.append({"stage": k, "du_mm": round(c * dx + s * dy, 3), "dv_mm": round(-s * dx + c * dy, 3)})
+            du, dv = vector_in_frame(st.x_mm + ox - x, st.y_mm + oy - y, th)
+            out.append({"stage": k, "du_mm": round(du, 3), "dv_mm": round(dv, 3)})
         return out
 
     # ---- following the products ------------------------------------------------------------------------
@@ -332,7 +325,7 @@ class Trial:
     def _targets(self, fed: FedSubstrate) -> list[TargetPose]:
         sub = fed.placed
         local = self.setup.targets_uv(sub.item, self.layout)
-        return [TargetPose(*to_belt((sub.x_b_mm, sub.y_b_mm, sub.theta_deg), t)) for t in local]
+        return [TargetPose(*compose_pose((sub.x_b_mm, sub.y_b_mm, sub.theta_deg), t)) for t in local]
 
     def _update(self, sim: SimCell) -> None:
         p_now = float(sim.belt.position_mm(clock.now_s()))
@@ -367,7 +360,7 @@ class Trial:
         try:
             self._score_product(sim, a, on_it)
         finally:
-            self.scoring_cpu_s += time.perf_counter() - t0
+            self.scoring_wall_s += time.perf_counter() - t0
 
     def _score_product(self, sim: SimCell, a: Assembly, on_it: list[PlacedItem]) -> None:
         targets = self._targets(a.fed)
@@ -393,12 +386,10 @@ class Trial:
             if a.record is not None and a.record.plan is not None:
                 try:
                     a.inspection = self.inspection.inspect(a.index, self._planned_b(a))
-                except ApplianceError as exc:
-                    a.inspection_error = str(exc)
+                except ApplianceError as exc:  # counted as not inspected in the row
                     log.warning("trial.inspection_failed", product=a.index, error=str(exc))
             else:
-                self.inspection.discard(a.index)
-                a.inspection_error = "no plan for this substrate"
+                self.inspection.discard(a.index)  # no plan for this substrate: nothing to inspect against
         a.done = True
         self.on_product(a)
 
@@ -440,16 +431,14 @@ class Trial:
         # mean far from 0 is systematic (teaching, grasp, calibration); the scatter is per-pick.
         per_stage: dict[int, list[tuple[float, float]]] = {}
         for a in done:
-            th = math.radians(a.fed.placed.theta_deg)
-            c, s_ = math.cos(th), math.sin(th)
             for comp in a.components:
                 if comp.placed is None:
                     continue
                 tx, ty = PlacedItem(-1, comp.placed.item, comp.target.x_b_mm, comp.target.y_b_mm,
                                     comp.target.theta_deg).footprint_centroid_b_mm()
                 px, py = comp.placed.footprint_centroid_b_mm()
-                dx, dy = px - tx, py - ty
-                per_stage.setdefault(comp.index, []).append((c * dx + s_ * dy, -s_ * dx + c * dy))
+                per_stage.setdefault(comp.index, []).append(
+                    vector_in_frame(px - tx, py - ty, a.fed.placed.theta_deg))
         stage_bias = []
         for k in sorted(per_stage):
             e = np.array(per_stage[k])
@@ -478,7 +467,7 @@ class Trial:
             "target_practice_mean_mm": practice.get("mean_error_mm"),
             "calibration_rms_mm": cal.get("rms_mm"),
             "unmatched_scans": self.unmatched_records,
-            "scoring_s": round(self.scoring_cpu_s, 1),
+            "scoring_s": round(self.scoring_wall_s, 1),
             "acquisition": {k: v for k, v in dataclasses.asdict(svc.acq_stats).items() if k != "extra"},
             "camera": {"dropped_profiles": sim.camera.dropped_profiles,
                        "overflow_batches": sim.camera.overflow_batches},

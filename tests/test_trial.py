@@ -425,3 +425,38 @@ def test_every_row_of_table_2_runs_end_to_end_through_the_daemon():
     assert proc.returncode == 0, proc.stderr[-3000:]
     for row, (product, test) in zip(rows, ROWS, strict=True):
         _check_row(row, product, test, 1)
+
+
+def test_a_row_whose_cell_stopped_runs_once_more_and_keeps_the_first_failure(monkeypatch):
+    from firmware_io.sim.tools import trial_run
+
+    attempts = []
+
+    class FlakyTrial:
+        def __init__(self, opts, **kw):
+            self.opts = opts
+
+        async def run(self):
+            attempts.append(self.opts.state_dir)
+            if len(attempts) == 1:
+                raise trial_run.TrialError("target practice shot 2: nothing found")
+            return trial_run.TrialResult({"product": "A", "test": "ctrl"}, [])
+
+    monkeypatch.setattr(trial_run, "Trial", FlakyTrial)
+    cfg = trial_cmd.RunConfig(seed=1, time_scale=1.0, pick_fail_rate=0.05, drop_rate=None, inspection=False,
+                              pictures=False, log=False)
+    rows = trial_cmd.run_rows([trial_cmd.RowJob("A", "ctrl", 1)], cfg)
+    assert len(attempts) == 2 and attempts[0] == attempts[1]      # the same cell's state, run again
+    assert rows == [{"summary": {"product": "A", "test": "ctrl",
+                                 "retried_after": ["target practice shot 2: nothing found"]}}]
+
+    attempts.clear()
+
+    class BrokenTrial(FlakyTrial):
+        async def run(self):
+            attempts.append(self.opts.state_dir)
+            raise trial_run.TrialError(f"failure {len(attempts)}")
+
+    monkeypatch.setattr(trial_run, "Trial", BrokenTrial)
+    rows = trial_cmd.run_rows([trial_cmd.RowJob("A", "ctrl", 1)], cfg)
+    assert rows == [{"product": "A", "test": "ctrl", "error": "failure 2", "retried_after": ["failure 1"]}]

@@ -34,6 +34,7 @@ DEFAULT_TIME_SCALE = 5.0
 DEFAULT_WORKERS = 2
 # Rough cell seconds per row, for sharing rows between workers: teaching + target practice, then the robot.
 ROW_FIXED_S = 90.0
+ROW_RETRIES = 1  # a row whose cell stopped is run once more (see _run_rows_in)
 ROW_S_PER_COMPONENT = 4.0
 
 
@@ -113,7 +114,6 @@ def _run_rows_in(state_dir: Path, jobs: list[RowJob], cfg: RunConfig, progress: 
 
     out = []
     for job in jobs:
-        _forget_product(state_dir, job.product)
         opts = TrialOptions(job.product, job.test, job.n, seed=cfg.seed, time_scale=cfg.time_scale,
                             pick_fail_rate=cfg.pick_fail_rate, drop_rate=cfg.drop_rate, pictures=cfg.pictures,
                             state_dir=state_dir)
@@ -126,15 +126,30 @@ def _run_rows_in(state_dir: Path, jobs: list[RowJob], cfg: RunConfig, progress: 
             if progress is not None:
                 progress.put(("phase", job.product, job.test, name))
 
-        trial = Trial(opts, on_product=on_product, on_phase=on_phase,
-                      inspection=InspectionStation if cfg.inspection else None)
-        try:
-            result = clock.run(trial.run(), time_scale=cfg.time_scale)
-        except TrialError as exc:
-            out.append({"product": job.product, "test": job.test, "error": str(exc)})
-            if progress is not None:
-                progress.put(("error", job.product, job.test, str(exc)))
+        # A row whose cell stops (a safe stop in calibration, teaching or target practice; a product that
+        # never finished) is run once more, as an operator would restart the cell; the first failure stays
+        # in the row's JSON (`retried_after`) and on stderr, so a flaky row is seen, not hidden.
+        failures: list[str] = []
+        result = None
+        for attempt in range(1 + ROW_RETRIES):
+            _forget_product(state_dir, job.product)
+            trial = Trial(opts, on_product=on_product, on_phase=on_phase,
+                          inspection=InspectionStation if cfg.inspection else None)
+            try:
+                result = clock.run(trial.run(), time_scale=cfg.time_scale)
+                break
+            except TrialError as exc:
+                failures.append(str(exc))
+                if attempt < ROW_RETRIES:
+                    print(f"appliance trial: {job.product} {job.test} failed, running it again: {exc}",
+                          file=sys.stderr)
+                if progress is not None:
+                    progress.put(("error", job.product, job.test, str(exc)))
+        if result is None:
+            out.append({"product": job.product, "test": job.test, "error": failures[-1],
+                        "retried_after": failures[:-1]})
             continue
+        result.summary["retried_after"] = failures
         row: dict[str, Any] = {"summary": result.summary}
         if cfg.pictures:
             row["report"] = _row_report(result)

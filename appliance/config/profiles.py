@@ -21,11 +21,15 @@ from appliance.errors import ProfileError
 LABEL_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}"
 NAME_PATTERN = LABEL_PATTERN
 
-CAN_INTERFACES = ("virtual", "socketcan")         # python-can interface names we have tested
+# python-can interface names we have tested. virtual: in-process only (the sim nodes and the drivers in one
+# process); udp_multicast: a bus across processes of one host (the simulated plant in its own process, as
+# `appliance plant` runs it), channel = the IPv6/IPv4 multicast group; socketcan: a real bus.
+CAN_INTERFACES = ("virtual", "udp_multicast", "socketcan")
 CAN_BITRATES = (125_000, 250_000, 500_000, 1_000_000)
 ENCODER_BACKENDS = ("sim", "can")                 # sim: simulated node on the virtual bus + the CAN driver
 PANEL_BACKENDS = ("sim", "can", "none")           # none: no panel; teaching only through the command line
-CAMERA_BACKENDS = ("sim", "replay")               # replay: a recorded profile stream
+CAMERA_BACKENDS = ("sim", "stream", "replay")     # stream: profiles over TCP (firmware_io.camera.stream)
+CONVEYOR_BACKENDS = ("sim", "can", "none")        # can: a CiA 402 velocity-mode drive on the CAN bus
 ROBOT_BACKENDS = ("sim", "serial")                # sim: simulated controller on a pseudo-terminal
 SERIAL_BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
 
@@ -100,10 +104,26 @@ class CameraSection:
     y_pitch_mm: float = key(1.4, gt=0, le=100)
     z_mm_per_count: float = key(0.05, gt=0, le=10)
     replay_path: str = key("", doc="recorded stream, for backend = replay")
+    stream_host: str = key("127.0.0.1", pattern=r"\S+", doc="the camera's address, for backend = stream")
+    stream_port: int = key(0, ge=0, le=65_535, doc="its profile-stream TCP port, for backend = stream")
 
     def check(self) -> None:
         if self.backend == "replay" and not self.replay_path:
             raise Invalid("replay_path", "must name a recording when backend = \"replay\"")
+        if self.backend == "stream" and not self.stream_port:
+            raise Invalid("stream_port", "must name the camera's TCP port when backend = \"stream\"")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ConveyorSection:
+    """The belt drive the daemon commands (forward, stop, and reverse to carry calibration targets and
+    practice shots back through the laser)."""
+
+    backend: str = key("none", choices=CONVEYOR_BACKENDS,
+                       doc="sim: the plant's drive; can: CiA 402 drive; none: calibration impossible")
+    node_id: int = key(30, ge=1, le=127)
+    heartbeat_timeout_ms: float = key(1000.0, ge=50, le=60_000)
+    command_timeout_ms: float = key(200.0, ge=10, le=10_000, doc="a speed command unanswered this long fails")
 
 
 def min_reach_mm(link1_mm: float, link2_mm: float, joint2_limit_deg: float) -> float:
@@ -131,8 +151,26 @@ class RobotSection:
     mount_x_mm: float = key(-700.0, ge=-10_000, le=10_000)
     mount_y_mm: float = key(450.0, ge=-10_000, le=10_000)
     mount_yaw_deg: float = key(180.0, ge=-360, le=360)
+    # The reject bin, where a picked part that will not be placed is released (robot frame, at travel
+    # height). Both 0 (the shoulder, never reachable): worked out from the calibrated frames, 60 mm off the
+    # belt edge nearer the robot.
+    reject_x_mm: float = key(0.0, ge=-10_000, le=10_000, doc="reject bin x; 0 and 0 = beside the belt")
+    reject_y_mm: float = key(0.0, ge=-10_000, le=10_000, doc="reject bin y; 0 and 0 = beside the belt")
+
+    @property
+    def reject_xy_robot(self) -> tuple[float, float] | None:
+        """The configured reject bin, or None when it is to be worked out from the frames."""
+        if self.reject_x_mm == 0.0 and self.reject_y_mm == 0.0:
+            return None
+        return (self.reject_x_mm, self.reject_y_mm)
 
     def check(self) -> None:
+        if self.reject_xy_robot is not None:
+            r_mm = math.hypot(self.reject_x_mm, self.reject_y_mm)
+            if not self.reach_min_mm <= r_mm <= self.reach_max_mm:
+                raise Invalid("reject_x_mm", f"and reject_y_mm = {self.reject_y_mm:g} are {r_mm:.0f} mm from "
+                              f"the shoulder, outside [reach_min_mm, reach_max_mm] = "
+                              f"[{self.reach_min_mm:g}, {self.reach_max_mm:g}]")
         if self.backend == "serial" and not self.port:
             raise Invalid("port", "must name the serial device when backend = \"serial\"")
         if self.reach_max_mm > self.link1_mm + self.link2_mm:
@@ -188,6 +226,7 @@ class CellProfile:
     encoder: EncoderSection = field(default_factory=EncoderSection, metadata=TABLE)
     panel: PanelSection = field(default_factory=PanelSection, metadata=TABLE)
     camera: CameraSection = field(default_factory=CameraSection, metadata=TABLE)
+    conveyor: ConveyorSection = field(default_factory=ConveyorSection, metadata=TABLE)
     robot: RobotSection = field(default_factory=RobotSection, metadata=TABLE)
     dispenser: DispenserSection = field(default_factory=DispenserSection, metadata=TABLE)
     belt: BeltSection = field(default_factory=BeltSection, metadata=TABLE)
@@ -198,9 +237,14 @@ class CellProfile:
     def check(self) -> None:
         if self.panel.backend != "none" and self.panel.node_id == self.encoder.node_id:
             raise Invalid("node_id", "is already the encoder's node id", table="panel")
-        if self.can.interface == "virtual" and "can" in (self.encoder.backend, self.panel.backend):
-            raise Invalid("interface", "has no real encoder or panel node; use backend = \"sim\" on it",
-                          table="can")
+        if self.conveyor.backend == "can" and self.conveyor.node_id in (self.encoder.node_id,
+                                                                         self.panel.node_id):
+            raise Invalid("node_id", "is already the encoder's or the panel's node id", table="conveyor")
+        can_nodes = (self.encoder.backend, self.panel.backend, self.conveyor.backend)
+        if self.can.interface == "virtual" and "can" in can_nodes:
+            raise Invalid("interface", "is in-process only and has no real node; use backend = \"sim\" on "
+                          "the encoder, panel and conveyor, or \"udp_multicast\" for a plant in its own "
+                          "process", table="can")
         if self.can.interface != "virtual" and "sim" in (self.encoder.backend, self.panel.backend):
             raise Invalid("interface", "cannot host the sim encoder or panel node; they need \"virtual\"",
                           table="can")

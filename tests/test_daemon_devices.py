@@ -49,7 +49,12 @@ def test_factory_refuses_sim_devices_without_their_endpoints(sim_cell):
         DeviceFactory(sim_cell, Endpoints(robot_port="/dev/null"))
     with pytest.raises(DeviceSetupError, match=r"\[robot\] backend = \"sim\""):
         DeviceFactory(sim_cell, Endpoints(camera=object()))
-    f = DeviceFactory(sim_cell, Endpoints(can_channel="chan-1", robot_port="/tmp/r", camera=object()))
+    with pytest.raises(DeviceSetupError, match=r"\[conveyor\] backend = \"sim\""):
+        DeviceFactory(sim_cell, Endpoints(robot_port="/tmp/r", camera=object()))
+    drive = object()
+    f = DeviceFactory(sim_cell, Endpoints(can_channel="chan-1", robot_port="/tmp/r", camera=object(),
+                                          conveyor=drive))
+    assert f.conveyor is drive
     enc = f.encoder()
     assert enc.channel == "chan-1" and enc.node_id == sim_cell.encoder.node_id
     assert f.robot_port == "/tmp/r" and f.has_panel

@@ -8,7 +8,15 @@ The cell profile names a backend per device. The daemon always talks to the real
 - panel "can" or "sim": firmware_io.panel.driver.PanelDriver on its own filtered bus; "none": no panel;
 - robot "serial": firmware_io.robot.link.RobotLink on [robot] port; "sim": the same link on the pseudo-
   terminal the simulated controller opened;
-- camera "sim": the camera object the plant injects; "replay": firmware_io.camera.replay.ReplayCamera.
+- camera "sim": the camera object the plant injects; "stream": firmware_io.camera.stream.StreamCamera, the
+  profile stream over TCP at [camera] stream_host:stream_port; "replay": a recording
+  (firmware_io.camera.replay.ReplayCamera);
+- conveyor "sim": the drive object the plant injects; "can": firmware_io.conveyor.can_drive.CanConveyorDrive,
+  a CiA 402 drive on the CAN bus; "none": no drive (calibration and target practice are refused).
+
+With CAN interface "udp_multicast" the bus spans processes: the simulated plant can run in its own process
+(`appliance plant` writes a cell profile whose backends are all real drivers: can, serial, stream), and this
+process then holds nothing of the simulation.
 
 appliance/ never imports the simulation. When a profile names a "sim" backend, something outside appliance/
 must run the simulated plant in this process and tell the daemon where its devices are (the virtual CAN
@@ -80,7 +88,8 @@ def find_plant(name: str) -> PlantProvider | None:
 
 
 def needs_plant(cell: CellProfile) -> bool:
-    return SIM_BACKEND in (cell.encoder.backend, cell.panel.backend, cell.camera.backend, cell.robot.backend)
+    return SIM_BACKEND in (cell.encoder.backend, cell.panel.backend, cell.camera.backend, cell.robot.backend,
+                           cell.conveyor.backend)
 
 
 @contextlib.asynccontextmanager
@@ -111,7 +120,11 @@ class DeviceFactory:
         if cell.robot.backend == SIM_BACKEND and not self.endpoints.robot_port:
             raise DeviceSetupError(f"{cell.source}: [robot] backend = \"sim\" needs the simulated "
                                    "controller's port from the plant, and none was given")
+        if cell.conveyor.backend == SIM_BACKEND and self.endpoints.conveyor is None:
+            raise DeviceSetupError(f"{cell.source}: [conveyor] backend = \"sim\" needs the simulated drive "
+                                   "from the plant, and none was given")
         self._camera: RangeCamera | None = self.endpoints.camera
+        self._conveyor: Any | None = self.endpoints.conveyor
 
     # ---- encoder -------------------------------------------------------------------------------------------
 
@@ -160,6 +173,12 @@ class DeviceFactory:
         """The camera (one object for the daemon's life: start() and stop() it per acquisition run)."""
         if self._camera is None:
             c = self.cell.camera
+            if c.backend == "stream":
+                from firmware_io.camera.stream import StreamCamera  # only a streaming camera needs it
+
+                self._camera = StreamCamera(c.stream_host, c.stream_port,
+                                            CameraGeometry(c.n_cols, c.y_pitch_mm, c.z_mm_per_count))
+                return self._camera
             if c.backend != "replay":
                 raise DeviceSetupError(f"{self.cell.source}: [camera] backend {c.backend!r} has no driver")
             from firmware_io.camera.replay import ReplayCamera  # only a replay cell needs it
@@ -181,6 +200,14 @@ class DeviceFactory:
 
     @property
     def conveyor(self) -> Any | None:
-        return self.endpoints.conveyor
+        """The belt drive (one object for the daemon's life), or None for a cell without one."""
+        if self._conveyor is None and self.cell.conveyor.backend == "can":
+            from firmware_io.conveyor.can_drive import CanConveyorDrive  # only a CAN drive needs it
+
+            c = self.cell.conveyor
+            self._conveyor = CanConveyorDrive(self.can_channel, self.cell.can.interface, c.node_id,
+                                              command_timeout_s=c.command_timeout_ms / 1000.0,
+                                              heartbeat_timeout_s=c.heartbeat_timeout_ms / 1000.0)
+        return self._conveyor
 
 

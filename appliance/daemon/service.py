@@ -468,6 +468,8 @@ class Service:
         if conveyor is not None:
             with contextlib.suppress(Exception):
                 await conveyor.stop()
+            with contextlib.suppress(Exception):
+                await conveyor.close()  # a CAN drive releases its bus
         await self.supervisor.close()
         log.info("daemon.stopped", exit_code=code, reason=self.supervisor.stop_reason,
                  motion=self.motion.finished_stats[-1] if self.motion.finished_stats else None,

@@ -190,10 +190,12 @@ class SimCell:
                  t0_s: float | None = None,
                  make_substrate: Callable[[np.random.Generator], Item | Substrate] | None = None,
                  make_component: Callable[[np.random.Generator], Item] | None = None,
-                 nest: bool = False) -> None:
+                 nest: bool = False, can_interface: str = "virtual", can_channel: str | None = None) -> None:
         """make_substrate / make_component replace the product profile's kinds (the trial's test
         conditions); nest: components come from a nest with the calibration jig's repeatability instead of
-        the dispenser plate's [sim] variation (rigid artificial parts)."""
+        the dispenser plate's [sim] variation (rigid artificial parts). can_interface / can_channel: the bus
+        the simulated nodes join (default: a virtual channel of this process; "udp_multicast" and a group
+        address for a plant in its own process, see firmware_io.sim.tools.plant_cmd)."""
         s = cell.sim
         self.cell = cell
         self.product = product
@@ -202,7 +204,8 @@ class SimCell:
         self.t0_s = clock.now_s() - BELT_PREROLL_S if t0_s is None else t0_s
         self.belt = Belt(self.t0_s, cell.belt.speed_mm_s, variation=s.belt_variation, seed=s.seed)
         self.world = World(self.belt)
-        self.channel = f"{cell.can.channel}-{os.getpid()}-{next(_channels)}"
+        self.can_interface = can_interface
+        self.channel = can_channel or f"{cell.can.channel}-{os.getpid()}-{next(_channels)}"
         cam = cell.camera
         self.camera = SimRanger(self.world, geometry=CameraGeometry(cam.n_cols, cam.y_pitch_mm,
                                                                     cam.z_mm_per_count),
@@ -212,8 +215,9 @@ class SimCell:
         self.encoder_node = SimEncoderNode(
             self.belt, self.channel, node_id=e.node_id, ticks_per_mm=e.ticks_per_mm,
             measuring_range=s.encoder_measuring_range, cycle_ms=e.cycle_ms,
-            heartbeat_ms=e.heartbeat_producer_ms or 100, seed=s.seed)
-        self.panel_node = (SimPanelNode(self.channel, cell.panel.node_id, seed=s.seed)
+            heartbeat_ms=e.heartbeat_producer_ms or 100, seed=s.seed, interface=can_interface)
+        self.panel_node = (SimPanelNode(self.channel, cell.panel.node_id, seed=s.seed,
+                                        interface=can_interface)
                            if cell.panel.backend == "sim" else None)
         r = cell.robot
         component_kind = product.component.type if product is not None else "cucumber_slice"

@@ -24,6 +24,10 @@ punctual node would have sent, only handed over together (as a USB CAN adapter h
 frame). At scale 1 BURST_WALL_S equals the default cycle, so nothing is bunched. Only a task late by more
 than MAX_CATCH_UP_S (a stalled process) re-aligns its schedule to now, sending one frame, as a node
 restarted by its watchdog would.
+
+Across processes (interface "udp_multicast", the plant in its own process) the receiver stamps each frame on
+arrival, as SocketCAN does on a real bus, so the sender's stamp is lost: there a TPDO1 carries the belt
+position at the instant it is actually handed to the bus, like a real encoder that latches on transmission.
 """
 
 from __future__ import annotations
@@ -97,6 +101,7 @@ class SimEncoderNode:
         self.belt = belt
         self.channel = channel
         self.interface = interface
+        self.stamps_kept = interface == "virtual"  # only python-can's in-process bus keeps sender stamps
         self.ticks_per_mm = float(ticks_per_mm)
         self.measuring_range = measuring_range
         self.default_cycle_ms = cycle_ms  # power-on values, restored by a reset
@@ -238,7 +243,10 @@ class SimEncoderNode:
         due_s = due_s[due_s <= now]  # rounding of the division
         if due_s.size == 0:
             due_s = np.array([self._next_pdo_s])
-        if due_s.size > 1 and isinstance(self.belt, Belt):  # one query for the burst
+        if not self.stamps_kept:  # stamped on arrival: latch the position when it is sent
+            p_now_mm = float(self.belt.position_mm(clock.now_s()))
+            p_mm = [p_now_mm] * int(due_s.size)
+        elif due_s.size > 1 and isinstance(self.belt, Belt):  # one query for the burst
             p_mm = np.asarray(self.belt.position_mm(due_s), np.float64).tolist()
         else:  # any BeltLike: one scalar query per frame
             p_mm = [float(self.belt.position_mm(t)) for t in due_s.tolist()]

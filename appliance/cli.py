@@ -32,7 +32,10 @@ def _warn_broken_plugin(name: str, exc: Exception) -> None:
           file=sys.stderr)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser with every built-in command and the plugged-in ones. Given the command about to run,
+    a built-in one (above all `appliance run`, the daemon) loads no plugin at all, and a plugged-in one only
+    its own: the daemon's process then holds nothing of the simulation's code."""
     parser = argparse.ArgumentParser(prog="appliance", description=__doc__ or "food assembly appliance")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in BUILTIN_COMMANDS:
@@ -43,9 +46,14 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue  # a command not built yet
         module.register(sub)
+    if command is not None and command in sub.choices:
+        return parser
     # Commands that drive the simulated cell live in firmware_io.sim and plug in here, so appliance/
     # itself never imports the simulation.
-    for ep in entry_points(group=PLUGIN_GROUP):
+    plugins = list(entry_points(group=PLUGIN_GROUP))
+    if command is not None and any(ep.name == command for ep in plugins):
+        plugins = [ep for ep in plugins if ep.name == command]
+    for ep in plugins:
         try:
             register = ep.load()
             register(sub)
@@ -58,8 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The subcommand named on the command line (the first word that is not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_of(argv))
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug events too")
     args = parser.parse_args(argv)
     # Interactive commands log readable text on stderr, so stdout stays clean for --json output; the

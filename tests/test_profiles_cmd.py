@@ -17,7 +17,7 @@ PROFILES_DIR = Path(__file__).resolve().parent.parent / "profiles"
 def run(monkeypatch: pytest.MonkeyPatch) -> Callable[[list[str]], int]:
     # appliance.cli's built-in command list may not name this module yet: give cli.main a parser with this
     # command registered the way cli does it, and keep cli.main's own error handling and exit codes.
-    def build() -> argparse.ArgumentParser:
+    def build(command: str | None = None) -> argparse.ArgumentParser:
         parser = argparse.ArgumentParser(prog="appliance")
         commands.register(parser.add_subparsers(dest="command", required=True))
         return parser

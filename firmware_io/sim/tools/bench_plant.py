@@ -77,11 +77,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_arena_argument(p)
 
 
-def memory_mb() -> dict[str, float]:
-    """This process's VmRSS (resident now), VmHWM (its peak since start or the last reset_peak_rss()), and
-    RssAnon / RssFile (the resident set's anonymous and file-backed parts), MB, from /proc/self/status."""
+def memory_mb(pid: int | str = "self") -> dict[str, float]:
+    """A process's (default this one's) VmRSS (resident now), VmHWM (its peak since start or the last
+    reset_peak_rss()), and RssAnon / RssFile (the resident set's anonymous and file-backed parts), MB, from
+    /proc/<pid>/status."""
     out = dict.fromkeys(MEMORY_FIELDS, math.nan)
-    with open("/proc/self/status") as fh:
+    with open(f"/proc/{pid}/status") as fh:
         for line in fh:
             key = line.split(":", 1)[0]
             if key in out:
@@ -93,11 +94,11 @@ def rss_mb() -> float:
     return memory_mb()["VmRSS"]
 
 
-def reset_peak_rss() -> bool:
-    """Reset VmHWM to the current VmRSS (writing 5 to /proc/self/clear_refs, Linux >= 4.0), so that VmHWM
-    then gives the exact peak from now on, not just the samples' max. False when the kernel refused."""
+def reset_peak_rss(pid: int | str = "self") -> bool:
+    """Reset a process's VmHWM to its current VmRSS (writing 5 to /proc/<pid>/clear_refs, Linux >= 4.0), so
+    that VmHWM then gives the exact peak from now on, not just the samples' max. False when refused."""
     try:
-        with open("/proc/self/clear_refs", "w") as fh:
+        with open(f"/proc/{pid}/clear_refs", "w") as fh:
             fh.write("5")
     except OSError:
         return False

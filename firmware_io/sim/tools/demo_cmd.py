@@ -6,7 +6,9 @@ import contextlib
 
 
 @contextlib.asynccontextmanager
-async def _sim_plant(cell, product, state_dir):
+async def sim_plant(cell, product, state_dir):
+    """The plant provider of cells with "sim" backends (entry point appliance.plants "sim"): the simulated
+    cell in the daemon's process."""
     from firmware_io.sim.cell import open_plant  # imported when a sim cell is run, not for every command
 
     async with open_plant(cell, product, state_dir) as endpoints:
@@ -18,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     "sim" backends (appliance/ never imports the simulation itself)."""
     from appliance.daemon.devices import register_plant
 
-    register_plant("sim", _sim_plant)
+    register_plant("sim", sim_plant)
     from firmware_io.sim.tools import demo_run
 
     demo_run.add_parser(subparsers)

@@ -460,3 +460,23 @@ def test_a_row_whose_cell_stopped_runs_once_more_and_keeps_the_first_failure(mon
     monkeypatch.setattr(trial_run, "Trial", BrokenTrial)
     rows = trial_cmd.run_rows([trial_cmd.RowJob("A", "ctrl", 1)], cfg)
     assert rows == [{"product": "A", "test": "ctrl", "error": "failure 2", "retried_after": ["failure 1"]}]
+
+
+def test_only_the_worst_components_keep_a_crop(tmp_path):
+    """The trial renders a component's crop only while it is among the WORST_CROPS worst so far."""
+    from firmware_io.sim.tools import trial_run
+
+    trial = trial_run.Trial(trial_run.TrialOptions("A", "ctrl", 1, state_dir=tmp_path))
+    target = trial_run.TargetPose(0.0, 0.0, 0.0)
+    made = []
+    rng = np.random.default_rng(5)
+    for i in range(40):
+        score = int(rng.integers(2, 9))
+        comp = trial_run.Component(1, i, object(), target, score, "", "", float(rng.uniform(0, 3)), 0.0)
+        if trial._enters_worst(comp):
+            comp.picture = f"crop {i}"
+        made.append(comp)
+    kept = [c for c in made if c.picture is not None]
+    ranked = sorted(made, key=lambda c: (c.score, -c.pos_err_mm))
+    assert len(kept) == trial_run.WORST_CROPS
+    assert {id(c) for c in kept} == {id(c) for c in ranked[:trial_run.WORST_CROPS]}

@@ -19,7 +19,6 @@ import argparse
 import concurrent.futures as cf
 import json
 import logging
-import math
 import multiprocessing as mp
 import os
 import sys
@@ -171,13 +170,7 @@ def _row_report(result: Any) -> Any:
             placements.append(PlacementRecord(
                 a.index, c.index, int(c.score), None if dropped else c.pos_err_mm,
                 None if dropped else c.rot_err_deg, dropped, c.reason, c.picture))
-    # Only the worst placements' crops travel back to the report (the report shows those).
-    ranked = sorted(placements, key=lambda p: (p.score, -(p.pos_err_mm if p.pos_err_mm is not None
-                                                          else math.inf)))
-    keep = {id(p) for p in ranked[:12]}
-    for p in placements:
-        if id(p) not in keep:
-            p.picture = None
+    # Only the worst placements have crops (the trial keeps its WORST_CROPS worst): the report shows those.
     lag = s["loop_lag"]["p99_ms"]
     notes = [f"time scale {s['time_scale']:g}, wall {s['wall_s']:g} s, loop lag p99 {lag} ms (wall)",
              f"motion: {s['motion']}"]

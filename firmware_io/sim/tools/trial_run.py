@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import heapq
 import itertools
 import math
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -65,6 +67,7 @@ TRIAL_CAMERA_RATE_HZ = 500.0
 TRIAL_CAMERA_BATCH = 25
 TEACH_TIME_SCALE = 2.0      # the cell's time scale while the operator reads the panel (see _phases)
 SAMPLE_PICTURES = 6          # products pictured whole for the report
+WORST_CROPS = 12             # components whose crop is kept for the report: the worst so far, by score
 
 
 class TrialError(ApplianceError):
@@ -187,6 +190,11 @@ class Trial:
         self.assemblies: dict[int, Assembly] = {}
         self.unmatched_records = 0
         self.scoring_wall_s = 0.0  # spent scoring, inspecting and picturing (in threads)
+        # The WORST_CROPS worst components so far (a min-heap on badness: the least bad on top), so that a
+        # crop is rendered only for a component that enters it, and dropped when it is pushed out.
+        self._worst: list[tuple[tuple[int, float], int, Component]] = []
+        self._worst_lock = threading.Lock()
+        self._worst_seq = itertools.count()
         self.phase_s: dict[str, float] = {}
         self.lag = clock.LoopLagMonitor()
         self._t_phase = clock.monotonic_s()
@@ -374,7 +382,7 @@ class Trial:
                                         "refused (see the row's motion counts)")
             comp = Component(a.index, k + 1, c, t, r.score, r.reasons[0] if r.reasons else "", r.status,
                              r.pos_err_mm, r.rot_err_deg)
-            if self.opts.pictures:
+            if self.opts.pictures and self._enters_worst(comp):
                 comp.picture = component_crop(sim.world, f"product {a.index}, component {k + 1}",
                                               a.fed.placed, c, t, like,
                                               caption=f"score {r.score}: {comp.reason}")
@@ -392,6 +400,20 @@ class Trial:
                 self.inspection.discard(a.index)  # no plan for this substrate: nothing to inspect against
         a.done = True
         self.on_product(a)
+
+    def _enters_worst(self, comp: Component) -> bool:
+        """Whether comp is among the WORST_CROPS worst so far (lowest score, then largest position error; a
+        missing one counts as the largest); the one it pushes out loses its crop."""
+        err = math.inf if comp.placed is None or comp.pos_err_mm is None else float(comp.pos_err_mm)
+        entry = ((-int(comp.score), err), next(self._worst_seq), comp)
+        with self._worst_lock:
+            if len(self._worst) < WORST_CROPS:
+                heapq.heappush(self._worst, entry)
+                return True
+            if entry[0] <= self._worst[0][0]:
+                return False
+            heapq.heapreplace(self._worst, entry)[2].picture = None
+            return True
 
     def _planned_b(self, a: Assembly) -> list[Pose]:
         """The appliance's own intended placements for this product, belt frame, in stage order (for the

@@ -177,7 +177,8 @@ class DeviceFactory:
                 from firmware_io.camera.stream import StreamCamera  # only a streaming camera needs it
 
                 self._camera = StreamCamera(c.stream_host, c.stream_port,
-                                            CameraGeometry(c.n_cols, c.y_pitch_mm, c.z_mm_per_count))
+                                            CameraGeometry(c.n_cols, c.y_pitch_mm, c.z_mm_per_count),
+                                            rate_hz=c.rate_hz)
                 return self._camera
             if c.backend != "replay":
                 raise DeviceSetupError(f"{self.cell.source}: [camera] backend {c.backend!r} has no driver")

@@ -14,6 +14,7 @@ from appliance.motion.jobs import reject_point_mm
 from firmware_io.robot.base import (
     MotionHandle,
     MotionResult,
+    Move,
     Pick,
     PickResult,
     PlaceResult,
@@ -57,7 +58,8 @@ class FakeHandle(MotionHandle):
 
 class FakeRobot(Robot):
     """A controller with `slots` queue credits that ACKs with a scripted ahead_s and finishes each command
-    when `gate` is open, with scripted outcomes for picks ("ok" / "NO_VACUUM") and places ("ok" / code)."""
+    when `gate` is open, with scripted outcomes for picks ("ok" / "NO_VACUUM") and places ("ok" / code),
+    and a gripper that keeps a part until a place puts it down (or DROPPED loses it) or a RELEASE."""
 
     def __init__(self, *, slots: int = 4, ahead_s: float | None = None, step_s: float = 0.002) -> None:
         self.slots = slots
@@ -74,6 +76,10 @@ class FakeRobot(Robot):
         self._wake = asyncio.Event()
         self._task = asyncio.get_running_loop().create_task(self._execute())
         self.seq = 0
+        self.holding = False  # a part on the gripper
+        self.at: tuple[float, float, float] | None = None  # where the last MOVE went
+        self.released_at: list[tuple[float, float, float] | None] = []  # where RELEASE let a part go
+        self.placed: list[PlaceTrack] = []  # places that put their part down
 
     def submit(self, command: RobotCommand) -> MotionHandle:
         h = FakeHandle(command)
@@ -106,26 +112,37 @@ class FakeRobot(Robot):
             self._admit()
 
     def _finish(self, h: FakeHandle) -> None:
-        if isinstance(h.command, Pick):
+        # The gripper as the controller keeps it: a PICK while holding is refused (HOLDING), a place that
+        # ends with an ERR other than DROPPED keeps the part, a RELEASE lets it go where the last MOVE went.
+        cmd = h.command
+        if isinstance(cmd, Pick):
+            if self.holding:
+                h._res.set_exception(command_error("PICK", h.seq, "HOLDING"))
+                return
             outcome = self.pick_outcomes.popleft() if self.pick_outcomes else "ok"
-            self._holding = outcome == "ok"
+            self.holding = outcome == "ok"
             if outcome == "ok":
                 h._res.set_result(PickResult(h.seq, POSE, True))
             else:
                 h._res.set_exception(command_error("PICK", h.seq, outcome))
-        elif isinstance(h.command, PlaceTrack):
-            if not getattr(self, "_holding", False):
+        elif isinstance(cmd, PlaceTrack):
+            if not self.holding:
                 h._res.set_exception(command_error("PLACE_TRACK", h.seq, "NOT_HOLDING"))
                 return
-            self._holding = False
             outcome = self.place_outcomes.popleft() if self.place_outcomes else "ok"
+            if outcome in ("ok", "DROPPED"):
+                self.holding = False
             if outcome == "ok":
-                h._res.set_result(PlaceResult(h.seq, POSE, h.command.count))
+                self.placed.append(cmd)
+                h._res.set_result(PlaceResult(h.seq, POSE, cmd.count))
             else:
                 h._res.set_exception(command_error("PLACE_TRACK", h.seq, outcome))
         else:
-            if isinstance(h.command, Release):
-                self._holding = False
+            if isinstance(cmd, Move):
+                self.at = (cmd.x_mm, cmd.y_mm, cmd.z_mm)
+            if isinstance(cmd, Release) and self.holding:
+                self.released_at.append(self.at)
+                self.holding = False
             h._res.set_result(MotionResult(h.seq, POSE))
 
     async def status(self) -> RobotStatus:

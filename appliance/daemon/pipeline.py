@@ -15,9 +15,16 @@ arrives (before planning starts) its Pick is queued (MotionQueue.put_pick, with 
 the item's leading edge at the sides of what stands on the belt), and planning runs meanwhile; the item's
 first job then goes to that pick (PickAhead.place) and the others are put() as before. If the plan fails,
 every placement is refused or no job can be made, the pick ahead is cancelled and the motion queue carries a
-part it already picked to the reject bin (beside the belt, off the edge nearer the robot: motion.jobs.
-reject_point_mm) and counts it (MotionStats.discarded). A product without stages, or a cell with no
-reachable reject point, gets no pick ahead.
+part it already picked to the reject bin and counts it (MotionStats.discarded). Every job is put() with the
+reject bin as well: a place that fails without releasing its part (OUT_OF_REACH, ...) sends it there too.
+
+The reject bin: the cell profile's [robot] reject_x_mm, reject_y_mm (robot frame) when configured, else
+worked out beside the belt, off the edge nearer the robot (motion.jobs.reject_point_mm); at [robot]
+z_travel_mm either way, logged ``assembly.reject_bin`` with its source. A configured point must lie as far
+inside the arm's reach as a computed one (motion.jobs.reject_point_problem); one that does not is refused
+(logged, no fallback to a computed point, which may not be where the cell's bin is). A product without
+stages, or a cell with no usable reject point, gets no pick ahead, and a part a failed place leaves on the
+gripper stays there (the motion queue logs it).
 
 Latency (a benchmark figure): from the item's last profile (when the belt carried its last scan row past
 the laser, from the encoder history) to its first motion command being queued in the motion queue: the
@@ -38,7 +45,7 @@ from appliance.config.profiles import CellProfile, ProductProfile
 from appliance.daemon.device_tasks import BeltTracker
 from appliance.errors import ApplianceError
 from appliance.frames import Frames
-from appliance.motion.jobs import PickPlaceJob, job_for, reject_point_mm
+from appliance.motion.jobs import PickPlaceJob, job_for, reject_point_mm, reject_point_problem
 from appliance.motion.queue import MotionQueue, PickAhead
 from appliance.scanfile import Scan
 from appliance.teaching.planner import Placement, Plan, Planner
@@ -123,15 +130,37 @@ class Assembler:
         self.reject_pose = self._reject_pose()
 
     def _reject_pose(self) -> RobotPose | None:
-        cell = self.cell
-        xy = reject_point_mm(self.frames, centre_y_s_mm=-cell.camera.y_col0_mm,
-                             half_width_mm=cell.belt.half_width_mm, reach_min_mm=cell.robot.reach_min_mm,
-                             reach_max_mm=cell.robot.reach_max_mm)
+        """The reject bin at travel height: configured ([robot] reject_x_mm, reject_y_mm) or computed."""
+        cell, robot = self.cell, self.cell.robot
+        centre_y_s_mm = -cell.camera.y_col0_mm
+        stays = "no pick ahead, and a part a failed place leaves on the gripper stays there"
+        xy = robot.reject_xy_robot
+        source = "computed" if xy is None else "configured"
         if xy is None:
-            log.warning("assembly.no_reject_point",
-                        reason="no point beside the belt within reach: no pick ahead")
-            return None
-        return RobotPose(xy[0], xy[1], cell.robot.z_travel_mm, cell.dispenser.theta_robot_deg)
+            xy = reject_point_mm(self.frames, centre_y_s_mm=centre_y_s_mm,
+                                 half_width_mm=cell.belt.half_width_mm, reach_min_mm=robot.reach_min_mm,
+                                 reach_max_mm=robot.reach_max_mm)
+            if xy is None:
+                log.warning("assembly.no_reject_point", source=source,
+                            reason=f"no point beside the belt within reach: {stays}")
+                return None
+        else:
+            why = reject_point_problem(xy, reach_min_mm=robot.reach_min_mm, reach_max_mm=robot.reach_max_mm)
+            if why is not None:
+                log.warning("assembly.no_reject_point", source=source,
+                            reason=f"{cell.source or 'cell profile'} [robot] reject_x_mm, reject_y_mm = "
+                                   f"({xy[0]:g}, {xy[1]:g}): {why}; {stays}")
+                return None
+            _, v_mm = self.frames.robot_to_conveyor(*xy)
+            if abs(v_mm - centre_y_s_mm) <= cell.belt.half_width_mm:
+                log.warning("assembly.reject_bin_over_belt", xy_robot=[round(xy[0], 1), round(xy[1], 1)],
+                            reason=f"the configured reject bin is within the belt's width (y_s {v_mm:.0f} "
+                                   f"mm, belt {centre_y_s_mm:g} +- {cell.belt.half_width_mm:g} mm): unless "
+                                   f"it is past the belt's end, parts released there land on the belt")
+        pose = RobotPose(xy[0], xy[1], robot.z_travel_mm, cell.dispenser.theta_robot_deg)
+        log.info("assembly.reject_bin", source=source, xy_robot=[round(pose.x_mm, 1), round(pose.y_mm, 1)],
+                 z_mm=pose.z_mm)
+        return pose
 
     def last_profile_time_s(self, scan: Scan) -> float | None:
         x_last_mm = float(scan.meta["belt_x0_mm"]) + (scan.shape[0] - 1) * scan.x_pitch_mm
@@ -244,7 +273,7 @@ class Assembler:
         for k, job in enumerate(record.jobs):
             # The first job goes to the part picked ahead, unless that was given up (hold timeout).
             if not (k == 0 and ticket is not None and ticket.place(job)):
-                await queue.put(job)
+                await queue.put(job, reject_pose=self.reject_pose)
             self.stats.jobs_queued += 1
             if k == 0:
                 record.t_first_queued_s = clock.now_s()

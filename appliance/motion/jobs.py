@@ -7,6 +7,9 @@ component scan. ``count`` is the encoder count the job was planned at; the tool 
 count and the robot tracks the belt from there, so a job never goes stale by itself, only by its item
 leaving the workspace.
 
+The reject bin (where a picked part that will not be placed is released): :func:`reject_point_mm` works it
+out beside the belt; a configured one must pass :func:`reject_point_problem` (the same reach band).
+
 The deadline: the item leaves the workspace when its u (distance downstream of the laser) exceeds
 ``u_max_mm``; :func:`reach_u_max_mm` finds that u from the arm's reach for the job's y_s, and
 :func:`deadline_s` turns it into a host time with the current belt speed estimate.
@@ -91,7 +94,23 @@ def job_for(frames: Frames, *, item_id: int, x_belt_mm: float, y_s_mm: float, th
 
 
 REJECT_BEYOND_EDGE_MM = 60.0  # the reject bin's drop point: this far off the belt's edge
-REJECT_REACH_MARGIN_MM = 40.0  # ... and at least this far inside the arm's reach limits
+REJECT_REACH_MARGIN_MM = 40.0  # ... and at least this far inside the arm's reach limits (configured too)
+
+
+def reject_point_problem(xy_robot: tuple[float, float], *, reach_min_mm: float, reach_max_mm: float,
+                         ) -> str | None:
+    """Why a reject bin at robot-frame xy_robot will not do, or None: it must lie as far inside the arm's
+    reach as :func:`reject_point_mm` keeps its own point (REJECT_REACH_MARGIN_MM inside either limit)."""
+    x_mm, y_mm = xy_robot
+    if not (math.isfinite(x_mm) and math.isfinite(y_mm)):
+        return f"({x_mm!r}, {y_mm!r}) is not a finite point"
+    lo = reach_min_mm + REJECT_REACH_MARGIN_MM
+    hi = reach_max_mm - REJECT_REACH_MARGIN_MM
+    r_mm = math.hypot(x_mm, y_mm)
+    if not lo <= r_mm <= hi:
+        return (f"{r_mm:.0f} mm from the shoulder, outside [{lo:g}, {hi:g}] mm (the reach limits "
+                f"[{reach_min_mm:g}, {reach_max_mm:g}] mm less {REJECT_REACH_MARGIN_MM:g} mm each side)")
+    return None
 
 
 def reject_point_mm(frames: Frames, *, centre_y_s_mm: float, half_width_mm: float, reach_min_mm: float,

@@ -1,12 +1,13 @@
 # The motion queue: pick-and-place jobs to the robot, bounded by time ahead of the arm, never late.
 """Motion queue.
 
-Producer side: ``await put(job)`` returns once the job is queued. It waits (back-pressure) while the robot
-is more than ``buffer_time_high_s`` ahead, i.e. while the motions already committed to the controller (and
-the jobs queued here, at their estimated duration) need more than that to finish (Klipper's
+Producer side: ``await put(job, reject_pose=...)`` returns once the job is queued. It waits (back-pressure)
+while the robot is more than ``buffer_time_high_s`` ahead, i.e. while the motions already committed to the
+controller (and the jobs queued here, at their estimated duration) need more than that to finish (Klipper's
 BUFFER_TIME_HIGH): so planning never runs far ahead of the arm and a job is committed late enough for its
 deadline check to mean something. It also waits while ``max_jobs`` jobs
-are queued and not yet submitted (a count bound on top of the time bound).
+are queued and not yet submitted (a count bound on top of the time bound; a NO_VACUUM retry goes back to the
+front of the queue over that bound).
 
 Time ahead: the controller reports at ACK its estimate of the time until its queue, that command included,
 ends (``MotionHandle.ahead_s``); the queue takes the newest ACKed command's estimate minus the time since
@@ -15,12 +16,28 @@ controller credits). A finished command adds nothing.
 
 Runner: for each job in order, check that it can still be done before its item leaves reach (now + time
 ahead + the job's estimated duration + DEADLINE_MARGIN_S <= deadline); otherwise it is skipped and counted,
-never sent. Then Pick and PlaceTrack are submitted back to back (pipelined: the place is queued on the
-controller while the pick runs, so the arm never waits for the host between them), and the runner moves on
-to the next job once the place is ACKed (so the next check sees the controller's estimate) while a watcher
-task collects the results. A pick without vacuum (NO_VACUUM) is retried
-from the dispenser, with the same deadline check, up to MAX_PICK_ATTEMPTS. The place queued behind a failed
-pick finishes with NOT_HOLDING; that is expected and not counted as a failure.
+never sent. Then its Pick is submitted at once, queued on the controller behind the place before it, and
+its PlaceTrack as soon as that place before it is *settled* (its outcome is in and handled): so the place
+is queued on the controller while the pick runs (the arm does not wait for the host between them, as long
+as the place before reports its end within a pick's duration), and the runner moves on to the next job
+once the place is ACKed (so the next check sees the controller's estimate) while a task per job collects
+the results. A pick without vacuum (NO_VACUUM) goes back to the front of the queue and is retried from the
+dispenser, with the same deadline check, up to MAX_PICK_ATTEMPTS. The place queued behind a failed pick
+finishes with NOT_HOLDING; that is expected and not counted as a failure.
+
+Why a place waits for the place before it: a place that fails without releasing (any ERR but DROPPED and
+NOT_HOLDING, OUT_OF_REACH above all: the controller finished it without doing its job) leaves the part on
+the gripper. That part goes to the reject bin (the job's ``reject_pose``, at travel height: Move, Release;
+counted ``failed`` for the job and ``discarded`` for the part, logged ``motion.part_discarded`` with the
+error as reason) before anything else is picked or placed. The next job's Pick is already queued behind
+the failed place, so the controller runs it while still holding (it ends ERR HOLDING and moves nothing, or,
+were the part gone, its own part goes to the bin with the discard): that Pick is void, and the next job is
+picked again after the discard (deadline checked again) before its PlaceTrack is sent, which therefore
+never carries a part picked for someone else. A place whose fate the link cannot tell (link lost, restarted
+controller, no reply) is treated the same way, as a precaution: the trip to the bin is made if the link takes
+it, logged as possibly empty (not counted ``discarded``), and every such log line says the part may still
+be on the gripper when the discard could not be sent or did not finish. A job without a reject pose keeps
+such a part on the gripper (logged ``motion.part_left_on_gripper``).
 
 Pick ahead: ``await put_pick(item_id, deadline_s=..., reject_pose=...)`` queues the Pick of an item's first
 component before that item's plan exists (the component comes from the dispenser whatever the plan says) and
@@ -33,15 +50,18 @@ that will not be placed is never left on the gripper: when the pick ahead is can
 late for its deadline, no job comes within ``hold_timeout_s``, or the queue is stopped, the arm carries it
 to ``reject_pose`` (the reject bin, at travel height) and releases it there (counted ``discarded``, logged
 ``motion.part_discarded``). A held part is never kept for a later item: it would sit on the gripper for a
-whole item period, and one component is cheaper than that uncertainty.
+whole item period, and one component is cheaper than that uncertainty. While the runner holds a part for
+its plan, nothing else is sent (a NO_VACUUM retry waits at the front of the queue).
 
-Counts (MotionStats): done, skipped_late, pick_retries, dropped (DROPPED: vacuum lost in transit), failed
-(any other error, OUT_OF_REACH included), cancelled (queued but never submitted when stopped); picks_ahead
-(Picks submitted before their plan), discarded (parts carried to the reject bin), waited_for_plan (picks
-ahead already finished when their job came: the arm held the part still, waiting for the planner).
+Counts (MotionStats), per job: done, skipped_late, dropped (DROPPED: vacuum lost in transit), failed (any
+other error, OUT_OF_REACH included), cancelled (queued but never submitted when stopped); pick_retries; per
+part: picks_ahead (Picks submitted before their plan), discarded (parts carried to the reject bin, whether
+picked ahead or left on the gripper by a failed place), waited_for_plan (picks ahead already finished when
+their job came: the arm held the part still, waiting for the planner).
 
 ``drain()`` waits until everything queued is finished; ``stop(finish_current=True)`` (SIGTERM) refuses new
-jobs, cancels what was not yet submitted and waits for the motions in hand to finish.
+jobs, cancels what was not yet submitted and waits for the motions in hand to finish (a job whose Pick is
+out gets its PlaceTrack).
 """
 
 from __future__ import annotations
@@ -61,8 +81,17 @@ from appliance.frames import ComponentGrasp, Frames, place_pose
 from appliance.motion.jobs import PickPlaceJob
 from firmware_io import clock as cell_clock
 from firmware_io.errors import DeviceError
-from firmware_io.robot.base import MotionHandle, Move, Pick, PlaceTrack, Release, Robot, RobotPose
-from firmware_io.robot.errors import DroppedError, NotHoldingError, NoVacuumError
+from firmware_io.robot.base import (
+    MotionHandle,
+    Move,
+    Pick,
+    PlaceTrack,
+    Release,
+    Robot,
+    RobotCommand,
+    RobotPose,
+)
+from firmware_io.robot.errors import DroppedError, NotHoldingError, NoVacuumError, RobotCommandError
 
 log = structlog.get_logger(__name__)
 
@@ -74,6 +103,8 @@ DEADLINE_MARGIN_S = 0.3  # s a job must be estimated to finish before its item l
 MAX_PICK_ATTEMPTS = 3  # picks per job (NO_VACUUM retries from the dispenser)
 BACKPRESSURE_POLL_S = 0.05  # s between re-checks of the time ahead while put() waits
 HOLD_TIMEOUT_S = 10.0  # s a picked-ahead part waits on the gripper for its job before it is discarded
+
+MAY_BE_HELD = "the part may still be on the gripper"
 
 
 class MotionQueueClosed(ApplianceError):
@@ -135,6 +166,35 @@ class PickAhead:
 
 
 @dataclass
+class _Job:
+    """A job as queued: its attempt (a NO_VACUUM retry comes back with the next) and where its part goes
+    when a place fails without releasing it (None: nowhere, it stays on the gripper)."""
+
+    job: PickPlaceJob
+    attempt: int = 1
+    reject_pose: RobotPose | None = None
+
+    @property
+    def item_id(self) -> int:
+        return self.job.item_id
+
+
+class _Settled:
+    """One PlaceTrack's outcome, for the command sent after it: resolves, once the outcome is handled, to the
+    submission mark of the discard it caused (None: none). A Pick submitted before that mark is void."""
+
+    def __init__(self) -> None:
+        self._fut: asyncio.Future[int | None] = asyncio.get_running_loop().create_future()
+
+    def set(self, discard_mark: int | None) -> None:
+        if not self._fut.done():
+            self._fut.set_result(discard_mark)
+
+    async def wait(self) -> int | None:
+        return await asyncio.shield(self._fut)
+
+
+@dataclass
 class _Tail:
     handle: MotionHandle
     t_ack_s: float | None = None
@@ -147,6 +207,7 @@ class MotionQueue:
                  buffer_time_high_s: float = BUFFER_TIME_HIGH_S, max_jobs: int = DEFAULT_MAX_JOBS,
                  job_time_s: float = DEFAULT_JOB_TIME_S, deadline_margin_s: float = DEADLINE_MARGIN_S,
                  max_pick_attempts: int = MAX_PICK_ATTEMPTS, hold_timeout_s: float = HOLD_TIMEOUT_S,
+                 reject_pose: RobotPose | None = None,
                  clock: Callable[[], float] = cell_clock.now_s) -> None:
         if not (buffer_time_high_s > 0 and max_jobs >= 1 and job_time_s > 0 and max_pick_attempts >= 1):
             raise ValueError(f"motion queue: buffer_time_high_s={buffer_time_high_s} and job_time_s="
@@ -161,9 +222,10 @@ class MotionQueue:
         self.deadline_margin_s = float(deadline_margin_s)
         self.max_pick_attempts = int(max_pick_attempts)
         self.hold_timeout_s = float(hold_timeout_s)
+        self.reject_pose = reject_pose  # for jobs put() without one
         self.clock = clock
         self.stats = MotionStats()
-        self._jobs: deque[PickPlaceJob | PickAhead] = deque()
+        self._jobs: deque[_Job | PickAhead] = deque()
         self._tails: deque[_Tail] = deque()  # submitted commands, oldest first, until finished
         self._changed = asyncio.Event()  # a job arrived, a command was ACKed or finished, or stop()
         self._watchers: set[asyncio.Task[None]] = set()
@@ -171,6 +233,8 @@ class MotionQueue:
         self._closed = False
         self._robot_free_at_s = -math.inf  # when the last place finished (to measure job durations)
         self._holding_for: PickAhead | None = None  # the runner waits for this pick ahead's job
+        self._sent = 0  # commands submitted so far: a command's mark is this count right after it
+        self._last_place: _Settled | None = None  # the newest PlaceTrack's outcome (see module doc)
 
     # ---- life cycle -------------------------------------------------------------------------------------
 
@@ -178,9 +242,11 @@ class MotionQueue:
         if self._runner is None:
             self._runner = asyncio.get_running_loop().create_task(self._run(), name="motion-queue")
 
-    async def put(self, job: PickPlaceJob) -> None:
-        """Queue a job; waits while the arm is more than buffer_time_high_s ahead or max_jobs are queued."""
-        await self._enqueue(job)
+    async def put(self, job: PickPlaceJob, *, reject_pose: RobotPose | None = None) -> None:
+        """Queue a job; waits while the arm is more than buffer_time_high_s ahead or max_jobs are queued.
+        ``reject_pose``: where its part is released if the place fails without releasing it (robot frame,
+        off the belt; the queue's own ``reject_pose`` if None)."""
+        await self._enqueue(_Job(job, 1, reject_pose if reject_pose is not None else self.reject_pose))
 
     async def put_pick(self, item_id: int, *, deadline_s: float, reject_pose: RobotPose) -> PickAhead:
         """Queue the Pick of an item's first component before its plan (see module doc); same waits as put().
@@ -190,7 +256,7 @@ class MotionQueue:
         await self._enqueue(ticket)
         return ticket
 
-    async def _enqueue(self, job: PickPlaceJob | PickAhead) -> None:
+    async def _enqueue(self, job: _Job | PickAhead) -> None:
         waited = False
         while True:
             if self._closed:
@@ -266,7 +332,10 @@ class MotionQueue:
             total += max(0.0, newest_acked.handle.ahead_s - (now - newest_acked.t_ack_s))
         return total
 
-    def _track(self, handle: MotionHandle) -> _Tail:
+    def _send(self, command: RobotCommand) -> MotionHandle:
+        """Submit a command and track it; its mark (submission order) is self._sent right after."""
+        handle = self.robot.submit(command)
+        self._sent += 1
         tail = _Tail(handle)
         self._tails.append(tail)
 
@@ -277,7 +346,7 @@ class MotionQueue:
             self._changed.set()
 
         self._spawn(note_ack())
-        return tail
+        return handle
 
     # ---- runner -----------------------------------------------------------------------------------------
 
@@ -300,23 +369,23 @@ class MotionQueue:
             else:
                 await self._run_job(entry)
 
-    async def _run_job(self, job: PickPlaceJob) -> None:
-        if not self._fits(job):
-            self._skip(job, attempt=1)
+    async def _run_job(self, entry: _Job) -> None:
+        if not self._fits(entry.job):
+            self._skip(entry.job, attempt=entry.attempt)
             return
-        self.stats.submitted += 1
-        place = self._submit(job, attempt=1)
-        # The next job's deadline check wants the controller's estimate for this one, which comes with
-        # the ACK (and waits for a credit when the controller's queue is full: back-pressure too).
-        with contextlib.suppress(Exception):
-            await place.accepted()
+        if entry.attempt == 1:
+            self.stats.submitted += 1
+        t_submit = self.clock()
+        pick = self._send(Pick())
+        await self._start_place(entry, pick, self._sent, t_submit)
 
     async def _run_pick_ahead(self, ticket: PickAhead) -> None:
         pick: MotionHandle | None = None
+        pick_mark = 0
         t_submit = self.clock()
         if not ticket.resolved and self._fits_by(ticket.deadline_s, self.job_time_s):
-            pick = self.robot.submit(Pick())
-            self._track(pick)
+            pick = self._send(Pick())
+            pick_mark = self._sent
             ticket.picked = True
             self.stats.picks_ahead += 1
         self._holding_for = ticket
@@ -327,7 +396,7 @@ class MotionQueue:
         except asyncio.CancelledError:
             ticket.cancel("motion queue stopped")
             if pick is not None:
-                self._discard(ticket, pick)
+                self._discard_ahead(ticket, pick, pick_mark)  # not awaited: the runner is stopping
             raise
         finally:
             self._holding_for = None
@@ -337,116 +406,239 @@ class MotionQueue:
             self.stats.waited_for_plan += 1
         if pick is None:  # nothing picked ahead: an ordinary job, if any
             if job is not None:
-                await self._run_job(job)
+                await self._run_job(_Job(job, 1, ticket.reject_pose))
             return
         if job is None:
-            self._discard(ticket, pick)
+            await asyncio.shield(self._discard_ahead(ticket, pick, pick_mark))
             return
         # Its pick is submitted (in the time ahead already): what is left is the place, half a job.
         if not self._fits_by(job.deadline_s, 0.5 * self.job_time_s):
             self._skip(job, attempt=1)
             ticket.reason = "its job would finish after its deadline"
-            self._discard(ticket, pick)
+            await asyncio.shield(self._discard_ahead(ticket, pick, pick_mark))
             return
         self.stats.submitted += 1
-        place = self._submit_place(job, attempt=1, pick=pick, t_submit_s=t_submit)
-        with contextlib.suppress(Exception):
-            await place.accepted()
+        await self._start_place(_Job(job, 1, ticket.reject_pose), pick, pick_mark, t_submit)
 
-    def _discard(self, ticket: PickAhead, pick: MotionHandle) -> None:
-        """The part picked for ticket will not be placed: carry it to the reject bin and release it."""
-        r = ticket.reject_pose
-        move = self.robot.submit(Move(r.x_mm, r.y_mm, r.z_mm, r.theta_deg))
-        self._track(move)
-        release = self.robot.submit(Release())
-        self._track(release)
+    async def _start_place(self, entry: _Job, pick: MotionHandle, pick_mark: int, t_submit_s: float) -> None:
+        """Hand the job to a task of its own that sends its PlaceTrack once the place before is settled and
+        then watches both; returns once that PlaceTrack is ACKed (or when none will be sent)."""
+        prev, mine = self._last_place, _Settled()
+        self._last_place = mine
+        placed: asyncio.Future[MotionHandle | None] = asyncio.get_running_loop().create_future()
+        self._spawn(self._attempt(entry, pick, pick_mark, t_submit_s, prev, mine, placed))
+        place = await asyncio.shield(placed)
+        if place is not None:
+            # The next job's deadline check wants the controller's estimate for this one, which comes with
+            # the ACK (and waits for a credit when the controller's queue is full: back-pressure too).
+            with contextlib.suppress(Exception):
+                await place.accepted()
 
-        async def watch() -> None:
+    @staticmethod
+    async def _void_pick(prev: _Settled | None, pick_mark: int) -> bool:
+        """Wait for the place before to settle; True if it sent a part to the bin after this Pick was queued
+        (the Pick met a held part, or what it took went to the bin with the discard)."""
+        if prev is None:
+            return False
+        discard_mark = await prev.wait()
+        return discard_mark is not None and pick_mark < discard_mark
+
+    async def _attempt(self, entry: _Job, pick: MotionHandle, pick_mark: int, t_submit_s: float,
+                       prev: _Settled | None, mine: _Settled, placed: asyncio.Future[MotionHandle | None],
+                       ) -> None:
+        job = entry.job
+        place: MotionHandle | None = None
+        discard_mark: int | None = None
+        try:
+            if await self._void_pick(prev, pick_mark):
+                log.info("motion.pick_repeated", item_id=job.item_id, job_id=job.job_id,
+                         reason="the part the place before left on the gripper went to the reject bin after "
+                                "this pick was queued")
+                if self._closed:
+                    self.stats.cancelled += 1
+                    return
+                if not self._fits(job):
+                    self._skip(job, attempt=entry.attempt)
+                    return
+                t_submit_s = self.clock()
+                try:
+                    pick = self._send(Pick())
+                except DeviceError as exc:
+                    self.stats.failed += 1
+                    log.error("motion.pick_not_sent", item_id=job.item_id, job_id=job.job_id, error=str(exc))
+                    return
+            tool = place_pose(self.frames, self.grasp, (job.x_belt_mm, job.y_s_mm), 0.0, job.theta_deg,
+                              job.count)
             try:
-                await pick.result()
-            except NoVacuumError:
-                held = False  # nothing came off the dispenser: the trip to the bin drops nothing
-            except DeviceError as exc:
-                held = False
-                self.stats.failed += 1
-                log.warning("motion.pick_error", item_id=ticket.item_id, error=str(exc))
-            else:
-                held = True
-            try:
-                await move.result()
-                await release.result()
+                place = self._send(PlaceTrack(tool.x_mm, tool.y_mm, tool.theta_deg, tool.count))
             except DeviceError as exc:
                 self.stats.failed += 1
-                log.error("motion.discard_failed", item_id=ticket.item_id, error=str(exc))
+                log.error("motion.place_not_sent", item_id=job.item_id, job_id=job.job_id, error=str(exc),
+                          note=MAY_BE_HELD)
                 return
-            if held:
-                self.stats.discarded += 1
-                log.warning("motion.part_discarded", item_id=ticket.item_id, reason=ticket.reason,
-                            reject_pose=[round(r.x_mm, 1), round(r.y_mm, 1), round(r.z_mm, 1)])
+            placed.set_result(place)
+            discard_mark = await self._outcome(entry, pick, place, t_submit_s)
+        except asyncio.CancelledError:
+            if place is None or not place.done():
+                log.warning("motion.job_abandoned", item_id=job.item_id, job_id=job.job_id,
+                            reason="motion queue stopped before its place finished", note=MAY_BE_HELD)
+            raise
+        finally:
+            if not placed.done():
+                placed.set_result(None)
+            mine.set(discard_mark)
 
-        self._spawn(watch())
-
-    def _skip(self, job: PickPlaceJob, attempt: int) -> None:
-        self.stats.skipped_late += 1
-        log.info("motion.job_skipped_late", item_id=job.item_id, job_id=job.job_id, attempt=attempt,
-                 deadline_in_s=round(job.deadline_s - self.clock(), 3), ahead_s=round(self.ahead_s(), 3))
-
-    def _submit(self, job: PickPlaceJob, attempt: int) -> MotionHandle:
-        t_submit = self.clock()
-        pick = self.robot.submit(Pick())
-        self._track(pick)
-        return self._submit_place(job, attempt, pick=pick, t_submit_s=t_submit)
-
-    def _submit_place(self, job: PickPlaceJob, attempt: int, *, pick: MotionHandle, t_submit_s: float,
-                      ) -> MotionHandle:
-        tool = place_pose(self.frames, self.grasp, (job.x_belt_mm, job.y_s_mm), 0.0, job.theta_deg, job.count)
-        place = self.robot.submit(PlaceTrack(tool.x_mm, tool.y_mm, tool.theta_deg, tool.count))
-        self._track(place)
-        self._spawn(self._watch(job, attempt, pick, place, t_submit_s))
-        return place
-
-    async def _watch(self, job: PickPlaceJob, attempt: int, pick: MotionHandle, place: MotionHandle,
-                     t_submit_s: float) -> None:
+    async def _outcome(self, entry: _Job, pick: MotionHandle, place: MotionHandle, t_submit_s: float,
+                       ) -> int | None:
+        """Count the job by what its pick and place did; a part the place left on the gripper goes to the
+        reject bin. Returns the discard's submission mark (None: no discard sent)."""
+        job = entry.job
+        pick_error: DeviceError | None = None
         try:
             await pick.result()
-        except NoVacuumError:
-            with contextlib.suppress(NotHoldingError, DeviceError):
-                await place.result()  # the place behind it ends NOT_HOLDING: nothing was moved there
-            if attempt >= self.max_pick_attempts:
-                self.stats.failed += 1
-                log.warning("motion.pick_failed", item_id=job.item_id, attempts=attempt)
-                return
-            if self._closed:
-                self.stats.cancelled += 1
-                return
-            self.stats.pick_retries += 1
-            if not self._fits(job):
-                self._skip(job, attempt=attempt + 1)
-                return
-            self._submit(job, attempt + 1)
-            return
         except DeviceError as exc:
-            self.stats.failed += 1
-            log.warning("motion.pick_error", item_id=job.item_id, error=str(exc))
-            with contextlib.suppress(DeviceError):
-                await place.result()
-            return
+            pick_error = exc
         try:
             await place.result()
+        except NotHoldingError as exc:
+            if pick_error is not None:
+                self._pick_failed(entry, pick_error)  # the place behind a failed pick: nothing was moved
+            else:
+                self.stats.failed += 1
+                log.warning("motion.place_error", item_id=job.item_id, job_id=job.job_id, error=str(exc))
+            return None
         except DroppedError:
             self.stats.dropped += 1
             log.warning("motion.dropped", item_id=job.item_id, job_id=job.job_id)
-            return
-        except DeviceError as exc:
+            return None
+        except RobotCommandError as exc:
+            # Finished without releasing (OUT_OF_REACH, ...): what the gripper held is still there.
             self.stats.failed += 1
             log.warning("motion.place_error", item_id=job.item_id, job_id=job.job_id, error=str(exc))
-            return
+            return self._discard_held(job, entry.reject_pose, f"place failed: {exc.code}",
+                                      held=True if pick_error is None else None)
+        except DeviceError as exc:
+            # The link: the place may or may not have run.
+            self.stats.failed += 1
+            log.error("motion.place_error", item_id=job.item_id, job_id=job.job_id, error=str(exc),
+                      note=MAY_BE_HELD)
+            return self._discard_held(job, entry.reject_pose, "place failed on the link", held=None)
+        if pick_error is not None:
+            log.warning("motion.placed_held_part", item_id=job.item_id, job_id=job.job_id,
+                        pick_error=str(pick_error), note="the gripper still held a part, which was placed")
         now = self.clock()
         self.stats.done += 1
         measured = now - max(t_submit_s, self._robot_free_at_s)
         if measured > 0:
             self.job_time_s += JOB_TIME_EWMA * (measured - self.job_time_s)
         self._robot_free_at_s = now
+        return None
+
+    def _pick_failed(self, entry: _Job, exc: DeviceError) -> None:
+        job = entry.job
+        if not isinstance(exc, NoVacuumError):
+            self.stats.failed += 1
+            log.warning("motion.pick_error", item_id=job.item_id, error=str(exc))
+            return
+        if entry.attempt >= self.max_pick_attempts:
+            self.stats.failed += 1
+            log.warning("motion.pick_failed", item_id=job.item_id, attempts=entry.attempt)
+            return
+        if self._closed:
+            self.stats.cancelled += 1
+            return
+        self.stats.pick_retries += 1
+        self._jobs.appendleft(_Job(job, entry.attempt + 1, entry.reject_pose))  # next, in the runner's order
+        self._changed.set()
+
+    def _discard_held(self, job: PickPlaceJob, pose: RobotPose | None, reason: str, *, held: bool | None,
+                      ) -> int | None:
+        """A failed place left (held True) or may have left (None) a part on the gripper: to the bin."""
+        if pose is None:
+            log.error("motion.part_left_on_gripper", item_id=job.item_id, job_id=job.job_id, reason=reason,
+                      note="no reject bin for this job: " + MAY_BE_HELD)
+            return None
+        try:
+            move = self._send(Move(pose.x_mm, pose.y_mm, pose.z_mm, pose.theta_deg))
+            release = self._send(Release())
+        except DeviceError as exc:
+            log.error("motion.discard_failed", item_id=job.item_id, reason=reason, error=str(exc),
+                      note=MAY_BE_HELD)
+            return None
+        mark = self._sent
+        self._spawn(self._watch_discard(job.item_id, reason, pose, move, release, held=held,
+                                        failure_counted=True))
+        return mark
+
+    def _discard_ahead(self, ticket: PickAhead, pick: MotionHandle, pick_mark: int) -> asyncio.Future[None]:
+        """The part picked for ticket will not be placed: carry it to the reject bin and release it, once the
+        place before is settled. The future resolves once the discard is sent (or will not be)."""
+        prev = self._last_place
+        sent: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+        async def step() -> None:
+            r = ticket.reject_pose
+            try:
+                if await self._void_pick(prev, pick_mark):
+                    log.info("motion.pick_void", item_id=ticket.item_id, reason=ticket.reason,
+                             note="the place before left its part on the gripper: it went to the reject bin, "
+                                  "with anything this pick took")
+                    return
+                try:
+                    move = self._send(Move(r.x_mm, r.y_mm, r.z_mm, r.theta_deg))
+                    release = self._send(Release())
+                except DeviceError as exc:
+                    log.error("motion.discard_failed", item_id=ticket.item_id, reason=ticket.reason,
+                              error=str(exc), note=MAY_BE_HELD)
+                    return
+                sent.set_result(None)
+                await self._watch_discard(ticket.item_id, ticket.reason, r, move, release, pick=pick)
+            finally:
+                if not sent.done():
+                    sent.set_result(None)
+
+        self._spawn(step())
+        return sent
+
+    async def _watch_discard(self, item_id: int, reason: str, pose: RobotPose, move: MotionHandle,
+                             release: MotionHandle, *, pick: MotionHandle | None = None,
+                             held: bool | None = True, failure_counted: bool = False) -> None:
+        """Wait for a discard's Move and Release (and, for a pick ahead, its Pick: was anything held?)."""
+        if pick is not None:
+            try:
+                await pick.result()
+            except NoVacuumError:
+                held = False  # nothing came off the dispenser: the trip to the bin drops nothing
+            except DeviceError as exc:
+                held = False if isinstance(exc, RobotCommandError) else None
+                self.stats.failed += 1
+                failure_counted = True
+                log.warning("motion.pick_error", item_id=item_id, error=str(exc))
+        where = [round(pose.x_mm, 1), round(pose.y_mm, 1), round(pose.z_mm, 1)]
+        try:
+            await move.result()
+            await release.result()
+        except DeviceError as exc:
+            if not failure_counted:
+                self.stats.failed += 1
+            log.error("motion.discard_failed", item_id=item_id, reason=reason, error=str(exc),
+                      **({"note": MAY_BE_HELD} if held is not False else {}))
+            return
+        except asyncio.CancelledError:
+            if held is not False:
+                log.warning("motion.discard_abandoned", item_id=item_id, reason=reason, note=MAY_BE_HELD)
+            raise
+        if held:
+            self.stats.discarded += 1
+            log.warning("motion.part_discarded", item_id=item_id, reason=reason, reject_pose=where)
+        elif held is None:
+            log.warning("motion.reject_bin_visited", item_id=item_id, reason=reason, reject_pose=where,
+                        note="released at the reject bin in case the part was still on the gripper")
+
+    def _skip(self, job: PickPlaceJob, attempt: int) -> None:
+        self.stats.skipped_late += 1
+        log.info("motion.job_skipped_late", item_id=job.item_id, job_id=job.job_id, attempt=attempt,
+                 deadline_in_s=round(job.deadline_s - self.clock(), 3), ahead_s=round(self.ahead_s(), 3))
 
     def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
         task = asyncio.get_running_loop().create_task(coro)

@@ -332,3 +332,15 @@ def test_load_all_stops_at_the_first_bad_file(tmp_path: Path) -> None:
     _edited(root, PROFILES_DIR / "product_C.toml", "count = 2", "count = 0")
     with pytest.raises(ProfileError, match=r"product_C\.toml: \[component\] count = 0 must be >= 1"):
         load_all(root)
+
+
+def test_a_reject_bin_out_of_reach_is_refused_with_its_keys():
+    from appliance.config.profiles import RobotSection
+    from appliance.config.schema import build_section
+
+    with pytest.raises(ProfileError, match=r"<memory>: reject_x_mm = 100.0 and reject_y_mm = 0 are 100 mm "
+                                           r"from the shoulder: .* within \[280, 750\] mm"):
+        build_section(RobotSection, {"backend": "sim", "reject_x_mm": 100.0, "reject_y_mm": 0.0})
+    ok = build_section(RobotSection, {"backend": "sim", "reject_x_mm": -300.0, "reject_y_mm": 400.0})
+    assert ok.reject_xy_robot == (-300.0, 400.0)
+    assert build_section(RobotSection, {"backend": "sim"}).reject_xy_robot is None

@@ -166,11 +166,15 @@ class RobotSection:
 
     def check(self) -> None:
         if self.reject_xy_robot is not None:
+            from appliance.motion.jobs import REJECT_REACH_MARGIN_MM  # the motion queue's own rule
+
             r_mm = math.hypot(self.reject_x_mm, self.reject_y_mm)
-            if not self.reach_min_mm <= r_mm <= self.reach_max_mm:
+            margin_mm = REJECT_REACH_MARGIN_MM
+            lo_mm, hi_mm = self.reach_min_mm + margin_mm, self.reach_max_mm - margin_mm
+            if not lo_mm <= r_mm <= hi_mm:
                 raise Invalid("reject_x_mm", f"and reject_y_mm = {self.reject_y_mm:g} are {r_mm:.0f} mm from "
-                              f"the shoulder, outside [reach_min_mm, reach_max_mm] = "
-                              f"[{self.reach_min_mm:g}, {self.reach_max_mm:g}]")
+                              f"the shoulder: the reject bin must be {REJECT_REACH_MARGIN_MM:g} mm inside "
+                              f"[reach_min_mm, reach_max_mm], i.e. within [{lo_mm:g}, {hi_mm:g}] mm")
         if self.backend == "serial" and not self.port:
             raise Invalid("port", "must name the serial device when backend = \"serial\"")
         if self.reach_max_mm > self.link1_mm + self.link2_mm:

@@ -1,0 +1,669 @@
+# CiA 402 conveyor drive over CANopen (python-can, asyncio): bring-up from cold, acknowledged speed commands.
+"""CanConveyorDrive: commands a CANopen CiA 402 drive in profile velocity mode, as a ConveyorDrive.
+
+Wire protocol (framing: firmware_io.conveyor.cia402; CiA 301 NMT/SDO/heartbeat: firmware_io.encoder.cia406):
+
+    host -> drive  NMT 0x000                      start the node (PDOs flow only while OPERATIONAL)
+                   SDO 0x600+n                    6060h := 3 (profile velocity), reads of 6061h, 6041h, 6083h;
+                                                  60FFh := 0 when stop() has no PDO path
+                   RPDO1 0x200+n (6 bytes)        controlword 6040h + target velocity 60FFh
+    drive -> host  TPDO1 0x180+n (6 bytes)        statusword 6041h + velocity actual 606Ch, on every RPDO1
+                                                  and cyclically
+                   heartbeat 0x700+n, SDO 0x580+n, EMCY 0x080+n
+
+The drive needs no start() call: the first set_speed() brings it up (a bring-up also runs again after the
+node reset, left OPERATIONAL, left OPERATION_ENABLED or was silent past the heartbeat timeout):
+
+    1. SDO write 6060h = 3 (set_mode=True), SDO read 6061h: the drive must report mode 3
+    2. SDO read 6083h profile acceleration (once; an abort leaves ramp_s None)
+    3. SDO read 6041h statusword: the drive's state; FAULT refuses with ConveyorFaultError, local control
+       (bit 9 remote = 0) with ConveyorError
+    4. NMT start, then one RPDO1 per state-machine step (shutdown 0x06, switch on 0x07, enable operation 0x0F,
+       or disable voltage 0x00 from QUICK_STOP_ACTIVE), each carrying target velocity 0 and each confirmed by
+       a TPDO1 reporting the step's state (cia402.BRING_UP_STEPS)
+
+and then every speed command is one RPDO1 (enable operation, target velocity), accepted when a TPDO1
+received after it still reports OPERATION_ENABLED. The belt then ramps at the drive's own acceleration.
+
+Errors: an unanswered step (no SDO answer, no TPDO1 with the expected state) within command_timeout_s raises
+ConveyorTimeoutError (a DeviceTimeoutError) naming the node and the command; a drive in FAULT raises
+ConveyorFaultError with the statusword and the last EMCY code; an SDO abort raises ConveyorSdoAbortError. A
+heartbeat older than heartbeat_timeout_s (counted from the bus opening while none has come) makes the next
+command fail at once with ConveyorTimeoutError. Nothing is retried behind the caller's back except an SDO
+during bring-up (SDO_RETRIES); the next call starts over, so a drive that comes back is used again.
+
+stop() is best effort and bounded (about 2 * command_timeout_s): it does not wait for a set_speed() in
+progress (which then gives up before sending its target), sends target velocity 0 by RPDO1 if the drive is
+known to be operation enabled, otherwise (or if that is not confirmed) writes 60FFh = 0 by SDO, which works in
+PRE-OPERATIONAL too and leaves the state machine alone; if neither is confirmed it sends a quick stop RPDO1
+blind (it never enables a drive) and raises ConveyorTimeoutError. A drive that is not OPERATION_ENABLED does
+not drive the belt, so finding it so counts as stopped. A hardwired stop input (the safety chain) is what a
+real cell must have besides.
+
+Timeouts are wall-length guards (clock.watchdog_s): at a time scale k they last k times as many cell seconds.
+
+Receive path: a can.Notifier reader thread hands frames to the event loop through the encoder driver's
+listener (firmware_io.encoder.driver._RxListener); bus filters keep the encoder's 500 TPDOs a second out of
+the loop. A dead reader thread is noticed at the next command, which re-opens the bus. close() stops the
+reader and shuts the bus down in the default executor.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import can
+import structlog
+
+from firmware_io import clock
+from firmware_io.conveyor import cia402
+from firmware_io.conveyor.base import ConveyorDrive, ConveyorError, check_speed
+from firmware_io.conveyor.cia402 import Controlword, DriveState, Status
+from firmware_io.encoder import cia406
+from firmware_io.encoder.driver import SdoAbortError, _RxListener
+from firmware_io.errors import DeviceTimeoutError, FrameError
+
+__all__ = ["CanConveyorDrive", "ConveyorFaultError", "ConveyorSdoAbortError", "ConveyorTimeoutError"]
+
+log = structlog.get_logger(__name__)
+
+MALFORMED_LOG_FIRST = 10  # log the first N malformed frames of a kind, then one in MALFORMED_LOG_EVERY
+MALFORMED_LOG_EVERY = 1000
+
+_OD_NAMES = {
+    cia402.OD_CONTROLWORD: "controlword",
+    cia402.OD_STATUSWORD: "statusword",
+    cia402.OD_MODES_OF_OPERATION: "modes of operation",
+    cia402.OD_MODES_OF_OPERATION_DISPLAY: "modes of operation display",
+    cia402.OD_PROFILE_ACCELERATION: "profile acceleration",
+    cia402.OD_TARGET_VELOCITY: "target velocity",
+}
+
+
+class ConveyorTimeoutError(ConveyorError, DeviceTimeoutError):
+    """The drive did not answer a command in time, or its heartbeat stopped."""
+
+
+class ConveyorFaultError(ConveyorError):
+    """The drive is in FAULT (or fault reaction active): it refuses to run until a fault reset."""
+
+    def __init__(self, message: str, *, status: Status, emcy_code: int | None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.emcy_code = emcy_code
+
+
+class ConveyorSdoAbortError(ConveyorError, SdoAbortError):
+    """The drive aborted an SDO transfer (abort_code says why)."""
+
+
+class CanConveyorDrive(ConveyorDrive):
+    # Class attributes so tests can shrink them (canopen style); timeouts in s.
+    SDO_RETRIES = 1  # extra attempts of a bring-up SDO after the first (stop() never retries)
+    MAX_BRING_UP_STEPS = 6  # state-machine steps before a bring-up gives up (4 from QUICK_STOP_ACTIVE)
+    NOTIFIER_POLL_S = 0.05  # reader thread's recv timeout; bounds how long closing it takes
+    NOTIFIER_STOP_TIMEOUT_S = 1.0
+    SEND_TIMEOUT_S = 0.005
+
+    def __init__(
+        self,
+        channel: str,
+        interface: str,
+        node_id: int,
+        *,
+        command_timeout_s: float = 0.2,
+        heartbeat_timeout_s: float | None = 1.0,
+        bus_kwargs: dict[str, Any] | None = None,
+        velocity_units_per_mm_s: float = cia402.VELOCITY_UNITS_PER_MM_S,
+        set_mode: bool = True,
+    ) -> None:
+        """heartbeat_timeout_s None: no heartbeat supervision. velocity_units_per_mm_s: the drive's 60FFh
+        units per mm/s of belt travel (cia402 docstring). set_mode False: the drive is commissioned in
+        profile velocity mode and 6060h is not written (6061h is still checked)."""
+        self.node_id = cia406.check_node_id(node_id)
+        if not (isinstance(command_timeout_s, (int, float)) and math.isfinite(command_timeout_s)
+                and command_timeout_s > 0):
+            raise ValueError(f"command_timeout_s must be a finite number > 0, got {command_timeout_s!r}")
+        if heartbeat_timeout_s is not None and not (
+                isinstance(heartbeat_timeout_s, (int, float)) and math.isfinite(heartbeat_timeout_s)
+                and heartbeat_timeout_s > 0):
+            raise ValueError(f"heartbeat_timeout_s must be a finite number > 0 or None, got "
+                             f"{heartbeat_timeout_s!r}")
+        if not (isinstance(velocity_units_per_mm_s, (int, float)) and math.isfinite(velocity_units_per_mm_s)
+                and velocity_units_per_mm_s > 0):
+            raise ValueError(f"velocity_units_per_mm_s must be a finite number > 0, got "
+                             f"{velocity_units_per_mm_s!r}")
+        self.channel = channel
+        self.interface = interface
+        self.command_timeout_s = float(command_timeout_s)
+        self.heartbeat_timeout_s = None if heartbeat_timeout_s is None else float(heartbeat_timeout_s)
+        self.velocity_units_per_mm_s = float(velocity_units_per_mm_s)
+        self.set_mode = set_mode
+        self._bus_kwargs = dict(bus_kwargs or {})
+        self._name = f"conveyor node {self.node_id} on {interface}:{channel}"
+
+        self._cob_rpdo1 = cia402.rpdo1_cob_id(node_id)
+        self._cob_tpdo1 = cia406.tpdo1_cob_id(node_id)
+        self._cob_heartbeat = cia406.heartbeat_cob_id(node_id)
+        self._cob_emcy = cia402.emcy_cob_id(node_id)
+        self._cob_sdo_request = cia406.sdo_request_cob_id(node_id)
+        self._cob_sdo_response = cia406.sdo_response_cob_id(node_id)
+
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._generation = 0
+        self._rx_error: Exception | None = None
+        self._closed = False
+        self._command_lock = asyncio.Lock()
+        self._sdo_lock = asyncio.Lock()
+        self._sdo_pending: tuple[cia406.SdoKind, int, int, asyncio.Future[cia406.SdoFrame]] | None = None
+
+        self._status: Status | None = None
+        self._velocity_actual_mm_s: float | None = None
+        self._tpdo_seq = 0  # TPDO1s received; a command waits for one received after it was sent
+        self._tpdo_event = asyncio.Event()
+        self._nmt_state: cia406.NmtState | None = None
+        self._last_heartbeat_mono: float | None = None
+        self._bus_opened_mono = 0.0
+        self._ready = False  # brought up, and nothing seen since that would undo it
+        self._stop_seq = 0  # bumped by stop(): a set_speed() in progress gives up before sending its target
+        self._commanded_mm_s = 0.0
+        self._accel_mm_s2: float | None = None
+        self._accel_asked = False
+        self._last_emcy_code: int | None = None
+        self._stats: dict[str, int] = dict.fromkeys(
+            ("frames", "tpdo1", "heartbeats", "sdo_responses", "emcy", "unknown_cob_id", "error_frames",
+             "malformed_tpdo1", "malformed_heartbeat", "malformed_sdo", "malformed_emcy", "unexpected_sdo",
+             "handler_errors", "sdo_timeouts", "commands", "command_timeouts", "bringups", "node_resets",
+             "bus_opens", "stops", "stops_unconfirmed", "fault_resets"),
+            0,
+        )
+
+    # ----------------------------------------------------------------------------------------- public API
+
+    @property
+    def commanded_mm_s(self) -> float:
+        """The last speed the drive accepted; 0 once it is seen not to be OPERATION_ENABLED (it then does
+        not drive the belt) or to reset. After a failed command it is the speed before it."""
+        return self._commanded_mm_s
+
+    @property
+    def ramp_s(self) -> float | None:
+        """Standstill to the commanded speed at the drive's 6083h profile acceleration (None until read)."""
+        if not self._accel_mm_s2:
+            return None
+        return abs(self._commanded_mm_s) / self._accel_mm_s2
+
+    @property
+    def accel_mm_s2(self) -> float | None:
+        return self._accel_mm_s2
+
+    @property
+    def status(self) -> Status | None:
+        """The last statusword received (TPDO1 or SDO), None before any or after a node reset."""
+        return self._status
+
+    @property
+    def velocity_actual_mm_s(self) -> float | None:
+        """606Ch from the last TPDO1."""
+        return self._velocity_actual_mm_s
+
+    @property
+    def nmt_state(self) -> cia406.NmtState | None:
+        return self._nmt_state
+
+    @property
+    def last_emcy_code(self) -> int | None:
+        """Error code of the last EMCY (0 = the drive announced an error reset)."""
+        return self._last_emcy_code
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return dict(self._stats)
+
+    async def set_speed(self, speed_mm_s: float) -> None:
+        v_mm_s = check_speed(speed_mm_s)
+        try:
+            target = cia402.mm_s_to_velocity(v_mm_s, self.velocity_units_per_mm_s)
+        except ValueError as exc:
+            raise ConveyorError(f"{self._name}: {exc}") from exc
+        what = f"set_speed({v_mm_s:g} mm/s)"
+        stop_seq = self._stop_seq  # before the lock: a stop() called while this one waits for it wins
+        async with self._command_lock:
+            self._stats["commands"] += 1
+            await self._ensure_open(what)
+            self._check_heartbeat(what)
+            try:
+                if not self._ready:
+                    await self._bring_up(what, stop_seq)
+                self._check_superseded(stop_seq, what)
+                seq = self._tpdo_seq
+                self._send_rpdo1(Controlword.ENABLE_OPERATION, target, what)
+                await self._await_status(seq, lambda s: s.state is DriveState.OPERATION_ENABLED, what,
+                                         f"an OPERATION_ENABLED TPDO1 after RPDO1 enable operation, target "
+                                         f"velocity {target}")
+            except ConveyorError:
+                self._ready = False  # the next command reads the drive's state afresh
+                raise
+            self._check_superseded(stop_seq, what)  # a stop() overtook this target on the bus
+            self._commanded_mm_s = v_mm_s
+        log.info("conveyor.speed", node_id=self.node_id, speed_mm_s=v_mm_s)
+
+    async def stop(self) -> None:
+        """Target velocity 0, best effort, bounded in time (see the module docstring)."""
+        what = "stop()"
+        if self._closed:
+            raise ConveyorError(f"{self._name}: {what} after close()")
+        self._stop_seq += 1
+        self._stats["stops"] += 1
+        await self._ensure_open(what)
+        status = self._status
+        if self._ready and status is not None and status.state is DriveState.OPERATION_ENABLED:
+            seq = self._tpdo_seq
+            try:
+                self._send_rpdo1(Controlword.ENABLE_OPERATION, 0, what)
+                # Any state will do: OPERATION_ENABLED took the 0, any other state does not drive the belt.
+                await self._await_status(seq, lambda s: True, what, "a TPDO1 after RPDO1 target velocity 0",
+                                         fail_on_fault=False)
+                self._commanded_mm_s = 0.0
+                return
+            except ConveyorError as exc:
+                log.warning("conveyor.stop_pdo_unconfirmed", node_id=self.node_id, error=str(exc))
+        try:
+            async with asyncio.timeout(clock.watchdog_s(self.command_timeout_s)):  # includes the SDO lock
+                await self._sdo_write(cia402.OD_TARGET_VELOCITY, 0, 4, what, retries=0)
+        except (ConveyorError, TimeoutError) as exc:
+            self._stats["stops_unconfirmed"] += 1
+            with contextlib.suppress(ConveyorError):
+                self._send_rpdo1(Controlword.QUICK_STOP, 0, what)
+            raise ConveyorTimeoutError(
+                f"{self._name}: {what} not confirmed (no TPDO1 after RPDO1 target 0, and SDO write 60FFh = 0 "
+                f"failed: {str(exc) or 'timed out'}); a quick stop RPDO1 was sent unconfirmed"
+            ) from exc
+        self._commanded_mm_s = 0.0
+
+    async def reset_fault(self) -> None:
+        """Fault reset (controlword bit 7 edge, CiA 402 transition 15); the next set_speed() brings the drive
+        up again. ConveyorFaultError if the drive stays in FAULT (its cause is still there)."""
+        what = "reset_fault()"
+        async with self._command_lock:
+            await self._ensure_open(what)
+            self._check_heartbeat(what)
+            self._ready = False
+            status = await self._read_status(what)
+            if status.state not in cia402.FAULT_STATES:
+                return
+            self._stats["fault_resets"] += 1
+            self._send_nmt(cia406.NmtCommand.START, what)
+            seq = self._tpdo_seq
+            self._send_rpdo1(Controlword.DISABLE_VOLTAGE, 0, what)  # bit 7 low first: the reset is an edge
+            await self._await_status(seq, lambda s: True, what, "a TPDO1 after RPDO1 controlword 0x0000",
+                                     fail_on_fault=False)
+            seq = self._tpdo_seq
+            self._send_rpdo1(Controlword.FAULT_RESET, 0, what)
+            try:
+                await self._await_status(seq, lambda s: s.state not in cia402.FAULT_STATES, what,
+                                         "a TPDO1 out of FAULT after RPDO1 controlword 0x0080 (fault reset)",
+                                         fail_on_fault=False)
+            except ConveyorTimeoutError as exc:
+                status = self._status
+                if status is not None and status.state in cia402.FAULT_STATES:
+                    raise self._fault_error(status, f"{what} not accepted") from exc
+                raise
+        log.info("conveyor.fault_reset", node_id=self.node_id, status=str(self._status))
+
+    async def close(self) -> None:
+        """Release the bus (the drive keeps its speed unless stop() was called). Idempotent; final."""
+        if self._closed:
+            return
+        self._closed = True
+        pending = self._sdo_pending
+        if pending is not None and not pending[3].done():
+            pending[3].set_exception(ConveyorError(f"{self._name}: closed during an SDO transfer"))
+        self._tpdo_event.set()
+        await self._close_rx()
+
+    # ------------------------------------------------------------------------------------------- bring-up
+
+    async def _bring_up(self, what: str, stop_seq: int) -> None:
+        self._stats["bringups"] += 1
+        if self.set_mode:
+            await self._sdo_write(cia402.OD_MODES_OF_OPERATION, cia402.MODE_PROFILE_VELOCITY, 1, what)
+        mode = cia402.to_signed(await self._sdo_read(cia402.OD_MODES_OF_OPERATION_DISPLAY, what), 1)
+        if mode != cia402.MODE_PROFILE_VELOCITY:
+            hint = "the 6060h write did not take" if self.set_mode else "set_mode=False: commission it so"
+            raise ConveyorError(f"{self._name}: {what}: drive reports mode {mode} in 6061h, not profile "
+                                f"velocity ({cia402.MODE_PROFILE_VELOCITY}); {hint}")
+        if not self._accel_asked:
+            try:
+                raw = await self._sdo_read(cia402.OD_PROFILE_ACCELERATION, what)
+                self._accel_mm_s2 = raw / self.velocity_units_per_mm_s if raw > 0 else None
+            except ConveyorSdoAbortError as exc:
+                log.info("conveyor.no_profile_acceleration", node_id=self.node_id, error=str(exc))
+            self._accel_asked = True  # once: ramp_s stays None for a drive without 6083h
+        status = await self._read_status(what)
+        self._send_nmt(cia406.NmtCommand.START, what)
+        for _ in range(self.MAX_BRING_UP_STEPS):
+            self._check_superseded(stop_seq, what)
+            state = status.state
+            if state in cia402.FAULT_STATES:
+                raise self._fault_error(status, f"{what} refused")
+            if not status.remote:
+                raise ConveyorError(f"{self._name}: {what}: drive is in local control ({status}, bit 9 "
+                                    "remote = 0): it ignores the controlword")
+            if state is DriveState.OPERATION_ENABLED:
+                self._ready = True
+                log.info("conveyor.operation_enabled", node_id=self.node_id, accel_mm_s2=self._accel_mm_s2)
+                return
+            seq = self._tpdo_seq
+            if state is DriveState.NOT_READY_TO_SWITCH_ON:  # the drive initialises; it moves on by itself
+                status = await self._await_status(
+                    seq, lambda s: s.state is not DriveState.NOT_READY_TO_SWITCH_ON, what,
+                    "a TPDO1 past NOT_READY_TO_SWITCH_ON (the drive's own initialisation)")
+                continue
+            controlword, expected = cia402.BRING_UP_STEPS[state]
+            self._send_rpdo1(controlword, 0, what)
+            status = await self._await_status(
+                seq, lambda s, e=expected: s.state is e, what,
+                f"a {expected.name} TPDO1 after RPDO1 controlword {cia402.describe_controlword(controlword)} "
+                f"from {state.name}")
+        raise ConveyorError(f"{self._name}: {what}: no OPERATION_ENABLED after {self.MAX_BRING_UP_STEPS} "
+                            f"state-machine steps (now {status})")
+
+    async def _read_status(self, what: str) -> Status:
+        raw = await self._sdo_read(cia402.OD_STATUSWORD, what)
+        try:
+            status = cia402.decode_statusword(raw)
+        except FrameError as exc:
+            raise ConveyorError(f"{self._name}: {what}: SDO read of 6041h: {exc}") from exc
+        self._status = status
+        return status
+
+    def _check_superseded(self, stop_seq: int, what: str) -> None:
+        if self._stop_seq != stop_seq:
+            raise ConveyorError(f"{self._name}: {what} abandoned: stop() was called meanwhile")
+
+    def _check_heartbeat(self, what: str) -> None:
+        if self.heartbeat_timeout_s is None:
+            return
+        now = clock.monotonic_s()
+        last = self._last_heartbeat_mono
+        since = self._bus_opened_mono if last is None else last
+        gap_s = now - since
+        if gap_s > clock.watchdog_s(self.heartbeat_timeout_s):
+            self._ready = False  # a reset may have gone unseen: bring it up again once it is back
+            seen = "no heartbeat since the bus was opened" if last is None else "heartbeat lost"
+            raise ConveyorTimeoutError(
+                f"{self._name}: {seen}: none for {gap_s:.3f} s (limit {self.heartbeat_timeout_s:g} s, COB-ID "
+                f"0x{self._cob_heartbeat:03X}); {what} not sent")
+
+    def _fault_error(self, status: Status, doing: str) -> ConveyorFaultError:
+        code = self._last_emcy_code
+        emcy = "no EMCY seen" if code is None else f"last EMCY error code 0x{code:04X}"
+        return ConveyorFaultError(
+            f"{self._name} is in {status.state.name} (statusword 0x{status.raw:04X}, {emcy}): {doing}; "
+            "reset_fault() clears it once the cause is gone", status=status, emcy_code=code)
+
+    async def _await_status(self, since_seq: int, accept: Callable[[Status], bool], what: str,
+                            waiting_for: str, *, fail_on_fault: bool = True) -> Status:
+        """The status of the first TPDO1 received after since_seq that `accept`s, within command_timeout_s
+        (wall). Only the newest TPDO1 is looked at: the drive's present state is what counts."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + clock.watchdog_s(self.command_timeout_s)
+        while True:
+            if self._closed:
+                raise ConveyorError(f"{self._name}: {what}: closed while waiting for {waiting_for}")
+            status = self._status
+            if self._tpdo_seq > since_seq and status is not None:
+                if fail_on_fault and status.state in cia402.FAULT_STATES:
+                    raise self._fault_error(status, f"{what} refused")
+                if accept(status):
+                    return status
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                self._stats["command_timeouts"] += 1
+                last = "no TPDO1 at all" if self._tpdo_seq <= since_seq else f"the last one says {status}"
+                nmt = ("no heartbeat yet" if self._nmt_state is None
+                       else f"heartbeat NMT {self._nmt_state.name}")
+                raise ConveyorTimeoutError(f"{self._name}: {what} not acknowledged: waited "
+                                           f"{self.command_timeout_s:g} s for {waiting_for} ({last}; {nmt})")
+            self._tpdo_event.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._tpdo_event.wait(), remaining)
+
+    # ------------------------------------------------------------------------------------------------ SDO
+
+    async def _sdo_read(self, index: int, what: str) -> int:
+        frame = await self._sdo_transfer(cia406.SdoKind.UPLOAD_RESPONSE, index,
+                                         cia406.encode_sdo_upload_request(index, 0), what, self.SDO_RETRIES)
+        return frame.value
+
+    async def _sdo_write(self, index: int, value: int, size: int, what: str, *,
+                         retries: int | None = None) -> None:
+        request = cia406.encode_sdo_download_request(index, 0, cia402.to_unsigned(value, size), size)
+        await self._sdo_transfer(cia406.SdoKind.DOWNLOAD_RESPONSE, index, request, what,
+                                 self.SDO_RETRIES if retries is None else retries)
+
+    async def _sdo_transfer(self, expect: cia406.SdoKind, index: int, request: bytes, what: str,
+                            retries: int) -> cia406.SdoFrame:
+        loop = asyncio.get_running_loop()
+        attempts = 1 + retries
+        name = _OD_NAMES.get(index, "object")
+        timeout_s = clock.watchdog_s(self.command_timeout_s)
+        async with self._sdo_lock:
+            for _ in range(attempts):
+                future: asyncio.Future[cia406.SdoFrame] = loop.create_future()
+                self._sdo_pending = (expect, index, 0, future)
+                try:
+                    self._send(self._cob_sdo_request, request, what)
+                    return await asyncio.wait_for(future, timeout_s)
+                except TimeoutError:
+                    self._stats["sdo_timeouts"] += 1
+                finally:
+                    self._sdo_pending = None
+        raise ConveyorTimeoutError(
+            f"{self._name}: {what}: no SDO answer for {index:04X}h ({name}) after {attempts} attempt(s) of "
+            f"{self.command_timeout_s:g} s")
+
+    def _on_sdo_response(self, msg: can.Message) -> None:
+        frame = cia406.decode_sdo_response(msg.data)
+        self._stats["sdo_responses"] += 1
+        pending = self._sdo_pending
+        if pending is None or pending[3].done() or (frame.index, frame.subindex) != pending[1:3]:
+            self._stats["unexpected_sdo"] += 1
+            log.warning("conveyor.unexpected_sdo", node_id=self.node_id, data=bytes(msg.data).hex())
+            return
+        expect, index, subindex, future = pending
+        if frame.kind is cia406.SdoKind.ABORT:
+            assert frame.abort_code is not None
+            future.set_exception(ConveyorSdoAbortError(
+                f"{self._name} aborted SDO {index:04X}h:{subindex} ({_OD_NAMES.get(index, 'object')}) with "
+                f"code 0x{frame.abort_code:08X}", abort_code=frame.abort_code))
+        elif frame.kind is expect:
+            future.set_result(frame)
+        else:
+            self._stats["unexpected_sdo"] += 1
+            log.warning("conveyor.unexpected_sdo", node_id=self.node_id, kind=frame.kind.value,
+                        expected=expect.value)
+
+    # ------------------------------------------------------------------------------------- bus and reader
+
+    def _open_bus(self) -> can.BusABC:
+        """Open the python-can bus (overridden by tests to inject a failing bus)."""
+        return can.Bus(channel=self.channel, interface=self.interface, **self._bus_kwargs)
+
+    async def _ensure_open(self, what: str) -> None:
+        """Open the bus and its reader on first use, re-open them if the reader died."""
+        if self._closed:
+            raise ConveyorError(f"{self._name}: {what} after close()")
+        dead = self._reader_dead()
+        if self._bus is not None and dead is None:
+            return
+        if self._bus is not None:
+            log.warning("conveyor.reader_dead", node_id=self.node_id, reason=dead)
+            self._ready = False
+            await self._close_rx()
+        self._loop = asyncio.get_running_loop()
+        try:
+            bus = self._open_bus()
+        except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+            raise ConveyorError(f"{self._name}: {what}: cannot open the CAN bus: {exc}") from exc
+        with contextlib.suppress(NotImplementedError):  # software filtering on every python-can bus anyway
+            bus.set_filters([{"can_id": cob, "can_mask": 0x7FF, "extended": False}
+                             for cob in (self._cob_tpdo1, self._cob_heartbeat, self._cob_sdo_response,
+                                         self._cob_emcy)])
+        self._generation += 1
+        self._rx_error = None
+        try:
+            listener = _RxListener(self, self._loop, self._generation)  # type: ignore[arg-type]
+            notifier = can.Notifier(bus, [listener], self.NOTIFIER_POLL_S)
+        except Exception as exc:
+            bus.shutdown()
+            raise ConveyorError(f"{self._name}: {what}: cannot start the CAN reader: {exc}") from exc
+        self._bus, self._notifier = bus, notifier
+        self._bus_opened_mono = clock.monotonic_s()
+        self._last_heartbeat_mono = None
+        self._stats["bus_opens"] += 1
+
+    def _reader_dead(self) -> str | None:
+        notifier = self._notifier
+        if notifier is None:
+            return "bus closed"
+        exc = self._rx_error or notifier.exception
+        if exc is not None:
+            return f"reader raised {exc!r}"
+        # python-can keeps its reader threads in a private list; there is no public liveness check.
+        for reader in getattr(notifier, "_readers", ()):
+            if isinstance(reader, threading.Thread) and not reader.is_alive():
+                return "reader thread ended"
+        return None
+
+    def _on_rx_error(self, exc: Exception, generation: int) -> None:
+        if generation == self._generation:
+            self._rx_error = exc
+            log.error("conveyor.reader_error", node_id=self.node_id, error=repr(exc))
+
+    async def _close_rx(self) -> None:
+        bus, notifier = self._bus, self._notifier
+        self._bus = self._notifier = None
+        self._generation += 1
+        if bus is None and notifier is None:
+            return
+        await asyncio.get_running_loop().run_in_executor(
+            None, self._close_rx_blocking, bus, notifier, self.NOTIFIER_STOP_TIMEOUT_S)
+
+    @staticmethod
+    def _close_rx_blocking(bus: can.BusABC | None, notifier: can.Notifier | None, timeout_s: float) -> None:
+        if notifier is not None:
+            try:
+                notifier.stop(timeout_s)
+            except Exception as exc:
+                log.warning("conveyor.notifier_stop_failed", error=repr(exc))
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception as exc:
+                log.warning("conveyor.bus_shutdown_failed", error=repr(exc))
+
+    def _send(self, cob_id: int, data: bytes, what: str) -> None:
+        bus = self._bus
+        if bus is None:
+            raise ConveyorError(f"{self._name}: {what}: bus is not open")
+        try:
+            bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False), self.SEND_TIMEOUT_S)
+        except can.CanError as exc:
+            raise ConveyorError(f"{self._name}: {what}: sending COB-ID 0x{cob_id:03X} failed: {exc}") from exc
+
+    def _send_rpdo1(self, controlword: int, target_velocity: int, what: str) -> None:
+        self._send(self._cob_rpdo1, cia402.encode_rpdo1(int(controlword), target_velocity), what)
+
+    def _send_nmt(self, command: cia406.NmtCommand, what: str) -> None:
+        self._send(cia406.NMT_COB_ID, cia406.encode_nmt(command, self.node_id), what)
+
+    # ------------------------------------------------------------------------------------ frame handling
+
+    def _on_frame(self, msg: can.Message, generation: int) -> None:
+        """Called in the event loop for every received frame; never raises."""
+        if generation != self._generation or self._closed:
+            return
+        self._stats["frames"] += 1
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self._stats["error_frames" if msg.is_error_frame else "unknown_cob_id"] += 1
+            return
+        cob_id = msg.arbitration_id
+        kind = "frame"
+        try:
+            if cob_id == self._cob_tpdo1:
+                kind = "tpdo1"
+                self._on_tpdo1(msg)
+            elif cob_id == self._cob_heartbeat:
+                kind = "heartbeat"
+                self._on_heartbeat(msg)
+            elif cob_id == self._cob_sdo_response:
+                kind = "sdo"
+                self._on_sdo_response(msg)
+            elif cob_id == self._cob_emcy:
+                kind = "emcy"
+                self._on_emcy(msg)
+            else:
+                self._stats["unknown_cob_id"] += 1
+        except FrameError as exc:
+            key = f"malformed_{kind}"
+            self._stats[key] += 1
+            n = self._stats[key]
+            if n <= MALFORMED_LOG_FIRST or n % MALFORMED_LOG_EVERY == 0:
+                log.warning("conveyor.malformed_frame", node_id=self.node_id, cob_id=f"0x{cob_id:03X}",
+                            error=str(exc), count=n)
+        except Exception as exc:
+            self._stats["handler_errors"] += 1
+            log.exception("conveyor.frame_handler_failed", cob_id=f"0x{cob_id:03X}", error=repr(exc))
+
+    def _on_tpdo1(self, msg: can.Message) -> None:
+        status, velocity = cia402.decode_tpdo1(msg.data, cob_id=msg.arbitration_id)
+        self._stats["tpdo1"] += 1
+        previous, self._status = self._status, status
+        self._velocity_actual_mm_s = cia402.velocity_to_mm_s(velocity, self.velocity_units_per_mm_s)
+        self._tpdo_seq += 1
+        self._tpdo_event.set()
+        if previous is None or previous.state is not status.state:
+            log.info("conveyor.state", node_id=self.node_id, state=status.state.name,
+                     was=None if previous is None else previous.state.name)
+        if status.state is not DriveState.OPERATION_ENABLED:
+            if self._ready:
+                self._ready = False
+                level = log.error if status.state in cia402.FAULT_STATES else log.warning
+                level("conveyor.left_operation_enabled", node_id=self.node_id, status=str(status),
+                      emcy_code=self._last_emcy_code)
+            self._commanded_mm_s = 0.0  # the drive does not drive the belt in any other state
+
+    def _on_heartbeat(self, msg: can.Message) -> None:
+        state = cia406.decode_heartbeat(msg.data)
+        self._stats["heartbeats"] += 1
+        self._last_heartbeat_mono = clock.monotonic_s()
+        previous, self._nmt_state = self._nmt_state, state
+        if state is cia406.NmtState.BOOT_UP:
+            self._stats["node_resets"] += 1
+            log.warning("conveyor.node_reset", node_id=self.node_id, commanded_mm_s=self._commanded_mm_s)
+            self._ready = False
+            self._status = None
+            self._commanded_mm_s = 0.0
+        elif state is not cia406.NmtState.OPERATIONAL and self._ready:
+            log.warning("conveyor.left_operational", node_id=self.node_id, state=state.name,
+                        was=None if previous is None else previous.name)
+            self._ready = False  # RPDOs are not processed outside OPERATIONAL
+
+    def _on_emcy(self, msg: can.Message) -> None:
+        code, register = cia402.decode_emcy(msg.data, cob_id=msg.arbitration_id)
+        self._stats["emcy"] += 1
+        self._last_emcy_code = code
+        if code == cia402.EMCY_ERROR_RESET:
+            log.info("conveyor.emcy_reset", node_id=self.node_id)
+        else:
+            log.warning("conveyor.emcy", node_id=self.node_id, error_code=f"0x{code:04X}",
+                        error_register=f"0x{register:02X}")

@@ -1,0 +1,495 @@
+# Simulated CiA 402 conveyor drive on a CAN bus (state machine, PDOs, SDO, heartbeat) turning the sim belt.
+"""SimConveyorNode: a CANopen drive in profile velocity mode that turns the simulated belt.
+
+It stands where a real VFD/servo drive would, so the daemon can command the belt over CAN
+(firmware_io.conveyor.can_drive.CanConveyorDrive) from another process (interface "udp_multicast") exactly as
+it would a real drive. Framing: firmware_io.conveyor.cia402 (PDOs, statusword, controlword, state machine) and
+firmware_io.encoder.cia406 (NMT, heartbeat, expedited SDO).
+
+Behaviour, as a CANopen slave and CiA 402 drive:
+
+- NMT: boot-up heartbeat at power-on and after a reset, then PRE_OPERATIONAL; PDOs only while OPERATIONAL.
+  NMT state changes leave the drive state alone (6007h abort connection option 0).
+- State machine (cia402.transition): power-on NOT_READY_TO_SWITCH_ON, SWITCH_ON_DISABLED once booted;
+  controlword commands from RPDO1 or SDO 6040h; fault reset on the 0 -> 1 edge of bit 7.
+- Velocity: the target velocity 60FFh (0.01 mm/s units, cia402.VELOCITY_UNITS_PER_MM_S) is stored whenever it
+  arrives but applied to the SimConveyorDrive only in OPERATION_ENABLED with 6060h = 3; a non-zero target in
+  any other state or mode is refused (stats["velocity_refused"]) and the belt is commanded to 0 on leaving
+  OPERATION_ENABLED. The belt ramps at its own accel_mm_s2 (reported as 6083h, read-only here: the plant's
+  physics is not the host's to change). A target beyond MAX_SPEED_MM_S is limited to it (statusword bit 11).
+- TPDO1 (statusword + velocity actual from the belt) on every RPDO1, on every state change, and every
+  tpdo_period_ms; heartbeat every heartbeat_ms (1017h, writable).
+- SDO (expedited): 1017h rw, 603Fh ro, 6040h rw, 6041h ro, 6060h rw, 6061h ro, 606Ch ro, 6083h ro, 60FFh rw;
+  anything else is aborted (object does not exist).
+- An RPDO1 of the wrong length is not processed and answered by EMCY 8210h (CiA 301).
+
+Periods are wall-length (clock.watchdog_s), like the host's supervision windows: at a time scale k the
+heartbeat and the cyclic TPDO1 come k times fewer per cell second, as the host's timeouts are k times longer.
+
+Faults: inject_fault() (FAULT with an EMCY code; resettable or not until clear_fault_cause()), silence()
+(nothing sent, nothing processed; optionally heartbeats only), reset() (node reset), send_frame() and
+send_garbage() (raw frames for malformed-frame tests).
+
+Receive path: a can.Notifier given the loop hands frames to a bounded deque (overflow drops the oldest,
+counted) that the node's task drains; the task also owns the periodic frames.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import threading
+from collections import deque
+from typing import Any
+
+import can
+import numpy as np
+import structlog
+
+from firmware_io import clock
+from firmware_io.conveyor import cia402
+from firmware_io.conveyor.base import MAX_SPEED_MM_S
+from firmware_io.conveyor.cia402 import DriveState
+from firmware_io.encoder import cia406
+from firmware_io.errors import FrameError
+from firmware_io.sim.conveyor import SimConveyorDrive
+
+log = structlog.get_logger(__name__)
+
+BOOT_TIME_S = 0.01  # from a reset to the boot-up message
+NOTIFIER_POLL_S = 0.05  # reader thread's recv timeout: how long stop() may take
+RX_QUEUE_MAX = 256  # frames waiting for the node's task; overflow drops the oldest
+TARGET_WINDOW_MM_S = 1.0  # statusword bit 10 "target reached" within this (or 2 % of the target)
+ZERO_SPEED_WINDOW_MM_S = 0.5  # statusword bit 12 "speed = 0" within this
+POWER_ON_MODE = 0  # 6060h after power-on: no mode, so a host must select profile velocity
+INITIALISING = None  # NMT state while booting: the node sends nothing
+
+# index -> (size in bytes, signed, writable)
+_OBJECTS: dict[int, tuple[int, bool, bool]] = {
+    cia406.OD_PRODUCER_HEARTBEAT_TIME: (2, False, True),
+    cia402.OD_ERROR_CODE: (2, False, False),
+    cia402.OD_CONTROLWORD: (2, False, True),
+    cia402.OD_STATUSWORD: (2, False, False),
+    cia402.OD_MODES_OF_OPERATION: (1, True, True),
+    cia402.OD_MODES_OF_OPERATION_DISPLAY: (1, True, False),
+    cia402.OD_VELOCITY_ACTUAL: (4, True, False),
+    cia402.OD_PROFILE_ACCELERATION: (4, False, False),
+    cia402.OD_TARGET_VELOCITY: (4, True, True),
+}
+
+
+class SimConveyorNode:
+    """The drive node `node_id` on `channel`; `await start()` powers it on."""
+
+    def __init__(self, drive: SimConveyorDrive, channel: str, node_id: int = 30, *,
+                 interface: str = "virtual", heartbeat_ms: int = 100, seed: int = 0,
+                 tpdo_period_ms: int = 100, bus_kwargs: dict[str, Any] | None = None) -> None:
+        self.node_id = cia406.check_node_id(node_id)
+        if not (0 <= heartbeat_ms <= 0xFFFF and 0 <= tpdo_period_ms <= 0xFFFF):
+            raise ValueError(f"heartbeat_ms and tpdo_period_ms must be 0..65535, got {heartbeat_ms}, "
+                             f"{tpdo_period_ms}")
+        self.drive = drive
+        self.channel = channel
+        self.interface = interface
+        self.default_heartbeat_ms = heartbeat_ms
+        self.heartbeat_ms = heartbeat_ms
+        self.tpdo_period_ms = tpdo_period_ms
+        self._bus_kwargs = dict(bus_kwargs or {})
+        self._rng = np.random.default_rng(seed)
+        self._cob_rpdo1 = cia402.rpdo1_cob_id(node_id)
+        self._cob_tpdo1 = cia406.tpdo1_cob_id(node_id)
+        self._cob_sdo_request = cia406.sdo_request_cob_id(node_id)
+        self._cob_sdo_response = cia406.sdo_response_cob_id(node_id)
+        self._cob_heartbeat = cia406.heartbeat_cob_id(node_id)
+        self._cob_emcy = cia402.emcy_cob_id(node_id)
+
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._rx: deque[can.Message] = deque()
+        self._wake = asyncio.Event()
+
+        self.nmt_state: cia406.NmtState | None = INITIALISING
+        self.state = DriveState.NOT_READY_TO_SWITCH_ON
+        self.mode = POWER_ON_MODE
+        self.target_velocity = 0  # 60FFh, velocity units
+        self.controlword = 0  # the last one received (for the fault-reset edge)
+        self.error_code = 0  # 603Fh
+        self._fault_resettable = True
+        self._applied_mm_s: float | None = None  # what the SimConveyorDrive was last told (None: nothing yet)
+        self._boot_at_s: float | None = None
+        self._next_tpdo_s = math.inf
+        self._next_hb_s = math.inf
+        self._silent_until_s = -math.inf  # loop time
+        self._silence_keeps_heartbeat = False
+        self.stats: dict[str, int] = dict.fromkeys(
+            ("rpdo_received", "rpdo_not_operational", "velocity_refused", "velocity_limited", "tpdo_sent",
+             "heartbeats_sent", "sdo_answered", "sdo_aborted", "nmt_received", "resets", "rx_malformed",
+             "rx_dropped", "silenced_frames", "ignored_while_silent", "garbage_sent", "faults",
+             "fault_resets", "fault_resets_refused", "emcy_sent", "state_changes"),
+            0,
+        )
+
+    # ---------------------------------------------------------------------------------------- lifecycle
+
+    async def start(self) -> None:
+        """Power on: open the bus and boot (boot-up heartbeat, PRE_OPERATIONAL, SWITCH_ON_DISABLED)."""
+        if self._task is not None:
+            raise RuntimeError(f"sim conveyor node {self.node_id} already started")
+        loop = asyncio.get_running_loop()
+        kwargs = dict(self._bus_kwargs)
+        if self.interface == "virtual":
+            kwargs.setdefault("preserve_timestamps", True)  # frames carry the cell time they were sent at
+        own_rx = (cia406.NMT_COB_ID, self._cob_rpdo1, self._cob_sdo_request)
+        filters = [{"can_id": cob, "can_mask": 0x7FF, "extended": False} for cob in own_rx]
+        self._bus = can.Bus(channel=self.channel, interface=self.interface, can_filters=filters, **kwargs)
+        self._notifier = can.Notifier(self._bus, [self._on_message], timeout=NOTIFIER_POLL_S, loop=loop)
+        self._boot()  # at once, so a host started right after finds the node up
+        self._task = loop.create_task(self._run(), name=f"sim-conveyor-{self.node_id}")
+
+    async def stop(self) -> None:
+        """Power off: the node leaves the bus; the belt keeps the speed it was last commanded."""
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        notifier, self._notifier = self._notifier, None
+        if notifier is not None:
+            # A bus with a file descriptor (udp_multicast, socketcan) is watched with loop.add_reader, which
+            # must be undone on the loop; a reader thread (virtual) is joined off the loop.
+            if any(isinstance(r, threading.Thread) for r in getattr(notifier, "_readers", ())):
+                await asyncio.to_thread(notifier.stop, NOTIFIER_POLL_S * 4)
+            else:
+                notifier.stop()
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            bus.shutdown()
+        self.nmt_state = INITIALISING
+
+    # ---------------------------------------------------------------------------------- fault injection
+
+    def inject_fault(self, error_code: int = 0x2310, *, resettable: bool = True) -> None:
+        """The drive trips (default 2310h: continuous over-current): FAULT, belt to 0, EMCY, TPDO1 at once.
+        resettable False: a fault reset is refused until clear_fault_cause()."""
+        self.error_code = error_code
+        self._fault_resettable = resettable
+        self.stats["faults"] += 1
+        self._emcy(error_code)  # first, so the host knows the code when the FAULT TPDO1 comes
+        self._set_state(DriveState.FAULT)
+        log.info("sim_conveyor.fault", node_id=self.node_id, error_code=f"0x{error_code:04X}")
+
+    def clear_fault_cause(self) -> None:
+        """The cause of a non-resettable fault is gone: the next fault reset is accepted."""
+        self._fault_resettable = True
+
+    def silence(self, duration_s: float | None = None, *, heartbeats: bool = False) -> None:
+        """The node hangs for duration_s (None: until resume()): it sends nothing and processes nothing.
+        heartbeats=True: its heartbeat goes on (a CANopen stack alive under a hung application)."""
+        now = asyncio.get_running_loop().time()
+        self._silent_until_s = math.inf if duration_s is None else now + duration_s
+        self._silence_keeps_heartbeat = heartbeats
+
+    def resume(self) -> None:
+        self._silent_until_s = -math.inf
+        self._wake.set()
+
+    def reset(self) -> None:
+        """Node reset: silent while booting, then boot-up heartbeat and power-on state (belt to 0)."""
+        self.nmt_state = INITIALISING
+        self.stats["resets"] += 1
+        self._set_state(DriveState.NOT_READY_TO_SWITCH_ON, send=False)
+        self.mode = POWER_ON_MODE
+        self.target_velocity = 0
+        self.controlword = 0
+        self.error_code = 0
+        self.heartbeat_ms = self.default_heartbeat_ms
+        self._boot_at_s = asyncio.get_running_loop().time() + BOOT_TIME_S
+        self._wake.set()
+        log.info("sim_conveyor.reset", node_id=self.node_id)
+
+    def send_frame(self, cob_id: int, data: bytes) -> None:
+        """Put any frame on the bus now (for malformed-frame tests), silent or not."""
+        self._tx(cob_id, data, force=True)
+
+    def send_garbage(self, n_frames: int = 1) -> None:
+        """n frames of random data on random COB-IDs that this node's protocol does not use."""
+        own = {cia406.NMT_COB_ID, self._cob_rpdo1, self._cob_tpdo1, self._cob_sdo_request,
+               self._cob_sdo_response, self._cob_heartbeat, self._cob_emcy}
+        for _ in range(n_frames):
+            cob_id = int(self._rng.integers(1, 0x800))
+            while cob_id in own:
+                cob_id = int(self._rng.integers(1, 0x800))
+            data = self._rng.integers(0, 256, int(self._rng.integers(0, 9))).astype(np.uint8).tobytes()
+            self.send_frame(cob_id, data)
+            self.stats["garbage_sent"] += 1
+
+    # ----------------------------------------------------------------------------------------- main loop
+
+    def _on_message(self, msg: can.Message) -> None:
+        """Called on the loop (the Notifier has it) for every frame that passed the filters."""
+        if len(self._rx) >= RX_QUEUE_MAX:
+            self._rx.popleft()
+            self.stats["rx_dropped"] += 1
+        self._rx.append(msg)
+        self._wake.set()
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            now = loop.time()
+            if self._boot_at_s is not None and now >= self._boot_at_s:
+                self._boot()
+            silent = now < self._silent_until_s
+            while self._rx:
+                msg = self._rx.popleft()
+                if silent:
+                    self.stats["ignored_while_silent"] += 1
+                    continue
+                self._handle(msg)
+            await self._apply_velocity()
+            if (self.nmt_state is cia406.NmtState.OPERATIONAL and self.tpdo_period_ms > 0
+                    and now >= self._next_tpdo_s):
+                self._send_tpdo1()
+                period_s = self._period_s(self.tpdo_period_ms)
+                self._next_tpdo_s = _next_deadline(self._next_tpdo_s, period_s, now)
+            if self.nmt_state is not INITIALISING and self.heartbeat_ms > 0 and now >= self._next_hb_s:
+                self._tx(self._cob_heartbeat, cia406.encode_heartbeat(self.nmt_state), heartbeat=True)
+                self.stats["heartbeats_sent"] += 1
+                self._next_hb_s = _next_deadline(self._next_hb_s, self._period_s(self.heartbeat_ms), now)
+            wake = min(self._next_hb_s if self.heartbeat_ms > 0 else math.inf,
+                       self._next_tpdo_s if self.nmt_state is cia406.NmtState.OPERATIONAL else math.inf,
+                       math.inf if self._boot_at_s is None else self._boot_at_s,
+                       self._silent_until_s if silent else math.inf)
+            self._wake.clear()
+            if self._rx:
+                continue
+            timeout = None if math.isinf(wake) else max(0.0, wake - loop.time())
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), timeout)
+
+    @staticmethod
+    def _period_s(ms: int) -> float:
+        return clock.watchdog_s(ms / 1000.0)
+
+    def _boot(self) -> None:
+        self._boot_at_s = None
+        self.nmt_state = cia406.NmtState.BOOT_UP
+        self._tx(self._cob_heartbeat, cia406.encode_heartbeat(cia406.NmtState.BOOT_UP), heartbeat=True)
+        self.nmt_state = cia406.NmtState.PRE_OPERATIONAL
+        self._set_state(DriveState.SWITCH_ON_DISABLED, send=False)  # transition 1: initialised
+        now = asyncio.get_running_loop().time()
+        self._next_hb_s = now + self._period_s(self.heartbeat_ms)
+        self._next_tpdo_s = math.inf
+
+    # ------------------------------------------------------------------------------------- receiving
+
+    def _handle(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        try:
+            if msg.arbitration_id == cia406.NMT_COB_ID:
+                self._on_nmt(msg.data)
+            elif msg.arbitration_id == self._cob_rpdo1:
+                self._on_rpdo1(msg.data)
+            elif msg.arbitration_id == self._cob_sdo_request:
+                self._on_sdo(msg.data)
+        except FrameError as exc:
+            self.stats["rx_malformed"] += 1
+            log.warning("sim_conveyor.malformed_rx", node_id=self.node_id, error=str(exc))
+
+    def _on_nmt(self, data: bytes) -> None:
+        command, target = cia406.decode_nmt(data)
+        if target not in (0, self.node_id) or self.nmt_state is INITIALISING:
+            return
+        self.stats["nmt_received"] += 1
+        if command is cia406.NmtCommand.START:
+            if self.nmt_state is not cia406.NmtState.OPERATIONAL:
+                self._next_tpdo_s = asyncio.get_running_loop().time()
+            self.nmt_state = cia406.NmtState.OPERATIONAL
+        elif command is cia406.NmtCommand.STOP:
+            self.nmt_state = cia406.NmtState.STOPPED
+        elif command is cia406.NmtCommand.ENTER_PRE_OPERATIONAL:
+            self.nmt_state = cia406.NmtState.PRE_OPERATIONAL
+        else:
+            self.reset()
+
+    def _on_rpdo1(self, data: bytes) -> None:
+        if self.nmt_state is not cia406.NmtState.OPERATIONAL:
+            self.stats["rpdo_not_operational"] += 1
+            return
+        try:
+            controlword, target = cia402.decode_rpdo1(data, cob_id=self._cob_rpdo1)
+        except FrameError:
+            self._emcy(cia402.EMCY_PDO_LENGTH)
+            raise
+        self.stats["rpdo_received"] += 1
+        changed = self._apply_controlword(controlword)  # the command first: "enable operation + target"
+        self._new_target(target)
+        if not changed:  # a state change has sent its TPDO1 already
+            self._send_tpdo1()
+
+    def _apply_controlword(self, controlword: int) -> bool:
+        """Run the state machine on a controlword; True if the state changed."""
+        edge = bool(controlword & cia402.FAULT_RESET_BIT and not self.controlword & cia402.FAULT_RESET_BIT)
+        self.controlword = controlword
+        before = self.state
+        if self.state in cia402.FAULT_STATES:
+            if edge and self.state is DriveState.FAULT:
+                if self._fault_resettable:
+                    self.stats["fault_resets"] += 1
+                    self.error_code = 0
+                    self._set_state(DriveState.SWITCH_ON_DISABLED)  # transition 15
+                    self._emcy(cia402.EMCY_ERROR_RESET, error_register=0)
+                else:
+                    self.stats["fault_resets_refused"] += 1
+        else:
+            self._set_state(cia402.transition(self.state, cia402.decode_controlword(controlword)))
+        return self.state is not before
+
+    def _set_state(self, state: DriveState, *, send: bool = True) -> None:
+        if state is self.state:
+            return
+        log.debug("sim_conveyor.state", node_id=self.node_id, state=state.name, was=self.state.name)
+        self.state = state
+        self.stats["state_changes"] += 1
+        self._wake.set()  # the task applies the velocity the new state allows
+        if send and self.nmt_state is cia406.NmtState.OPERATIONAL:
+            self._send_tpdo1()  # event-driven TPDO1 on a statusword change
+
+    def _velocity_mm_s(self) -> tuple[float, bool]:
+        """(the belt speed the drive state allows, whether the target was limited to MAX_SPEED_MM_S)."""
+        if self.state is not DriveState.OPERATION_ENABLED or self.mode != cia402.MODE_PROFILE_VELOCITY:
+            return 0.0, False
+        v_mm_s = cia402.velocity_to_mm_s(self.target_velocity)
+        if abs(v_mm_s) > MAX_SPEED_MM_S:
+            return math.copysign(MAX_SPEED_MM_S, v_mm_s), True
+        return v_mm_s, False
+
+    def _new_target(self, target: int) -> None:
+        self.target_velocity = target
+        if target != 0 and self._velocity_mm_s()[0] == 0.0:
+            self.stats["velocity_refused"] += 1  # stored, but not run: wrong state or mode
+        elif self._velocity_mm_s()[1]:
+            self.stats["velocity_limited"] += 1
+
+    async def _apply_velocity(self) -> None:
+        v_mm_s, _ = self._velocity_mm_s()
+        if v_mm_s != self._applied_mm_s:
+            await self.drive.set_speed(v_mm_s)
+            self._applied_mm_s = v_mm_s
+
+    # ------------------------------------------------------------------------------------------- SDO
+
+    def _on_sdo(self, data: bytes) -> None:
+        if self.nmt_state in (INITIALISING, cia406.NmtState.STOPPED):
+            return  # SDO is not served while booting or stopped (CiA 301)
+        try:
+            request = cia406.decode_sdo_request(data)
+        except FrameError:
+            if len(data) == cia406.SDO_DLC:
+                self._abort(int.from_bytes(data[1:3], "little"), data[3], cia406.SDO_ABORT_COMMAND_INVALID)
+            raise
+        index, subindex = request.index, request.subindex
+        if index not in _OBJECTS:
+            return self._abort(index, subindex, cia406.SDO_ABORT_OBJECT_NOT_FOUND)
+        if subindex != 0:
+            return self._abort(index, subindex, cia406.SDO_ABORT_SUBINDEX_NOT_FOUND)
+        size, signed, writable = _OBJECTS[index]
+        if request.kind is cia406.SdoKind.UPLOAD_REQUEST:
+            value = self._read_object(index)
+            raw = cia402.to_unsigned(value, size) if signed else value
+            self._tx(self._cob_sdo_response, cia406.encode_sdo_upload_response(index, 0, raw, size))
+            self.stats["sdo_answered"] += 1
+        elif request.kind is cia406.SdoKind.DOWNLOAD_REQUEST:
+            if not writable:
+                return self._abort(index, subindex, cia406.SDO_ABORT_READ_ONLY)
+            if len(request.data) != size:
+                return self._abort(index, subindex, cia406.SDO_ABORT_LENGTH_MISMATCH)
+            value = cia402.to_signed(request.value, size) if signed else request.value
+            self._write_object(index, value)
+            self._tx(self._cob_sdo_response, cia406.encode_sdo_download_response(index, 0))
+            self.stats["sdo_answered"] += 1
+        return None
+
+    def _read_object(self, index: int) -> int:
+        if index == cia406.OD_PRODUCER_HEARTBEAT_TIME:
+            return self.heartbeat_ms
+        if index == cia402.OD_ERROR_CODE:
+            return self.error_code
+        if index == cia402.OD_CONTROLWORD:
+            return self.controlword
+        if index == cia402.OD_STATUSWORD:
+            return self.statusword()
+        if index in (cia402.OD_MODES_OF_OPERATION, cia402.OD_MODES_OF_OPERATION_DISPLAY):
+            return self.mode
+        if index == cia402.OD_VELOCITY_ACTUAL:
+            return self.velocity_actual()
+        if index == cia402.OD_PROFILE_ACCELERATION:
+            return min(round(self.drive.belt.accel_mm_s2 * cia402.VELOCITY_UNITS_PER_MM_S), 0xFFFF_FFFF)
+        return self.target_velocity  # 60FFh
+
+    def _write_object(self, index: int, value: int) -> None:
+        if index == cia406.OD_PRODUCER_HEARTBEAT_TIME:
+            self.heartbeat_ms = value
+            self._next_hb_s = asyncio.get_running_loop().time()
+        elif index == cia402.OD_CONTROLWORD:
+            self._apply_controlword(value)
+        elif index == cia402.OD_MODES_OF_OPERATION:
+            self.mode = value
+        else:  # 60FFh
+            self._new_target(value)
+        self._wake.set()
+
+    def _abort(self, index: int, subindex: int, code: int) -> None:
+        self._tx(self._cob_sdo_response, cia406.encode_sdo_abort(index, subindex, code))
+        self.stats["sdo_aborted"] += 1
+
+    # ------------------------------------------------------------------------------------------ sending
+
+    def statusword(self) -> int:
+        flags = cia402.SW_REMOTE
+        if self.state is DriveState.OPERATION_ENABLED:
+            actual = self.drive.belt.speed_mm_s(self.drive.clock())
+            target = cia402.velocity_to_mm_s(self.target_velocity)
+            if abs(actual - target) <= max(TARGET_WINDOW_MM_S, 0.02 * abs(target)):
+                flags |= cia402.SW_TARGET_REACHED
+        if abs(self.drive.belt.speed_mm_s(self.drive.clock())) <= ZERO_SPEED_WINDOW_MM_S:
+            flags |= cia402.SW_SPEED_ZERO
+        if self._velocity_mm_s()[1]:
+            flags |= cia402.SW_INTERNAL_LIMIT
+        return cia402.encode_statusword(self.state, flags)
+
+    def velocity_actual(self) -> int:
+        """606Ch: the belt's speed now, in velocity units."""
+        v = cia402.mm_s_to_velocity(float(self.drive.belt.speed_mm_s(self.drive.clock())))
+        return max(cia402.INT32_MIN, min(cia402.INT32_MAX, v))
+
+    def _send_tpdo1(self) -> None:
+        if self._tx(self._cob_tpdo1, cia402.encode_tpdo1(self.statusword(), self.velocity_actual())):
+            self.stats["tpdo_sent"] += 1
+
+    def _emcy(self, error_code: int, *, error_register: int = 0x01) -> None:
+        if self.nmt_state in (INITIALISING, cia406.NmtState.STOPPED):
+            return
+        if self._tx(self._cob_emcy, cia402.encode_emcy(error_code, error_register)):
+            self.stats["emcy_sent"] += 1
+
+    def _tx(self, cob_id: int, data: bytes, *, heartbeat: bool = False, force: bool = False) -> bool:
+        bus = self._bus
+        if bus is None:
+            return False
+        loop_now = asyncio.get_running_loop().time()
+        silent = loop_now < self._silent_until_s and not (heartbeat and self._silence_keeps_heartbeat)
+        if silent and not force:
+            self.stats["silenced_frames"] += 1
+            return False
+        bus.send(can.Message(timestamp=clock.now_s(), arbitration_id=cob_id, data=data, is_extended_id=False))
+        return True
+
+
+def _next_deadline(deadline_s: float, period_s: float, now_s: float) -> float:
+    """Next deadline on the absolute schedule; if we are late by a period or more, re-align to now."""
+    nxt = deadline_s + period_s
+    return nxt if nxt > now_s else now_s + period_s

@@ -13,7 +13,9 @@
 - resident memory while assembling [<= 250 MB]: the peak of this whole process (VmHWM, reset when the
   daemon reaches assembling, so the exact peak over both phases; VmRSS is also sampled for its growth),
   which holds the daemon AND the simulated plant: an upper bound for the daemon. The glibc arena limit in
-  effect (MALLOC_ARENA_MAX) is printed;
+  effect (MALLOC_ARENA_MAX) is printed. Then the figure the target is for, the daemon alone: the plant in
+  a process of its own (`appliance plant`) reached over the wire protocols, the daemon as `appliance run`
+  (bench_daemon_alone.py);
 - products per minute with the robot as the bottleneck (substrates fed faster than the arm can serve), and
   how often the software made the robot wait: moments when the controller had nothing to do while the
   motion queue held jobs not yet sent to it [never].
@@ -46,7 +48,9 @@ from appliance.teaching.store import TemplateStore
 from firmware_io import clock
 from firmware_io.sim.cell import SimCell
 from firmware_io.sim.tools import demo_run
+from firmware_io.sim.tools.bench_daemon_alone import daemon_alone_figures
 from firmware_io.sim.tools.bench_plant import (
+    UNIT_MALLOC_ARENA_MAX,
     NumbaCompiles,
     add_arena_argument,
     arena_note,
@@ -85,6 +89,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"products in the latency phase (default {DEFAULT_LATENCY_PRODUCTS})")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    p.add_argument("--in-process-only", action="store_true",
+                   help="skip the daemon-alone memory phase (the plant in its own process)")
+    p.add_argument("--alone-duration", type=float, default=None,
+                   help="seconds of the daemon-alone memory phase (default: --duration)")
     add_arena_argument(p)
 
 
@@ -256,6 +264,10 @@ def run(args: argparse.Namespace) -> int:
     ready_s = start_to_ready_s(cell_path, tmp)
     figures = asyncio.run(assembling_figures(args, state_dir))
     figures["start_to_ready_s"] = ready_s
+    if not args.in_process_only:
+        figures.update(daemon_alone_figures(cell_path, state_dir, tmp,
+                                            duration_s=args.alone_duration or args.duration,
+                                            interval_s=args.interval))
     if args.json:
         print(json.dumps(figures, indent=1))
         return 0
@@ -271,10 +283,24 @@ def run(args: argparse.Namespace) -> int:
           f"{f['place_latency_samples']} products")
     print(f"start -> READY (warm Numba cache): {ready_s:.2f} s (target <= {TARGET_READY_S:g} s: "
           f"{ok(ready_s <= TARGET_READY_S)})")
-    print(f"resident memory while assembling (the whole process: daemon + simulated plant; "
+    if "daemon_alone_rss_peak_mb" in f:
+        peak = f["daemon_alone_rss_peak_mb"]
+        print(f"resident memory while assembling, the daemon alone (`appliance run`, MALLOC_ARENA_MAX="
+              f"{UNIT_MALLOC_ARENA_MAX} as the unit sets it; the plant in its own process over "
+              f"CAN/udp_multicast, pty and TCP): peak {peak:.0f} MB (VmHWM), sampled max "
+              f"{f['daemon_alone_rss_max_mb']:.0f} MB = "
+              f"{f['daemon_alone_rss_anon_at_max_mb']:.0f} MB anonymous + "
+              f"{f['daemon_alone_rss_file_at_max_mb']:.0f} MB file-backed, "
+              f"{f['daemon_alone_rss_before_assembling_mb']:.0f} MB before assembling, growth "
+              f"{f['daemon_alone_rss_growth_mb_per_min']:+.1f} MB/min over "
+              f"{f['daemon_alone_duration_s']:.0f} s, "
+              f"{f['daemon_alone_items_planned']} items planned (target <= {TARGET_RSS_MB:g} MB: "
+              f"{ok(peak <= TARGET_RSS_MB)}); the plant's process: {f['plant_process_rss_max_mb']:.0f} MB")
+        print(f"  daemon-alone motion: {f['daemon_alone_motion']}; exit status after SIGTERM "
+              f"{f['daemon_alone_exit_code']}")
+    print(f"resident memory while assembling, daemon + simulated plant in one process (an upper bound; "
           f"{f['malloc_arenas']}): peak {f['rss_peak_mb']:.0f} MB (VmHWM over both phases), sampled max "
-          f"{f['rss_max_mb']:.0f} MB, {f['rss_before_assembling_mb']:.0f} MB before assembling (target <= "
-          f"{TARGET_RSS_MB:g} MB: {ok(f['rss_peak_mb'] <= TARGET_RSS_MB)})")
+          f"{f['rss_max_mb']:.0f} MB, {f['rss_before_assembling_mb']:.0f} MB before assembling")
     series = " ".join(f"{t}:{v:.0f}" for t, v in f["rss_series_mb"])
     print(f"  at the sampled max {f['rss_anon_at_max_mb']:.0f} MB anonymous + "
           f"{f['rss_file_at_max_mb']:.0f} MB file-backed (the plant's item rasters on the belt: "

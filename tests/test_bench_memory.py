@@ -54,3 +54,47 @@ def test_numba_compilations_are_counted():
     assert c.count == 1
     twice(np.float64(2.0))
     assert c.count == 1  # counted only while installed
+
+
+def test_another_processs_memory_and_its_peak_reset():
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", "import sys, numpy; b = bytearray(64 << 20); "
+                              "sys.stdin.read()"], stdin=subprocess.PIPE)
+    try:
+        for _ in range(100):  # until its 64 MB are resident
+            m = bench_plant.memory_mb(child.pid)
+            if m["VmRSS"] > 64:
+                break
+            threading_wait(0.05)
+        assert m["VmRSS"] > 64 and m["VmHWM"] >= m["VmRSS"] and m["RssAnon"] > 60
+        assert bench_plant.reset_peak_rss(child.pid)
+    finally:
+        child.communicate(b"")
+
+
+def test_the_daemon_alone_bench_reads_its_childrens_logs():
+    import subprocess
+    import sys
+
+    import pytest
+
+    from firmware_io.sim.tools import bench_daemon_alone as alone
+
+    code = ("import json, time; print('not json', flush=True); "
+            "print(json.dumps({'event': 'daemon.state', 'indication': 'assembling'}), flush=True); "
+            "time.sleep(0.3)")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
+    reader = alone._LogReader(proc, "child")
+    found = reader.wait_for(lambda e: e.get("indication") == "assembling", 10.0, proc)
+    assert found["event"] == "daemon.state"
+    with pytest.raises(alone.BenchError, match=r"child exited with status 0; its last lines:\nnot json"):
+        reader.wait_for(lambda e: e.get("event") == "never", 10.0, proc)
+    proc.wait()
+
+
+def threading_wait(seconds: float) -> None:
+    import threading
+
+    threading.Event().wait(seconds)

@@ -1,8 +1,11 @@
-# Byte-level tests of the CiA 406 framing: TPDO1 position, NMT, heartbeat, expedited SDO, COB-IDs.
+# Byte-level tests of the CiA 406 framing: TPDO1 position, and the CiA 301 NMT, heartbeat, expedited SDO and
+# COB-IDs (firmware_io.canopen.cia301) through the names cia406 re-exports.
 from __future__ import annotations
 
 import pytest
 
+from firmware_io.canopen import cia301
+from firmware_io.conveyor import cia402
 from firmware_io.encoder import cia406
 from firmware_io.encoder.cia406 import NmtCommand, NmtState, SdoKind
 from firmware_io.errors import FrameError
@@ -16,6 +19,16 @@ def test_cob_ids_of_the_predefined_connection_set() -> None:
     for bad in (0, 128, -1, True, 5.0):
         with pytest.raises(ValueError, match="node id"):
             cia406.tpdo1_cob_id(bad)
+
+
+def test_both_profiles_share_one_cia301_layer() -> None:
+    # The drivers and nodes compare NMT states and SDO kinds with `is`, across the encoder's and the drive's
+    # modules: the re-exported names must be the very objects of cia301, not copies.
+    assert cia406.NmtState is cia301.NmtState and cia406.NmtCommand is cia301.NmtCommand
+    assert cia406.SdoKind is cia301.SdoKind and cia406.SdoFrame is cia301.SdoFrame
+    assert cia406.decode_sdo_response is cia301.decode_sdo_response
+    assert cia402.rpdo1_cob_id is cia301.rpdo1_cob_id and cia402.decode_emcy is cia301.decode_emcy
+    assert cia402.to_signed is cia301.to_signed and cia402.EMCY_PDO_LENGTH == cia301.EMCY_PDO_LENGTH == 0x8210
 
 
 def test_position_is_uint32_little_endian() -> None:

@@ -377,7 +377,7 @@ async def test_a_silent_node_from_cold_is_a_timeout_naming_node_and_command() ->
     async with rig(command_timeout_s=SHORT_TIMEOUT_S) as (plant, drive):
         plant.node.silence()
         with pytest.raises(DeviceTimeoutError, match=r"conveyor node 30 on virtual:conv-\w+: "
-                                                     r"set_speed\(100 mm/s\): no SDO answer for 6060h "
+                                                     r"set_speed\(100 mm/s\): no SDO answer for 6060h:0 "
                                                      r"\(modes of operation\)"):
             await drive.set_speed(100.0)
         assert plant.belt_target_mm_s() == 0.0

@@ -400,3 +400,61 @@ def test_every_cycle_arrives_under_a_time_scale() -> None:
     truth = np.rint(np.asarray(belt.position_mm(t)) * TICKS_PER_MM)
     assert len(set((np.array([s.count for s in samples]) - truth).tolist())) == 1  # exact positions
     assert node.stats["tpdo_sent"] >= len(samples)
+
+
+async def _frame_from_node(host: can.BusABC, cob_id: int, accept=lambda data: True) -> can.Message:
+    """The next frame the host receives on cob_id whose data `accept`s (frames on other COB-IDs pass by)."""
+    deadline = time.monotonic() + 10.0  # hang guard; never reached when the node answers
+    while time.monotonic() < deadline:
+        msg = await asyncio.to_thread(host.recv, 0.2)
+        if msg is not None and msg.arbitration_id == cob_id and accept(bytes(msg.data)):
+            return msg
+    raise AssertionError(f"no frame on COB-ID 0x{cob_id:03X}")
+
+
+@pytest.mark.asyncio
+async def test_the_sim_node_is_a_cia301_slave_for_nmt_sdo_and_heartbeat() -> None:
+    """The CiA 301 part of the simulated nodes (firmware_io.canopen.slave), driven frame by frame by a bare
+    host: 1017h, the SDO aborts, NMT addressing, no SDO while STOPPED, a node reset by NMT."""
+    ch = channel()
+    node = SimEncoderNode(StepBelt(time.time(), 0.0), ch, node_id=NODE_ID, heartbeat_ms=50)
+    host = can.Bus(channel=ch, interface="virtual")
+    request_cob, response_cob = cia406.sdo_request_cob_id(NODE_ID), cia406.sdo_response_cob_id(NODE_ID)
+
+    def send(cob_id: int, data: bytes) -> None:
+        host.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+
+    async def ask(request: bytes) -> cia406.SdoFrame:
+        send(request_cob, request)
+        return cia406.decode_sdo_response((await _frame_from_node(host, response_cob)).data)
+
+    await node.start()
+    try:
+        answer = await ask(cia406.encode_sdo_download_request(cia406.OD_PRODUCER_HEARTBEAT_TIME, 0, 20, 2))
+        assert answer.kind is cia406.SdoKind.DOWNLOAD_RESPONSE and node.heartbeat_ms == 20
+        assert (await ask(cia406.encode_sdo_upload_request(cia406.OD_PRODUCER_HEARTBEAT_TIME, 0))).value == 20
+        for index, request, code in [
+            (0x6200, cia406.encode_sdo_upload_request(0x6200, 1), cia406.SDO_ABORT_SUBINDEX_NOT_FOUND),
+            (0x1234, cia406.encode_sdo_upload_request(0x1234, 0), cia406.SDO_ABORT_OBJECT_NOT_FOUND),
+            (0x6200, bytes([0x60, 0x00, 0x62, 0x00, 0, 0, 0, 0]), cia406.SDO_ABORT_COMMAND_INVALID),  # scs 3
+        ]:
+            answer = await ask(request)
+            assert (answer.kind, answer.index, answer.abort_code) == (cia406.SdoKind.ABORT, index, code)
+        assert node.stats["rx_malformed"] == 1 and node.stats["sdo_aborted"] == 3
+
+        send(cia406.NMT_COB_ID, cia406.encode_nmt(cia406.NmtCommand.STOP, NODE_ID + 1))  # another node's
+        send(cia406.NMT_COB_ID, cia406.encode_nmt(cia406.NmtCommand.STOP, 0))  # all nodes
+        send(request_cob, cia406.encode_sdo_upload_request(cia406.OD_CYCLIC_TIMER, 0))  # STOPPED: no answer
+        send(cia406.NMT_COB_ID, cia406.encode_nmt(cia406.NmtCommand.START, NODE_ID))
+        answer = await ask(cia406.encode_sdo_upload_request(cia406.OD_TOTAL_MEASURING_RANGE, 0))
+        assert answer.index == cia406.OD_TOTAL_MEASURING_RANGE  # the first answer since: not the one to 6200h
+        assert node.state is cia406.NmtState.OPERATIONAL and node.stats["nmt_received"] == 2
+
+        send(cia406.NMT_COB_ID, cia406.encode_nmt(cia406.NmtCommand.RESET_NODE, NODE_ID))
+        boot_up = cia406.encode_heartbeat(cia406.NmtState.BOOT_UP)
+        await _frame_from_node(host, cia406.heartbeat_cob_id(NODE_ID), lambda data: data == boot_up)
+        assert node.stats["resets"] == 1 and node.heartbeat_ms == 50  # the power-on 1017h again
+        assert node.state is cia406.NmtState.PRE_OPERATIONAL
+    finally:
+        await node.stop()
+        host.shutdown()

@@ -1,7 +1,7 @@
 # CiA 402 conveyor drive over CANopen (python-can, asyncio): bring-up from cold, acknowledged speed commands.
 """CanConveyorDrive: commands a CANopen CiA 402 drive in profile velocity mode, as a ConveyorDrive.
 
-Wire protocol (framing: firmware_io.conveyor.cia402; CiA 301 NMT/SDO/heartbeat: firmware_io.encoder.cia406):
+Wire protocol (framing: firmware_io.conveyor.cia402; CiA 301 NMT/SDO/heartbeat/EMCY: firmware_io.canopen):
 
     host -> drive  NMT 0x000                      start the node (PDOs flow only while OPERATIONAL)
                    SDO 0x600+n                    6060h := 3 (profile velocity), reads of 6061h, 6041h, 6083h;
@@ -42,10 +42,10 @@ real cell must have besides.
 
 Timeouts are wall-length guards (clock.watchdog_s): at a time scale k they last k times as many cell seconds.
 
-Receive path: a can.Notifier reader thread hands frames to the event loop through the encoder driver's
-listener (firmware_io.encoder.driver._RxListener); bus filters keep the encoder's 500 TPDOs a second out of
-the loop. A dead reader thread is noticed at the next command, which re-opens the bus. close() stops the
-reader and shuts the bus down in the default executor.
+Receive path (firmware_io.canopen.rx.NodeBus, as the encoder driver's): a can.Notifier reader thread hands
+frames to the event loop (RxListener); bus filters keep the encoder's 500 TPDOs a second out of the loop. A
+dead reader thread is noticed at the next command, which re-opens the bus. close() stops the reader and shuts
+the bus down in the default executor. SDO: firmware_io.canopen.sdo.SdoClient.
 """
 
 from __future__ import annotations
@@ -53,7 +53,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -61,19 +60,17 @@ import can
 import structlog
 
 from firmware_io import clock
+from firmware_io.canopen import cia301
+from firmware_io.canopen.rx import NodeBus
+from firmware_io.canopen.sdo import SdoAbortError, SdoClient
 from firmware_io.conveyor import cia402
 from firmware_io.conveyor.base import ConveyorDrive, ConveyorError, check_speed
 from firmware_io.conveyor.cia402 import Controlword, DriveState, Status
-from firmware_io.encoder import cia406
-from firmware_io.encoder.driver import SdoAbortError, _RxListener
 from firmware_io.errors import DeviceTimeoutError, FrameError
 
 __all__ = ["CanConveyorDrive", "ConveyorFaultError", "ConveyorSdoAbortError", "ConveyorTimeoutError"]
 
 log = structlog.get_logger(__name__)
-
-MALFORMED_LOG_FIRST = 10  # log the first N malformed frames of a kind, then one in MALFORMED_LOG_EVERY
-MALFORMED_LOG_EVERY = 1000
 
 _OD_NAMES = {
     cia402.OD_CONTROLWORD: "controlword",
@@ -102,13 +99,12 @@ class ConveyorSdoAbortError(ConveyorError, SdoAbortError):
     """The drive aborted an SDO transfer (abort_code says why)."""
 
 
-class CanConveyorDrive(ConveyorDrive):
-    # Class attributes so tests can shrink them (canopen style); timeouts in s.
+class CanConveyorDrive(ConveyorDrive, NodeBus):
+    # Class attributes so tests can shrink them (canopen style); timeouts in s. The bus reader's
+    # NOTIFIER_POLL_S, NOTIFIER_STOP_TIMEOUT_S and SEND_TIMEOUT_S come with NodeBus.
+    LOG_NAME = "conveyor"
     SDO_RETRIES = 1  # extra attempts of a bring-up SDO after the first (stop() never retries)
     MAX_BRING_UP_STEPS = 6  # state-machine steps before a bring-up gives up (4 from QUICK_STOP_ACTIVE)
-    NOTIFIER_POLL_S = 0.05  # reader thread's recv timeout; bounds how long closing it takes
-    NOTIFIER_STOP_TIMEOUT_S = 1.0
-    SEND_TIMEOUT_S = 0.005
 
     def __init__(
         self,
@@ -125,7 +121,7 @@ class CanConveyorDrive(ConveyorDrive):
         """heartbeat_timeout_s None: no heartbeat supervision. velocity_units_per_mm_s: the drive's 60FFh
         units per mm/s of belt travel (cia402 docstring). set_mode False: the drive is commissioned in
         profile velocity mode and 6060h is not written (6061h is still checked)."""
-        self.node_id = cia406.check_node_id(node_id)
+        self.node_id = cia301.check_node_id(node_id)
         if not (isinstance(command_timeout_s, (int, float)) and math.isfinite(command_timeout_s)
                 and command_timeout_s > 0):
             raise ValueError(f"command_timeout_s must be a finite number > 0, got {command_timeout_s!r}")
@@ -138,37 +134,22 @@ class CanConveyorDrive(ConveyorDrive):
                 and velocity_units_per_mm_s > 0):
             raise ValueError(f"velocity_units_per_mm_s must be a finite number > 0, got "
                              f"{velocity_units_per_mm_s!r}")
-        self.channel = channel
-        self.interface = interface
+        self._init_node_bus(channel, interface, bus_kwargs)
         self.command_timeout_s = float(command_timeout_s)
         self.heartbeat_timeout_s = None if heartbeat_timeout_s is None else float(heartbeat_timeout_s)
         self.velocity_units_per_mm_s = float(velocity_units_per_mm_s)
         self.set_mode = set_mode
-        self._bus_kwargs = dict(bus_kwargs or {})
         self._name = f"conveyor node {self.node_id} on {interface}:{channel}"
-
-        self._cob_rpdo1 = cia402.rpdo1_cob_id(node_id)
-        self._cob_tpdo1 = cia406.tpdo1_cob_id(node_id)
-        self._cob_heartbeat = cia406.heartbeat_cob_id(node_id)
-        self._cob_emcy = cia402.emcy_cob_id(node_id)
-        self._cob_sdo_request = cia406.sdo_request_cob_id(node_id)
-        self._cob_sdo_response = cia406.sdo_response_cob_id(node_id)
-
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._bus: can.BusABC | None = None
-        self._notifier: can.Notifier | None = None
-        self._generation = 0
-        self._rx_error: Exception | None = None
+        self._cob_rpdo1 = cia301.rpdo1_cob_id(node_id)
+        self._cob_emcy = cia301.emcy_cob_id(node_id)
         self._closed = False
         self._command_lock = asyncio.Lock()
-        self._sdo_lock = asyncio.Lock()
-        self._sdo_pending: tuple[cia406.SdoKind, int, int, asyncio.Future[cia406.SdoFrame]] | None = None
 
         self._status: Status | None = None
         self._velocity_actual_mm_s: float | None = None
         self._tpdo_seq = 0  # TPDO1s received; a command waits for one received after it was sent
         self._tpdo_event = asyncio.Event()
-        self._nmt_state: cia406.NmtState | None = None
+        self._nmt_state: cia301.NmtState | None = None
         self._last_heartbeat_mono: float | None = None
         self._bus_opened_mono = 0.0
         self._ready = False  # brought up, and nothing seen since that would undo it
@@ -184,6 +165,15 @@ class CanConveyorDrive(ConveyorDrive):
              "bus_opens", "stops", "stops_unconfirmed", "fault_resets"),
             0,
         )
+        self._sdo = SdoClient(self._name, self.node_id, self._send_sdo_request, self._stats,
+                              log_name=self.LOG_NAME, timeout_error=ConveyorTimeoutError,
+                              abort_error=ConveyorSdoAbortError, object_names=_OD_NAMES, watchdog=True)
+        self._handlers = {  # COB-ID -> (kind of frame, handler), see NodeBus._dispatch
+            self._cob_tpdo1: ("tpdo1", self._on_tpdo1),
+            self._cob_heartbeat: ("heartbeat", self._on_heartbeat),
+            self._cob_sdo_response: ("sdo", self._on_sdo_response),
+            self._cob_emcy: ("emcy", self._on_emcy),
+        }
 
     # ----------------------------------------------------------------------------------------- public API
 
@@ -215,7 +205,7 @@ class CanConveyorDrive(ConveyorDrive):
         return self._velocity_actual_mm_s
 
     @property
-    def nmt_state(self) -> cia406.NmtState | None:
+    def nmt_state(self) -> cia301.NmtState | None:
         return self._nmt_state
 
     @property
@@ -300,7 +290,7 @@ class CanConveyorDrive(ConveyorDrive):
             if status.state not in cia402.FAULT_STATES:
                 return
             self._stats["fault_resets"] += 1
-            self._send_nmt(cia406.NmtCommand.START, what)
+            self._send_nmt(cia301.NmtCommand.START, what)
             seq = self._tpdo_seq
             self._send_rpdo1(Controlword.DISABLE_VOLTAGE, 0, what)  # bit 7 low first: the reset is an edge
             await self._await_status(seq, lambda s: True, what, "a TPDO1 after RPDO1 controlword 0x0000",
@@ -323,9 +313,7 @@ class CanConveyorDrive(ConveyorDrive):
         if self._closed:
             return
         self._closed = True
-        pending = self._sdo_pending
-        if pending is not None and not pending[3].done():
-            pending[3].set_exception(ConveyorError(f"{self._name}: closed during an SDO transfer"))
+        self._sdo.fail_pending(ConveyorError(f"{self._name}: closed during an SDO transfer"))
         self._tpdo_event.set()
         await self._close_rx()
 
@@ -335,7 +323,7 @@ class CanConveyorDrive(ConveyorDrive):
         self._stats["bringups"] += 1
         if self.set_mode:
             await self._sdo_write(cia402.OD_MODES_OF_OPERATION, cia402.MODE_PROFILE_VELOCITY, 1, what)
-        mode = cia402.to_signed(await self._sdo_read(cia402.OD_MODES_OF_OPERATION_DISPLAY, what), 1)
+        mode = cia301.to_signed(await self._sdo_read(cia402.OD_MODES_OF_OPERATION_DISPLAY, what), 1)
         if mode != cia402.MODE_PROFILE_VELOCITY:
             hint = "the 6060h write did not take" if self.set_mode else "set_mode=False: commission it so"
             raise ConveyorError(f"{self._name}: {what}: drive reports mode {mode} in 6061h, not profile "
@@ -348,7 +336,7 @@ class CanConveyorDrive(ConveyorDrive):
                 log.info("conveyor.no_profile_acceleration", node_id=self.node_id, error=str(exc))
             self._accel_asked = True  # once: ramp_s stays None for a drive without 6083h
         status = await self._read_status(what)
-        self._send_nmt(cia406.NmtCommand.START, what)
+        self._send_nmt(cia301.NmtCommand.START, what)
         for _ in range(self.MAX_BRING_UP_STEPS):
             self._check_superseded(stop_seq, what)
             state = status.state
@@ -440,63 +428,20 @@ class CanConveyorDrive(ConveyorDrive):
     # ------------------------------------------------------------------------------------------------ SDO
 
     async def _sdo_read(self, index: int, what: str) -> int:
-        frame = await self._sdo_transfer(cia406.SdoKind.UPLOAD_RESPONSE, index,
-                                         cia406.encode_sdo_upload_request(index, 0), what, self.SDO_RETRIES)
-        return frame.value
+        return await self._sdo.read(index, 0, timeout_s=self.command_timeout_s, retries=self.SDO_RETRIES,
+                                    what=what)
 
     async def _sdo_write(self, index: int, value: int, size: int, what: str, *,
                          retries: int | None = None) -> None:
-        request = cia406.encode_sdo_download_request(index, 0, cia402.to_unsigned(value, size), size)
-        await self._sdo_transfer(cia406.SdoKind.DOWNLOAD_RESPONSE, index, request, what,
-                                 self.SDO_RETRIES if retries is None else retries)
+        """Write a signed object (6060h, 60FFh)."""
+        await self._sdo.write(index, 0, cia301.to_unsigned(value, size), size,
+                              timeout_s=self.command_timeout_s,
+                              retries=self.SDO_RETRIES if retries is None else retries, what=what)
 
-    async def _sdo_transfer(self, expect: cia406.SdoKind, index: int, request: bytes, what: str,
-                            retries: int) -> cia406.SdoFrame:
-        loop = asyncio.get_running_loop()
-        attempts = 1 + retries
-        name = _OD_NAMES.get(index, "object")
-        timeout_s = clock.watchdog_s(self.command_timeout_s)
-        async with self._sdo_lock:
-            for _ in range(attempts):
-                future: asyncio.Future[cia406.SdoFrame] = loop.create_future()
-                self._sdo_pending = (expect, index, 0, future)
-                try:
-                    self._send(self._cob_sdo_request, request, what)
-                    return await asyncio.wait_for(future, timeout_s)
-                except TimeoutError:
-                    self._stats["sdo_timeouts"] += 1
-                finally:
-                    self._sdo_pending = None
-        raise ConveyorTimeoutError(
-            f"{self._name}: {what}: no SDO answer for {index:04X}h ({name}) after {attempts} attempt(s) of "
-            f"{self.command_timeout_s:g} s")
-
-    def _on_sdo_response(self, msg: can.Message) -> None:
-        frame = cia406.decode_sdo_response(msg.data)
-        self._stats["sdo_responses"] += 1
-        pending = self._sdo_pending
-        if pending is None or pending[3].done() or (frame.index, frame.subindex) != pending[1:3]:
-            self._stats["unexpected_sdo"] += 1
-            log.warning("conveyor.unexpected_sdo", node_id=self.node_id, data=bytes(msg.data).hex())
-            return
-        expect, index, subindex, future = pending
-        if frame.kind is cia406.SdoKind.ABORT:
-            assert frame.abort_code is not None
-            future.set_exception(ConveyorSdoAbortError(
-                f"{self._name} aborted SDO {index:04X}h:{subindex} ({_OD_NAMES.get(index, 'object')}) with "
-                f"code 0x{frame.abort_code:08X}", abort_code=frame.abort_code))
-        elif frame.kind is expect:
-            future.set_result(frame)
-        else:
-            self._stats["unexpected_sdo"] += 1
-            log.warning("conveyor.unexpected_sdo", node_id=self.node_id, kind=frame.kind.value,
-                        expected=expect.value)
+    def _send_sdo_request(self, request: bytes, what: str) -> None:
+        self._send(self._cob_sdo_request, request, what)
 
     # ------------------------------------------------------------------------------------- bus and reader
-
-    def _open_bus(self) -> can.BusABC:
-        """Open the python-can bus (overridden by tests to inject a failing bus)."""
-        return can.Bus(channel=self.channel, interface=self.interface, **self._bus_kwargs)
 
     async def _ensure_open(self, what: str) -> None:
         """Open the bus and its reader on first use, re-open them if the reader died."""
@@ -510,81 +455,20 @@ class CanConveyorDrive(ConveyorDrive):
             self._ready = False
             await self._close_rx()
         self._loop = asyncio.get_running_loop()
-        try:
-            bus = self._open_bus()
-        except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-            raise ConveyorError(f"{self._name}: {what}: cannot open the CAN bus: {exc}") from exc
-        with contextlib.suppress(NotImplementedError):  # software filtering on every python-can bus anyway
-            bus.set_filters([{"can_id": cob, "can_mask": 0x7FF, "extended": False}
-                             for cob in (self._cob_tpdo1, self._cob_heartbeat, self._cob_sdo_response,
-                                         self._cob_emcy)])
-        self._generation += 1
-        self._rx_error = None
-        try:
-            listener = _RxListener(self, self._loop, self._generation)  # type: ignore[arg-type]
-            notifier = can.Notifier(bus, [listener], self.NOTIFIER_POLL_S)
-        except Exception as exc:
-            bus.shutdown()
-            raise ConveyorError(f"{self._name}: {what}: cannot start the CAN reader: {exc}") from exc
-        self._bus, self._notifier = bus, notifier
+        self._start_rx(self._loop, lambda why: ConveyorError(f"{self._name}: {what}: {why}"),
+                       (self._cob_tpdo1, self._cob_heartbeat, self._cob_sdo_response, self._cob_emcy))
         self._bus_opened_mono = clock.monotonic_s()
         self._last_heartbeat_mono = None
         self._stats["bus_opens"] += 1
 
-    def _reader_dead(self) -> str | None:
-        notifier = self._notifier
-        if notifier is None:
-            return "bus closed"
-        exc = self._rx_error or notifier.exception
-        if exc is not None:
-            return f"reader raised {exc!r}"
-        # python-can keeps its reader threads in a private list; there is no public liveness check.
-        for reader in getattr(notifier, "_readers", ()):
-            if isinstance(reader, threading.Thread) and not reader.is_alive():
-                return "reader thread ended"
-        return None
-
-    def _on_rx_error(self, exc: Exception, generation: int) -> None:
-        if generation == self._generation:
-            self._rx_error = exc
-            log.error("conveyor.reader_error", node_id=self.node_id, error=repr(exc))
-
-    async def _close_rx(self) -> None:
-        bus, notifier = self._bus, self._notifier
-        self._bus = self._notifier = None
-        self._generation += 1
-        if bus is None and notifier is None:
-            return
-        await asyncio.get_running_loop().run_in_executor(
-            None, self._close_rx_blocking, bus, notifier, self.NOTIFIER_STOP_TIMEOUT_S)
-
-    @staticmethod
-    def _close_rx_blocking(bus: can.BusABC | None, notifier: can.Notifier | None, timeout_s: float) -> None:
-        if notifier is not None:
-            try:
-                notifier.stop(timeout_s)
-            except Exception as exc:
-                log.warning("conveyor.notifier_stop_failed", error=repr(exc))
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except Exception as exc:
-                log.warning("conveyor.bus_shutdown_failed", error=repr(exc))
-
     def _send(self, cob_id: int, data: bytes, what: str) -> None:
-        bus = self._bus
-        if bus is None:
-            raise ConveyorError(f"{self._name}: {what}: bus is not open")
-        try:
-            bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False), self.SEND_TIMEOUT_S)
-        except can.CanError as exc:
-            raise ConveyorError(f"{self._name}: {what}: sending COB-ID 0x{cob_id:03X} failed: {exc}") from exc
+        self._send_frame(cob_id, data, lambda why: ConveyorError(f"{self._name}: {what}: {why}"))
 
     def _send_rpdo1(self, controlword: int, target_velocity: int, what: str) -> None:
         self._send(self._cob_rpdo1, cia402.encode_rpdo1(int(controlword), target_velocity), what)
 
-    def _send_nmt(self, command: cia406.NmtCommand, what: str) -> None:
-        self._send(cia406.NMT_COB_ID, cia406.encode_nmt(command, self.node_id), what)
+    def _send_nmt(self, command: cia301.NmtCommand, what: str) -> None:
+        self._send(cia301.NMT_COB_ID, cia301.encode_nmt(command, self.node_id), what)
 
     # ------------------------------------------------------------------------------------ frame handling
 
@@ -593,36 +477,10 @@ class CanConveyorDrive(ConveyorDrive):
         if generation != self._generation or self._closed:
             return
         self._stats["frames"] += 1
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            self._stats["error_frames" if msg.is_error_frame else "unknown_cob_id"] += 1
-            return
-        cob_id = msg.arbitration_id
-        kind = "frame"
-        try:
-            if cob_id == self._cob_tpdo1:
-                kind = "tpdo1"
-                self._on_tpdo1(msg)
-            elif cob_id == self._cob_heartbeat:
-                kind = "heartbeat"
-                self._on_heartbeat(msg)
-            elif cob_id == self._cob_sdo_response:
-                kind = "sdo"
-                self._on_sdo_response(msg)
-            elif cob_id == self._cob_emcy:
-                kind = "emcy"
-                self._on_emcy(msg)
-            else:
-                self._stats["unknown_cob_id"] += 1
-        except FrameError as exc:
-            key = f"malformed_{kind}"
-            self._stats[key] += 1
-            n = self._stats[key]
-            if n <= MALFORMED_LOG_FIRST or n % MALFORMED_LOG_EVERY == 0:
-                log.warning("conveyor.malformed_frame", node_id=self.node_id, cob_id=f"0x{cob_id:03X}",
-                            error=str(exc), count=n)
-        except Exception as exc:
-            self._stats["handler_errors"] += 1
-            log.exception("conveyor.frame_handler_failed", cob_id=f"0x{cob_id:03X}", error=repr(exc))
+        self._dispatch(msg, self._handlers)
+
+    def _on_sdo_response(self, msg: can.Message) -> None:
+        self._sdo.on_response(msg.data)
 
     def _on_tpdo1(self, msg: can.Message) -> None:
         status, velocity = cia402.decode_tpdo1(msg.data, cob_id=msg.arbitration_id)
@@ -643,26 +501,26 @@ class CanConveyorDrive(ConveyorDrive):
             self._commanded_mm_s = 0.0  # the drive does not drive the belt in any other state
 
     def _on_heartbeat(self, msg: can.Message) -> None:
-        state = cia406.decode_heartbeat(msg.data)
+        state = cia301.decode_heartbeat(msg.data)
         self._stats["heartbeats"] += 1
         self._last_heartbeat_mono = clock.monotonic_s()
         previous, self._nmt_state = self._nmt_state, state
-        if state is cia406.NmtState.BOOT_UP:
+        if state is cia301.NmtState.BOOT_UP:
             self._stats["node_resets"] += 1
             log.warning("conveyor.node_reset", node_id=self.node_id, commanded_mm_s=self._commanded_mm_s)
             self._ready = False
             self._status = None
             self._commanded_mm_s = 0.0
-        elif state is not cia406.NmtState.OPERATIONAL and self._ready:
+        elif state is not cia301.NmtState.OPERATIONAL and self._ready:
             log.warning("conveyor.left_operational", node_id=self.node_id, state=state.name,
                         was=None if previous is None else previous.name)
             self._ready = False  # RPDOs are not processed outside OPERATIONAL
 
     def _on_emcy(self, msg: can.Message) -> None:
-        code, register = cia402.decode_emcy(msg.data, cob_id=msg.arbitration_id)
+        code, register = cia301.decode_emcy(msg.data, cob_id=msg.arbitration_id)
         self._stats["emcy"] += 1
         self._last_emcy_code = code
-        if code == cia402.EMCY_ERROR_RESET:
+        if code == cia301.EMCY_ERROR_RESET:
             log.info("conveyor.emcy_reset", node_id=self.node_id)
         else:
             log.warning("conveyor.emcy", node_id=self.node_id, error_code=f"0x{code:04X}",

@@ -2,8 +2,9 @@
 """Byte-level encode/decode and the state machine of a CiA 402 conveyor drive in profile velocity mode.
 
 The host (firmware_io.conveyor.can_drive) and the simulated drive (firmware_io.sim.conveyor_node) both use
-this module; neither does any bit twiddling of its own. The CiA 301 layer (NMT, heartbeat, expedited SDO and
-the COB-IDs of the predefined connection set) is reused from firmware_io.encoder.cia406.
+this module; neither does any bit twiddling of its own. The CiA 301 layer (NMT, heartbeat, EMCY, expedited SDO
+and the COB-IDs of the predefined connection set) is firmware_io.canopen.cia301; the names of it this module
+had (RPDO1/EMCY COB-IDs, the EMCY codec and codes, the signed SDO value helpers) are re-exported here.
 
 Objects (CiA 402):
 
@@ -33,9 +34,8 @@ OPERATION_ENABLED need not change the statusword.
     RPDO1  COB-ID 0x200 + node, 6 bytes  host -> drive   controlword u16 LE | target velocity  i32 LE
     TPDO1  COB-ID 0x180 + node, 6 bytes  drive -> host   statusword  u16 LE | velocity actual  i32 LE
 
-EMCY (CiA 301): COB-ID 0x080 + node, 8 bytes: error code u16 LE | error register 1001h u8 | 5 vendor bytes;
-error code 0000h announces that the error was reset. (EMCY and RPDO1 COB-IDs are CiA 301 and would move to
-a shared CiA 301 module with the rest of cia406's NMT/SDO/heartbeat helpers.)
+EMCY (CiA 301, cia301.encode_emcy): COB-ID 0x080 + node, 8 bytes: error code u16 LE | error register 1001h
+u8 | 5 vendor bytes; error code 0000h announces that the error was reset.
 
 State machine (CiA 402 figure "drive state machine"; the transition numbers are the standard's):
 
@@ -61,11 +61,34 @@ import math
 import struct
 from dataclasses import dataclass
 
-from firmware_io.encoder import cia406
+from firmware_io.canopen.cia301 import (
+    EMCY_DLC,
+    EMCY_ERROR_RESET,
+    EMCY_PDO_LENGTH,
+    RPDO1_BASE,
+    UINT16_MAX,
+    as_bytes,
+    decode_emcy,
+    emcy_cob_id,
+    encode_emcy,
+    rpdo1_cob_id,
+    to_signed,
+    to_unsigned,
+)
 from firmware_io.errors import FrameError
 
-# --- COB-IDs (CiA 301 predefined connection set; the rest come from cia406) ---
-RPDO1_BASE = 0x200
+__all__ = [  # the CiA 301 names re-exported from firmware_io.canopen.cia301 for older importers
+    "EMCY_DLC",
+    "EMCY_ERROR_RESET",
+    "EMCY_PDO_LENGTH",
+    "RPDO1_BASE",
+    "decode_emcy",
+    "emcy_cob_id",
+    "encode_emcy",
+    "rpdo1_cob_id",
+    "to_signed",
+    "to_unsigned",
+]
 
 # --- Object dictionary (CiA 402) ---
 OD_ERROR_CODE = 0x603F  # UNSIGNED16, the last error (EMCY code)
@@ -82,24 +105,10 @@ MODE_PROFILE_VELOCITY = 3
 VELOCITY_UNITS_PER_MM_S = 100.0  # one 60FFh/606Ch unit = 0.01 mm/s of belt travel (see the module docstring)
 
 PDO_DLC = 6  # u16 + i32, both PDOs
-EMCY_DLC = 8
 INT32_MIN = -(1 << 31)
 INT32_MAX = (1 << 31) - 1
-UINT16_MAX = 0xFFFF
-
-EMCY_ERROR_RESET = 0x0000  # "error reset or no error"
-EMCY_PDO_LENGTH = 0x8210  # "PDO not processed due to length error" (CiA 301)
 
 _PDO = struct.Struct("<Hi")
-_EMCY = struct.Struct("<HB5s")
-
-
-def rpdo1_cob_id(node_id: int) -> int:
-    return RPDO1_BASE + cia406.check_node_id(node_id)
-
-
-def emcy_cob_id(node_id: int) -> int:
-    return cia406.EMCY_BASE + cia406.check_node_id(node_id)
 
 
 # ------------------------------------------------------------------------------------------- controlword
@@ -307,12 +316,6 @@ def velocity_to_mm_s(velocity: int, units_per_mm_s: float = VELOCITY_UNITS_PER_M
 # ------------------------------------------------------------------------------------------------- PDOs
 
 
-def _as_bytes(data: bytes | bytearray | memoryview, what: str, cob_id: int) -> bytes:
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise FrameError(f"{what} (COB-ID 0x{cob_id:03X}): expected bytes, got {type(data).__name__}")
-    return bytes(data)
-
-
 def _check_u16(value: int, what: str) -> None:
     if not (isinstance(value, int) and 0 <= value <= UINT16_MAX):
         raise ValueError(f"{what} must be UNSIGNED16, got {value!r}")
@@ -332,7 +335,7 @@ def encode_rpdo1(controlword: int, target_velocity: int) -> bytes:
 
 def decode_rpdo1(data: bytes | bytearray | memoryview, *, cob_id: int) -> tuple[int, int]:
     """(controlword, target velocity) from an RPDO1 payload; FrameError unless it is exactly 6 bytes."""
-    payload = _as_bytes(data, "RPDO1", cob_id)
+    payload = as_bytes(data, f"RPDO1 (COB-ID 0x{cob_id:03X})")
     if len(payload) != PDO_DLC:
         raise FrameError(f"RPDO1 (COB-ID 0x{cob_id:03X}): DLC {len(payload)}, expected {PDO_DLC} "
                          f"(controlword u16 + target velocity i32); data {payload.hex()}")
@@ -350,7 +353,7 @@ def encode_tpdo1(statusword: int, velocity_actual: int) -> bytes:
 def decode_tpdo1(data: bytes | bytearray | memoryview, *, cob_id: int) -> tuple[Status, int]:
     """(status, velocity actual) from a TPDO1 payload; FrameError unless it is exactly 6 bytes and the
     statusword is a CiA 402 state."""
-    payload = _as_bytes(data, "TPDO1", cob_id)
+    payload = as_bytes(data, f"TPDO1 (COB-ID 0x{cob_id:03X})")
     if len(payload) != PDO_DLC:
         raise FrameError(f"TPDO1 (COB-ID 0x{cob_id:03X}): DLC {len(payload)}, expected {PDO_DLC} "
                          f"(statusword u16 + velocity actual i32); data {payload.hex()}")
@@ -360,41 +363,3 @@ def decode_tpdo1(data: bytes | bytearray | memoryview, *, cob_id: int) -> tuple[
     except FrameError as exc:
         raise FrameError(f"TPDO1 (COB-ID 0x{cob_id:03X}): {exc}") from exc
     return status, velocity
-
-
-# ------------------------------------------------------------------------------------------------- EMCY
-
-
-def encode_emcy(error_code: int, error_register: int = 0x01) -> bytes:
-    """EMCY payload; error register 1001h bit 0 is "generic error" (0 with the error-reset code 0000h)."""
-    _check_u16(error_code, "EMCY error code")
-    if not 0 <= error_register <= 0xFF:
-        raise ValueError(f"error register 1001h must be UNSIGNED8, got {error_register!r}")
-    return _EMCY.pack(error_code, error_register, bytes(5))
-
-
-def decode_emcy(data: bytes | bytearray | memoryview, *, cob_id: int) -> tuple[int, int]:
-    """(error code, error register) from an EMCY payload; FrameError unless it is 8 bytes."""
-    payload = _as_bytes(data, "EMCY", cob_id)
-    if len(payload) != EMCY_DLC:
-        raise FrameError(f"EMCY (COB-ID 0x{cob_id:03X}): DLC {len(payload)}, expected {EMCY_DLC}; "
-                         f"data {payload.hex()}")
-    error_code, register, _ = _EMCY.unpack(payload)
-    return error_code, register
-
-
-# ------------------------------------------------------------------------------------ signed SDO values
-
-
-def to_unsigned(value: int, size: int) -> int:
-    """Two's-complement bit pattern of a signed value of `size` bytes (cia406's SDO helpers are unsigned)."""
-    lo, hi = -(1 << (8 * size - 1)), (1 << (8 * size - 1)) - 1
-    if not lo <= value <= hi:
-        raise ValueError(f"value {value} does not fit a signed {size}-byte integer")
-    return value & ((1 << (8 * size)) - 1)
-
-
-def to_signed(value: int, size: int) -> int:
-    """The signed value of an unsigned SDO payload of `size` bytes."""
-    bits = 8 * size
-    return value - (1 << bits) if value >> (bits - 1) & 1 else value

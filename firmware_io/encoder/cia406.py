@@ -1,138 +1,116 @@
-# CANopen / CiA 406 encoder framing: COB-IDs, NMT, heartbeat, TPDO1 position and expedited SDO; no I/O.
+# CANopen CiA 406 encoder framing: TPDO1 position value and the encoder's objects; no I/O.
 """Byte-level encode/decode for the frames a CiA 406 conveyor encoder exchanges with its host.
 
-Only the subset the driver needs is implemented: NMT node control, heartbeat, TPDO1 carrying the position
-value (6004h, UNSIGNED32 little-endian, 4 bytes: the CiA 406 default mapping) and expedited SDO transfers of
-at most 4 bytes (enough for 6200h cyclic timer, 6002h total measuring range, 6004h, 1017h). Segmented and
-block SDO are refused with FrameError. Every decoder checks length and content and raises FrameError naming
-what was wrong.
+The CiA 406 part is the TPDO1 carrying the position value (6004h, UNSIGNED32 little-endian, 4 bytes: the
+CiA 406 default mapping) and the objects the driver uses (6200h cyclic timer, 6002h total measuring range,
+6004h). NMT, heartbeat, expedited SDO (enough for those objects and 1017h) and the COB-IDs are CiA 301 and
+live in firmware_io.canopen.cia301; they are re-exported here under their old names, so
+`cia406.NmtState`, `cia406.encode_sdo_upload_request` and the like keep working.
 """
 
 from __future__ import annotations
 
-import enum
 import struct
-from dataclasses import dataclass
 
+from firmware_io.canopen.cia301 import (
+    EMCY_BASE,
+    HEARTBEAT_BASE,
+    NMT_COB_ID,
+    NODE_ID_MAX,
+    NODE_ID_MIN,
+    OD_PRODUCER_HEARTBEAT_TIME,
+    SDO_ABORT_COMMAND_INVALID,
+    SDO_ABORT_GENERAL,
+    SDO_ABORT_LENGTH_MISMATCH,
+    SDO_ABORT_OBJECT_NOT_FOUND,
+    SDO_ABORT_READ_ONLY,
+    SDO_ABORT_SUBINDEX_NOT_FOUND,
+    SDO_ABORT_VALUE_RANGE,
+    SDO_ABORT_WRITE_ONLY,
+    SDO_DLC,
+    SDO_REQUEST_BASE,
+    SDO_RESPONSE_BASE,
+    TPDO1_BASE,
+    UINT32_MAX,
+    NmtCommand,
+    NmtState,
+    SdoFrame,
+    SdoKind,
+    as_bytes,
+    check_node_id,
+    decode_heartbeat,
+    decode_nmt,
+    decode_sdo_request,
+    decode_sdo_response,
+    encode_heartbeat,
+    encode_nmt,
+    encode_sdo_abort,
+    encode_sdo_download_request,
+    encode_sdo_download_response,
+    encode_sdo_upload_request,
+    encode_sdo_upload_response,
+    heartbeat_cob_id,
+    sdo_request_cob_id,
+    sdo_response_cob_id,
+    tpdo1_cob_id,
+)
 from firmware_io.errors import FrameError
 
-# --- COB-ID function codes of the CANopen predefined connection set (CiA 301) ---
-NMT_COB_ID = 0x000
-EMCY_BASE = 0x080
-TPDO1_BASE = 0x180
-SDO_RESPONSE_BASE = 0x580  # server (encoder) -> client (host)
-SDO_REQUEST_BASE = 0x600  # client (host) -> server (encoder)
-HEARTBEAT_BASE = 0x700
+# The CiA 406 names, and the CiA 301 ones re-exported from firmware_io.canopen.cia301 for older importers.
+__all__ = [
+    "EMCY_BASE",
+    "HEARTBEAT_BASE",
+    "NMT_COB_ID",
+    "NODE_ID_MAX",
+    "NODE_ID_MIN",
+    "OD_CYCLIC_TIMER",
+    "OD_POSITION_VALUE",
+    "OD_PRODUCER_HEARTBEAT_TIME",
+    "OD_TOTAL_MEASURING_RANGE",
+    "POSITION_DLC",
+    "SDO_ABORT_COMMAND_INVALID",
+    "SDO_ABORT_GENERAL",
+    "SDO_ABORT_LENGTH_MISMATCH",
+    "SDO_ABORT_OBJECT_NOT_FOUND",
+    "SDO_ABORT_READ_ONLY",
+    "SDO_ABORT_SUBINDEX_NOT_FOUND",
+    "SDO_ABORT_VALUE_RANGE",
+    "SDO_ABORT_WRITE_ONLY",
+    "SDO_DLC",
+    "SDO_REQUEST_BASE",
+    "SDO_RESPONSE_BASE",
+    "TPDO1_BASE",
+    "UINT32_MAX",
+    "NmtCommand",
+    "NmtState",
+    "SdoFrame",
+    "SdoKind",
+    "check_node_id",
+    "decode_heartbeat",
+    "decode_nmt",
+    "decode_position",
+    "decode_sdo_request",
+    "decode_sdo_response",
+    "encode_heartbeat",
+    "encode_nmt",
+    "encode_position",
+    "encode_sdo_abort",
+    "encode_sdo_download_request",
+    "encode_sdo_download_response",
+    "encode_sdo_upload_request",
+    "encode_sdo_upload_response",
+    "heartbeat_cob_id",
+    "sdo_request_cob_id",
+    "sdo_response_cob_id",
+    "tpdo1_cob_id",
+]
 
-NODE_ID_MIN = 1
-NODE_ID_MAX = 127
-
-# --- Object dictionary entries used (CiA 301 / CiA 406) ---
-OD_PRODUCER_HEARTBEAT_TIME = 0x1017  # UNSIGNED16, ms; 0 = no heartbeat
+# --- Object dictionary entries of the encoder profile (CiA 406) ---
 OD_TOTAL_MEASURING_RANGE = 0x6002  # UNSIGNED32, measuring steps; the position wraps to 0 at this value
 OD_POSITION_VALUE = 0x6004  # UNSIGNED32, measuring steps
 OD_CYCLIC_TIMER = 0x6200  # UNSIGNED16, ms; period of the cyclic TPDO1, 0 = cyclic transmission off
 
 POSITION_DLC = 4  # TPDO1 maps exactly 6004h (32 bits)
-SDO_DLC = 8  # CiA 301: every SDO frame carries 8 bytes
-UINT32_MAX = 0xFFFF_FFFF
-
-
-class NmtCommand(enum.IntEnum):
-    """NMT node-control command specifiers (byte 0 of a frame on COB-ID 0)."""
-
-    START = 0x01
-    STOP = 0x02
-    ENTER_PRE_OPERATIONAL = 0x80
-    RESET_NODE = 0x81
-    RESET_COMMUNICATION = 0x82
-
-
-class NmtState(enum.IntEnum):
-    """Node states as reported in a heartbeat frame."""
-
-    BOOT_UP = 0x00
-    STOPPED = 0x04
-    OPERATIONAL = 0x05
-    PRE_OPERATIONAL = 0x7F
-
-
-# --- SDO command specifiers and abort codes (CiA 301) ---
-_CCS_DOWNLOAD_INITIATE = 1
-_CCS_UPLOAD_INITIATE = 2
-_SCS_UPLOAD_INITIATE = 2
-_SCS_DOWNLOAD_INITIATE = 3
-_CS_ABORT = 4
-
-SDO_ABORT_COMMAND_INVALID = 0x0504_0001
-SDO_ABORT_WRITE_ONLY = 0x0601_0001
-SDO_ABORT_READ_ONLY = 0x0601_0002
-SDO_ABORT_OBJECT_NOT_FOUND = 0x0602_0000
-SDO_ABORT_LENGTH_MISMATCH = 0x0607_0010
-SDO_ABORT_SUBINDEX_NOT_FOUND = 0x0609_0011
-SDO_ABORT_VALUE_RANGE = 0x0609_0030
-SDO_ABORT_GENERAL = 0x0800_0000
-
-
-class SdoKind(enum.Enum):
-    DOWNLOAD_REQUEST = "download_request"  # client writes an object
-    UPLOAD_REQUEST = "upload_request"  # client reads an object
-    DOWNLOAD_RESPONSE = "download_response"  # server confirms a write
-    UPLOAD_RESPONSE = "upload_response"  # server returns the value read
-    ABORT = "abort"  # either side aborts the transfer
-
-
-@dataclass(frozen=True, slots=True)
-class SdoFrame:
-    """One decoded expedited SDO frame.
-
-    data: the payload bytes (1..4) of a download request or upload response, b"" otherwise.
-    abort_code: the abort code of an ABORT frame, else None.
-    """
-
-    kind: SdoKind
-    index: int
-    subindex: int
-    data: bytes = b""
-    abort_code: int | None = None
-
-    @property
-    def value(self) -> int:
-        """The payload as an unsigned little-endian integer."""
-        if self.kind not in (SdoKind.DOWNLOAD_REQUEST, SdoKind.UPLOAD_RESPONSE):
-            raise FrameError(
-                f"SDO {self.kind.value} frame for {self.index:04X}h:{self.subindex} has no value"
-            )
-        return int.from_bytes(self.data, "little")
-
-
-def check_node_id(node_id: int) -> int:
-    """Return node_id if it is a valid CANopen node id (1..127), else raise ValueError."""
-    if not isinstance(node_id, int) or isinstance(node_id, bool) or not NODE_ID_MIN <= node_id <= NODE_ID_MAX:
-        raise ValueError(f"CANopen node id must be an integer {NODE_ID_MIN}..{NODE_ID_MAX}, got {node_id!r}")
-    return node_id
-
-
-def tpdo1_cob_id(node_id: int) -> int:
-    return TPDO1_BASE + check_node_id(node_id)
-
-
-def sdo_request_cob_id(node_id: int) -> int:
-    return SDO_REQUEST_BASE + check_node_id(node_id)
-
-
-def sdo_response_cob_id(node_id: int) -> int:
-    return SDO_RESPONSE_BASE + check_node_id(node_id)
-
-
-def heartbeat_cob_id(node_id: int) -> int:
-    return HEARTBEAT_BASE + check_node_id(node_id)
-
-
-def _as_bytes(data: bytes | bytearray | memoryview, what: str) -> bytes:
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise FrameError(f"{what}: expected bytes, got {type(data).__name__}")
-    return bytes(data)
 
 
 # --- TPDO1: position value ---
@@ -147,157 +125,10 @@ def encode_position(raw_count: int) -> bytes:
 
 def decode_position(data: bytes | bytearray | memoryview) -> int:
     """Position value from a TPDO1 payload; FrameError unless it is exactly 4 bytes."""
-    payload = _as_bytes(data, "TPDO1 position")
+    payload = as_bytes(data, "TPDO1 position")
     if len(payload) != POSITION_DLC:
         raise FrameError(
             f"TPDO1 position: DLC {len(payload)}, expected {POSITION_DLC} (6004h UNSIGNED32); "
             f"data {payload.hex()}"
         )
     return struct.unpack("<I", payload)[0]
-
-
-# --- NMT ---
-
-
-def encode_nmt(command: NmtCommand | int, node_id: int) -> bytes:
-    """NMT frame payload [command, node]; node 0 addresses all nodes."""
-    try:
-        cmd = NmtCommand(command)
-    except ValueError as exc:
-        raise ValueError(f"unknown NMT command 0x{command:02X}") from exc
-    if node_id != 0:
-        check_node_id(node_id)
-    return bytes((int(cmd), node_id))
-
-
-def decode_nmt(data: bytes | bytearray | memoryview) -> tuple[NmtCommand, int]:
-    """(command, node id) from an NMT frame; node id 0 means all nodes."""
-    payload = _as_bytes(data, "NMT")
-    if len(payload) != 2:
-        raise FrameError(f"NMT: DLC {len(payload)}, expected 2; data {payload.hex()}")
-    cs, node_id = payload
-    try:
-        cmd = NmtCommand(cs)
-    except ValueError as exc:
-        raise FrameError(f"NMT: unknown command specifier 0x{cs:02X}") from exc
-    if node_id > NODE_ID_MAX:
-        raise FrameError(f"NMT: node id {node_id} out of range 0..{NODE_ID_MAX}")
-    return cmd, node_id
-
-
-# --- Heartbeat ---
-
-
-def encode_heartbeat(state: NmtState | int) -> bytes:
-    return bytes((int(NmtState(state)),))
-
-
-def decode_heartbeat(data: bytes | bytearray | memoryview) -> NmtState:
-    """NMT state from a heartbeat payload (1 byte). Bit 7 (node-guarding toggle) is ignored."""
-    payload = _as_bytes(data, "heartbeat")
-    if len(payload) != 1:
-        raise FrameError(f"heartbeat: DLC {len(payload)}, expected 1; data {payload.hex()}")
-    state = payload[0] & 0x7F
-    # A boot-up message is exactly 0x00; reading 0x80 as boot-up would trigger a needless node-reset recovery.
-    if payload[0] == 0x80:
-        raise FrameError("heartbeat: state byte 0x80 is not a valid NMT state")
-    try:
-        return NmtState(state)
-    except ValueError as exc:
-        raise FrameError(f"heartbeat: unknown NMT state 0x{payload[0]:02X}") from exc
-
-
-# --- SDO, expedited only ---
-
-
-def _check_object(index: int, subindex: int) -> None:
-    if not 0 <= index <= 0xFFFF:
-        raise ValueError(f"SDO object index must be 0..0xFFFF, got {index!r}")
-    if not 0 <= subindex <= 0xFF:
-        raise ValueError(f"SDO subindex must be 0..0xFF, got {subindex!r}")
-
-
-def _pack_sdo(command: int, index: int, subindex: int, payload: bytes = b"") -> bytes:
-    _check_object(index, subindex)
-    return struct.pack("<BHB", command, index, subindex) + payload.ljust(4, b"\x00")
-
-
-def _expedited_payload(value: int, size: int) -> bytes:
-    if size not in (1, 2, 3, 4):
-        raise ValueError(f"expedited SDO carries 1..4 bytes, got size {size}")
-    if not 0 <= value < 1 << (8 * size):
-        raise ValueError(f"value {value} does not fit in {size} unsigned byte(s)")
-    return value.to_bytes(size, "little")
-
-
-def encode_sdo_download_request(index: int, subindex: int, value: int, size: int) -> bytes:
-    """Expedited download (write) of an unsigned value of `size` bytes, size indicated."""
-    payload = _expedited_payload(value, size)
-    command = (_CCS_DOWNLOAD_INITIATE << 5) | ((4 - size) << 2) | 0b11
-    return _pack_sdo(command, index, subindex, payload)
-
-
-def encode_sdo_upload_request(index: int, subindex: int) -> bytes:
-    return _pack_sdo(_CCS_UPLOAD_INITIATE << 5, index, subindex)
-
-
-def encode_sdo_download_response(index: int, subindex: int) -> bytes:
-    return _pack_sdo(_SCS_DOWNLOAD_INITIATE << 5, index, subindex)
-
-
-def encode_sdo_upload_response(index: int, subindex: int, value: int, size: int) -> bytes:
-    """Expedited upload response carrying an unsigned value of `size` bytes, size indicated."""
-    payload = _expedited_payload(value, size)
-    command = (_SCS_UPLOAD_INITIATE << 5) | ((4 - size) << 2) | 0b11
-    return _pack_sdo(command, index, subindex, payload)
-
-
-def encode_sdo_abort(index: int, subindex: int, abort_code: int) -> bytes:
-    if not 0 <= abort_code <= UINT32_MAX:
-        raise ValueError(f"SDO abort code must be UNSIGNED32, got {abort_code!r}")
-    return _pack_sdo(_CS_ABORT << 5, index, subindex, struct.pack("<I", abort_code))
-
-
-def _split_sdo(data: bytes | bytearray | memoryview, direction: str) -> tuple[int, int, int, bytes]:
-    payload = _as_bytes(data, f"SDO {direction}")
-    if len(payload) != SDO_DLC:
-        raise FrameError(f"SDO {direction}: DLC {len(payload)}, expected {SDO_DLC}; data {payload.hex()}")
-    command, index, subindex = struct.unpack_from("<BHB", payload)
-    return command, index, subindex, payload[4:]
-
-
-def _expedited_data(command: int, body: bytes, where: str) -> bytes:
-    expedited = bool(command & 0b10)
-    size_indicated = bool(command & 0b01)
-    if not expedited:
-        raise FrameError(f"{where}: segmented SDO transfer (command 0x{command:02X}) is not supported")
-    n_unused = (command >> 2) & 0b11 if size_indicated else 0
-    return body[: 4 - n_unused]
-
-
-def decode_sdo_request(data: bytes | bytearray | memoryview) -> SdoFrame:
-    """Decode a client -> server frame (COB-ID 0x600 + node)."""
-    command, index, subindex, body = _split_sdo(data, "request")
-    cs = command >> 5
-    where = f"SDO request {index:04X}h:{subindex}"
-    if cs == _CCS_DOWNLOAD_INITIATE:
-        return SdoFrame(SdoKind.DOWNLOAD_REQUEST, index, subindex, _expedited_data(command, body, where))
-    if cs == _CCS_UPLOAD_INITIATE:
-        return SdoFrame(SdoKind.UPLOAD_REQUEST, index, subindex)
-    if cs == _CS_ABORT:
-        return SdoFrame(SdoKind.ABORT, index, subindex, abort_code=struct.unpack("<I", body)[0])
-    raise FrameError(f"{where}: unsupported client command specifier {cs} (byte 0x{command:02X})")
-
-
-def decode_sdo_response(data: bytes | bytearray | memoryview) -> SdoFrame:
-    """Decode a server -> client frame (COB-ID 0x580 + node)."""
-    command, index, subindex, body = _split_sdo(data, "response")
-    cs = command >> 5
-    where = f"SDO response {index:04X}h:{subindex}"
-    if cs == _SCS_UPLOAD_INITIATE:
-        return SdoFrame(SdoKind.UPLOAD_RESPONSE, index, subindex, _expedited_data(command, body, where))
-    if cs == _SCS_DOWNLOAD_INITIATE:
-        return SdoFrame(SdoKind.DOWNLOAD_RESPONSE, index, subindex)
-    if cs == _CS_ABORT:
-        return SdoFrame(SdoKind.ABORT, index, subindex, abort_code=struct.unpack("<I", body)[0])
-    raise FrameError(f"{where}: unsupported server command specifier {cs} (byte 0x{command:02X})")

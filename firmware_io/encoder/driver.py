@@ -1,10 +1,10 @@
 # CiA 406 conveyor encoder driver on python-can (asyncio): node bring-up, unwrapped positions, supervision.
 """CanEncoder: follows a CANopen CiA 406 encoder's TPDO1 position and hands out continuous EncoderSamples.
 
-Receive path: a can.Notifier reader thread hands each frame to the event loop (call_soon_threadsafe), where
-`_on_frame` decodes it; frames are sent from the loop thread (python-can buses allow send and recv from two
-threads). Nothing here blocks the loop: stopping the notifier and closing the bus run in the default
-executor.
+Receive path (firmware_io.canopen.rx.NodeBus): a can.Notifier reader thread hands each frame to the event
+loop (RxListener, call_soon_threadsafe), where `_on_frame` decodes it; frames are sent from the loop thread
+(python-can buses allow send and recv from two threads). Nothing here blocks the loop: stopping the notifier
+and closing the bus run in the default executor. SDO: firmware_io.canopen.sdo.SdoClient.
 
 Bring-up: NMT enter pre-operational -> SDO write 1017h (optional) and 6200h cyclic timer -> SDO read 6002h
 total measuring range (unless given) -> NMT start; start() returns once the first position has arrived.
@@ -36,7 +36,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import threading
 from collections import deque
 from typing import Any
 
@@ -44,6 +43,9 @@ import can
 import structlog
 
 from firmware_io import clock
+from firmware_io.canopen import cia301
+from firmware_io.canopen.rx import NodeBus
+from firmware_io.canopen.sdo import SdoAbortError, SdoClient
 from firmware_io.encoder import cia406
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.encoder.stream import (
@@ -56,13 +58,7 @@ from firmware_io.encoder.stream import (
     StaleEncoderFault,
 )
 from firmware_io.encoder.unwrap import Unwrapper
-from firmware_io.errors import (
-    DeviceError,
-    DeviceInitError,
-    DeviceOperationError,
-    DeviceTimeoutError,
-    FrameError,
-)
+from firmware_io.errors import DeviceError, DeviceInitError, DeviceOperationError, FrameError
 from firmware_io.tasks import cancel_and_wait
 
 __all__ = [
@@ -72,75 +68,15 @@ __all__ = [
 
 log = structlog.get_logger(__name__)
 
-# Log each of the first N malformed frames of a kind, then one in MALFORMED_LOG_EVERY (a babbling node).
-MALFORMED_LOG_FIRST = 10
-MALFORMED_LOG_EVERY = 1000
-
-
-class SdoAbortError(DeviceOperationError):
-    """The encoder aborted an SDO transfer."""
-
-    def __init__(self, message: str, *, abort_code: int) -> None:
-        super().__init__(message)
-        self.abort_code = abort_code
-
-
-class _RxListener(can.Listener):
-    """Runs in the Notifier's reader thread and hands everything to the event loop.
-
-    The Notifier is deliberately given no loop: python-can would then watch a bus that has a file descriptor
-    (socketcan) with loop.add_reader, where a raising recv() only reaches asyncio's exception handler, again
-    on every readable event. A reader thread on every backend keeps the failure mode uniform and supervised.
-    Tagged with a generation so frames from a replaced notifier are ignored.
-
-    Frames go through a deque, and the loop is woken (call_soon_threadsafe, a write to its self-pipe) only
-    when the deque was empty: frames that arrive while the loop is busy are handled in one call, in order.
-    The thread appends before it looks at the flag and the loop clears the flag before it drains, so a frame
-    is never left behind (at worst a drain finds nothing).
-    """
-
-    def __init__(self, driver: CanEncoder, loop: asyncio.AbstractEventLoop, generation: int) -> None:
-        self._driver = driver
-        self._loop = loop
-        self._generation = generation
-        self._pending: deque[can.Message] = deque()
-        self._scheduled = False
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._pending.append(msg)
-        if self._scheduled:
-            return
-        self._scheduled = True
-        with contextlib.suppress(RuntimeError):  # loop already closed at shutdown
-            self._loop.call_soon_threadsafe(self._drain)
-
-    def _drain(self) -> None:
-        self._scheduled = False
-        pending, on_frame, generation = self._pending, self._driver._on_frame, self._generation
-        while pending:
-            on_frame(pending.popleft(), generation)
-
-    def on_error(self, exc: Exception) -> None:
-        with contextlib.suppress(RuntimeError):
-            self._loop.call_soon_threadsafe(self._driver._on_rx_error, exc, self._generation)
-        # Listener contract: NotImplementedError = not handled, so the Notifier re-raises and its thread
-        # ends instead of spinning on a broken bus; the supervisor then reconnects.
-        raise NotImplementedError
-
-    def stop(self) -> None:
-        pass
-
-
-class CanEncoder:
-    # Timeouts, retries and back-off (s unless noted); class attributes so tests can shrink them.
+class CanEncoder(NodeBus):
+    # Timeouts, retries and back-off (s unless noted); class attributes so tests can shrink them (the bus
+    # reader's NOTIFIER_POLL_S, NOTIFIER_STOP_TIMEOUT_S and SEND_TIMEOUT_S come with NodeBus).
+    LOG_NAME = "encoder"
     SDO_TIMEOUT_S = 0.3  # per SDO request
     SDO_RETRIES = 2  # extra attempts after the first
     FIRST_POSITION_TIMEOUT_S = 1.0  # start(): from NMT start to the first TPDO1
     START_BRINGUP_ATTEMPTS = 2  # start(): bring-ups tried if the node reboots during the first one
     BRINGUP_RETRY_S = 0.2  # between failed node re-starts after a reset or reconnect
-    NOTIFIER_POLL_S = 0.05  # reader thread's recv timeout; bounds how long stopping it takes
-    NOTIFIER_STOP_TIMEOUT_S = 1.0
-    SEND_TIMEOUT_S = 0.005
     RX_WATCHDOG_TIMEOUT_S = 1.0  # no frame of any kind for this long: receive path presumed dead
     RECONNECT_BACKOFF_INITIAL_S = 0.1
     RECONNECT_BACKOFF_MAX_S = 5.0
@@ -166,7 +102,7 @@ class CanEncoder:
     ) -> None:
         """heartbeat_timeout_s None disables heartbeat supervision; heartbeat_producer_ms, if given, is
         written to the node's 1017h at bring-up; measuring_range None reads 6002h from the node."""
-        self.node_id = cia406.check_node_id(node_id)
+        self.node_id = cia301.check_node_id(node_id)
         if not (isinstance(ticks_per_mm, (int, float)) and math.isfinite(ticks_per_mm) and ticks_per_mm > 0):
             raise ValueError(f"ticks_per_mm must be a finite number > 0, got {ticks_per_mm!r}")
         if not (isinstance(cycle_ms, int) and 1 <= cycle_ms <= 0xFFFF):
@@ -185,38 +121,23 @@ class CanEncoder:
             isinstance(measuring_range, int) and 2 <= measuring_range <= 1 << 32
         ):
             raise ValueError(f"measuring_range must be an integer 2..2**32 or None, got {measuring_range!r}")
-        self.channel = channel
-        self.interface = interface
+        self._init_node_bus(channel, interface, bus_kwargs)
         self.ticks_per_mm = float(ticks_per_mm)
         self.cycle_ms = cycle_ms
         self.stale_timeout_s = stale_periods * cycle_ms / 1000.0
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.heartbeat_producer_ms = heartbeat_producer_ms
         self.measuring_range = measuring_range
-        self._bus_kwargs = dict(bus_kwargs or {})
-
-        self._cob_tpdo1 = cia406.tpdo1_cob_id(node_id)
-        self._cob_heartbeat = cia406.heartbeat_cob_id(node_id)
-        self._cob_sdo_response = cia406.sdo_response_cob_id(node_id)
-        self._cob_sdo_request = cia406.sdo_request_cob_id(node_id)
-
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._bus: can.BusABC | None = None
-        self._notifier: can.Notifier | None = None
-        self._generation = 0
-        self._rx_error: Exception | None = None
         self._running = False
         self._stopped = False
         self._tasks: set[asyncio.Task[None]] = set()
         self._recovery_task: asyncio.Task[None] | None = None
-        self._sdo_lock = asyncio.Lock()
-        self._sdo_pending: tuple[cia406.SdoKind, int, int, asyncio.Future[cia406.SdoFrame]] | None = None
 
         self._unwrapper: Unwrapper | None = None
         self._latest: EncoderSample | None = None
         self._first_position = asyncio.Event()
         self._subs: list[SampleStream] = []
-        self._node_state: cia406.NmtState | None = None
+        self._node_state: cia301.NmtState | None = None
         self._expect_operational = False  # set once NMT start is sent
         self._operational_confirmed = False  # a position or operational heartbeat seen since NMT start
         self._bringup_invalidated = False  # boot-up seen while a bring-up was running: run it again
@@ -238,6 +159,14 @@ class CanEncoder:
             ),
             0,
         )  # fmt: skip
+        self._sdo = SdoClient(f"encoder node {self.node_id}", self.node_id,
+                              lambda request, _what: self._send(self._cob_sdo_request, request), self._stats,
+                              log_name=self.LOG_NAME)
+        self._handlers = {  # COB-ID -> (kind of frame, handler), see NodeBus._dispatch
+            self._cob_tpdo1: ("position", self._on_position),
+            self._cob_heartbeat: ("heartbeat", self._on_heartbeat),
+            self._cob_sdo_response: ("sdo", self._on_sdo_response),
+        }
 
     # ----------------------------------------------------------------------------------------- public API
 
@@ -250,7 +179,7 @@ class CanEncoder:
         return None if self._latest is None else self._latest.count / self.ticks_per_mm
 
     @property
-    def node_state(self) -> cia406.NmtState | None:
+    def node_state(self) -> cia301.NmtState | None:
         """State from the last heartbeat (None before the first)."""
         return self._node_state
 
@@ -330,138 +259,28 @@ class CanEncoder:
 
     async def sdo_read(self, index: int, subindex: int = 0) -> int:
         """Expedited SDO upload of an unsigned value (<= 4 bytes)."""
-        frame = await self._sdo_transfer(
-            cia406.SdoKind.UPLOAD_RESPONSE, index, subindex, cia406.encode_sdo_upload_request(index, subindex)
-        )
-        return frame.value
+        return await self._sdo.read(index, subindex, timeout_s=self.SDO_TIMEOUT_S, retries=self.SDO_RETRIES)
 
     async def sdo_write(self, index: int, subindex: int, value: int, size: int) -> None:
         """Expedited SDO download of an unsigned value of `size` bytes."""
-        request = cia406.encode_sdo_download_request(index, subindex, value, size)
-        await self._sdo_transfer(cia406.SdoKind.DOWNLOAD_RESPONSE, index, subindex, request)
+        await self._sdo.write(index, subindex, value, size, timeout_s=self.SDO_TIMEOUT_S,
+                              retries=self.SDO_RETRIES)
 
     # ------------------------------------------------------------------------------------- bus and reader
 
-    def _open_bus(self) -> can.BusABC:
-        """Open the python-can bus (overridden by tests to inject a failing bus)."""
-        return can.Bus(channel=self.channel, interface=self.interface, **self._bus_kwargs)
-
     def _open_rx(self) -> None:
         assert self._loop is not None
-        try:
-            bus = self._open_bus()
-        except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-            raise DeviceInitError(
-                f"encoder node {self.node_id}: cannot open CAN bus {self.interface}:{self.channel}: {exc}"
-            ) from exc
-        self._generation += 1
-        self._rx_error = None
-        try:
-            notifier = can.Notifier(bus, [_RxListener(self, self._loop, self._generation)],
-                                    self.NOTIFIER_POLL_S)
-        except Exception as exc:
-            bus.shutdown()
-            raise DeviceInitError(f"encoder node {self.node_id}: cannot start the CAN reader: {exc}") from exc
-        self._bus, self._notifier = bus, notifier
+        self._start_rx(self._loop, lambda why: DeviceInitError(f"encoder node {self.node_id}: {why}"))
         self._last_frame_mono = self._loop.time()
 
-    async def _close_rx(self) -> None:
-        bus, notifier = self._bus, self._notifier
-        self._bus = self._notifier = None
-        self._generation += 1  # frames still queued by the old reader are ignored
-        if bus is None and notifier is None:
-            return
-        loop = asyncio.get_running_loop()
-        await loop.run_in_executor(None, self._close_rx_blocking, bus, notifier, self.NOTIFIER_STOP_TIMEOUT_S)
-
-    @staticmethod
-    def _close_rx_blocking(bus: can.BusABC | None, notifier: can.Notifier | None, timeout_s: float) -> None:
-        if notifier is not None:
-            try:
-                notifier.stop(timeout_s)
-            except Exception as exc:
-                log.warning("encoder.notifier_stop_failed", error=repr(exc))
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except Exception as exc:
-                log.warning("encoder.bus_shutdown_failed", error=repr(exc))
-
-    def _reader_dead(self) -> str | None:
-        """Why the receive path is dead, or None if it looks alive."""
-        notifier = self._notifier
-        if notifier is None:
-            return "bus closed"
-        exc = self._rx_error or notifier.exception
-        if exc is not None:
-            return f"reader raised {exc!r}"
-        # python-can keeps its reader threads in a private list; there is no public liveness check.
-        for reader in getattr(notifier, "_readers", ()):
-            if isinstance(reader, threading.Thread) and not reader.is_alive():
-                return "reader thread ended"
-        return None
-
-    def _on_rx_error(self, exc: Exception, generation: int) -> None:
-        if generation == self._generation:
-            self._rx_error = exc
-            log.error("encoder.reader_error", node_id=self.node_id, error=repr(exc))
-
     def _send(self, cob_id: int, data: bytes) -> None:
-        bus = self._bus
-        if bus is None:
-            raise DeviceOperationError(f"encoder node {self.node_id}: bus is not open")
-        try:
-            bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False), self.SEND_TIMEOUT_S)
-        except can.CanError as exc:
-            raise DeviceOperationError(
-                f"encoder node {self.node_id}: sending COB-ID 0x{cob_id:03X} failed: {exc}"
-            ) from exc
+        self._send_frame(cob_id, data, self._operation_error)
 
-    def _send_nmt(self, command: cia406.NmtCommand) -> None:
-        self._send(cia406.NMT_COB_ID, cia406.encode_nmt(command, self.node_id))
+    def _operation_error(self, why: str) -> DeviceOperationError:
+        return DeviceOperationError(f"encoder node {self.node_id}: {why}")
 
-    # ------------------------------------------------------------------------------------------------ SDO
-
-    async def _sdo_transfer(self, expect: cia406.SdoKind, index: int, subindex: int,
-                            request: bytes) -> cia406.SdoFrame:
-        loop = asyncio.get_running_loop()
-        attempts = 1 + self.SDO_RETRIES
-        async with self._sdo_lock:
-            for _ in range(attempts):
-                future: asyncio.Future[cia406.SdoFrame] = loop.create_future()
-                self._sdo_pending = (expect, index, subindex, future)
-                try:
-                    self._send(self._cob_sdo_request, request)
-                    return await asyncio.wait_for(future, self.SDO_TIMEOUT_S)
-                except TimeoutError:
-                    self._stats["sdo_timeouts"] += 1
-                finally:
-                    self._sdo_pending = None
-        raise DeviceTimeoutError(
-            f"encoder node {self.node_id}: no SDO answer for {index:04X}h:{subindex} after {attempts} "
-            f"attempt(s) of {self.SDO_TIMEOUT_S} s"
-        )
-
-    def _on_sdo_response(self, msg: can.Message) -> None:
-        frame = cia406.decode_sdo_response(msg.data)
-        self._stats["sdo_responses"] += 1
-        pending = self._sdo_pending
-        if pending is None or pending[3].done() or (frame.index, frame.subindex) != pending[1:3]:
-            self._stats["unexpected_sdo"] += 1
-            log.warning("encoder.unexpected_sdo", node_id=self.node_id, data=bytes(msg.data).hex())
-            return
-        expect, index, subindex, future = pending
-        if frame.kind is cia406.SdoKind.ABORT:
-            assert frame.abort_code is not None
-            future.set_exception(SdoAbortError(
-                f"encoder node {self.node_id} aborted SDO {index:04X}h:{subindex} with code "
-                f"0x{frame.abort_code:08X}", abort_code=frame.abort_code))
-        elif frame.kind is expect:
-            future.set_result(frame)
-        else:
-            self._stats["unexpected_sdo"] += 1
-            log.warning("encoder.unexpected_sdo", node_id=self.node_id, kind=frame.kind.value,
-                        expected=expect.value)
+    def _send_nmt(self, command: cia301.NmtCommand) -> None:
+        self._send(cia301.NMT_COB_ID, cia301.encode_nmt(command, self.node_id))
 
     # ------------------------------------------------------------------------------------------- bring-up
 
@@ -469,9 +288,9 @@ class CanEncoder:
         self._expect_operational = False
         self._operational_confirmed = False
         self._stats["bringups"] += 1
-        self._send_nmt(cia406.NmtCommand.ENTER_PRE_OPERATIONAL)
+        self._send_nmt(cia301.NmtCommand.ENTER_PRE_OPERATIONAL)
         if self.heartbeat_producer_ms is not None:
-            await self.sdo_write(cia406.OD_PRODUCER_HEARTBEAT_TIME, 0, self.heartbeat_producer_ms, 2)
+            await self.sdo_write(cia301.OD_PRODUCER_HEARTBEAT_TIME, 0, self.heartbeat_producer_ms, 2)
         await self.sdo_write(cia406.OD_CYCLIC_TIMER, 0, self.cycle_ms, 2)
         if self.measuring_range is None:
             measuring_range = await self.sdo_read(cia406.OD_TOTAL_MEASURING_RANGE, 0)
@@ -484,7 +303,7 @@ class CanEncoder:
         if self._unwrapper is None:
             self._unwrapper = Unwrapper(self.measuring_range)
         self._expect_operational = True
-        self._send_nmt(cia406.NmtCommand.START)
+        self._send_nmt(cia301.NmtCommand.START)
 
     async def _recover_node(self) -> None:
         """Re-run the bring-up until it succeeds (after a node reset or a reconnect)."""
@@ -528,36 +347,13 @@ class CanEncoder:
         self._stats["frames"] += 1
         if "rx" in self._active_faults:
             self._clear_fault("rx")
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            self._stats["error_frames" if msg.is_error_frame else "unknown_cob_id"] += 1
-            return
-        cob_id = msg.arbitration_id
-        kind = "frame"
-        try:
-            if cob_id == self._cob_tpdo1:
-                kind = "position"
-                self._on_position(msg, now)
-            elif cob_id == self._cob_heartbeat:
-                kind = "heartbeat"
-                self._on_heartbeat(msg, now)
-            elif cob_id == self._cob_sdo_response:
-                kind = "sdo"
-                self._on_sdo_response(msg)
-            else:
-                self._stats["unknown_cob_id"] += 1
-                log.debug("encoder.unknown_cob_id", cob_id=f"0x{cob_id:03X}", data=bytes(msg.data).hex())
-        except FrameError as exc:
-            key = f"malformed_{kind}"
-            self._stats[key] += 1
-            n = self._stats[key]
-            if n <= MALFORMED_LOG_FIRST or n % MALFORMED_LOG_EVERY == 0:
-                log.warning("encoder.malformed_frame", node_id=self.node_id, cob_id=f"0x{cob_id:03X}",
-                            error=str(exc), count=n)
-        except Exception as exc:
-            self._stats["handler_errors"] += 1
-            log.exception("encoder.frame_handler_failed", cob_id=f"0x{cob_id:03X}", error=repr(exc))
+        self._dispatch(msg, self._handlers)
 
-    def _on_position(self, msg: can.Message, now: float) -> None:
+    def _on_sdo_response(self, msg: can.Message) -> None:
+        self._sdo.on_response(msg.data)
+
+    def _on_position(self, msg: can.Message) -> None:
+        now = self._last_frame_mono  # this frame's arrival on the loop
         raw = cia406.decode_position(msg.data)
         unwrapper = self._unwrapper
         if unwrapper is None:
@@ -585,14 +381,15 @@ class CanEncoder:
         for stream in self._subs:
             stream._put(sample)
 
-    def _on_heartbeat(self, msg: can.Message, now: float) -> None:
-        state = cia406.decode_heartbeat(msg.data)
+    def _on_heartbeat(self, msg: can.Message) -> None:
+        now = self._last_frame_mono  # this frame's arrival on the loop
+        state = cia301.decode_heartbeat(msg.data)
         self._stats["heartbeats"] += 1
         self._last_heartbeat_mono = now
         if "heartbeat" in self._active_faults:
             self._clear_fault("heartbeat")
         previous, self._node_state = self._node_state, state
-        if state is cia406.NmtState.BOOT_UP:
+        if state is cia301.NmtState.BOOT_UP:
             if not self._initial_bringup_done:
                 self._bringup_invalidated = True  # our configuration was lost; start() sees no position
             elif self._recovery_task is not None and not self._recovery_task.done():
@@ -601,7 +398,7 @@ class CanEncoder:
                     self._unwrapper.rebase()
             else:
                 self._node_reset("boot-up heartbeat (node reset)")
-        elif state is cia406.NmtState.OPERATIONAL:
+        elif state is cia301.NmtState.OPERATIONAL:
             if self._expect_operational:
                 self._operational_confirmed = True
         elif self._expect_operational and self._operational_confirmed and self._initial_bringup_done:

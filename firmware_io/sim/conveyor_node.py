@@ -4,7 +4,8 @@
 It stands where a real VFD/servo drive would, so the daemon can command the belt over CAN
 (firmware_io.conveyor.can_drive.CanConveyorDrive) from another process (interface "udp_multicast") exactly as
 it would a real drive. Framing: firmware_io.conveyor.cia402 (PDOs, statusword, controlword, state machine) and
-firmware_io.encoder.cia406 (NMT, heartbeat, expedited SDO).
+firmware_io.canopen.cia301 (NMT, heartbeat, EMCY, expedited SDO); the NMT slave, SDO server, heartbeat,
+silence and garbage are firmware_io.canopen.slave.SlaveNode's.
 
 Behaviour, as a CANopen slave and CiA 402 drive:
 
@@ -41,76 +42,72 @@ import contextlib
 import math
 import threading
 from collections import deque
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import can
-import numpy as np
 import structlog
 
 from firmware_io import clock
+from firmware_io.canopen import cia301
+from firmware_io.canopen.slave import BOOT_TIME_S, INITIALISING, OdEntry, SlaveNode, next_deadline
 from firmware_io.conveyor import cia402
 from firmware_io.conveyor.base import MAX_SPEED_MM_S
 from firmware_io.conveyor.cia402 import DriveState
-from firmware_io.encoder import cia406
 from firmware_io.errors import FrameError
 from firmware_io.sim.conveyor import SimConveyorDrive
+from firmware_io.tasks import cancel_and_wait
+
+__all__ = ["BOOT_TIME_S", "INITIALISING", "SimConveyorNode"]
 
 log = structlog.get_logger(__name__)
 
-BOOT_TIME_S = 0.01  # from a reset to the boot-up message
 NOTIFIER_POLL_S = 0.05  # reader thread's recv timeout: how long stop() may take
 RX_QUEUE_MAX = 256  # frames waiting for the node's task; overflow drops the oldest
 TARGET_WINDOW_MM_S = 1.0  # statusword bit 10 "target reached" within this (or 2 % of the target)
 ZERO_SPEED_WINDOW_MM_S = 0.5  # statusword bit 12 "speed = 0" within this
 POWER_ON_MODE = 0  # 6060h after power-on: no mode, so a host must select profile velocity
-INITIALISING = None  # NMT state while booting: the node sends nothing
-
-# index -> (size in bytes, signed, writable)
-_OBJECTS: dict[int, tuple[int, bool, bool]] = {
-    cia406.OD_PRODUCER_HEARTBEAT_TIME: (2, False, True),
-    cia402.OD_ERROR_CODE: (2, False, False),
-    cia402.OD_CONTROLWORD: (2, False, True),
-    cia402.OD_STATUSWORD: (2, False, False),
-    cia402.OD_MODES_OF_OPERATION: (1, True, True),
-    cia402.OD_MODES_OF_OPERATION_DISPLAY: (1, True, False),
-    cia402.OD_VELOCITY_ACTUAL: (4, True, False),
-    cia402.OD_PROFILE_ACCELERATION: (4, False, False),
-    cia402.OD_TARGET_VELOCITY: (4, True, True),
-}
 
 
-class SimConveyorNode:
+class SimConveyorNode(SlaveNode):
     """The drive node `node_id` on `channel`; `await start()` powers it on."""
+
+    LOG_NAME = "sim_conveyor"
+    OBJECTS: ClassVar[Mapping[int, OdEntry]] = {  # besides 1017h
+        cia402.OD_ERROR_CODE: OdEntry(2),
+        cia402.OD_CONTROLWORD: OdEntry(2, writable=True),
+        cia402.OD_STATUSWORD: OdEntry(2),
+        cia402.OD_MODES_OF_OPERATION: OdEntry(1, signed=True, writable=True),
+        cia402.OD_MODES_OF_OPERATION_DISPLAY: OdEntry(1, signed=True),
+        cia402.OD_VELOCITY_ACTUAL: OdEntry(4, signed=True),
+        cia402.OD_PROFILE_ACCELERATION: OdEntry(4),
+        cia402.OD_TARGET_VELOCITY: OdEntry(4, signed=True, writable=True),
+    }
 
     def __init__(self, drive: SimConveyorDrive, channel: str, node_id: int = 30, *,
                  interface: str = "virtual", heartbeat_ms: int = 100, seed: int = 0,
                  tpdo_period_ms: int = 100, bus_kwargs: dict[str, Any] | None = None) -> None:
-        self.node_id = cia406.check_node_id(node_id)
+        super().__init__(node_id, heartbeat_ms=heartbeat_ms, seed=seed, stats=(
+            "rpdo_received", "rpdo_not_operational", "velocity_refused", "velocity_limited", "tpdo_sent",
+            "rx_dropped", "ignored_while_silent", "faults", "fault_resets", "fault_resets_refused",
+            "emcy_sent", "state_changes"))
         if not (0 <= heartbeat_ms <= 0xFFFF and 0 <= tpdo_period_ms <= 0xFFFF):
             raise ValueError(f"heartbeat_ms and tpdo_period_ms must be 0..65535, got {heartbeat_ms}, "
                              f"{tpdo_period_ms}")
         self.drive = drive
         self.channel = channel
         self.interface = interface
-        self.default_heartbeat_ms = heartbeat_ms
-        self.heartbeat_ms = heartbeat_ms
         self.tpdo_period_ms = tpdo_period_ms
         self._bus_kwargs = dict(bus_kwargs or {})
-        self._rng = np.random.default_rng(seed)
-        self._cob_rpdo1 = cia402.rpdo1_cob_id(node_id)
-        self._cob_tpdo1 = cia406.tpdo1_cob_id(node_id)
-        self._cob_sdo_request = cia406.sdo_request_cob_id(node_id)
-        self._cob_sdo_response = cia406.sdo_response_cob_id(node_id)
-        self._cob_heartbeat = cia406.heartbeat_cob_id(node_id)
-        self._cob_emcy = cia402.emcy_cob_id(node_id)
+        self._cob_rpdo1 = cia301.rpdo1_cob_id(node_id)
+        self._cob_tpdo1 = cia301.tpdo1_cob_id(node_id)
+        self._cob_emcy = cia301.emcy_cob_id(node_id)
 
-        self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self._task: asyncio.Task[None] | None = None
         self._rx: deque[can.Message] = deque()
         self._wake = asyncio.Event()
 
-        self.nmt_state: cia406.NmtState | None = INITIALISING
         self.state = DriveState.NOT_READY_TO_SWITCH_ON
         self.mode = POWER_ON_MODE
         self.target_velocity = 0  # 60FFh, velocity units
@@ -118,18 +115,7 @@ class SimConveyorNode:
         self.error_code = 0  # 603Fh
         self._fault_resettable = True
         self._applied_mm_s: float | None = None  # what the SimConveyorDrive was last told (None: nothing yet)
-        self._boot_at_s: float | None = None
         self._next_tpdo_s = math.inf
-        self._next_hb_s = math.inf
-        self._silent_until_s = -math.inf  # loop time
-        self._silence_keeps_heartbeat = False
-        self.stats: dict[str, int] = dict.fromkeys(
-            ("rpdo_received", "rpdo_not_operational", "velocity_refused", "velocity_limited", "tpdo_sent",
-             "heartbeats_sent", "sdo_answered", "sdo_aborted", "nmt_received", "resets", "rx_malformed",
-             "rx_dropped", "silenced_frames", "ignored_while_silent", "garbage_sent", "faults",
-             "fault_resets", "fault_resets_refused", "emcy_sent", "state_changes"),
-            0,
-        )
 
     # ---------------------------------------------------------------------------------------- lifecycle
 
@@ -141,20 +127,18 @@ class SimConveyorNode:
         kwargs = dict(self._bus_kwargs)
         if self.interface == "virtual":
             kwargs.setdefault("preserve_timestamps", True)  # frames carry the cell time they were sent at
-        own_rx = (cia406.NMT_COB_ID, self._cob_rpdo1, self._cob_sdo_request)
+        own_rx = (cia301.NMT_COB_ID, self._cob_rpdo1, self._cob_sdo_request)
         filters = [{"can_id": cob, "can_mask": 0x7FF, "extended": False} for cob in own_rx]
         self._bus = can.Bus(channel=self.channel, interface=self.interface, can_filters=filters, **kwargs)
         self._notifier = can.Notifier(self._bus, [self._on_message], timeout=NOTIFIER_POLL_S, loop=loop)
-        self._boot()  # at once, so a host started right after finds the node up
+        self._boot(loop.time())  # at once, so a host started right after finds the node up
         self._task = loop.create_task(self._run(), name=f"sim-conveyor-{self.node_id}")
 
     async def stop(self) -> None:
         """Power off: the node leaves the bus; the belt keeps the speed it was last commanded."""
         task, self._task = self._task, None
         if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            await cancel_and_wait([task])
         notifier, self._notifier = self._notifier, None
         if notifier is not None:
             # A bus with a file descriptor (udp_multicast, socketcan) is watched with loop.add_reader, which
@@ -184,46 +168,25 @@ class SimConveyorNode:
         """The cause of a non-resettable fault is gone: the next fault reset is accepted."""
         self._fault_resettable = True
 
-    def silence(self, duration_s: float | None = None, *, heartbeats: bool = False) -> None:
-        """The node hangs for duration_s (None: until resume()): it sends nothing and processes nothing.
-        heartbeats=True: its heartbeat goes on (a CANopen stack alive under a hung application)."""
-        now = asyncio.get_running_loop().time()
-        self._silent_until_s = math.inf if duration_s is None else now + duration_s
-        self._silence_keeps_heartbeat = heartbeats
+    # silence() (SlaveNode's): while silent this node also ignores what it receives (see _run).
 
     def resume(self) -> None:
-        self._silent_until_s = -math.inf
+        super().resume()
         self._wake.set()
 
     def reset(self) -> None:
         """Node reset: silent while booting, then boot-up heartbeat and power-on state (belt to 0)."""
-        self.nmt_state = INITIALISING
-        self.stats["resets"] += 1
+        self._reset_nmt(self._now())
         self._set_state(DriveState.NOT_READY_TO_SWITCH_ON, send=False)
         self.mode = POWER_ON_MODE
         self.target_velocity = 0
         self.controlword = 0
         self.error_code = 0
-        self.heartbeat_ms = self.default_heartbeat_ms
-        self._boot_at_s = asyncio.get_running_loop().time() + BOOT_TIME_S
         self._wake.set()
         log.info("sim_conveyor.reset", node_id=self.node_id)
 
-    def send_frame(self, cob_id: int, data: bytes) -> None:
-        """Put any frame on the bus now (for malformed-frame tests), silent or not."""
-        self._tx(cob_id, data, force=True)
-
-    def send_garbage(self, n_frames: int = 1) -> None:
-        """n frames of random data on random COB-IDs that this node's protocol does not use."""
-        own = {cia406.NMT_COB_ID, self._cob_rpdo1, self._cob_tpdo1, self._cob_sdo_request,
-               self._cob_sdo_response, self._cob_heartbeat, self._cob_emcy}
-        for _ in range(n_frames):
-            cob_id = int(self._rng.integers(1, 0x800))
-            while cob_id in own:
-                cob_id = int(self._rng.integers(1, 0x800))
-            data = self._rng.integers(0, 256, int(self._rng.integers(0, 9))).astype(np.uint8).tobytes()
-            self.send_frame(cob_id, data)
-            self.stats["garbage_sent"] += 1
+    def cob_ids(self) -> set[int]:
+        return super().cob_ids() | {self._cob_rpdo1, self._cob_tpdo1, self._cob_emcy}
 
     # ----------------------------------------------------------------------------------------- main loop
 
@@ -239,27 +202,23 @@ class SimConveyorNode:
         loop = asyncio.get_running_loop()
         while True:
             now = loop.time()
-            if self._boot_at_s is not None and now >= self._boot_at_s:
-                self._boot()
+            self._boot_if_due(now)
             silent = now < self._silent_until_s
             while self._rx:
                 msg = self._rx.popleft()
                 if silent:
                     self.stats["ignored_while_silent"] += 1
                     continue
-                self._handle(msg)
+                self._handle(msg, now)
             await self._apply_velocity()
-            if (self.nmt_state is cia406.NmtState.OPERATIONAL and self.tpdo_period_ms > 0
+            if (self.nmt_state is cia301.NmtState.OPERATIONAL and self.tpdo_period_ms > 0
                     and now >= self._next_tpdo_s):
                 self._send_tpdo1()
                 period_s = self._period_s(self.tpdo_period_ms)
-                self._next_tpdo_s = _next_deadline(self._next_tpdo_s, period_s, now)
-            if self.nmt_state is not INITIALISING and self.heartbeat_ms > 0 and now >= self._next_hb_s:
-                self._tx(self._cob_heartbeat, cia406.encode_heartbeat(self.nmt_state), heartbeat=True)
-                self.stats["heartbeats_sent"] += 1
-                self._next_hb_s = _next_deadline(self._next_hb_s, self._period_s(self.heartbeat_ms), now)
+                self._next_tpdo_s = next_deadline(self._next_tpdo_s, period_s, now)
+            self._heartbeat_if_due(now)
             wake = min(self._next_hb_s if self.heartbeat_ms > 0 else math.inf,
-                       self._next_tpdo_s if self.nmt_state is cia406.NmtState.OPERATIONAL else math.inf,
+                       self._next_tpdo_s if self.nmt_state is cia301.NmtState.OPERATIONAL else math.inf,
                        math.inf if self._boot_at_s is None else self._boot_at_s,
                        self._silent_until_s if silent else math.inf)
             self._wake.clear()
@@ -269,60 +228,34 @@ class SimConveyorNode:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._wake.wait(), timeout)
 
-    @staticmethod
-    def _period_s(ms: int) -> float:
+    def _now(self) -> float:
+        return asyncio.get_running_loop().time()
+
+    def _period_s(self, ms: int) -> float:
         return clock.watchdog_s(ms / 1000.0)
 
-    def _boot(self) -> None:
-        self._boot_at_s = None
-        self.nmt_state = cia406.NmtState.BOOT_UP
-        self._tx(self._cob_heartbeat, cia406.encode_heartbeat(cia406.NmtState.BOOT_UP), heartbeat=True)
-        self.nmt_state = cia406.NmtState.PRE_OPERATIONAL
+    def _boot(self, now: float) -> None:
+        super()._boot(now)
         self._set_state(DriveState.SWITCH_ON_DISABLED, send=False)  # transition 1: initialised
-        now = asyncio.get_running_loop().time()
-        self._next_hb_s = now + self._period_s(self.heartbeat_ms)
         self._next_tpdo_s = math.inf
 
     # ------------------------------------------------------------------------------------- receiving
 
-    def _handle(self, msg: can.Message) -> None:
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            return
-        try:
-            if msg.arbitration_id == cia406.NMT_COB_ID:
-                self._on_nmt(msg.data)
-            elif msg.arbitration_id == self._cob_rpdo1:
-                self._on_rpdo1(msg.data)
-            elif msg.arbitration_id == self._cob_sdo_request:
-                self._on_sdo(msg.data)
-        except FrameError as exc:
-            self.stats["rx_malformed"] += 1
-            log.warning("sim_conveyor.malformed_rx", node_id=self.node_id, error=str(exc))
+    def _on_pdo(self, cob_id: int, data: bytes, now: float) -> None:
+        if cob_id == self._cob_rpdo1:
+            self._on_rpdo1(data)
 
-    def _on_nmt(self, data: bytes) -> None:
-        command, target = cia406.decode_nmt(data)
-        if target not in (0, self.node_id) or self.nmt_state is INITIALISING:
-            return
-        self.stats["nmt_received"] += 1
-        if command is cia406.NmtCommand.START:
-            if self.nmt_state is not cia406.NmtState.OPERATIONAL:
-                self._next_tpdo_s = asyncio.get_running_loop().time()
-            self.nmt_state = cia406.NmtState.OPERATIONAL
-        elif command is cia406.NmtCommand.STOP:
-            self.nmt_state = cia406.NmtState.STOPPED
-        elif command is cia406.NmtCommand.ENTER_PRE_OPERATIONAL:
-            self.nmt_state = cia406.NmtState.PRE_OPERATIONAL
-        else:
-            self.reset()
+    def _on_nmt_start(self, now: float) -> None:
+        self._next_tpdo_s = now
 
     def _on_rpdo1(self, data: bytes) -> None:
-        if self.nmt_state is not cia406.NmtState.OPERATIONAL:
+        if self.nmt_state is not cia301.NmtState.OPERATIONAL:
             self.stats["rpdo_not_operational"] += 1
             return
         try:
             controlword, target = cia402.decode_rpdo1(data, cob_id=self._cob_rpdo1)
         except FrameError:
-            self._emcy(cia402.EMCY_PDO_LENGTH)
+            self._emcy(cia301.EMCY_PDO_LENGTH)
             raise
         self.stats["rpdo_received"] += 1
         changed = self._apply_controlword(controlword)  # the command first: "enable operation + target"
@@ -341,7 +274,7 @@ class SimConveyorNode:
                     self.stats["fault_resets"] += 1
                     self.error_code = 0
                     self._set_state(DriveState.SWITCH_ON_DISABLED)  # transition 15
-                    self._emcy(cia402.EMCY_ERROR_RESET, error_register=0)
+                    self._emcy(cia301.EMCY_ERROR_RESET, error_register=0)
                 else:
                     self.stats["fault_resets_refused"] += 1
         else:
@@ -355,7 +288,7 @@ class SimConveyorNode:
         self.state = state
         self.stats["state_changes"] += 1
         self._wake.set()  # the task applies the velocity the new state allows
-        if send and self.nmt_state is cia406.NmtState.OPERATIONAL:
+        if send and self.nmt_state is cia301.NmtState.OPERATIONAL:
             self._send_tpdo1()  # event-driven TPDO1 on a statusword change
 
     def _velocity_mm_s(self) -> tuple[float, bool]:
@@ -382,40 +315,7 @@ class SimConveyorNode:
 
     # ------------------------------------------------------------------------------------------- SDO
 
-    def _on_sdo(self, data: bytes) -> None:
-        if self.nmt_state in (INITIALISING, cia406.NmtState.STOPPED):
-            return  # SDO is not served while booting or stopped (CiA 301)
-        try:
-            request = cia406.decode_sdo_request(data)
-        except FrameError:
-            if len(data) == cia406.SDO_DLC:
-                self._abort(int.from_bytes(data[1:3], "little"), data[3], cia406.SDO_ABORT_COMMAND_INVALID)
-            raise
-        index, subindex = request.index, request.subindex
-        if index not in _OBJECTS:
-            return self._abort(index, subindex, cia406.SDO_ABORT_OBJECT_NOT_FOUND)
-        if subindex != 0:
-            return self._abort(index, subindex, cia406.SDO_ABORT_SUBINDEX_NOT_FOUND)
-        size, signed, writable = _OBJECTS[index]
-        if request.kind is cia406.SdoKind.UPLOAD_REQUEST:
-            value = self._read_object(index)
-            raw = cia402.to_unsigned(value, size) if signed else value
-            self._tx(self._cob_sdo_response, cia406.encode_sdo_upload_response(index, 0, raw, size))
-            self.stats["sdo_answered"] += 1
-        elif request.kind is cia406.SdoKind.DOWNLOAD_REQUEST:
-            if not writable:
-                return self._abort(index, subindex, cia406.SDO_ABORT_READ_ONLY)
-            if len(request.data) != size:
-                return self._abort(index, subindex, cia406.SDO_ABORT_LENGTH_MISMATCH)
-            value = cia402.to_signed(request.value, size) if signed else request.value
-            self._write_object(index, value)
-            self._tx(self._cob_sdo_response, cia406.encode_sdo_download_response(index, 0))
-            self.stats["sdo_answered"] += 1
-        return None
-
-    def _read_object(self, index: int) -> int:
-        if index == cia406.OD_PRODUCER_HEARTBEAT_TIME:
-            return self.heartbeat_ms
+    def _read_object(self, index: int, now: float) -> int:
         if index == cia402.OD_ERROR_CODE:
             return self.error_code
         if index == cia402.OD_CONTROLWORD:
@@ -430,21 +330,14 @@ class SimConveyorNode:
             return min(round(self.drive.belt.accel_mm_s2 * cia402.VELOCITY_UNITS_PER_MM_S), 0xFFFF_FFFF)
         return self.target_velocity  # 60FFh
 
-    def _write_object(self, index: int, value: int) -> None:
-        if index == cia406.OD_PRODUCER_HEARTBEAT_TIME:
-            self.heartbeat_ms = value
-            self._next_hb_s = asyncio.get_running_loop().time()
-        elif index == cia402.OD_CONTROLWORD:
+    def _write_object(self, index: int, value: int, now: float) -> None:
+        if index == cia402.OD_CONTROLWORD:
             self._apply_controlword(value)
         elif index == cia402.OD_MODES_OF_OPERATION:
             self.mode = value
         else:  # 60FFh
             self._new_target(value)
         self._wake.set()
-
-    def _abort(self, index: int, subindex: int, code: int) -> None:
-        self._tx(self._cob_sdo_response, cia406.encode_sdo_abort(index, subindex, code))
-        self.stats["sdo_aborted"] += 1
 
     # ------------------------------------------------------------------------------------------ sending
 
@@ -467,29 +360,17 @@ class SimConveyorNode:
         return max(cia402.INT32_MIN, min(cia402.INT32_MAX, v))
 
     def _send_tpdo1(self) -> None:
-        if self._tx(self._cob_tpdo1, cia402.encode_tpdo1(self.statusword(), self.velocity_actual())):
+        if self._tx(self._cob_tpdo1, cia402.encode_tpdo1(self.statusword(), self.velocity_actual()),
+                    self._now()):
             self.stats["tpdo_sent"] += 1
 
     def _emcy(self, error_code: int, *, error_register: int = 0x01) -> None:
-        if self.nmt_state in (INITIALISING, cia406.NmtState.STOPPED):
+        if self.nmt_state in (INITIALISING, cia301.NmtState.STOPPED):
             return
-        if self._tx(self._cob_emcy, cia402.encode_emcy(error_code, error_register)):
+        if self._tx(self._cob_emcy, cia301.encode_emcy(error_code, error_register), self._now()):
             self.stats["emcy_sent"] += 1
 
-    def _tx(self, cob_id: int, data: bytes, *, heartbeat: bool = False, force: bool = False) -> bool:
-        bus = self._bus
-        if bus is None:
-            return False
-        loop_now = asyncio.get_running_loop().time()
-        silent = loop_now < self._silent_until_s and not (heartbeat and self._silence_keeps_heartbeat)
-        if silent and not force:
-            self.stats["silenced_frames"] += 1
-            return False
-        bus.send(can.Message(timestamp=clock.now_s(), arbitration_id=cob_id, data=data, is_extended_id=False))
-        return True
+    def _frame(self, cob_id: int, data: bytes, now: float) -> can.Message:
+        """now is loop time (the node schedules by it); the frame carries the cell time it is sent at."""
+        return can.Message(timestamp=clock.now_s(), arbitration_id=cob_id, data=data, is_extended_id=False)
 
-
-def _next_deadline(deadline_s: float, period_s: float, now_s: float) -> float:
-    """Next deadline on the absolute schedule; if we are late by a period or more, re-align to now."""
-    nxt = deadline_s + period_s
-    return nxt if nxt > now_s else now_s + period_s

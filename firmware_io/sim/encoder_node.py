@@ -3,7 +3,8 @@
 
 It runs as an asyncio task in real time (clock.now_s()): NMT slave (operational only after NMT start; boot-up
 heartbeat at power-on and after a reset), expedited SDO server for 1017h, 6002h, 6004h and 6200h, TPDO1 with
-the position value every cyclic-timer period while operational, and a periodic heartbeat. A TPDO1 carries
+the position value every cyclic-timer period while operational, and a periodic heartbeat. The CiA 301 part
+(NMT, SDO server, heartbeat, silence and garbage) is firmware_io.canopen.slave.SlaveNode's. A TPDO1 carries
 the belt position at the instant it is sent, and is stamped with that instant (the bus keeps the sender's
 timestamps), so tests can compare against the belt's truth exactly.
 
@@ -33,17 +34,21 @@ position at the instant it is actually handed to the bus, like a real encoder th
 from __future__ import annotations
 
 import asyncio
-import contextlib
-from typing import Protocol
+from collections.abc import Mapping
+from typing import ClassVar, Protocol
 
 import can
 import numpy as np
 import structlog
 
 from firmware_io import clock
+from firmware_io.canopen import cia301
+from firmware_io.canopen.slave import BOOT_TIME_S, INITIALISING, OdEntry, SlaveNode
 from firmware_io.encoder import cia406
-from firmware_io.errors import FrameError
 from firmware_io.sim.belt import Belt
+from firmware_io.tasks import cancel_and_wait
+
+__all__ = ["BOOT_TIME_S", "INITIALISING", "BeltLike", "SimEncoderNode"]
 
 log = structlog.get_logger(__name__)
 
@@ -51,8 +56,6 @@ RX_POLL_S = 0.002  # how often the node looks at its receive queue when it has n
 BURST_WALL_S = 0.002  # wall seconds: the task wakes at most this often (frames due meanwhile go together)
 MAX_CATCH_UP_S = 1.0  # wall s: a task later than this re-aligns its TPDO1 schedule instead of sending
 #                       what it missed (a suspended process; shorter host stalls lose no frame)
-BOOT_TIME_S = 0.01  # from a reset to the boot-up message
-INITIALISING = None  # node state while booting: it sends nothing
 
 
 class BeltLike(Protocol):
@@ -75,7 +78,14 @@ class _Frame(can.Message):
                            error_state_indicator=self.error_state_indicator)
 
 
-class SimEncoderNode:
+class SimEncoderNode(SlaveNode):
+    LOG_NAME = "sim_encoder"
+    OBJECTS: ClassVar[Mapping[int, OdEntry]] = {  # besides 1017h
+        cia406.OD_TOTAL_MEASURING_RANGE: OdEntry(4),
+        cia406.OD_POSITION_VALUE: OdEntry(4),
+        cia406.OD_CYCLIC_TIMER: OdEntry(2, writable=True),
+    }
+
     def __init__(
         self,
         belt: BeltLike,
@@ -91,7 +101,8 @@ class SimEncoderNode:
         loss_probability: float = 0.0,
         reset_keeps_position: bool = False,
     ) -> None:
-        self.node_id = cia406.check_node_id(node_id)
+        super().__init__(node_id, heartbeat_ms=heartbeat_ms, seed=seed,
+                         stats=("tpdo_sent", "tpdo_lost", "tpdo_wrong_dlc", "tpdo_realigned"))
         if not 2 <= measuring_range <= 1 << 32:
             raise ValueError(f"measuring_range must be 2..2**32, got {measuring_range}")
         if not 0 <= cycle_ms <= 0xFFFF or not 0 <= heartbeat_ms <= 0xFFFF:
@@ -104,29 +115,21 @@ class SimEncoderNode:
         self.stamps_kept = interface == "virtual"  # only python-can's in-process bus keeps sender stamps
         self.ticks_per_mm = float(ticks_per_mm)
         self.measuring_range = measuring_range
-        self.default_cycle_ms = cycle_ms  # power-on values, restored by a reset
-        self.default_heartbeat_ms = heartbeat_ms
+        self.default_cycle_ms = cycle_ms  # power-on value, restored by a reset
         self.loss_probability = loss_probability
         self.reset_keeps_position = reset_keeps_position
         self.cycle_ms = cycle_ms
-        self.heartbeat_ms = heartbeat_ms
-        self._rng = np.random.default_rng(seed)
-        self._bus: can.BusABC | None = None
+        self._cob_tpdo1 = cia301.tpdo1_cob_id(node_id)
         self._task: asyncio.Task[None] | None = None
-        self.state: cia406.NmtState | None = INITIALISING
         self._offset_ticks = 0
-        self._boot_at_s: float | None = None
         self._next_pdo_s = 0.0
-        self._next_hb_s = 0.0
         self._lose_next = 0
         self._wrong_dlc_next: list[int] = []
-        self._silent_until_s = 0.0
-        self._silence_keeps_heartbeat = False
-        self.stats: dict[str, int] = dict.fromkeys(
-            ("tpdo_sent", "tpdo_lost", "tpdo_wrong_dlc", "heartbeats_sent", "sdo_answered", "sdo_aborted",
-             "nmt_received", "resets", "rx_malformed", "garbage_sent", "silenced_frames", "tpdo_realigned"),
-            0,
-        )
+
+    @property
+    def state(self) -> cia301.NmtState | None:
+        """The NMT state (INITIALISING, None, while booting)."""
+        return self.nmt_state
 
     # ------------------------------------------------------------------------------------- truth helpers
 
@@ -151,13 +154,11 @@ class SimEncoderNode:
     async def stop(self) -> None:
         task, self._task = self._task, None
         if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            await cancel_and_wait([task])
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
-        self.state = INITIALISING
+        self.nmt_state = INITIALISING
 
     # ---------------------------------------------------------------------------------- fault injection
 
@@ -165,32 +166,14 @@ class SimEncoderNode:
         """Drop the next n TPDO1 frames (a burst)."""
         self._lose_next += n_frames
 
-    def silence(self, duration_s: float, *, heartbeats: bool = False) -> None:
-        """Transmit nothing for duration_s from now (heartbeats=True: only the TPDO1 stops)."""
-        self._silent_until_s = clock.now_s() + duration_s
-        self._silence_keeps_heartbeat = heartbeats
-
     def send_wrong_dlc(self, n_frames: int = 1, dlc: int = 3) -> None:
         """Send the next n TPDO1 frames with `dlc` bytes instead of 4."""
         if not 0 <= dlc <= 8 or dlc == cia406.POSITION_DLC:
             raise ValueError(f"wrong DLC must be 0..8 and not {cia406.POSITION_DLC}, got {dlc}")
         self._wrong_dlc_next.extend([dlc] * n_frames)
 
-    def send_garbage(self, n_frames: int = 1) -> None:
-        """Send n frames with random data on random COB-IDs that no part of this node's protocol uses."""
-        own = {cia406.NMT_COB_ID, cia406.tpdo1_cob_id(self.node_id), cia406.heartbeat_cob_id(self.node_id),
-               cia406.sdo_request_cob_id(self.node_id), cia406.sdo_response_cob_id(self.node_id)}
-        for _ in range(n_frames):
-            cob_id = int(self._rng.integers(1, 0x800))
-            while cob_id in own:
-                cob_id = int(self._rng.integers(1, 0x800))
-            data = self._rng.integers(0, 256, int(self._rng.integers(0, 9))).astype(np.uint8).tobytes()
-            self.send_frame(cob_id, data)
-            self.stats["garbage_sent"] += 1
-
-    def send_frame(self, cob_id: int, data: bytes) -> None:
-        """Put any frame on the bus now (for malformed-frame tests)."""
-        self._tx(cob_id, data, clock.now_s(), force=True)
+    def cob_ids(self) -> set[int]:
+        return super().cob_ids() | {self._cob_tpdo1}
 
     def reset(self, *, keep_position: bool | None = None) -> None:
         """Node reset: silent while booting, then boot-up heartbeat and pre-operational with power-on
@@ -200,11 +183,8 @@ class SimEncoderNode:
         keep = self.reset_keeps_position if keep_position is None else keep_position
         if not keep:
             self._offset_ticks = self.true_count_at(now)
-        self.state = INITIALISING
+        self._reset_nmt(now)
         self.cycle_ms = self.default_cycle_ms
-        self.heartbeat_ms = self.default_heartbeat_ms
-        self._boot_at_s = now + BOOT_TIME_S
-        self.stats["resets"] += 1
         log.info("sim_encoder.reset", node_id=self.node_id, keep_position=keep)
 
     # ----------------------------------------------------------------------------------------- main loop
@@ -213,19 +193,14 @@ class SimEncoderNode:
         while True:
             now = clock.now_s()
             self._drain_rx(now)
-            if self._boot_at_s is not None and now >= self._boot_at_s:
-                self._boot(now)
+            self._boot_if_due(now)
             wake = now + RX_POLL_S
-            if self.state is cia406.NmtState.OPERATIONAL and self.cycle_ms > 0:
+            if self.nmt_state is cia301.NmtState.OPERATIONAL and self.cycle_ms > 0:
                 if now >= self._next_pdo_s:
                     self._send_due_tpdos(now)
                 wake = min(wake, self._next_pdo_s)
-            if self.state is not INITIALISING and self.heartbeat_ms > 0:
-                if now >= self._next_hb_s:
-                    self._tx(cia406.heartbeat_cob_id(self.node_id), cia406.encode_heartbeat(self.state), now,
-                             heartbeat=True)
-                    self.stats["heartbeats_sent"] += 1
-                    self._next_hb_s = _next_deadline(self._next_hb_s, self.heartbeat_ms / 1000.0, now)
+            if self.nmt_state is not INITIALISING and self.heartbeat_ms > 0:
+                self._heartbeat_if_due(now)
                 wake = min(wake, self._next_hb_s)
             if self._boot_at_s is not None:
                 wake = min(wake, self._boot_at_s)
@@ -254,13 +229,6 @@ class SimEncoderNode:
             self._send_tpdo(t_s, (round(mm * self.ticks_per_mm) - self._offset_ticks) % self.measuring_range)
         self._next_pdo_s = float(due_s[-1]) + period_s
 
-    def _boot(self, now: float) -> None:
-        self._boot_at_s = None
-        self._tx(cia406.heartbeat_cob_id(self.node_id), cia406.encode_heartbeat(cia406.NmtState.BOOT_UP), now,
-                 heartbeat=True)
-        self.state = cia406.NmtState.PRE_OPERATIONAL
-        self._next_hb_s = now + self.heartbeat_ms / 1000.0
-
     def _send_tpdo(self, now: float, raw: int) -> None:
         if self._lose_next > 0 or (self.loss_probability > 0 and self._rng.random() < self.loss_probability):
             self._lose_next = max(0, self._lose_next - 1)
@@ -271,106 +239,32 @@ class SimEncoderNode:
             dlc = self._wrong_dlc_next.pop(0)
             data = data[:dlc] if dlc < len(data) else data.ljust(dlc, b"\x00")
             self.stats["tpdo_wrong_dlc"] += 1
-        if self._tx(cia406.tpdo1_cob_id(self.node_id), data, now):
+        if self._tx(self._cob_tpdo1, data, now):
             self.stats["tpdo_sent"] += 1
 
-    def _tx(self, cob_id: int, data: bytes, t_s: float, *, heartbeat: bool = False,
-            force: bool = False) -> bool:
-        bus = self._bus
-        if bus is None:
-            return False
-        silent = t_s < self._silent_until_s and not (heartbeat and self._silence_keeps_heartbeat)
-        if silent and not force:
-            self.stats["silenced_frames"] += 1
-            return False
-        bus.send(_Frame(timestamp=t_s, arbitration_id=cob_id, data=data, is_extended_id=False))
-        return True
+    def _frame(self, cob_id: int, data: bytes, now: float) -> can.Message:
+        return _Frame(timestamp=now, arbitration_id=cob_id, data=data, is_extended_id=False)
 
-    # -------------------------------------------------------------------------------------- NMT and SDO
+    # ---------------------------------------------------------------------------------- NMT and SDO
+
+    def _now(self) -> float:
+        return clock.now_s()
 
     def _drain_rx(self, now: float) -> None:
         bus = self._bus
         while bus is not None and (msg := bus.recv(0)) is not None:
-            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-                continue
-            try:
-                if msg.arbitration_id == cia406.NMT_COB_ID:
-                    self._on_nmt(msg.data, now)
-                elif msg.arbitration_id == cia406.sdo_request_cob_id(self.node_id):
-                    self._on_sdo(msg.data, now)
-            except FrameError as exc:
-                self.stats["rx_malformed"] += 1
-                log.warning("sim_encoder.malformed_rx", node_id=self.node_id, error=str(exc))
+            self._handle(msg, now)
 
-    def _on_nmt(self, data: bytes, now: float) -> None:
-        command, target = cia406.decode_nmt(data)
-        if target not in (0, self.node_id) or self.state is INITIALISING:
-            return
-        self.stats["nmt_received"] += 1
-        if command is cia406.NmtCommand.START:
-            if self.state is not cia406.NmtState.OPERATIONAL:
-                self._next_pdo_s = now
-            self.state = cia406.NmtState.OPERATIONAL
-        elif command is cia406.NmtCommand.STOP:
-            self.state = cia406.NmtState.STOPPED
-        elif command is cia406.NmtCommand.ENTER_PRE_OPERATIONAL:
-            self.state = cia406.NmtState.PRE_OPERATIONAL
-        else:
-            self.reset()
+    def _on_nmt_start(self, now: float) -> None:
+        self._next_pdo_s = now
 
-    def _on_sdo(self, data: bytes, now: float) -> None:
-        if self.state in (INITIALISING, cia406.NmtState.STOPPED):
-            return  # SDO is not served while booting or stopped (CiA 301)
-        cob = cia406.sdo_response_cob_id(self.node_id)
-        try:
-            request = cia406.decode_sdo_request(data)
-        except FrameError:
-            if len(data) == cia406.SDO_DLC:
-                index, subindex = int.from_bytes(data[1:3], "little"), data[3]
-                self._abort(cob, index, subindex, cia406.SDO_ABORT_COMMAND_INVALID, now)
-            raise
-        index, subindex = request.index, request.subindex
-        objects = {
-            cia406.OD_PRODUCER_HEARTBEAT_TIME: (2, True),
-            cia406.OD_TOTAL_MEASURING_RANGE: (4, False),
-            cia406.OD_POSITION_VALUE: (4, False),
-            cia406.OD_CYCLIC_TIMER: (2, True),
-        }
-        if index not in objects:
-            return self._abort(cob, index, subindex, cia406.SDO_ABORT_OBJECT_NOT_FOUND, now)
-        if subindex != 0:
-            return self._abort(cob, index, subindex, cia406.SDO_ABORT_SUBINDEX_NOT_FOUND, now)
-        size, writable = objects[index]
-        if request.kind is cia406.SdoKind.UPLOAD_REQUEST:
-            value = {
-                cia406.OD_PRODUCER_HEARTBEAT_TIME: self.heartbeat_ms,
-                cia406.OD_TOTAL_MEASURING_RANGE: self.measuring_range % (1 << 32),
-                cia406.OD_POSITION_VALUE: self.raw_count_at(now),
-                cia406.OD_CYCLIC_TIMER: self.cycle_ms,
-            }[index]
-            self._tx(cob, cia406.encode_sdo_upload_response(index, 0, value, size), now)
-            self.stats["sdo_answered"] += 1
-        elif request.kind is cia406.SdoKind.DOWNLOAD_REQUEST:
-            if not writable:
-                return self._abort(cob, index, subindex, cia406.SDO_ABORT_READ_ONLY, now)
-            if len(request.data) != size:
-                return self._abort(cob, index, subindex, cia406.SDO_ABORT_LENGTH_MISMATCH, now)
-            if index == cia406.OD_CYCLIC_TIMER:
-                self.cycle_ms = request.value
-                self._next_pdo_s = now
-            else:
-                self.heartbeat_ms = request.value
-                self._next_hb_s = now
-            self._tx(cob, cia406.encode_sdo_download_response(index, 0), now)
-            self.stats["sdo_answered"] += 1
-        return None
+    def _read_object(self, index: int, now: float) -> int:
+        if index == cia406.OD_TOTAL_MEASURING_RANGE:
+            return self.measuring_range % (1 << 32)
+        if index == cia406.OD_POSITION_VALUE:
+            return self.raw_count_at(now)
+        return self.cycle_ms  # 6200h
 
-    def _abort(self, cob: int, index: int, subindex: int, code: int, now: float) -> None:
-        self._tx(cob, cia406.encode_sdo_abort(index, subindex, code), now)
-        self.stats["sdo_aborted"] += 1
-
-
-def _next_deadline(deadline_s: float, period_s: float, now_s: float) -> float:
-    """Next deadline on the absolute schedule; if we are late by a period or more, re-align to now."""
-    nxt = deadline_s + period_s
-    return nxt if nxt > now_s else now_s + period_s
+    def _write_object(self, index: int, value: int, now: float) -> None:
+        self.cycle_ms = value  # 6200h, the only writable object besides 1017h
+        self._next_pdo_s = now

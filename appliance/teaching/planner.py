@@ -3,8 +3,12 @@
 
 The taught substrate is morphed onto the new one (morph.morph_substrate: rotation, shift, two scales), every
 taught hole is warped through that transform, and the learned component is matched to each morphed hole,
-starting from the taught placement's angle carried through the transform. A Planner keeps the per-template
-work (the taught substrate's crop, fill and pyramids) for a caller that plans many scans with one template.
+starting from the taught placement's angle carried through the transform. A placement whose footprint would
+then hang over the new substrate's edge, or come nearer than a margin, is pulled inward by the smallest shift
+(edge_margin.py; a step beyond the paper): each Placement records what that did (edge_status, the shift, the
+clearance before and after), and the Plan counts it. A Planner keeps the per-template work (the taught
+substrate's crop, fill and pyramids, the component's outline, each stage's taught clearance) for a caller that
+plans many scans with one template.
 
 Frames: the new scan is repaired into the system frame, which keeps the scan's origin convention (pixel
 (i, j) at i * pitch, j * pitch), so the placement mm are in the new scan file's own scan frame, whatever its
@@ -19,17 +23,35 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import structlog
 
 from appliance.errors import MatchError
 from appliance.matching.api import METHODS, match, normalise_theta_deg
 from appliance.matching.api import warm_up as matching_warm_up
 from appliance.scanfile import Scan
 from appliance.teaching import morph_kernels
+from appliance.teaching.edge_margin import (
+    STATUS_EXEMPT,
+    STATUS_OFF,
+    STATUS_SHIFTED,
+    STATUS_UNRESOLVED,
+    STATUSES,
+    EdgeFit,
+    EdgeMargin,
+    clearance_mm,
+    component_outline_mm,
+    fit_to_edge,
+)
+from appliance.teaching.edge_margin import warm_up as edge_warm_up
 from appliance.teaching.geometry import warp_mask
 from appliance.teaching.morph import Morph, morph_substrate, prepare_taught
 from appliance.teaching.registration import substrate_footprint
 from appliance.teaching.teach import to_system
 from appliance.teaching.template import Template
+
+log = structlog.get_logger(__name__)
+
+DEFAULT_EDGE_MARGIN = EdgeMargin()
 
 
 @dataclass(frozen=True)
@@ -46,10 +68,20 @@ class Placement:
     mapped_y_mm: float
     mapped_theta_deg: float
     method: str
+    # The edge margin (edge_margin.py): x_mm, y_mm include the shift; the matched point is x_mm - dx.
+    edge_status: str = STATUS_OFF
+    edge_dx_mm: float = 0.0
+    edge_dy_mm: float = 0.0
+    edge_clearance_mm: float = math.nan        # of the footprint as matched (negative: over the edge)
+    edge_clearance_after_mm: float = math.nan  # as placed
 
     @property
     def offset_from_mapped_mm(self) -> float:
         return math.hypot(self.x_mm - self.mapped_x_mm, self.y_mm - self.mapped_y_mm)
+
+    @property
+    def edge_shift_mm(self) -> float:
+        return math.hypot(self.edge_dx_mm, self.edge_dy_mm)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -59,7 +91,15 @@ class Placement:
             "symmetry": self.symmetry, "mapped_x_mm": round(self.mapped_x_mm, 4),
             "mapped_y_mm": round(self.mapped_y_mm, 4), "mapped_theta_deg": round(self.mapped_theta_deg, 4),
             "offset_from_mapped_mm": round(self.offset_from_mapped_mm, 4), "method": self.method,
+            "edge": {"status": self.edge_status, "dx_mm": round(self.edge_dx_mm, 4),
+                     "dy_mm": round(self.edge_dy_mm, 4), "shift_mm": round(self.edge_shift_mm, 4),
+                     "clearance_mm": _finite_or_none(self.edge_clearance_mm),
+                     "clearance_after_mm": _finite_or_none(self.edge_clearance_after_mm)},
         }
+
+
+def _finite_or_none(v: float) -> float | None:
+    return round(v, 4) if math.isfinite(v) else None
 
 
 @dataclass(frozen=True)
@@ -67,15 +107,26 @@ class Plan:
     product: str
     placements: tuple[Placement, ...]
     morph: Morph
+    edge_margin: EdgeMargin | None = None
+
+    def edge_counts(self) -> dict[str, int]:
+        """Placements by edge status (every status, zeros included), for counting what the margin did."""
+        counts = dict.fromkeys(STATUSES, 0)
+        for p in self.placements:
+            counts[p.edge_status] += 1
+        return counts
 
     def to_json(self) -> dict[str, Any]:
         m = self.morph
+        edge: dict[str, Any] = {"policy": None if self.edge_margin is None else self.edge_margin.to_json()}
+        edge.update(self.edge_counts())
         return {
             "product": self.product,
             "placements": [p.to_json() for p in self.placements],
             "substrate": {"theta_deg": round(m.theta_deg, 4), "scale_x": round(m.scale_x, 5),
                           "scale_y": round(m.scale_y, 5), "scale_axis_deg": round(m.scale_axis_deg, 3),
                           "iou": round(m.iou, 5)},
+            "edge_margin": edge,
         }
 
 
@@ -83,18 +134,66 @@ class Planner:
     """plan() for one template, keeping what does not depend on the new scan (the taught substrate's crop,
     fill and pyramids, the component model), so that an assembling daemon pays for it once, not per item.
 
-    Not thread-safe to construct concurrently with use; once built, ``plan`` only reads it.
+    ``edge_margin``: the policy of edge_margin.py (default DEFAULT_EDGE_MARGIN), None for the paper's
+    behaviour (placements as matched). Not thread-safe to construct concurrently with use; once built,
+    ``plan`` only reads it.
     """
 
     def __init__(self, template: Template, *, method: str | None = None, symmetry: int | None = None,
-                 morph_scale: bool = True):
+                 morph_scale: bool = True, edge_margin: EdgeMargin | None = DEFAULT_EDGE_MARGIN):
         self.method = method or template.method
         if self.method not in METHODS:
             raise MatchError(f"unknown match method {self.method!r}; expected one of {', '.join(METHODS)}")
+        if edge_margin is not None and not isinstance(edge_margin, EdgeMargin):
+            raise MatchError(f"edge_margin must be an EdgeMargin or None, got {type(edge_margin).__name__}")
         self.template = template
         self.morph_scale = morph_scale
         self.model = template.component.model(symmetry)
         self.taught = prepare_taught(template.substrate_mm, template.substrate_mask, template.pitch_mm)
+        self.edge_margin = edge_margin
+        self.outline_mm: np.ndarray | None = None
+        self.taught_clearance_mm: tuple[float, ...] = ()
+        self.exempt: frozenset[int] = frozenset()
+        if edge_margin is not None:
+            self._prepare_edge(edge_margin)
+
+    def _prepare_edge(self, policy: EdgeMargin) -> None:
+        """The component's outline, and each stage's clearance as taught (an overhang there is meant)."""
+        template = self.template
+        self.outline_mm = component_outline_mm(self.model)
+        self.taught_clearance_mm = tuple(
+            clearance_mm(self.outline_mm, st.x_mm, st.y_mm, st.theta_deg, template.substrate_mask,
+                         template.pitch_mm, what=f"template {template.product!r} stage {k}")
+            for k, st in enumerate(template.stages, 1))
+        self.exempt = frozenset(k for k, c in enumerate(self.taught_clearance_mm, 1)
+                                if c < -policy.taught_overhang_mm)
+        for k in sorted(self.exempt):
+            log.info("plan.edge_exempt", product=template.product, stage=k,
+                     taught_clearance_mm=round(self.taught_clearance_mm[k - 1], 2),
+                     reason=f"taught more than {policy.taught_overhang_mm:g} mm over the substrate's edge")
+
+    def _edge_fit(self, k: int, x_mm: float, y_mm: float, theta_deg: float, new_fp: np.ndarray,
+                  what: str) -> EdgeFit | None:
+        policy = self.edge_margin
+        if policy is None or self.outline_mm is None:
+            return None
+        pitch = self.template.pitch_mm
+        if k in self.exempt:
+            c = clearance_mm(self.outline_mm, x_mm, y_mm, theta_deg, new_fp, pitch, what=what)
+            return EdgeFit(STATUS_EXEMPT, 0.0, 0.0, c, c)
+        fit = fit_to_edge(self.outline_mm, x_mm, y_mm, theta_deg, new_fp, pitch, policy,
+                          what=f"{what}: stage {k}")
+        if fit.status == STATUS_SHIFTED:
+            log.info("plan.edge_shifted", product=self.template.product, stage=k,
+                     shift_mm=round(fit.shift_mm, 3), dx_mm=round(fit.dx_mm, 3), dy_mm=round(fit.dy_mm, 3),
+                     clearance_mm=round(fit.clearance_mm, 3),
+                     clearance_after_mm=round(fit.clearance_after_mm, 3), margin_mm=policy.margin_mm)
+        elif fit.status == STATUS_UNRESOLVED:
+            log.warning("plan.edge_unresolved", product=self.template.product, stage=k,
+                        clearance_mm=round(fit.clearance_mm, 3), margin_mm=policy.margin_mm,
+                        reason=f"no shift within {policy.max_shift_mm:g} mm keeps the margin: left as "
+                               "matched")
+        return fit
 
     def plan(self, new_scan: Scan, *, what: str = "new scan") -> Plan:
         """Placements for every taught stage on the substrate in ``new_scan`` (see module doc for frames)."""
@@ -117,31 +216,40 @@ class Planner:
                 res = match(model, hole, method=method, theta0_deg=mapped_theta, hole_pitch_mm=pitch)
             except MatchError as exc:
                 raise MatchError(f"{what}: stage {k}: {exc}") from exc
+            x_mm, y_mm, theta_deg = float(res.x_mm), float(res.y_mm), float(res.theta_deg)
+            fit = self._edge_fit(k, x_mm, y_mm, theta_deg, new_fp, what)
+            edge = {} if fit is None else {
+                "edge_status": fit.status, "edge_dx_mm": fit.dx_mm, "edge_dy_mm": fit.dy_mm,
+                "edge_clearance_mm": fit.clearance_mm, "edge_clearance_after_mm": fit.clearance_after_mm}
             placements.append(Placement(
-                stage=k, x_mm=float(res.x_mm), y_mm=float(res.y_mm), theta_deg=float(res.theta_deg),
+                stage=k, x_mm=x_mm + (0.0 if fit is None else fit.dx_mm),
+                y_mm=y_mm + (0.0 if fit is None else fit.dy_mm), theta_deg=theta_deg,
                 scale=float(res.scale), residual_px=int(res.residual_px),
                 residual_frac=float(res.residual_frac), symmetry=int(model.symmetry),
                 mapped_x_mm=float(mapped_xy[0]), mapped_y_mm=float(mapped_xy[1]),
-                mapped_theta_deg=float(mapped_theta), method=method))
-        return Plan(template.product, tuple(placements), morph)
+                mapped_theta_deg=float(mapped_theta), method=method, **edge))
+        return Plan(template.product, tuple(placements), morph, self.edge_margin)
 
 
 def plan(template: Template, new_scan: Scan, *, method: str | None = None, symmetry: int | None = None,
-         morph_scale: bool = True, what: str = "new scan") -> Plan:
+         morph_scale: bool = True, edge_margin: EdgeMargin | None = DEFAULT_EDGE_MARGIN,
+         what: str = "new scan") -> Plan:
     """Placements for every taught stage on the substrate in ``new_scan`` (see module doc for frames).
 
     ``method``: the search (default: the template's); ``symmetry``: override of the learned order;
-    ``morph_scale``: scale the template to the new substrate (False: rotation and shift only).
+    ``morph_scale``: scale the template to the new substrate (False: rotation and shift only);
+    ``edge_margin``: keep placements off the substrate's edge (None: as matched).
     One-off: a caller planning many scans with one template keeps a Planner instead.
     """
-    return Planner(template, method=method, symmetry=symmetry, morph_scale=morph_scale).plan(new_scan,
-                                                                                            what=what)
+    return Planner(template, method=method, symmetry=symmetry, morph_scale=morph_scale,
+                   edge_margin=edge_margin).plan(new_scan, what=what)
 
 
 def warm_up() -> None:
     """Compile or load the morphing and matching kernels (a daemon calls this before READY)."""
     morph_kernels.warm_up()
     matching_warm_up()
+    edge_warm_up()
 
 
 def placements_array(p: Plan) -> np.ndarray:

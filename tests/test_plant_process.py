@@ -24,12 +24,13 @@ PLANNED_S = 90.0
 
 def test_wire_profile_names_only_real_drivers(tmp_path):
     cell, _, _ = daemon_sim.profiles(tmp_path)
-    raw = plant_cmd.wire_profile(cell, channel="ff15::1", robot_port="/dev/pts/9", camera_port=4242,
-                                 state_dir=tmp_path / "state")
+    raw = plant_cmd.wire_profile(cell, channel="ff15::1", udp_port=45000, robot_port="/dev/pts/9",
+                                 camera_port=4242, state_dir=tmp_path / "state")
     path = plant_cmd.write_wire_profile(tmp_path / "wire.toml", raw)
     wire = load_cell_profile(path)
     assert (wire.encoder.backend, wire.panel.backend, wire.conveyor.backend) == ("can", "can", "can")
-    assert (wire.can.interface, wire.can.channel) == ("udp_multicast", "ff15::1")
+    assert (wire.can.interface, wire.can.channel, wire.can.udp_port) == ("udp_multicast", "ff15::1", 45000)
+    assert wire.can.bus_kwargs == {"port": 45000} and cell.can.bus_kwargs == {}
     assert (wire.robot.backend, wire.robot.port) == ("serial", "/dev/pts/9")
     assert (wire.camera.backend, wire.camera.stream_port) == ("stream", 4242)
     assert wire.products_path == cell.products_path.resolve()
@@ -39,8 +40,8 @@ def test_wire_profile_names_only_real_drivers(tmp_path):
 
 def test_a_wire_profile_the_daemon_would_refuse_is_not_left_behind(tmp_path):
     cell, _, _ = daemon_sim.profiles(tmp_path)
-    raw = plant_cmd.wire_profile(cell, channel="ff15::1", robot_port="/dev/pts/9", camera_port=0,
-                                 state_dir=tmp_path)
+    raw = plant_cmd.wire_profile(cell, channel="ff15::1", udp_port=45000, robot_port="/dev/pts/9",
+                                 camera_port=0, state_dir=tmp_path)
     with pytest.raises(ProfileError, match=r"stream_port .* must name the camera's TCP port"):
         plant_cmd.write_wire_profile(tmp_path / "wire.toml", raw)
     assert not (tmp_path / "wire.toml").exists()

@@ -63,6 +63,14 @@ class CanSection:
     interface: str = key(choices=CAN_INTERFACES)
     channel: str = key(pattern=r"\S+")
     bitrate: int = key(500_000, choices=CAN_BITRATES, doc="informative on socketcan (set with ip link)")
+    # Linux hands a socket bound to a UDP port every multicast group joined on that port, so two buses on one
+    # host stay apart only by their ports (python-can's default is 43113).
+    udp_port: int = key(43113, ge=1024, le=65_535, doc="udp_multicast only: the bus's UDP port")
+
+    @property
+    def bus_kwargs(self) -> dict[str, int]:
+        """Extra python-can Bus arguments of this interface."""
+        return {"port": self.udp_port} if self.interface == "udp_multicast" else {}
 
 
 @dataclass(frozen=True, kw_only=True)

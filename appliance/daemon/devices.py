@@ -136,7 +136,8 @@ class DeviceFactory:
                 cycle_ms=e.cycle_ms, stale_periods=e.stale_periods,
                 heartbeat_timeout_s=e.heartbeat_timeout_ms / 1000.0,
                 heartbeat_producer_ms=e.heartbeat_producer_ms or None,
-                measuring_range=e.measuring_range or None, bus_kwargs={"can_filters": [
+                measuring_range=e.measuring_range or None,
+                bus_kwargs={**self.cell.can.bus_kwargs, "can_filters": [
                     {"can_id": cob, "can_mask": 0x7FF}
                     for cob in (cia406.tpdo1_cob_id(e.node_id), cia406.heartbeat_cob_id(e.node_id),
                                 cia406.sdo_response_cob_id(e.node_id))]})
@@ -154,7 +155,8 @@ class DeviceFactory:
         if not self.has_panel:
             raise DeviceSetupError(f"{self.cell.source}: [panel] backend = \"none\": the cell has no panel")
         return PanelDriver.open(self.cell.can.interface, self.can_channel, p.node_id,
-                                debounce_s=p.debounce_ms / 1000.0, long_press_s=p.long_press_s,
+                                bus_kwargs=self.cell.can.bus_kwargs, debounce_s=p.debounce_ms / 1000.0,
+                                long_press_s=p.long_press_s,
                                 heartbeat_timeout_s=p.heartbeat_timeout_ms / 1000.0)
 
     # ---- robot ---------------------------------------------------------------------------------------------
@@ -208,7 +210,8 @@ class DeviceFactory:
             c = self.cell.conveyor
             self._conveyor = CanConveyorDrive(self.can_channel, self.cell.can.interface, c.node_id,
                                               command_timeout_s=c.command_timeout_ms / 1000.0,
-                                              heartbeat_timeout_s=c.heartbeat_timeout_ms / 1000.0)
+                                              heartbeat_timeout_s=c.heartbeat_timeout_ms / 1000.0,
+                                              bus_kwargs=self.cell.can.bus_kwargs)
         return self._conveyor
 
 

@@ -157,12 +157,14 @@ class PanelDriver:
         self._owns_bus = False
 
     @classmethod
-    def open(cls, interface: str, channel: str, node_id: int, **kwargs: object) -> PanelDriver:
+    def open(cls, interface: str, channel: str, node_id: int, *, bus_kwargs: dict[str, object] | None = None,
+             **kwargs: object) -> PanelDriver:
         """A driver on its own bus (closed by stop()), filtered to the panel's frames, so that a busy bus
-        (the encoder's TPDO every few ms) costs this driver's reader thread nothing."""
+        (the encoder's TPDO every few ms) costs this driver's reader thread nothing. bus_kwargs: extra
+        python-can Bus arguments (udp_multicast's port)."""
         ids = (f.tpdo1_cob_id(node_id), f.heartbeat_cob_id(node_id))
         try:
-            bus = can.Bus(interface=interface, channel=channel,
+            bus = can.Bus(interface=interface, channel=channel, **(bus_kwargs or {}),
                           can_filters=[{"can_id": i, "can_mask": 0x7FF} for i in ids])
         except (can.CanError, OSError, ValueError) as exc:
             raise PanelInitError(f"panel node {node_id}: cannot open CAN {interface}:{channel}: "

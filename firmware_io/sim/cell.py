@@ -190,12 +190,14 @@ class SimCell:
                  t0_s: float | None = None,
                  make_substrate: Callable[[np.random.Generator], Item | Substrate] | None = None,
                  make_component: Callable[[np.random.Generator], Item] | None = None,
-                 nest: bool = False, can_interface: str = "virtual", can_channel: str | None = None) -> None:
+                 nest: bool = False, can_interface: str = "virtual", can_channel: str | None = None,
+                 can_bus_kwargs: dict[str, object] | None = None) -> None:
         """make_substrate / make_component replace the product profile's kinds (the trial's test
         conditions); nest: components come from a nest with the calibration jig's repeatability instead of
-        the dispenser plate's [sim] variation (rigid artificial parts). can_interface / can_channel: the bus
-        the simulated nodes join (default: a virtual channel of this process; "udp_multicast" and a group
-        address for a plant in its own process, see firmware_io.sim.tools.plant_cmd)."""
+        the dispenser plate's [sim] variation (rigid artificial parts). can_interface / can_channel /
+        can_bus_kwargs: the bus the simulated nodes join (default: a virtual channel of this process;
+        "udp_multicast", a group address and {"port": ...} for a plant in its own process, see
+        firmware_io.sim.tools.plant_cmd)."""
         s = cell.sim
         self.cell = cell
         self.product = product
@@ -215,9 +217,10 @@ class SimCell:
         self.encoder_node = SimEncoderNode(
             self.belt, self.channel, node_id=e.node_id, ticks_per_mm=e.ticks_per_mm,
             measuring_range=s.encoder_measuring_range, cycle_ms=e.cycle_ms,
-            heartbeat_ms=e.heartbeat_producer_ms or 100, seed=s.seed, interface=can_interface)
+            heartbeat_ms=e.heartbeat_producer_ms or 100, seed=s.seed, interface=can_interface,
+            bus_kwargs=can_bus_kwargs)
         self.panel_node = (SimPanelNode(self.channel, cell.panel.node_id, seed=s.seed,
-                                        interface=can_interface)
+                                        interface=can_interface, bus_kwargs=can_bus_kwargs)
                            if cell.panel.backend == "sim" else None)
         r = cell.robot
         component_kind = product.component.type if product is not None else "cucumber_slice"

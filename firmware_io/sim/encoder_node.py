@@ -98,6 +98,7 @@ class SimEncoderNode(SlaveNode):
         heartbeat_ms: int = 100,
         seed: int = 0,
         interface: str = "virtual",
+        bus_kwargs: dict[str, object] | None = None,
         loss_probability: float = 0.0,
         reset_keeps_position: bool = False,
     ) -> None:
@@ -110,6 +111,7 @@ class SimEncoderNode(SlaveNode):
         if not 0.0 <= loss_probability <= 1.0:
             raise ValueError(f"loss_probability must be 0..1, got {loss_probability}")
         self.belt = belt
+        self.bus_kwargs = dict(bus_kwargs or {})  # extra python-can Bus arguments (udp_multicast's port)
         self.channel = channel
         self.interface = interface
         self.stamps_kept = interface == "virtual"  # only python-can's in-process bus keeps sender stamps
@@ -147,7 +149,8 @@ class SimEncoderNode(SlaveNode):
         """Power on: open the bus and boot (boot-up heartbeat, then pre-operational)."""
         if self._task is not None:
             raise RuntimeError(f"sim encoder node {self.node_id} already started")
-        self._bus = can.Bus(channel=self.channel, interface=self.interface, preserve_timestamps=True)
+        self._bus = can.Bus(channel=self.channel, interface=self.interface, preserve_timestamps=True,
+                            **self.bus_kwargs)
         self._boot(clock.now_s())  # at once, so a host started right after finds the node pre-operational
         self._task = asyncio.get_running_loop().create_task(self._run(), name=f"sim-encoder-{self.node_id}")
 

@@ -54,10 +54,12 @@ class SimPanelNode:
     "udp_multicast" for a plant in its own process). `await start()` boots it."""
 
     def __init__(self, channel: str, node_id: int = 20, *, heartbeat_period_s: float = HEARTBEAT_PERIOD_S,
-                 input_cycle_s: float = INPUT_CYCLE_S, seed: int = 0, interface: str = "virtual") -> None:
+                 input_cycle_s: float = INPUT_CYCLE_S, seed: int = 0, interface: str = "virtual",
+                 bus_kwargs: dict[str, object] | None = None) -> None:
         self.node_id = node_id
         self.channel = channel
         self.interface = interface
+        self.bus_kwargs = dict(bus_kwargs or {})
         self.heartbeat_period_s = heartbeat_period_s
         self.input_cycle_s = input_cycle_s
         self._rng = random.Random(seed)
@@ -79,6 +81,7 @@ class SimPanelNode:
         # Only the frames addressed to the panel: the bus also carries the encoder's 500 TPDOs a second, and
         # the filter drops them in the reader thread instead of waking the event loop for each.
         self._bus = can.Bus(interface=self.interface, channel=self.channel, preserve_timestamps=True,
+                            **self.bus_kwargs,
                             can_filters=[{"can_id": f.NMT_COB_ID, "can_mask": 0x7FF, "extended": False},
                                          {"can_id": f.rpdo1_cob_id(self.node_id), "can_mask": 0x7FF,
                                           "extended": False}])

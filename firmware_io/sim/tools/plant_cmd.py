@@ -30,6 +30,7 @@ import logging
 import os
 import secrets
 import signal
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -63,7 +64,15 @@ def multicast_group() -> str:
     return f"{GROUP_PREFIX}:{word >> 16:04x}:{word & 0xFFFF:04x}"
 
 
-def wire_profile(cell: CellProfile, *, channel: str, robot_port: str, camera_port: int,
+def free_udp_port() -> int:
+    """A UDP port nothing on this host uses now. A group alone does not keep two plants apart: Linux gives
+    a socket bound to a port the datagrams of every group joined on that port (IPV6_MULTICAST_ALL)."""
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+        s.bind(("::", 0))
+        return int(s.getsockname()[1])
+
+
+def wire_profile(cell: CellProfile, *, channel: str, udp_port: int, robot_port: str, camera_port: int,
                  state_dir: Path) -> dict[str, Any]:
     """The cell profile of the running plant as the daemon must see it: the file the plant was started from,
     every simulated backend replaced by the real driver on the plant's wire endpoints."""
@@ -71,7 +80,7 @@ def wire_profile(cell: CellProfile, *, channel: str, robot_port: str, camera_por
     raw.setdefault("cell", {})
     raw["cell"]["products_dir"] = str(cell.products_path.resolve())
     raw["cell"]["state_dir"] = str(state_dir.resolve())
-    raw["can"] = {**raw.get("can", {}), "interface": CAN_INTERFACE, "channel": channel}
+    raw["can"] = {**raw.get("can", {}), "interface": CAN_INTERFACE, "channel": channel, "udp_port": udp_port}
     raw["encoder"] = {**raw.get("encoder", {}), "backend": "can"}
     if cell.panel.backend == "sim":
         raw["panel"] = {**raw.get("panel", {}), "backend": "can"}
@@ -119,21 +128,24 @@ async def serve(cell: CellProfile, product_label: str | None, write_cell: Path, 
     product = products[label]
     calibrated = CalibrationStore(state_dir).exists()
     targets = 0 if calibrated else cell.calibration.targets
-    channel = multicast_group()
+    channel, udp_port = multicast_group(), free_udp_port()
+    bus_kwargs = {"port": udp_port}
     async with SimCell(cell, product, calibration_targets=targets, can_interface=CAN_INTERFACE,
-                       can_channel=channel) as sim:
+                       can_channel=channel, can_bus_kwargs=bus_kwargs) as sim:
         camera = RangerStreamServer(sim.camera, host=LOOPBACK, port=0)
         drive = SimConveyorNode(sim.conveyor, channel, cell.conveyor.node_id, interface=CAN_INTERFACE,
-                                seed=cell.sim.seed)
+                                seed=cell.sim.seed, bus_kwargs=bus_kwargs)
         await camera.start()
         await drive.start()
         line: asyncio.Task[None] | None = None
         try:
-            write_wire_profile(write_cell, wire_profile(cell, channel=channel, robot_port=sim.robot.port_path,
+            write_wire_profile(write_cell, wire_profile(cell, channel=channel, udp_port=udp_port,
+                                                        robot_port=sim.robot.port_path,
                                                         camera_port=camera.port, state_dir=state_dir))
             line = asyncio.get_running_loop().create_task(line_operator(sim, feed_interval_s),
                                                           name="sim-line")
             log.info("plant.ready", cell_profile=str(write_cell), product=label, can_channel=channel,
+                     udp_port=udp_port,
                      robot_port=sim.robot.port_path, camera_port=camera.port, calibrated=calibrated,
                      pid=os.getpid())
             await stop.wait()

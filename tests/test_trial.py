@@ -393,6 +393,8 @@ def test_one_row_prints_one_json_object(short_row):
     assert set(row["loop_lag"]) == {"p50_ms", "p99_ms", "max_ms"}
     assert list(row["phases_s"]) == ["calibrated", "taught", "target_practice", "assembled"]
     assert row["inspection"] is not None and row["inspection"]["n"] == 2
+    # every planned placement of the row has an edge-margin status (B: two stages on one product)
+    assert sum(row["edge_margin"].values()) == row["assemblies"] * row["components_per_assembly"]
     json.dumps(row, allow_nan=False)  # strict JSON
 
 

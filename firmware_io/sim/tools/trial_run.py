@@ -467,6 +467,11 @@ class Trial:
             m = e.mean(axis=0)
             stage_bias.append({"stage": k, "du_mm": round(float(m[0]), 3), "dv_mm": round(float(m[1]), 3),
                                "scatter_mm": round(float(np.sqrt(((e - m) ** 2).sum(axis=1).mean())), 3)})
+        edge: dict[str, int] = {}  # what the planner's edge margin did to this row's placements
+        for a in done:
+            if a.record is not None and a.record.plan is not None:
+                for status, n in a.record.plan.edge_counts().items():
+                    edge[status] = edge.get(status, 0) + n
         inspection = None
         if truth:
             inspection = {**inspection_summary(truth, seen, miss_truth, miss_seen),
@@ -497,5 +502,6 @@ class Trial:
                              if k in sim.encoder_node.stats},
             "inspection": inspection,
             "stage_errors_uv": stage_bias,
+            "edge_margin": edge,
             "paper": PAPER_ROWS.get((self.opts.product, self.opts.test)),
         }

@@ -32,8 +32,21 @@ Target practice (:func:`target_practice`, paper 3.2)
 Refining the grasp with target practice (:func:`refine_grasp`)
     Each shot is one more pick with a known tool pose and a measured result, i.e. one more grasp sample, as
     good as a learning sample: :func:`refine_grasp` folds them into the running mean (a shot whose sample
-    lies FOLD_OUTLIER_MM or more from the grasp is a mismatch and left out). The shots that were folded in
-    no longer test the grasp, so the daemon verifies the refined grasp with a new round of target practice.
+    lies FOLD_OUTLIER_MM or more from the grasp is a mismatch and left out; so is one with another
+    footprint within MIN_CLEARANCE_MM, which is not measured cleanly, and component learning leaves out
+    such samples too). The shots that were folded in no longer test the grasp, so the daemon verifies the
+    refined grasp with a new round of target practice.
+
+A clear belt (:func:`clear_belt`)
+    Every procedure leaves what it placed on the belt (targets, learning samples, practice shots), and the
+    carry-back brings everything near its window back under the scanner. Before placing, each procedure
+    therefore runs the belt forward until whatever lay downstream of the laser is clear of the points it
+    will place at and of its carry-back (``clear_belt_first``, default on; about 1 m of travel). Without
+    it a target-practice shot can land beside or on a component-learning sample (the daemon starts practice
+    a few seconds after learning, so the belt has moved only a few hundred mm, how far depending on the
+    host's load): a shot beside a sample is measured 1-7 mm off and folded into the grasp as a good sample
+    (seen: the grasp moved 1.3 mm, every later placement 1 mm off); one on top of it is matched to the
+    merged footprint (tens of mm off) or not found at all ("nothing found within 40 mm").
 
 ``next_scan`` is an async callable returning the next item Scan from acquisition; ``latest_sample`` returns
 the encoder's newest EncoderSample (e.g. ``lambda: encoder.latest``); counts are only taken from fresh
@@ -108,7 +121,15 @@ LEARN_SPACING_MM = 110.0  # learning samples this far apart along the belt: one 
 #                           components 90 mm long lying along it (a chicken strip is 80 mm)
 MAX_GRASP_SAMPLES = 20
 FOLD_OUTLIER_MM = 8.0  # a practice sample this far from the grasp (> 5 sigma of 1.5 mm) is a mismatch
-CLEAR_GAP_MM = 20.0  # bare belt between one practice round's components and the carry-back of the next
+CLEAR_GAP_MM = 20.0  # bare belt between what lies on the belt and the carry-back of the next procedure
+MIN_CLEARANCE_MM = 5.0  # a placed component with another footprint in its scan closer than this is not
+#                          measured cleanly (shadows, the closing joins them): not taken as a grasp sample. A
+#                          neighbour outside the scan still distorts it (seen: a shot 0.2 mm from a learning
+#                          sample that lay just past the laser, stretched 6 mm along the belt by the occlusion
+#                          repair, measured 1-2 mm off, matcher's residual 0.08): clear_belt prevents that
+MERGED_AREA_RATIO = 1.6  # a footprint this many times the learned component's is two parts merged (closer
+#                          than the closing bridges, ~4 mm): clearance 0. Natural chicken strips differ by up
+#                          to 1.48 times in area, two merged are at least 1.68 times the larger
 
 
 class ProcedureError(ApplianceError):
@@ -171,6 +192,25 @@ async def travel_to(conveyor: ConveyorDrive, latest_sample: LatestSample, target
     finally:
         await conveyor.stop()
     return await wait_standstill(latest_sample)
+
+
+def clear_travel_mm(u_max_mm: float) -> float:
+    """Belt travel after which an item that lay downstream of the laser is clear of components placed up to
+    u_max_mm past the laser: their radius and its, bare belt between, and the carry-back's upstream
+    clearance (the carry-back must leave the old item downstream of the laser, or it is rescanned)."""
+    return max(0.0, u_max_mm) + 2 * TARGET_RADIUS_MM + UPSTREAM_CLEARANCE_MM + CLEAR_GAP_MM
+
+
+async def clear_belt(conveyor: ConveyorDrive, latest_sample: LatestSample, ticks_per_mm: float, *,
+                     u_max_mm: float, what: str, speed_mm_s: float = SCAN_SPEED_MM_S) -> int:
+    """Run the belt forward until whatever is downstream of the laser now (what an earlier procedure left:
+    targets, learning samples, practice shots) is clear of components placed at most u_max_mm past the
+    laser and of their carry-back (see module doc); returns the count at standstill."""
+    start = await _count(latest_sample)
+    target = start + math.ceil(clear_travel_mm(u_max_mm) * ticks_per_mm)
+    log.info("calibration.clearing_belt", what=what, travel_mm=round(clear_travel_mm(u_max_mm), 1))
+    return await travel_to(conveyor, latest_sample, target, speed_mm_s, ticks_per_mm,
+                           f"{what}: clearing the belt")
 
 
 # ---- measuring ------------------------------------------------------------------------------------------
@@ -294,14 +334,18 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, 
                     guess: Frames, rearm_scanner: Callable[[], Awaitable[None]] | None = None,
                     max_residual_mm: float | None = None, model: str | None = None,
                     reverse_speed_mm_s: float = REVERSE_SPEED_MM_S,
-                    scan_speed_mm_s: float = SCAN_SPEED_MM_S) -> Calibration:
+                    scan_speed_mm_s: float = SCAN_SPEED_MM_S, clear_belt_first: bool = True) -> Calibration:
     """Lay targets at targets_robot_xy (robot frame), scan them, fit (see module doc). Raises
     CalibrationError for a degenerate target set or a fit over max_residual_mm, ProcedureError when the
-    cell does not do what it should."""
+    cell does not do what it should. clear_belt_first: run the belt clear of what lies downstream first."""
     targets = np.asarray(targets_robot_xy, dtype=float)
     if targets.ndim != 2 or targets.shape[1] != 2 or len(targets) < 3:
         raise CalibrationError(f"calibration: targets_robot_xy must be at least 3 (x, y) points, got "
                                f"shape {targets.shape}")
+    if clear_belt_first:
+        u_max = float(np.max(guess.robot_to_conveyor(targets[:, 0], targets[:, 1])[0]))
+        await clear_belt(conveyor, latest_sample, ticks_per_mm, u_max_mm=u_max, what="calibration",
+                         speed_mm_s=scan_speed_mm_s)
     await conveyor.stop()
     count0 = await wait_standstill(latest_sample)
     counts: list[int] = []
@@ -340,19 +384,23 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan
                                 symmetry: int | None = None, pitch_mm: float = DEFAULT_SYSTEM_PITCH_MM,
                                 samples: int = 1, spacing_mm: float = LEARN_SPACING_MM,
                                 reverse_speed_mm_s: float = REVERSE_SPEED_MM_S,
-                                scan_speed_mm_s: float = SCAN_SPEED_MM_S,
+                                scan_speed_mm_s: float = SCAN_SPEED_MM_S, clear_belt_first: bool = True,
                                 ) -> tuple[Scan, LearnedComponent, ComponentGrasp]:
     """Component learning with the robot: place `samples` components from the dispenser at known tool poses
     (belt stopped; see module doc), scan them, learn the component from the first and the grasp from all.
-    Returns (component scan, component, grasp)."""
+    Returns (component scan, component, grasp). clear_belt_first: run the belt clear of what lies
+    downstream first."""
     if not 1 <= samples <= MAX_GRASP_SAMPLES:
         raise ProcedureError(f"component learning: samples must be 1..{MAX_GRASP_SAMPLES}, got {samples}")
     if samples > 1 and not spacing_mm >= 2 * TARGET_RADIUS_MM:
         raise ProcedureError(f"component learning: spacing_mm must be at least {2 * TARGET_RADIUS_MM:g} "
                              f"(two component radii), got {spacing_mm}")
+    u0, v0 = frames.robot_to_conveyor(*tool_xy_robot)
+    if clear_belt_first:
+        await clear_belt(conveyor, latest_sample, frames.ticks_per_mm, u_max_mm=float(u0),
+                         what="component learning", speed_mm_s=scan_speed_mm_s)
     await conveyor.stop()
     await wait_standstill(latest_sample)
-    u0, v0 = frames.robot_to_conveyor(*tool_xy_robot)
     releases: list[tuple[ToolPose, float, float]] = []  # tool at release, belt point under the tool
     for k in range(samples):
         x, y = tool_xy_robot if k == 0 else frames.conveyor_to_robot(u0 - k * spacing_mm, v0)
@@ -380,7 +428,12 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan
     model = comp.model() if samples > 1 else None
     for k, (tool, x_belt, y_s) in enumerate(releases[1:], 2):
         what = f"component learning sample {k}"
-        ref_r, turn = _find_placed(scans, model, pitch_mm, frames, x_belt, y_s, tool.count, 0.0, what)
+        ref_r, turn, clearance_mm = _find_placed(scans, model, pitch_mm, frames, x_belt, y_s, tool.count, 0.0,
+                                                 what)
+        if clearance_mm < MIN_CLEARANCE_MM:
+            log.warning("component.sample_crowded", sample=k, clearance_mm=round(clearance_mm, 1),
+                        reason=f"another footprint within {MIN_CLEARANCE_MM:g} mm: left out of the grasp")
+            continue
         taken.append(grasp_sample(frames, tool, ref_r, turn))
     grasp = average_grasp(taken, symmetry=comp.symmetry)
     log.info("component.grasp_learned", ref_tool_mm=[round(v, 3) for v in grasp.ref_tool_mm],
@@ -392,20 +445,26 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan
 
 def _find_placed(scans: Sequence[Scan], model: Any, pitch_mm: float, frames: Frames, x_belt_mm: float,
                  y_s_mm: float, count: int, theta0_deg: float,
-                 what: str) -> tuple[tuple[float, float], float]:
+                 what: str) -> tuple[tuple[float, float], float, float]:
     """A placed component found with the matcher near belt point (x_belt_mm, y_s_mm): its reference point
-    in the robot frame at `count` and its turn (scan frame) relative to the component scan."""
+    in the robot frame at `count`, its turn (scan frame) relative to the component scan and the bare belt
+    between its footprint and the nearest other one in the scan (mm, inf if none)."""
     scan = _nearest_scan(scans, x_belt_mm, what)
     system = repair_scan(scan, system_pitch_mm=pitch_mm).range_mm
     x0 = float(scan.meta["belt_x0_mm"])
-    hole = _footprint_near(system, pitch_mm, x_belt_mm - x0, y_s_mm, what)
+    hole, clearance_mm = _footprint_near(system, pitch_mm, x_belt_mm - x0, y_s_mm, what, _area_mm2(model))
     try:
         found = match(model, hole, theta0_deg=theta0_deg, hole_pitch_mm=pitch_mm)
     except ApplianceError as exc:
         raise ProcedureError(f"{what}: the component was not found: {exc}") from exc
     mx, my = frames.belt_to_robot(x0 + found.x_mm, found.y_mm, count)
     turn = 0.0 if model.symmetry == 0 else _near_turn(found.theta_deg, theta0_deg, model.symmetry)
-    return (float(mx), float(my)), turn
+    return (float(mx), float(my)), turn, clearance_mm
+
+
+def _area_mm2(model: Any) -> float:
+    """A component model's footprint area."""
+    return float(np.count_nonzero(model.mask)) * float(model.pitch_mm) ** 2
 
 
 def _near_turn(theta_deg: float, near_deg: float, symmetry: int) -> float:
@@ -436,6 +495,7 @@ class PracticeShot:
     error_deg: float  # NaN for a circular component
     residual_frac: float  # matcher's mismatch of the found component
     tool: ToolPose | None = None  # the PlaceTrack pose that released it (for refine_grasp)
+    clearance_mm: float = math.inf  # bare belt to the nearest other footprint in its scan
 
 
 @dataclass(frozen=True)
@@ -482,14 +542,20 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
                           shots: Sequence[tuple[float, float, float]],
                           rearm_scanner: Callable[[], Awaitable[None]] | None = None,
                           pitch_mm: float | None = None, reverse_speed_mm_s: float = REVERSE_SPEED_MM_S,
-                          scan_speed_mm_s: float = SCAN_SPEED_MM_S) -> TargetPracticeReport:
+                          scan_speed_mm_s: float = SCAN_SPEED_MM_S,
+                          clear_belt_first: bool = True) -> TargetPracticeReport:
     """Place a component per shot (reference point to robot (x, y) with the belt stopped, turned theta_deg
-    relative to the component scan), scan, find and map back; report the errors (see module doc)."""
+    relative to the component scan), scan, find and map back; report the errors (see module doc).
+    clear_belt_first: run the belt clear of what lies downstream (the learning samples) first."""
     if not shots:
         raise ProcedureError("target practice needs at least one shot")
     frames = calibration.frames
     pitch = pitch_mm or component_model.pitch_mm
     model = component_model.model()
+    if clear_belt_first:
+        u_max = max(float(frames.robot_to_conveyor(x_r, y_r)[0]) for x_r, y_r, _ in shots)
+        await clear_belt(conveyor, latest_sample, frames.ticks_per_mm, u_max_mm=u_max,
+                         what="target practice", speed_mm_s=scan_speed_mm_s)
     await conveyor.stop()
     await wait_standstill(latest_sample)
     placed: list[tuple[float, float, float, int, float, ToolPose]] = []  # x_r, y_r, theta, count, X, tool
@@ -511,7 +577,8 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
         scan = _nearest_scan(scans, x_belt, what)
         system = repair_scan(scan, system_pitch_mm=pitch).range_mm
         x0 = float(scan.meta["belt_x0_mm"])
-        hole = _footprint_near(system, pitch, x_belt - x0, frames.robot_to_belt(x_r, y_r, count)[1], what)
+        hole, clearance_mm = _footprint_near(system, pitch, x_belt - x0,
+                                             frames.robot_to_belt(x_r, y_r, count)[1], what, _area_mm2(model))
         try:
             found = match(model, hole, theta0_deg=theta, hole_pitch_mm=pitch)
         except ApplianceError as exc:
@@ -520,16 +587,25 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
         err_deg = math.nan if model.symmetry == 0 else angle_error_deg(found.theta_deg, theta, model.symmetry)
         results.append(PracticeShot((x_r, y_r), theta, (float(mx), float(my)), wrap_deg(found.theta_deg),
                                     count, math.hypot(mx - x_r, my - y_r), err_deg,
-                                    float(found.residual_frac), tool))
+                                    float(found.residual_frac), tool, clearance_mm))
+        if clearance_mm < MIN_CLEARANCE_MM:
+            log.warning("target_practice.shot_crowded", shot=k, clearance_mm=round(clearance_mm, 1),
+                        reason=f"another footprint within {MIN_CLEARANCE_MM:g} mm: its measurement is not "
+                               "a clean grasp sample")
     report = TargetPracticeReport(tuple(results), int(model.symmetry))
     log.info("target_practice.report", **report.summary())
     return report
 
 
-def _footprint_near(system: np.ndarray, pitch_mm: float, x_mm: float, y_mm: float, what: str) -> np.ndarray:
+def _footprint_near(system: np.ndarray, pitch_mm: float, x_mm: float, y_mm: float, what: str,
+                    model_area_mm2: float | None = None) -> tuple[np.ndarray, float]:
     """The placed component nearest scan point (x_mm, y_mm), as a hole: cut like component learning cuts
     its footprint (above MIN_RISE_MM, closed over CLOSE_RADIUS_MM, holes filled), so model and hole agree;
-    the nearest blob rather than the largest, since neighbouring shots may share a scan."""
+    the nearest blob rather than the largest, since neighbouring shots may share a scan. Also the bare belt
+    (mm) between it and the nearest other footprint of at least MIN_BLOB_AREA_MM2 (inf if none); 0 when
+    another part touches it: the footprint is MERGED_AREA_RATIO times model_area_mm2 or more, or it reaches
+    the scan's edge (an item scan has bare belt around its parts: one cut there is joined to something the
+    scan left out)."""
     above = np.isfinite(system) & (system > MIN_RISE_MM)
     r = max(1, round(CLOSE_RADIUS_MM / pitch_mm))
     above = cv2.morphologyEx(above.astype(np.uint8), cv2.MORPH_CLOSE, disc_kernel(r)).astype(bool)
@@ -544,8 +620,24 @@ def _footprint_near(system: np.ndarray, pitch_mm: float, x_mm: float, y_mm: floa
         if d < best_d:
             best, best_d = k, d
     if best == 0 or best_d > MATCH_RADIUS_MM:
-        raise ProcedureError(f"{what}: nothing found within {MATCH_RADIUS_MM:g} mm of the commanded point")
-    return labels == best
+        nearest = ("no footprint in its scan" if best == 0
+                   else f"the nearest footprint's centre is {best_d:.0f} mm away")
+        raise ProcedureError(f"{what}: nothing found within {MATCH_RADIUS_MM:g} mm of the commanded point "
+                             f"({nearest}; merged with another item on the belt?)")
+    hole = labels == best
+    if model_area_mm2 is not None and stats[best, cv2.CC_STAT_AREA] * pitch_mm**2 >= (
+            MERGED_AREA_RATIO * model_area_mm2):
+        return hole, 0.0
+    if hole[0].any() or hole[-1].any() or hole[:, 0].any() or hole[:, -1].any():
+        return hole, 0.0
+    others = [k for k in range(1, n)
+              if k != best and stats[k, cv2.CC_STAT_AREA] * pitch_mm**2 >= MIN_BLOB_AREA_MM2]
+    if not others:
+        return hole, math.inf
+    # distance of every pixel to the nearest pixel of another footprint, read on the hole
+    free = (~np.isin(labels, others)).astype(np.uint8)
+    dist_px = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return hole, float(dist_px[hole].min()) * pitch_mm
 
 
 # ---- refining the grasp ---------------------------------------------------------------------------------
@@ -559,8 +651,7 @@ async def clear_of_shots(conveyor: ConveyorDrive, latest_sample: LatestSample, f
         return await _count(latest_sample)
     x_old = max(float(frames.robot_to_belt(*s.commanded_xy_robot, s.count)[0]) for s in report.shots)
     u_max = max(float(frames.robot_to_conveyor(*s.commanded_xy_robot)[0]) for s in report.shots)
-    p_mm = x_old + u_max + 2 * TARGET_RADIUS_MM + UPSTREAM_CLEARANCE_MM + CLEAR_GAP_MM
-    target = math.ceil(p_mm * frames.ticks_per_mm)
+    target = math.ceil((x_old + clear_travel_mm(u_max)) * frames.ticks_per_mm)
     now = await _count(latest_sample)
     if now >= target:
         return now
@@ -571,11 +662,12 @@ async def clear_of_shots(conveyor: ConveyorDrive, latest_sample: LatestSample, f
 def practice_samples(frames: Frames, grasp: ComponentGrasp,
                      report: TargetPracticeReport) -> tuple[list[GraspSample], list[int]]:
     """The grasp samples of a target practice's shots (see module doc) and the numbers (1, 2, ...) of the
-    shots left out: no tool pose recorded, or a sample FOLD_OUTLIER_MM or more from the grasp."""
+    shots left out: no tool pose recorded, another footprint within MIN_CLEARANCE_MM (not measured cleanly),
+    or a sample FOLD_OUTLIER_MM or more from the grasp."""
     out: list[GraspSample] = []
     left_out: list[int] = []
     for k, shot in enumerate(report.shots, 1):
-        if shot.tool is None:
+        if shot.tool is None or shot.clearance_mm < MIN_CLEARANCE_MM:
             left_out.append(k)
             continue
         if report.symmetry == 0:

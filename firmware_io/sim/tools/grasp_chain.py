@@ -106,12 +106,17 @@ def _shots(truth: Truth, report: Any, items: list[PlacedItem]) -> list[dict[str,
 
 
 async def study(product: str, test: str, seed: int, *, hold_s: float, clear: bool) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="grasp-chain-") as tmp:
+        return await _study_in(Path(tmp), product, test, seed, hold_s=hold_s, clear=clear)
+
+
+async def _study_in(state: Path, product: str, test: str, seed: int, *, hold_s: float,
+                    clear: bool) -> dict[str, Any]:
     opts = TrialOptions(product, test, 1, seed=seed, time_scale=TIME_SCALE)
     setup = make_setup(product, test, seed)
     cell = trial_cell(opts)
     prod = trial_product(setup)
     y0 = cell.camera.y_col0_mm
-    state = Path(tempfile.mkdtemp(prefix="grasp-chain-"))
     async with SimCell(cell, prod, calibration_targets=cell.calibration.targets,
                        make_substrate=setup.substrate,
                        make_component=setup.component, nest=setup.nest) as sim:

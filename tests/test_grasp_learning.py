@@ -207,7 +207,7 @@ async def test_learning_from_three_picks_and_refining_with_practice_on_the_sim()
         _, comp, grasp = await learn_component_grasp(
             cell.link, cell.conveyor, cell.next_scan, f, tool_xy_robot=LEARN_TOOL_XY,
             tool_theta_deg=LEARN_TOOL_YAW_DEG, latest_sample=cell.latest_sample, rearm_scanner=cell.rearm,
-            samples=n_learn, **FAST)
+            samples=n_learn, clear_belt_first=False, **FAST)  # count_learn: the belt stays where it is
         learned_items = list(cell.sim.placed[-n_learn:])
         cell.clear_belt()
         report = await target_practice(cell.link, cell.conveyor, cell.next_scan, cal, comp, grasp,

@@ -336,10 +336,7 @@ class Service:
                 self.motion.replace_frames()
                 log.info("daemon.grasp_refined", first_practice=report.summary(), **info)
                 self.show(Indication.TARGET_PRACTICE, "target practice: verifying the refined grasp")
-                try:
-                    await procedure.clear_of_shots(conveyor, self.latest_sample, self.frames, report)
-                except ApplianceError as exc:
-                    raise SafeStopRequest(f"target practice: {exc}", kind="target_practice") from exc
+                # target_practice clears the belt of the first round's shots itself
                 report = await self._practice_round(procedure, link, conveyor)
         finally:
             await self.belt_forward()

@@ -225,6 +225,9 @@ def test_wrong_type_in_product(tmp_path: Path) -> None:
     ("max_residual_fraction = 0.25", "max_residual_fraction = 0",
      "[tolerances] max_residual_fraction = 0 must be > 0"),
     ("count = 3", "count = 2", "stages has 3 entries but [component] count = 2"),
+    ("edge_margin_mm = 0.5", "edge_margin_mm = -0.5", "[placement] edge_margin_mm = -0.5 must be >= 0"),
+    ("edge_max_shift_mm = 3.0", "edge_max_shift_mm = 0", "[placement] edge_max_shift_mm = 0 must be > 0"),
+    ("edge_margin = true", 'edge_margin = "yes"', "[placement] edge_margin = \"yes\" must be a boolean"),
 ])
 def test_product_refusals(tmp_path: Path, old: str, new: str, expected: str) -> None:
     message = _refusal(load_product_profile, _edited(tmp_path, PRODUCT_A, old, new))
@@ -344,3 +347,20 @@ def test_a_reject_bin_out_of_reach_is_refused_with_its_keys():
     ok = build_section(RobotSection, {"backend": "sim", "reject_x_mm": -300.0, "reject_y_mm": 400.0})
     assert ok.reject_xy_robot == (-300.0, 400.0)
     assert build_section(RobotSection, {"backend": "sim"}).reject_xy_robot is None
+
+
+def test_the_placement_table_is_the_planners_edge_margin(tmp_path: Path) -> None:
+    from appliance.daemon.pipeline import edge_margin_policy
+    from appliance.teaching.edge_margin import EdgeMargin
+
+    # The shipped numbers are the planner's own defaults; a product may change them or turn the margin off.
+    assert edge_margin_policy(load_product_profile(PRODUCT_A)) == EdgeMargin()
+    wider = _edited(tmp_path, PRODUCT_A, "edge_margin_mm = 0.5", "edge_margin_mm = 1.25")
+    assert edge_margin_policy(load_product_profile(wider)) == EdgeMargin(margin_mm=1.25)
+    off = _edited(tmp_path, PRODUCT_A, "edge_margin = true", "edge_margin = false")
+    assert edge_margin_policy(load_product_profile(off)) is None
+    text = PRODUCT_A.read_text()
+    start = text.index("[placement]")
+    omitted = tmp_path / "omitted.toml"
+    omitted.write_text(text[:start] + text[text.index("[[stages]]", start):])
+    assert edge_margin_policy(load_product_profile(omitted)) == EdgeMargin()

@@ -310,6 +310,18 @@ class TolerancesSection:
 
 
 @dataclass(frozen=True, kw_only=True)
+class PlacementSection:
+    """The planner's edge margin (appliance/teaching/edge_margin.py; its defaults are the same numbers)."""
+
+    edge_margin: bool = key(True, doc="pull a planned part that would come near or over the substrate's edge "
+                                      "inward; false: place exactly as matched (the paper)")
+    edge_margin_mm: float = key(0.5, ge=0, le=20, doc="clearance kept between a planned part and the edge")
+    edge_max_shift_mm: float = key(3.0, gt=0, le=20, doc="never move a part further than this for the margin")
+    edge_taught_overhang_mm: float = key(2.0, ge=0, le=100, doc="a part the example laid this far over the "
+                                                                "edge was put there on purpose: left alone")
+
+
+@dataclass(frozen=True, kw_only=True)
 class StageSection:
     note: str = key("", doc="what the operator adds at this stage, shown while teaching")
 
@@ -321,6 +333,7 @@ class ProductProfile:
     component: ComponentSection = field(default_factory=ComponentSection, metadata=TABLE)
     matching: MatchingSection = field(default_factory=MatchingSection, metadata=TABLE)
     tolerances: TolerancesSection = field(default_factory=TolerancesSection, metadata=TABLE)
+    placement: PlacementSection = field(default_factory=PlacementSection, metadata=TABLE)
     stages: tuple[StageSection, ...] = field(default=(), metadata=TABLE)
     source: str = internal()
 

@@ -11,7 +11,7 @@ import pytest
 from calibration_rig import FAST, TARGETS_ROBOT_XY, Cell
 
 from appliance.calibration import Calibration, CalibrationError, CalibrationStore, fit, umeyama
-from appliance.calibration.procedure import calibrate
+from appliance.calibration.procedure import calibrate, target_tool_yaws
 from appliance.calibration.store import KIND, read_calibration_file
 from appliance.frames import Frames
 from firmware_io.sim.robot import RobotMount
@@ -188,10 +188,17 @@ async def test_calibration_on_the_simulated_cell_recovers_the_mount():
     async with Cell(["target"] * len(TARGETS_ROBOT_XY)) as cell:
         # The nominal mount from the profile is off by a few mm and a degree: the calibration measures it.
         guess = Frames.from_mount(-695.0, 455.0, 179.0, y_col0_mm=cell.rig.y_col0_mm, ticks_per_mm=TPM)
-        cal = await calibrate(cell.link, cell.conveyor, cell.next_scan, targets_robot_xy=TARGETS_ROBOT_XY,
+        yaws = target_tool_yaws(TARGETS_ROBOT_XY)  # what the daemon does: the fit measures the offset
+        poses = [(x, y, yaw) for (x, y), yaw in zip(TARGETS_ROBOT_XY, yaws, strict=True)]
+        cal = await calibrate(cell.link, cell.conveyor, cell.next_scan, targets_robot_xy=poses,
                               latest_sample=cell.latest_sample, ticks_per_mm=TPM, guess=guess,
                               rearm_scanner=cell.rearm, max_residual_mm=1.0, **FAST)
         mount: RobotMount = cell.sim.mount
+        placed_yaws = [float(args[2]) for _, verb, args in cell.sim.executed if verb == "PLACE_TRACK"]
+        assert placed_yaws == pytest.approx(yaws)
+        assert cal.tool_yaw_deg == tuple(yaws) and cal.target_offset_tool_mm is not None
+        # The rig's jig has no bias: what the fit finds is the targets' presentation noise (0.2 mm sigma).
+        assert math.hypot(*cal.target_offset_tool_mm) < 0.6 and cal.dof == 2 * len(poses) - 8
         assert cell.rearms == 1 and len(cell.rig.world.items) == len(TARGETS_ROBOT_XY)
     truth = Frames.from_mount(mount.gx_mm, mount.gy_mm, mount.yaw_deg, y_col0_mm=-125.0, ticks_per_mm=TPM)
     f = cal.frames
@@ -292,3 +299,105 @@ async def test_sim_conveyor_drive_ramps_the_belt_and_refuses_nonsense():
     for bad in (float("nan"), 5000.0):
         with pytest.raises(ConveyorError, match="mm/s"):
             await drive.set_speed(bad)
+
+
+# ---- the target's offset on the tool (targets at tool yaw 0 and 180) -------------------------------------
+
+@pytest.mark.parametrize("model", ["affine", "similarity"])
+def test_fit_recovers_the_targets_offset_on_the_tool_and_the_transform(model):
+    rng = np.random.default_rng(11)
+    stretch = np.diag([1.006, 0.997]) if model == "affine" else np.eye(2)
+    a_true = _rot(180.0) @ np.diag([1.0, -1.0]) @ stretch
+    t_true = np.array([-700.0, 575.0])
+    uv = _targets(8, rng)
+    yaw = np.array(target_tool_yaws(uv @ a_true.T + t_true))
+    assert sorted(yaw) == [0.0] * 4 + [180.0] * 4
+    delta_tool = np.array([0.28, -0.23])  # where the jig puts the target's centre, tool frame
+    centres = uv @ a_true.T + t_true  # where the targets really lay
+    xy = centres - np.array([_rot(y) @ delta_tool for y in yaw]) + rng.normal(0.0, 0.03, uv.shape)
+    cal = fit(uv, xy, ticks_per_mm=TPM, model=model, tool_yaw_deg=yaw)
+    assert cal.target_offset_tool_mm == pytest.approx(tuple(delta_tool), abs=0.05)
+    assert cal.dof == 16 - (6 if model == "affine" else 4) - 2 and cal.rms_mm < 0.06
+    assert cal.offset_gain is not None and cal.offset_gain < 0.5
+    probe = _targets(30, np.random.default_rng(2))
+    got = np.column_stack(cal.frames.conveyor_to_robot(probe[:, 0], probe[:, 1]))
+    assert np.abs(got - (probe @ a_true.T + t_true)).max() < 0.08  # the frames are free of the offset
+    assert len(cal.loo_mm) == 8 and max(cal.loo_mm) < 0.2
+    s = cal.summary()
+    assert s["target_offset_tool_mm"] == pytest.approx(list(delta_tool), abs=0.05)
+    assert s["tool_yaw_deg"] == list(yaw)
+    # Without the yaws the offset is left in the residuals (R(yaw) delta is +-delta).
+    assert fit(uv, xy, ticks_per_mm=TPM, model=model).rms_mm > 0.3
+    # Every target at yaw 0 (as before): the fit cannot tell the offset, the frames carry all of it.
+    old = fit(uv, centres - delta_tool, ticks_per_mm=TPM, model=model, tool_yaw_deg=[0.0] * 8)
+    got_old = np.column_stack(old.frames.conveyor_to_robot(probe[:, 0], probe[:, 1]))
+    assert old.target_offset_tool_mm is None and old.rms_mm < 1e-6
+    off = got_old - (probe @ a_true.T + t_true)
+    np.testing.assert_allclose(off, np.tile(-delta_tool, (30, 1)), atol=1e-6)
+
+
+def test_all_targets_at_one_yaw_fit_no_offset_and_a_yaw_pattern_along_the_layout_is_refused():
+    rng = np.random.default_rng(12)
+    uv = _targets(6, rng)
+    xy = uv @ np.diag([1.0, -1.0]).T + 5.0
+    same = fit(uv, xy, ticks_per_mm=TPM, tool_yaw_deg=[90.0] * 6)
+    assert same.target_offset_tool_mm is None and same.dof == 6 and same.tool_yaw_deg == (90.0,) * 6
+    # The turned targets exactly on one side of the pattern: the offset is the transform's gradient.
+    order = np.argsort(uv[:, 0])
+    yaw = np.zeros(6)
+    yaw[order[3:]] = 180.0
+    line_uv = np.column_stack([uv[:, 0], np.where(yaw > 0, 200.0, 60.0)])
+    with pytest.raises(CalibrationError, match="do not determine the target's offset"):
+        fit(line_uv, line_uv @ np.diag([1.0, -1.0]).T, ticks_per_mm=TPM, tool_yaw_deg=yaw)
+    with pytest.raises(CalibrationError, match="one yaw per target"):
+        fit(uv, xy, ticks_per_mm=TPM, tool_yaw_deg=[0.0, 180.0])
+
+
+def test_target_tool_yaws_turns_half_spread_over_the_pattern():
+    from appliance.calibration.fit import offset_gain
+
+    yaws = target_tool_yaws(TARGETS_ROBOT_XY)
+    assert sorted(yaws) == [0.0, 0.0, 0.0, 180.0, 180.0]
+    assert offset_gain(TARGETS_ROBOT_XY, yaws) < 0.7
+    with pytest.raises(CalibrationError, match="at least 3"):
+        target_tool_yaws(TARGETS_ROBOT_XY[:2])
+
+
+def test_a_format_1_calibration_file_still_loads(tmp_path):
+    from appliance.calibration.store import _canonical, to_json
+
+    doc = to_json(_cal())
+    for key in ("tool_yaw_deg", "target_offset_tool_mm", "offset_gain"):
+        doc["calibration"].pop(key)  # what the software before the offset fit wrote
+    doc["format_version"] = 1
+    doc["checksum"] = hashlib.sha256(_canonical(doc["calibration"])).hexdigest()
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps(doc))
+    back = read_calibration_file(p)
+    assert back.frames == _cal().frames and back.target_offset_tool_mm is None and back.tool_yaw_deg == ()
+    # Format 2 keys in a format 1 file are unknown there.
+    doc["calibration"]["offset_gain"] = None
+    doc["checksum"] = hashlib.sha256(_canonical(doc["calibration"])).hexdigest()
+    p.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationError, match="unknown key"):
+        read_calibration_file(p)
+
+
+def test_the_offset_survives_the_file(tmp_path):
+    rng = np.random.default_rng(13)
+    uv = _targets(6, rng)
+    yaw = [0.0, 180.0, 180.0, 0.0, 0.0, 180.0]
+    xy = uv @ np.diag([1.0, -1.0]).T + 5.0 - np.array([_rot(y) @ (0.3, 0.1) for y in yaw])
+    cal = fit(uv, xy, ticks_per_mm=TPM, tool_yaw_deg=yaw)
+    store = CalibrationStore(tmp_path)
+    store.save(cal)
+    back = store.load()
+    assert back.target_offset_tool_mm == cal.target_offset_tool_mm and back.tool_yaw_deg == tuple(yaw)
+    assert back.offset_gain == cal.offset_gain and back.frames == cal.frames
+    doc = json.loads(store.path.read_text())
+    doc["calibration"]["target_offset_tool_mm"] = [0.3]
+    from appliance.calibration.store import _canonical
+    doc["checksum"] = hashlib.sha256(_canonical(doc["calibration"])).hexdigest()
+    store.path.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationError, match="target_offset_tool_mm must be"):
+        store.load()

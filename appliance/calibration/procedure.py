@@ -8,7 +8,10 @@ Calibration (:func:`calibrate`)
     arm reaches, and the scanner images on forward travel only, so the belt runs backwards until every
     target is upstream of the laser, then forwards at the scanning speed past them. Each target's footprint
     centroid in the scans gives its belt coordinates, hence its conveyor point (u, v) at the count it was
-    placed at; a least-squares fit (appliance.calibration.fit) gives the transform.
+    placed at; a least-squares fit (appliance.calibration.fit) gives the transform. A target point may carry
+    a third value, the tool yaw to place it at (else 0): with about half the targets at 180 deg
+    (:func:`target_tool_yaws` chooses which) the fit also measures the target's offset on the suction cup,
+    which would otherwise stay in the frames (see appliance.calibration.fit).
 
     Acquisition emits each belt position once (a reversal does not rescan what already passed), so the
     caller passes ``rearm_scanner``, awaited while the belt stands upstream, which makes the acquisition
@@ -57,6 +60,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import math
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
@@ -66,7 +70,7 @@ import cv2
 import numpy as np
 import structlog
 
-from appliance.calibration.fit import Calibration, CalibrationError, fit
+from appliance.calibration.fit import OFFSET_GAIN_MAX, Calibration, CalibrationError, fit, offset_gain
 from appliance.errors import ApplianceError
 from appliance.frames import (
     ComponentGrasp,
@@ -116,6 +120,8 @@ SCAN_SETTLE_S = 0.5  # s after the forward travel for the last scans to come out
 POLL_S = 0.005  # s between encoder polls while the belt travels
 ENCODER_FRESH_S = 0.1  # a sample older than this does not say where the belt is now
 ENCODER_WAIT_S = 2.0  # s to wait for a fresh sample before giving up
+TURNED_YAW_DEG = 180.0  # tool yaw of the turned half of the calibration targets
+MAX_YAW_SEARCH_TARGETS = 14  # up to this many targets every balanced choice is tried (3432 for 14)
 MAX_PICK_ATTEMPTS = 3  # per target (NO_VACUUM / DROPPED retried from the dispenser)
 LEARN_SPACING_MM = 110.0  # learning samples this far apart along the belt: one item scan each, even for
 #                           components 90 mm long lying along it (a chicken strip is 80 mm)
@@ -328,6 +334,31 @@ def match_targets(predicted: np.ndarray, blobs: Sequence[Blob],
     return chosen
 
 
+def target_tool_yaws(targets_robot_xy: Sequence[tuple[float, float]]) -> list[float]:
+    """Tool yaws for calibration targets at these robot points: half of them (the larger half at 0)
+    TURNED_YAW_DEG, the rest 0, chosen so the fit determines the target's offset on the tool best (the
+    turned ones spread over the pattern, not along one side). Raises CalibrationError if no choice does."""
+    xy = np.asarray(targets_robot_xy, dtype=float)
+    n = len(xy)
+    if xy.ndim != 2 or xy.shape[1] != 2 or n < 3:
+        raise CalibrationError(f"calibration: target_tool_yaws needs at least 3 (x, y) points, got shape "
+                               f"{xy.shape}")
+    if n <= MAX_YAW_SEARCH_TARGETS:
+        choices: Any = itertools.combinations(range(1, n), n // 2)  # target 1 stays at 0: halves the search
+    else:
+        choices = [tuple(k for k in range(n) if k % 4 in (1, 2))]  # 0, 180, 180, 0, ...: off any gradient
+    best: tuple[float, list[float]] | None = None
+    for turned in choices:
+        yaws = [TURNED_YAW_DEG if k in turned else 0.0 for k in range(n)]
+        g = offset_gain(xy, yaws)
+        if best is None or g < best[0] - 1e-9:
+            best = (g, yaws)
+    if best is None or not best[0] <= OFFSET_GAIN_MAX:
+        raise CalibrationError(f"calibration: no choice of tool yaws for the {n} targets determines the "
+                               "target's offset on the tool; spread the targets wider")
+    return best[1]
+
+
 async def calibrate(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, *,
                     targets_robot_xy: Sequence[tuple[float, float]], latest_sample: LatestSample,
                     ticks_per_mm: float,
@@ -338,10 +369,12 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, 
     """Lay targets at targets_robot_xy (robot frame), scan them, fit (see module doc). Raises
     CalibrationError for a degenerate target set or a fit over max_residual_mm, ProcedureError when the
     cell does not do what it should. clear_belt_first: run the belt clear of what lies downstream first."""
-    targets = np.asarray(targets_robot_xy, dtype=float)
-    if targets.ndim != 2 or targets.shape[1] != 2 or len(targets) < 3:
-        raise CalibrationError(f"calibration: targets_robot_xy must be at least 3 (x, y) points, got "
-                               f"shape {targets.shape}")
+    points = np.asarray(targets_robot_xy, dtype=float)
+    if points.ndim != 2 or points.shape[1] not in (2, 3) or len(points) < 3:
+        raise CalibrationError(f"calibration: targets_robot_xy must be at least 3 (x, y) or (x, y, tool yaw "
+                               f"deg) points, got shape {points.shape}")
+    targets = points[:, :2]
+    yaws = points[:, 2] if points.shape[1] == 3 else np.zeros(len(points))
     if clear_belt_first:
         u_max = float(np.max(guess.robot_to_conveyor(targets[:, 0], targets[:, 1])[0]))
         await clear_belt(conveyor, latest_sample, ticks_per_mm, u_max_mm=u_max, what="calibration",
@@ -349,8 +382,9 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, 
     await conveyor.stop()
     count0 = await wait_standstill(latest_sample)
     counts: list[int] = []
-    for k, (x, y) in enumerate(targets, 1):
-        counts.append(await _pick_and_place(robot, float(x), float(y), 0.0, await _count(latest_sample),
+    for k, ((x, y), yaw) in enumerate(zip(targets, yaws, strict=True), 1):
+        count = await _count(latest_sample)
+        counts.append(await _pick_and_place(robot, float(x), float(y), float(yaw), count,
                                             f"calibration target {k}"))
     predicted = np.array([guess.robot_to_belt(x, y, c) for (x, y), c in zip(targets, counts, strict=True)])
     window = (float(predicted[:, 0].min()) - TARGET_RADIUS_MM,
@@ -363,6 +397,7 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, 
     meas = np.array([[blobs[j].x_belt_mm, blobs[j].y_s_mm] for j in chosen])
     uv = np.column_stack([np.asarray(counts, float) / ticks_per_mm - meas[:, 0], meas[:, 1]])
     cal = fit(uv, targets, ticks_per_mm=ticks_per_mm, model=model,
+              tool_yaw_deg=yaws if points.shape[1] == 3 else None,
               source={"procedure": "targets", "count_start": count0, "counts": counts,
                       "blobs_mm2": [round(blobs[j].area_mm2, 1) for j in chosen], "scans": len(scans)})
     try:

@@ -3,7 +3,11 @@
 
 ``<state dir>/calibration.json``, UTF-8 JSON::
 
-    {"kind": "appliance-calibration", "format_version": 1, "checksum": "<sha256 hex>", "calibration": {...}}
+    {"kind": "appliance-calibration", "format_version": 2, "checksum": "<sha256 hex>", "calibration": {...}}
+
+Format 2 adds ``tool_yaw_deg`` (per target), ``target_offset_tool_mm`` ([x, y] or null) and ``offset_gain``
+(number or null): the target's offset on the tool that the fit measured (appliance.calibration.fit).
+Format 1 files (every target at yaw 0, no offset fitted) still load, with those empty/null.
 
 The checksum is SHA-256 over the canonical JSON of the ``calibration`` member (sorted keys, no spaces), so
 a hand edit or a torn copy is detected. Writes go through appliance.atomic.atomic_write with
@@ -28,12 +32,14 @@ from appliance.calibration.fit import Calibration, CalibrationError, RigidPart
 from appliance.frames import Frames, FramesError
 
 KIND = "appliance-calibration"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 FILE_NAME = "calibration.json"
 MAX_FILE_BYTES = 1024 * 1024
 TOP_KEYS = frozenset({"kind", "format_version", "checksum", "calibration"})
 CAL_KEYS = frozenset({"frames", "model", "conveyor_uv_mm", "robot_xy_mm", "residuals_mm", "rms_mm", "max_mm",
                       "rigid", "dof", "loo_mm", "created_unix_s", "source"})
+OFFSET_KEYS = frozenset({"tool_yaw_deg", "target_offset_tool_mm", "offset_gain"})  # format 2 on
+CAL_KEYS_BY_VERSION = {1: CAL_KEYS, 2: CAL_KEYS | OFFSET_KEYS}
 FRAMES_KEYS = frozenset({"a", "t_mm", "ticks_per_mm"})
 RIGID_KEYS = frozenset({"rotation_deg", "reflected", "scale"})
 
@@ -61,6 +67,10 @@ def to_json(cal: Calibration) -> dict[str, Any]:
         "rigid": {"rotation_deg": cal.rigid.rotation_deg, "reflected": cal.rigid.reflected,
                   "scale": cal.rigid.scale},
         "dof": cal.dof, "created_unix_s": cal.created_unix_s, "source": cal.source,
+        "tool_yaw_deg": list(cal.tool_yaw_deg),
+        "target_offset_tool_mm": (None if cal.target_offset_tool_mm is None
+                                  else list(cal.target_offset_tool_mm)),
+        "offset_gain": cal.offset_gain,
     }
     body = json.loads(json.dumps(body, default=_plain))  # plain JSON types (source may hold numpy scalars)
     return {"kind": KIND, "format_version": FORMAT_VERSION,
@@ -106,7 +116,7 @@ def from_json(doc: Any) -> Calibration:
         raise _Bad(f"format_version {version} is newer than this software's {FORMAT_VERSION}")
     if version < 1:
         raise _Bad(f"format_version {version} is invalid")
-    body = _keys(doc["calibration"], CAL_KEYS, "calibration")
+    body = _keys(doc["calibration"], CAL_KEYS_BY_VERSION[version], "calibration")
     try:
         digest = hashlib.sha256(_canonical(body)).hexdigest()
     except ValueError as exc:
@@ -148,7 +158,24 @@ def from_json(doc: Any) -> Calibration:
         raise _Bad(f"calibration.dof must be an integer, got {dof!r}")
     if not isinstance(body["source"], dict):
         raise _Bad("calibration.source must be an object")
+    yaws: tuple[float, ...] = ()
+    offset: tuple[float, float] | None = None
+    gain: float | None = None
+    if version >= 2:
+        yv = body["tool_yaw_deg"]
+        if not isinstance(yv, list) or len(yv) not in (0, len(residuals)):
+            raise _Bad("calibration.tool_yaw_deg must be a list, empty or one per target")
+        yaws = tuple(_num(y, "calibration.tool_yaw_deg") for y in yv)
+        off = body["target_offset_tool_mm"]
+        if off is not None:
+            if not (isinstance(off, list) and len(off) == 2):
+                raise _Bad("calibration.target_offset_tool_mm must be [x, y] or null")
+            offset = (_num(off[0], "calibration.target_offset_tool_mm"),
+                      _num(off[1], "calibration.target_offset_tool_mm"))
+        if body["offset_gain"] is not None:
+            gain = _num(body["offset_gain"], "calibration.offset_gain")
     return Calibration(
+        tool_yaw_deg=yaws, target_offset_tool_mm=offset, offset_gain=gain,
         frames=frames, model=body["model"], conveyor_uv_mm=uv, robot_xy_mm=xy, residuals_mm=residuals,
         rms_mm=_num(body["rms_mm"], "rms_mm"), max_mm=_num(body["max_mm"], "max_mm"),
         rigid=RigidPart(_num(rg["rotation_deg"], "rotation_deg"), rg["reflected"],

@@ -244,9 +244,13 @@ class Service:
         if conveyor is not None:
             await conveyor.set_speed(self.cell.belt.speed_mm_s)
 
-    def calibration_targets_robot(self) -> list[tuple[float, float]]:
-        """cell [calibration] targets points over the belt near the laser, zig-zag across it, in reach
-        (through the nominal mount: the fit then measures the true transform)."""
+    def calibration_targets_robot(self) -> list[tuple[float, float, float]]:
+        """cell [calibration] targets poses (x_mm, y_mm, tool yaw deg) over the belt near the laser, zig-zag
+        across it, in reach (through the nominal mount: the fit then measures the true transform); about
+        half at tool yaw 180 so the fit also measures the target's offset on the tool
+        (procedure.target_tool_yaws)."""
+        from appliance.calibration import procedure  # only a first start calibrates
+
         n = self.cell.calibration.targets
         centre_v = -self.cell.camera.y_col0_mm
         r = self.cell.robot
@@ -262,7 +266,11 @@ class Service:
         if len(out) < 3:
             raise SafeStopRequest("calibration: fewer than 3 target points are within the robot's reach over "
                                   "the belt (check [robot] mount and reach)", kind="calibration")
-        return out
+        try:
+            yaws = procedure.target_tool_yaws(out)
+        except ApplianceError as exc:
+            raise SafeStopRequest(str(exc), kind="calibration") from exc
+        return [(x, y, yaw) for (x, y), yaw in zip(out, yaws, strict=True)]
 
     async def _run_calibration(self) -> None:
         from appliance.calibration import procedure  # only a first start calibrates

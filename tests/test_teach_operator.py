@@ -33,7 +33,7 @@ NODE_ID = 22
 LONG_PRESS_S = 0.4
 SCAN_TIMEOUT_S = 6.0
 PLACEMENT_TOLERANCE_MM = 1.5
-RESULT_HOLD_S = 1.5       # DONE vs WAIT_FINISH takes a person (and LedReader) over 0.5 s to tell apart
+RESULT_HOLD_S = 2.5       # a result is read after 1.5 s of watching (teach_operator.RESULT_EVIDENCE_S)
 
 
 # ------------------------------------------------------------------------------------ reading the LEDs
@@ -93,6 +93,33 @@ def test_a_late_edge_does_not_turn_a_fast_blink_into_a_double_blink():
         assert reader.read(list(Indication), since_s=epoch_s, now_s=float(now_s)) in (
             None, Indication.TEACH_SCANNING)
     assert reader.read(list(Indication), since_s=epoch_s, now_s=epoch_s + 2.0) is Indication.TEACH_SCANNING
+
+
+def test_a_stalled_fast_blink_is_not_read_as_cancelled(monkeypatch):
+    # Scanning (blue fast blink) from a daemon whose event loop stalled 0.8 s in an off phase: no LED frame
+    # came, so the LEDs stayed dark as they do in the double blink's long pause ("cancelled", a result the
+    # operator walks away on). Read as scanning once the blinking resumes; never as cancelled.
+    epoch_s = 1000.0
+    fast = LED_TABLE[Indication.TEACH_SCANNING].display
+    stall_s = (epoch_s + 0.375, epoch_s + 1.175)
+    frames = [f for f in _frames(fast, epoch_s, epoch_s + 3.0, np.random.default_rng(3), jitter_s=0.0)
+              if not stall_s[0] < f.t_s < stall_s[1]]
+    reader = LedReader(_FramesOnly(frames))
+    seen = {reader.read(list(Indication), since_s=epoch_s, now_s=float(t))
+            for t in np.arange(epoch_s + 0.3, epoch_s + 3.0, 0.02)}
+    assert Indication.TEACH_CANCELLED not in seen and Indication.TEACH_SCANNING in seen
+    # Without the longer look at a result, the stall's first second reads as cancelled (what it guards).
+    from firmware_io.sim import teach_operator
+    with monkeypatch.context() as m:
+        m.setattr(teach_operator, "RESULT_EVIDENCE_S", teach_operator.MIN_EVIDENCE_S)
+        hasty = {reader.read(list(Indication), since_s=epoch_s, now_s=float(t))
+                 for t in np.arange(epoch_s + 0.3, epoch_s + 1.3, 0.02)}
+    assert Indication.TEACH_CANCELLED in hasty
+    # A real result is still read while it is held.
+    cancelled = _frames(LED_TABLE[Indication.TEACH_CANCELLED].display, epoch_s, epoch_s + 1.7,
+                        np.random.default_rng(4))
+    assert LedReader(_FramesOnly(cancelled)).read(list(Indication), since_s=epoch_s,
+                                                  now_s=epoch_s + 1.7) is Indication.TEACH_CANCELLED
 
 
 @pytest.mark.parametrize("shown", [Indication.TEACH_WAIT_SUBSTRATE, Indication.TEACH_WAIT_COMPONENT,

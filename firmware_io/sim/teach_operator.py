@@ -48,6 +48,11 @@ READ_HISTORY_S = 3.0     # frames older than this are not looked at
 READ_LAG_S = 0.05        # the last moments are not judged yet: an edge may still be on its way
 EDGE_TOLERANCE_S = 0.04  # a disagreement shorter than this is an LED edge a little early or late
 MIN_EVIDENCE_S = 0.3     # a display is read only after it has been watched at least this long
+# ... and a result (done, cancelled, failed) only after one whole double-blink period: the operator walks away
+# on a result, so a person looks twice. A stalled event loop sends no LED frames for a while, and a fast blink
+# (scanning) whose frames stop in an off phase looks like the double blink of "cancelled" for up to a second
+# (seen in the Table 2 trial under load). Results are held 3 s (appliance.teachflow.RESULT_HOLD_S).
+RESULT_EVIDENCE_S = 1.5
 READ_MARGIN_S = 0.1      # every rival display must disagree with what was seen this much longer
 LOOK_EVERY_S = 0.04      # how often the operator glances at the panel
 # Handling
@@ -133,8 +138,9 @@ class LedReader:
             want = _bits_of(lit)
             rivals = [e.display for other, e in LED_TABLE.items() if other is not ind
                       and lit_colours(e.display) == lit]
+            evidence_s = RESULT_EVIDENCE_S if ind in TERMINAL else MIN_EVIDENCE_S
             for f in frames:
-                if f.leds != want or end_s - f.t_s < MIN_EVIDENCE_S:
+                if f.leds != want or end_s - f.t_s < evidence_s:
                     continue
                 wrong_s, n_edges = mismatch_s(display, f.t_s, frames, end_s)
                 if wrong_s > EDGE_TOLERANCE_S * (1 + n_edges):

@@ -13,6 +13,7 @@ import pytest
 from can.interfaces.virtual import channels as virtual_channels
 
 from firmware_io import clock
+from firmware_io.canopen import cia301
 from firmware_io.conveyor import cia402
 from firmware_io.conveyor.base import ConveyorError
 from firmware_io.conveyor.can_drive import (
@@ -628,3 +629,313 @@ async def test_driver_and_node_over_udp_multicast() -> None:
     finally:
         await drive.close()
         await plant.node.stop()
+
+
+# ---------------------------------------------------------------- host heartbeat, supervised by the drive
+
+HOST_NODE_ID = 127
+HOST_COB = 0x700 + HOST_NODE_ID
+SDO_REQUEST_COB = 0x600 + NODE_ID
+SDO_RESPONSE_COB = 0x580 + NODE_ID
+EMCY_COB = 0x080 + NODE_ID
+TPDO1_COB = 0x180 + NODE_ID
+# Generous: a loaded 2-core machine can stall the test's loop (which runs host and drive) a while, and the
+# drive then rightly finds the heartbeat late. Only the tests that make it stop wait this long.
+SUPERVISED = {"host_node_id": HOST_NODE_ID, "host_heartbeat_ms": 20, "consumer_heartbeat_ms": 1000}
+# What the host is told: by a fresh driver after a restart (603Fh: the EMCY went before it listened), and by
+# the driver that lived on (the EMCY).
+FRESH_HOST_FAULT = (r"conveyor node 30 .* is in FAULT .*error code 603Fh 0x8130 \(life guard error or "
+                    r"heartbeat error\)\): set_speed\(50 mm/s\) refused; the drive lost the host's heartbeat "
+                    r"\(COB-ID 0x77F\)")
+STALLED_HOST_FAULT = (r"conveyor node 30 on virtual:conv-\w+ is in FAULT \(statusword 0x...., last EMCY "
+                      r"error code 0x8130 \(life guard error or heartbeat error\)\): set_speed\(80 mm/s\) "
+                      r"refused; the drive lost the host's heartbeat \(COB-ID 0x77F\) for longer than its "
+                      r"consumer time of 1000 ms and reacted as 6007h = 3 \(quick_stop\)")
+
+
+def drain(bus: can.BusABC) -> list[can.Message]:
+    """Every frame the bus has received so far (a virtual bus queues them all)."""
+    frames = []
+    while (msg := bus.recv(0)) is not None:
+        frames.append(msg)
+    return frames
+
+
+def tpdo1_states(frames: list[can.Message]) -> list[DriveState]:
+    """The drive states of the TPDO1s among frames, repeats folded."""
+    states: list[DriveState] = []
+    for msg in frames:
+        if msg.arbitration_id == TPDO1_COB:
+            state = cia402.decode_tpdo1(msg.data, cob_id=TPDO1_COB)[0].state
+            if not states or states[-1] is not state:
+                states.append(state)
+    return states
+
+
+def test_consumer_heartbeat_entry_and_host_heartbeat_frame() -> None:
+    assert cia301.encode_consumer_heartbeat(127, 300) == 0x007F_012C  # node id bits 16-23, ms bits 0-15
+    assert cia301.decode_consumer_heartbeat(0x007F_012C) == (127, 300)
+    for unused in (0, 0x007F_0000, 0x0000_012C, 0x0080_012C):  # time 0, node id 0 or > 127: not used
+        assert cia301.decode_consumer_heartbeat(unused) is None
+    with pytest.raises(FrameError, match="reserved bits 24-31"):
+        cia301.decode_consumer_heartbeat(0x017F_012C)
+    with pytest.raises(ValueError, match="node id"):
+        cia301.encode_consumer_heartbeat(0, 300)
+    with pytest.raises(ValueError, match="consumer heartbeat time"):
+        cia301.encode_consumer_heartbeat(127, 0x1_0000)
+    assert cia301.heartbeat_cob_id(HOST_NODE_ID) == HOST_COB == 0x77F
+    assert cia301.encode_host_heartbeat() == b"\x05"  # NMT OPERATIONAL
+    assert cia301.describe_emcy(cia301.EMCY_HEARTBEAT) == "0x8130 (life guard error or heartbeat error)"
+    assert cia301.describe_emcy(0x2310) == "0x2310"
+    assert [o.value for o in cia402.AbortConnectionOption] == [0, 1, 2, 3]
+
+
+def test_driver_refuses_bad_host_heartbeat_arguments() -> None:
+    drive = CanConveyorDrive("x", "virtual", NODE_ID, host_node_id=HOST_NODE_ID, host_heartbeat_ms=100)
+    assert (drive.consumer_heartbeat_ms, drive.abort_option) == (300, cia402.AbortConnectionOption.QUICK_STOP)
+    for kw, match in (({"host_node_id": NODE_ID}, "drive's own node id"),
+                      ({"host_node_id": 128}, "node id"),
+                      ({"host_node_id": HOST_NODE_ID, "host_heartbeat_ms": 0}, "host_heartbeat_ms"),
+                      ({"host_node_id": HOST_NODE_ID, "host_heartbeat_ms": 100, "consumer_heartbeat_ms": 150},
+                       r"consumer_heartbeat_ms must be .* twice host_heartbeat_ms \(200\)"),
+                      ({"host_node_id": HOST_NODE_ID, "abort_option": 4}, r"abort_option \(6007h\)"),
+                      ({"host_node_id": HOST_NODE_ID, "abort_option": -1}, r"abort_option \(6007h\)")):
+        with pytest.raises(ValueError, match=match):
+            CanConveyorDrive("x", "virtual", NODE_ID, **kw)
+
+
+@pytest.mark.asyncio
+async def test_the_host_heartbeats_from_bus_opening_and_configures_the_drive_before_enabling_it() -> None:
+    async with rig(**SUPERVISED) as (plant, drive):
+        sniffer = can.Bus(channel=plant.node.channel, interface="virtual")
+        try:
+            await drive.set_speed(100.0)
+            await until(lambda: drive.stats["host_heartbeats_sent"] >= 5, "five host heartbeats")
+            frames = drain(sniffer)
+            sent_by_host = (HOST_COB, SDO_REQUEST_COB, 0x200 + NODE_ID, cia301.NMT_COB_ID)
+            host_frames = [m for m in frames if m.arbitration_id in sent_by_host]
+            assert host_frames[0].arbitration_id == HOST_COB  # the producer starts as the bus opens
+            beats = [m for m in frames if m.arbitration_id == HOST_COB]
+            assert len(beats) >= 5 and all(bytes(m.data) == b"\x05" and not m.is_extended_id for m in beats)
+
+            def index(pred: Callable[[can.Message], bool]) -> int:
+                return next(i for i, m in enumerate(frames) if pred(m))
+
+            def sdo_write(obj: int, sub: int, payload: bytes) -> Callable[[can.Message], bool]:
+                def match(m: can.Message) -> bool:
+                    if m.arbitration_id != SDO_REQUEST_COB:
+                        return False
+                    req = cia301.decode_sdo_request(m.data)
+                    return (req.kind, req.index, req.subindex, req.data) == (
+                        cia301.SdoKind.DOWNLOAD_REQUEST, obj, sub, payload)
+                return match
+
+            i_6007 = index(sdo_write(0x6007, 0, (3).to_bytes(2, "little")))  # quick stop, INTEGER16
+            i_1016 = index(sdo_write(0x1016, 1, (HOST_NODE_ID << 16 | 1000).to_bytes(4, "little")))
+            i_enable = index(lambda m: m.arbitration_id == 0x200 + NODE_ID
+                             and cia402.decode_rpdo1(m.data, cob_id=0x21E)[0] == Controlword.ENABLE_OPERATION)
+            assert i_6007 < i_1016 < i_enable
+            assert plant.node.consumer == (HOST_NODE_ID, 1000)
+            assert plant.node.abort_option is cia402.AbortConnectionOption.QUICK_STOP
+            assert plant.node.stats["host_heartbeats"] > 0
+
+            # An orderly exit: stop, then close; the drive is told to stop supervising, the heartbeat stops.
+            await drive.stop()
+            await drive.close()
+            assert not drive.host_heartbeat_running and drive.stats["consumer_disarms"] == 1
+            assert plant.node.consumer is None
+            assert any(sdo_write(0x1016, 1, bytes(4))(m) for m in drain(sniffer))
+            await asyncio.sleep(clock.watchdog_s(0.2))  # ten producer periods
+            assert [m for m in drain(sniffer) if m.arbitration_id == HOST_COB] == []
+            await asyncio.sleep(clock.watchdog_s(1.2))  # past the consumer time it had
+            assert plant.node.stats["host_heartbeat_timeouts"] == 0
+            assert plant.node.state is DriveState.OPERATION_ENABLED
+        finally:
+            sniffer.shutdown()
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(("option", "on_the_way"), [
+    (cia402.AbortConnectionOption.QUICK_STOP, [DriveState.QUICK_STOP_ACTIVE]),
+    (cia402.AbortConnectionOption.FAULT_SIGNAL, [DriveState.FAULT_REACTION_ACTIVE]),
+    (cia402.AbortConnectionOption.DISABLE_VOLTAGE, []),
+])
+async def test_a_host_that_leaves_the_belt_running_has_the_drive_stop_it_and_fault(
+        option: cia402.AbortConnectionOption, on_the_way: list[DriveState]) -> None:
+    async with rig(**SUPERVISED, abort_option=option) as (plant, drive):
+        sniffer = can.Bus(channel=plant.node.channel, interface="virtual")
+        try:
+            await drive.set_speed(100.0)
+            await until(lambda: plant.node.stats["host_heartbeats"] > 0, "the drive supervising the host")
+            drain(sniffer)
+            await drive.close()  # the daemon dies with the belt running: no stop(), no disarm
+            assert drive.stats["consumer_disarms"] == 0
+            await until(lambda: plant.node.state is DriveState.FAULT, "the drive faulted")
+            assert plant.belt_target_mm_s() == 0.0 and plant.node.error_code == 0x8130
+            frames = drain(sniffer)
+            emcys = [i for i, m in enumerate(frames) if m.arbitration_id == EMCY_COB]
+            assert [bytes(frames[i].data) for i in emcys] == [bytes([0x30, 0x81, 0x01, 0, 0, 0, 0, 0])]
+            after = frames[emcys[0]:]
+            assert tpdo1_states(after) == [*on_the_way, DriveState.FAULT]
+            fault_tpdo = next(m for m in after if m.arbitration_id == TPDO1_COB
+                              and cia402.decode_tpdo1(m.data, cob_id=TPDO1_COB)[0].state is DriveState.FAULT)
+            if on_the_way:  # stopped on the ramp first: FAULT only at standstill
+                assert abs(cia402.decode_tpdo1(fault_tpdo.data, cob_id=TPDO1_COB)[1]) <= 50
+        finally:
+            sniffer.shutdown()
+
+        # The daemon comes back: a fresh driver is told why (603Fh, the EMCY went before it listened).
+        second = CanConveyorDrive(plant.node.channel, "virtual", NODE_ID, command_timeout_s=OK_TIMEOUT_S,
+                                  **SUPERVISED)
+        try:
+            with pytest.raises(ConveyorFaultError, match=FRESH_HOST_FAULT) as info:
+                await second.set_speed(50.0)
+            assert isinstance(info.value, ConveyorError) and info.value.emcy_code == 0x8130
+            await second.reset_fault()
+            await second.set_speed(50.0)
+            await until(lambda: plant.belt_target_mm_s() == 50.0, "belt running again")
+        finally:
+            await second.close()
+
+
+@pytest.mark.asyncio
+async def test_abort_option_no_action_only_reports_the_lost_heartbeat() -> None:
+    async with rig(**SUPERVISED, abort_option=0) as (plant, drive):
+        await drive.set_speed(100.0)
+        await until(lambda: plant.node.stats["host_heartbeats"] > 0, "the drive supervising the host")
+        await drive.close()
+        await until(lambda: plant.node.stats["host_heartbeat_timeouts"] == 1, "the drive saw the loss")
+        assert plant.node.stats["emcy_sent"] == 1  # the CiA 301 heartbeat event, 8130h
+        assert plant.node.state is DriveState.OPERATION_ENABLED and plant.belt_target_mm_s() == 100.0
+
+
+@pytest.mark.asyncio
+async def test_a_host_whose_heartbeat_stops_sees_the_fault_named_and_recovers_by_fault_reset() -> None:
+    async with rig(**SUPERVISED) as (plant, drive):
+        await drive.set_speed(100.0)
+        await until(lambda: plant.node.stats["host_heartbeats"] > 0, "the drive supervising the host")
+        await drive._stop_host_heartbeat()  # the host's transmit path dies (task gone, cable cut); it lives
+        await until(lambda: drive.status is not None and drive.status.state is DriveState.FAULT,
+                    "the host saw the drive fault")
+        assert drive.last_emcy_code == 0x8130 and drive.commanded_mm_s == 0.0
+        assert plant.belt_target_mm_s() == 0.0
+        with pytest.raises(ConveyorFaultError, match=STALLED_HOST_FAULT):
+            await drive.set_speed(80.0)
+        drive._start_host_heartbeat()
+        await drive.reset_fault()
+        await drive.set_speed(80.0)
+        assert plant.node.state is DriveState.OPERATION_ENABLED
+        await until(lambda: plant.belt_target_mm_s() == 80.0, "belt running again")
+
+
+@pytest.mark.asyncio
+async def test_no_fault_while_the_host_heartbeat_flows() -> None:
+    # Heartbeats for three consumer windows: a producer that stopped, or a drive that did not count what it
+    # received, would fault it.
+    async with rig(host_node_id=HOST_NODE_ID, host_heartbeat_ms=25, consumer_heartbeat_ms=1000) as (plant,
+                                                                                                  drive):
+        await drive.set_speed(100.0)
+        await until(lambda: plant.node.stats["host_heartbeats"] > 0, "the drive supervising the host")
+        for speed in (60.0, -40.0, 120.0):
+            await drive.set_speed(speed)
+        await until(lambda: plant.node.stats["host_heartbeats"] >= 120, "120 host heartbeats", timeout_s=30.0)
+        assert plant.node.stats["host_heartbeat_timeouts"] == 0 and plant.node.stats["faults"] == 0
+        assert plant.node.state is DriveState.OPERATION_ENABLED and plant.belt_target_mm_s() == 120.0
+        assert drive.stats["host_heartbeat_send_errors"] == 0
+
+
+@pytest.mark.asyncio
+async def test_a_host_that_never_configured_supervision_leaves_the_drive_unsupervised() -> None:
+    async with rig() as (plant, drive):  # no host_node_id: today's behaviour
+        await drive.set_speed(100.0)
+        await drive.close()
+        assert drive.stats["host_heartbeats_sent"] == 0 and plant.node.consumer is None
+        assert plant.node.stats["sdo_answered"] == 4  # the bring-up's, no 1016h or 6007h
+        await asyncio.sleep(clock.watchdog_s(1.5))  # longer than the configured host's consumer time below
+        assert plant.node.stats["host_heartbeat_timeouts"] == 0
+        assert plant.node.state is DriveState.OPERATION_ENABLED and plant.belt_target_mm_s() == 100.0
+        # The same belt, taken over by a host that configures it: leaving it running now stops it.
+        second = CanConveyorDrive(plant.node.channel, "virtual", NODE_ID, command_timeout_s=OK_TIMEOUT_S,
+                                  **SUPERVISED)
+        try:
+            await second.set_speed(100.0)
+            await until(lambda: plant.node.stats["host_heartbeats"] > 0, "the drive supervising the host")
+        finally:
+            await second.close()
+        await until(lambda: plant.node.state is DriveState.FAULT, "the drive faulted")
+        assert plant.belt_target_mm_s() == 0.0
+
+
+async def _sdo(bus: can.BusABC, request: bytes) -> cia301.SdoFrame:
+    bus.send(can.Message(arbitration_id=SDO_REQUEST_COB, data=request, is_extended_id=False))
+    msg = await asyncio.to_thread(_recv_cob, bus, SDO_RESPONSE_COB)
+    return cia301.decode_sdo_response(msg.data)
+
+
+@pytest.mark.asyncio
+async def test_the_node_serves_1016h_and_6007h_and_supervises_from_the_first_heartbeat() -> None:
+    ch = channel()
+    plant = Plant(ch)
+    await plant.node.start()
+    host = can.Bus(channel=ch, interface="virtual")
+    kind = cia301.SdoKind
+    up, down = cia301.encode_sdo_upload_request, cia301.encode_sdo_download_request
+
+    async def abort_code(request: bytes) -> int | None:
+        return (await _sdo(host, request)).abort_code
+
+    try:
+        assert (await _sdo(host, up(0x1016, 0))).data == b"\x01"  # one entry
+        assert (await _sdo(host, up(0x1016, 1))).data == bytes(4)  # none configured at power-on
+        assert (await _sdo(host, up(0x6007, 0))).data == b"\x01\x00"  # fault signal at power-on
+        assert await abort_code(down(0x1016, 0, 2, 1)) == cia301.SDO_ABORT_READ_ONLY
+        assert await abort_code(down(0x1016, 2, 0, 4)) == cia301.SDO_ABORT_SUBINDEX_NOT_FOUND
+        assert await abort_code(down(0x1016, 1, 0x7F_0064, 2 + 1)) == cia301.SDO_ABORT_LENGTH_MISMATCH
+        assert await abort_code(down(0x1016, 1, 0x017F_0064, 4)) == cia301.SDO_ABORT_VALUE_RANGE
+        assert await abort_code(down(0x1016, 1, NODE_ID << 16 | 100, 4)) == \
+            cia301.SDO_ABORT_PARAMETER_INCOMPATIBLE  # its own heartbeat
+        assert await abort_code(down(0x6007, 0, 4, 2)) == cia301.SDO_ABORT_VALUE_RANGE
+        assert await abort_code(down(0x6007, 0, 0xFFFF, 2)) == cia301.SDO_ABORT_VALUE_RANGE  # -1: vendor's
+        assert await abort_code(down(0x6007, 0, 3, 1)) == cia301.SDO_ABORT_LENGTH_MISMATCH
+        assert await abort_code(down(0x6007, 1, 3, 2)) == cia301.SDO_ABORT_SUBINDEX_NOT_FOUND
+        assert plant.node.consumer is None and plant.node.stats["sdo_aborted"] == 9
+
+        assert (await _sdo(host, down(0x1016, 1, HOST_NODE_ID << 16 | 200, 4))).kind is kind.DOWNLOAD_RESPONSE
+        assert (await _sdo(host, up(0x1016, 1))).value == HOST_NODE_ID << 16 | 200
+        assert plant.node.consumer == (HOST_NODE_ID, 200)
+        # CiA 301: supervision starts with the producer's first heartbeat, so none yet is no fault.
+        await asyncio.sleep(clock.watchdog_s(0.6))
+        assert plant.node.stats["host_heartbeat_timeouts"] == 0
+        host.send(can.Message(arbitration_id=HOST_COB, data=b"\x05", is_extended_id=False))
+        emcy = await asyncio.to_thread(_recv_cob, host, EMCY_COB)
+        assert cia301.decode_emcy(emcy.data, cob_id=EMCY_COB) == (cia301.EMCY_HEARTBEAT, 0x01)
+        # 6007h = 1 fault signal faults even an idle drive (not operational: no TPDO1, the state says it).
+        assert plant.node.state is DriveState.FAULT and plant.node.stats["host_heartbeats"] == 1
+        assert (await _sdo(host, up(0x603F, 0))).value == 0x8130
+
+        # A node reset restores the power-on values.
+        host.send(can.Message(arbitration_id=0, data=cia301.encode_nmt(cia301.NmtCommand.RESET_NODE, NODE_ID),
+                              is_extended_id=False))
+        await asyncio.to_thread(_recv_cob, host, 0x700 + NODE_ID)  # boot-up
+        assert (await _sdo(host, up(0x1016, 1))).value == 0
+        assert (await _sdo(host, up(0x6007, 0))).value == 1
+        assert plant.node.consumer is None and plant.node.state is DriveState.SWITCH_ON_DISABLED
+    finally:
+        host.shutdown()
+        await plant.node.stop()
+
+
+def test_host_heartbeat_supervision_under_a_time_scale() -> None:
+    """At 10x both the host's heartbeat period and the drive's consumer time keep their wall length."""
+
+    async def main() -> tuple[int, int, float]:
+        async with rig(command_timeout_s=0.5, host_node_id=HOST_NODE_ID, host_heartbeat_ms=50,
+                       consumer_heartbeat_ms=500) as (plant, drive):
+            await drive.set_speed(100.0)
+            await until(lambda: plant.node.stats["host_heartbeats"] >= 30, "30 host heartbeats")  # 3 windows
+            timeouts, beats = plant.node.stats["host_heartbeat_timeouts"], plant.node.stats["host_heartbeats"]
+            await drive.stop()
+            return timeouts, beats, plant.belt_target_mm_s()
+
+    timeouts, beats, target = clock.run(main(), time_scale=10.0)
+    assert timeouts == 0 and beats >= 30 and target == 0.0

@@ -1,7 +1,8 @@
 # CANopen CiA 301 framing: COB-IDs, NMT, heartbeat, EMCY and expedited SDO; no I/O.
 """Byte-level encode/decode of the CiA 301 frames the cell's CANopen nodes exchange with the host.
 
-Only the subset the drivers need is implemented: NMT node control, heartbeat, EMCY and expedited SDO
+Only the subset the drivers need is implemented: NMT node control, heartbeat (producer 1017h, and the
+consumer heartbeat time 1016h a node supervises another's heartbeat by), EMCY and expedited SDO
 transfers of at most 4 bytes. Segmented and block SDO are refused with FrameError. Every decoder checks length
 and content and raises FrameError naming what was wrong. The device profiles (firmware_io.encoder.cia406,
 firmware_io.conveyor.cia402) add their PDOs and objects on top.
@@ -28,7 +29,10 @@ NODE_ID_MIN = 1
 NODE_ID_MAX = 127
 
 # --- Object dictionary entries of the communication profile ---
+OD_CONSUMER_HEARTBEAT_TIME = 0x1016  # ARRAY of UNSIGNED32: sub 0 = entries, sub n = node id << 16 | time ms
 OD_PRODUCER_HEARTBEAT_TIME = 0x1017  # UNSIGNED16, ms; 0 = no heartbeat
+CONSUMER_HEARTBEAT_TIME_MS_MAX = 0xFFFF  # bits 0-15 of a 1016h entry
+CONSUMER_HEARTBEAT_DISABLED = 0  # a 1016h entry that supervises nothing
 
 SDO_DLC = 8  # every SDO frame carries 8 bytes
 EMCY_DLC = 8  # error code u16 LE | error register 1001h u8 | 5 vendor bytes
@@ -36,7 +40,18 @@ UINT16_MAX = 0xFFFF
 UINT32_MAX = 0xFFFF_FFFF
 
 EMCY_ERROR_RESET = 0x0000  # "error reset or no error"
+EMCY_HEARTBEAT = 0x8130  # "life guard error or heartbeat error" (a consumed heartbeat timed out)
 EMCY_PDO_LENGTH = 0x8210  # "PDO not processed due to length error"
+
+# The communication error codes of CiA 301 (device profiles add their own, e.g. CiA 402's 2310h).
+EMCY_DESCRIPTIONS = {
+    EMCY_ERROR_RESET: "error reset or no error",
+    0x8110: "CAN overrun (objects lost)",
+    0x8120: "CAN in error passive mode",
+    EMCY_HEARTBEAT: "life guard error or heartbeat error",
+    0x8140: "recovered from bus off",
+    EMCY_PDO_LENGTH: "PDO not processed due to length error",
+}
 
 _EMCY = struct.Struct("<HB5s")
 
@@ -71,6 +86,7 @@ SDO_ABORT_COMMAND_INVALID = 0x0504_0001
 SDO_ABORT_WRITE_ONLY = 0x0601_0001
 SDO_ABORT_READ_ONLY = 0x0601_0002
 SDO_ABORT_OBJECT_NOT_FOUND = 0x0602_0000
+SDO_ABORT_PARAMETER_INCOMPATIBLE = 0x0604_0043  # "general parameter incompatibility reason"
 SDO_ABORT_LENGTH_MISMATCH = 0x0607_0010
 SDO_ABORT_SUBINDEX_NOT_FOUND = 0x0609_0011
 SDO_ABORT_VALUE_RANGE = 0x0609_0030
@@ -198,6 +214,39 @@ def decode_heartbeat(data: bytes | bytearray | memoryview) -> NmtState:
         raise FrameError(f"heartbeat: unknown NMT state 0x{payload[0]:02X}") from exc
 
 
+def encode_host_heartbeat() -> bytes:
+    """The heartbeat a host (an NMT master that is itself a heartbeat producer) sends: OPERATIONAL."""
+    return encode_heartbeat(NmtState.OPERATIONAL)
+
+
+# --- Consumer heartbeat time 1016h ---
+
+
+def encode_consumer_heartbeat(producer_node_id: int, time_ms: int) -> int:
+    """A 1016h entry (UNSIGNED32): bits 16-23 the producer's node id, bits 0-15 the consumer time in ms
+    (bits 24-31 reserved, 0). Both must be set here: an entry that supervises nothing is
+    CONSUMER_HEARTBEAT_DISABLED."""
+    check_node_id(producer_node_id)
+    if not (isinstance(time_ms, int) and not isinstance(time_ms, bool)
+            and 1 <= time_ms <= CONSUMER_HEARTBEAT_TIME_MS_MAX):
+        raise ValueError(f"consumer heartbeat time must be an integer 1..{CONSUMER_HEARTBEAT_TIME_MS_MAX} "
+                         f"ms, got {time_ms!r}")
+    return producer_node_id << 16 | time_ms
+
+
+def decode_consumer_heartbeat(value: int) -> tuple[int, int] | None:
+    """(producer node id, time ms) of a 1016h entry, or None if the entry supervises nothing (CiA 301: time 0,
+    node id 0 or above 127). FrameError if the reserved bits 24-31 are set."""
+    if not 0 <= value <= UINT32_MAX:
+        raise FrameError(f"1016h entry {value!r} is not UNSIGNED32")
+    if value >> 24:
+        raise FrameError(f"1016h entry 0x{value:08X}: reserved bits 24-31 are set")
+    node_id, time_ms = value >> 16 & 0xFF, value & 0xFFFF
+    if time_ms == 0 or not NODE_ID_MIN <= node_id <= NODE_ID_MAX:
+        return None
+    return node_id, time_ms
+
+
 # --- EMCY ---
 
 
@@ -208,6 +257,12 @@ def encode_emcy(error_code: int, error_register: int = 0x01) -> bytes:
     if not 0 <= error_register <= 0xFF:
         raise ValueError(f"error register 1001h must be UNSIGNED8, got {error_register!r}")
     return _EMCY.pack(error_code, error_register, bytes(5))
+
+
+def describe_emcy(code: int) -> str:
+    """'0x8130 (life guard error or heartbeat error)' for the CiA 301 codes, '0x2310' for any other."""
+    name = EMCY_DESCRIPTIONS.get(code)
+    return f"0x{code:04X}" if name is None else f"0x{code:04X} ({name})"
 
 
 def decode_emcy(data: bytes | bytearray | memoryview, *, cob_id: int) -> tuple[int, int]:

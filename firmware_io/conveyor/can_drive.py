@@ -5,19 +5,26 @@ Wire protocol (framing: firmware_io.conveyor.cia402; CiA 301 NMT/SDO/heartbeat/E
 
     host -> drive  NMT 0x000                      start the node (PDOs flow only while OPERATIONAL)
                    SDO 0x600+n                    6060h := 3 (profile velocity), reads of 6061h, 6041h, 6083h;
-                                                  60FFh := 0 when stop() has no PDO path
+                                                  60FFh := 0 when stop() has no PDO path; with a host
+                                                  heartbeat 6007h := abort_option and 1016h:1 := h << 16 |
+                                                  consumer ms at bring-up, 1016h:1 := 0 on an orderly close();
+                                                  603Fh read when a bring-up finds FAULT and no EMCY came
                    RPDO1 0x200+n (6 bytes)        controlword 6040h + target velocity 60FFh
+    host -> bus    heartbeat 0x700+h (1 byte 05h) the host's own, NMT OPERATIONAL, every host_heartbeat_ms,
+                                                  only with host_node_id = h set
     drive -> host  TPDO1 0x180+n (6 bytes)        statusword 6041h + velocity actual 606Ch, on every RPDO1
                                                   and cyclically
-                   heartbeat 0x700+n, SDO 0x580+n, EMCY 0x080+n
+                   heartbeat 0x700+n, SDO 0x580+n, EMCY 0x080+n (8130h: the drive lost the host's heartbeat)
 
 The drive needs no start() call: the first set_speed() brings it up (a bring-up also runs again after the
 node reset, left OPERATIONAL, left OPERATION_ENABLED or was silent past the heartbeat timeout):
 
     1. SDO write 6060h = 3 (set_mode=True), SDO read 6061h: the drive must report mode 3
     2. SDO read 6083h profile acceleration (once; an abort leaves ramp_s None)
-    3. SDO read 6041h statusword: the drive's state; FAULT refuses with ConveyorFaultError, local control
-       (bit 9 remote = 0) with ConveyorError
+    2a. with host_node_id: SDO write 6007h = abort_option, then 1016h sub 1 = host_node_id << 16 |
+       consumer_heartbeat_ms (an abort of either fails the command: supervision was asked for)
+    3. SDO read 6041h statusword: the drive's state; FAULT refuses with ConveyorFaultError (naming 603Fh
+       when no EMCY was seen), local control (bit 9 remote = 0) with ConveyorError
     4. NMT start, then one RPDO1 per state-machine step (shutdown 0x06, switch on 0x07, enable operation 0x0F,
        or disable voltage 0x00 from QUICK_STOP_ACTIVE), each carrying target velocity 0 and each confirmed by
        a TPDO1 reporting the step's state (cia402.BRING_UP_STEPS)
@@ -40,7 +47,21 @@ blind (it never enables a drive) and raises ConveyorTimeoutError. A drive that i
 not drive the belt, so finding it so counts as stopped. A hardwired stop input (the safety chain) is what a
 real cell must have besides.
 
-Timeouts are wall-length guards (clock.watchdog_s): at a time scale k they last k times as many cell seconds.
+Host supervision at the drive (optional: host_node_id). Without it a drive whose host died, hung or lost its
+cable keeps the belt running. With it the host produces its own CiA 301 heartbeat (a task on the event loop,
+started when the bus opens, stopped by close(); its first frame goes out before anything else), and the drive
+consumes it (1016h): a gap longer than consumer_heartbeat_ms, counted from the first heartbeat the drive
+received, makes it send EMCY 8130h and react as 6007h says (0 nothing, 1 fault, 2 disable voltage, 3 quick
+stop; firmware_io.sim.conveyor_node describes the simulated drive's reaction; a real one's is in its manual).
+The heartbeat comes from the loop on purpose: a loop too stalled to send it is too stalled to command the
+belt, so consumer_heartbeat_ms must exceed the longest stall the host may have (default 3 periods). The host
+learns of the trip from the EMCY and the FAULT TPDO1 (a fresh driver after a restart from 603Fh): the next
+command raises ConveyorFaultError naming the lost heartbeat; reset_fault() clears it and the next set_speed()
+brings the drive up and configures it again. An orderly close() after the belt was stopped first sets
+1016h:1 = 0, so that leaving does not fault the drive.
+
+Timeouts are wall-length guards (clock.watchdog_s): at a time scale k they last k times as many cell seconds
+(so do the host heartbeat's period and the drive's consumer time).
 
 Receive path (firmware_io.canopen.rx.NodeBus, as the encoder driver's): a can.Notifier reader thread hands
 frames to the event loop (RxListener); bus filters keep the encoder's 500 TPDOs a second out of the loop. A
@@ -67,12 +88,16 @@ from firmware_io.conveyor import cia402
 from firmware_io.conveyor.base import ConveyorDrive, ConveyorError, check_speed
 from firmware_io.conveyor.cia402 import Controlword, DriveState, Status
 from firmware_io.errors import DeviceTimeoutError, FrameError
+from firmware_io.tasks import cancel_and_wait
 
 __all__ = ["CanConveyorDrive", "ConveyorFaultError", "ConveyorSdoAbortError", "ConveyorTimeoutError"]
 
 log = structlog.get_logger(__name__)
 
 _OD_NAMES = {
+    cia301.OD_CONSUMER_HEARTBEAT_TIME: "consumer heartbeat time",
+    cia402.OD_ABORT_CONNECTION_OPTION: "abort connection option code",
+    cia402.OD_ERROR_CODE: "error code",
     cia402.OD_CONTROLWORD: "controlword",
     cia402.OD_STATUSWORD: "statusword",
     cia402.OD_MODES_OF_OPERATION: "modes of operation",
@@ -87,7 +112,9 @@ class ConveyorTimeoutError(ConveyorError, DeviceTimeoutError):
 
 
 class ConveyorFaultError(ConveyorError):
-    """The drive is in FAULT (or fault reaction active): it refuses to run until a fault reset."""
+    """The drive is in FAULT (or fault reaction active): it refuses to run until a fault reset. emcy_code: the
+    last EMCY's error code, or the drive's 603Fh when no EMCY was seen (cia301.EMCY_HEARTBEAT: the drive lost
+    the host's heartbeat)."""
 
     def __init__(self, message: str, *, status: Status, emcy_code: int | None) -> None:
         super().__init__(message)
@@ -117,10 +144,20 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
         bus_kwargs: dict[str, Any] | None = None,
         velocity_units_per_mm_s: float = cia402.VELOCITY_UNITS_PER_MM_S,
         set_mode: bool = True,
+        host_node_id: int | None = None,
+        host_heartbeat_ms: int = 100,
+        consumer_heartbeat_ms: int | None = None,
+        abort_option: int = cia402.AbortConnectionOption.QUICK_STOP,
     ) -> None:
         """heartbeat_timeout_s None: no heartbeat supervision. velocity_units_per_mm_s: the drive's 60FFh
         units per mm/s of belt travel (cia402 docstring). set_mode False: the drive is commissioned in
-        profile velocity mode and 6060h is not written (6061h is still checked)."""
+        profile velocity mode and 6060h is not written (6061h is still checked).
+
+        host_node_id: the host's own node id (1..127, not the drive's): it then produces a heartbeat every
+        host_heartbeat_ms (1..65535) and has the drive supervise it (1016h sub 1, consumer time
+        consumer_heartbeat_ms, default 3 * host_heartbeat_ms, at least twice it) with abort_option as 6007h
+        (cia402.AbortConnectionOption 0..3, default quick stop). None: neither (the drive's own settings
+        stay)."""
         self.node_id = cia301.check_node_id(node_id)
         if not (isinstance(command_timeout_s, (int, float)) and math.isfinite(command_timeout_s)
                 and command_timeout_s > 0):
@@ -134,11 +171,20 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
                 and velocity_units_per_mm_s > 0):
             raise ValueError(f"velocity_units_per_mm_s must be a finite number > 0, got "
                              f"{velocity_units_per_mm_s!r}")
+        self._check_host_heartbeat(host_node_id, host_heartbeat_ms, consumer_heartbeat_ms, abort_option)
         self._init_node_bus(channel, interface, bus_kwargs)
         self.command_timeout_s = float(command_timeout_s)
         self.heartbeat_timeout_s = None if heartbeat_timeout_s is None else float(heartbeat_timeout_s)
         self.velocity_units_per_mm_s = float(velocity_units_per_mm_s)
         self.set_mode = set_mode
+        self.host_node_id = host_node_id
+        self.host_heartbeat_ms = int(host_heartbeat_ms)
+        self.consumer_heartbeat_ms = (min(3 * self.host_heartbeat_ms, cia301.CONSUMER_HEARTBEAT_TIME_MS_MAX)
+                                      if consumer_heartbeat_ms is None else int(consumer_heartbeat_ms))
+        self.abort_option = cia402.AbortConnectionOption(abort_option)
+        self._cob_host_heartbeat = None if host_node_id is None else cia301.heartbeat_cob_id(host_node_id)
+        self._host_hb_task: asyncio.Task[None] | None = None
+        self._consumer_set = False  # 1016h names this host at the drive (since its last reset or bus opening)
         self._name = f"conveyor node {self.node_id} on {interface}:{channel}"
         self._cob_rpdo1 = cia301.rpdo1_cob_id(node_id)
         self._cob_emcy = cia301.emcy_cob_id(node_id)
@@ -158,11 +204,13 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
         self._accel_mm_s2: float | None = None
         self._accel_asked = False
         self._last_emcy_code: int | None = None
+        self._drive_error_code: int | None = None  # 603Fh, read when a bring-up finds FAULT and no EMCY came
         self._stats: dict[str, int] = dict.fromkeys(
             ("frames", "tpdo1", "heartbeats", "sdo_responses", "emcy", "unknown_cob_id", "error_frames",
              "malformed_tpdo1", "malformed_heartbeat", "malformed_sdo", "malformed_emcy", "unexpected_sdo",
              "handler_errors", "sdo_timeouts", "commands", "command_timeouts", "bringups", "node_resets",
-             "bus_opens", "stops", "stops_unconfirmed", "fault_resets"),
+             "bus_opens", "stops", "stops_unconfirmed", "fault_resets", "host_heartbeats_sent",
+             "host_heartbeat_send_errors", "consumer_disarms"),
             0,
         )
         self._sdo = SdoClient(self._name, self.node_id, self._send_sdo_request, self._stats,
@@ -174,6 +222,28 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
             self._cob_sdo_response: ("sdo", self._on_sdo_response),
             self._cob_emcy: ("emcy", self._on_emcy),
         }
+
+    def _check_host_heartbeat(self, host_node_id: int | None, host_heartbeat_ms: int,
+                              consumer_heartbeat_ms: int | None, abort_option: int) -> None:
+        def is_int(v: object) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        if host_node_id is not None:
+            cia301.check_node_id(host_node_id)
+            if host_node_id == self.node_id:
+                raise ValueError(f"host_node_id {host_node_id} is the drive's own node id")
+        if not (is_int(host_heartbeat_ms) and 1 <= host_heartbeat_ms <= cia301.UINT16_MAX):
+            raise ValueError(f"host_heartbeat_ms must be an integer 1..{cia301.UINT16_MAX}, got "
+                             f"{host_heartbeat_ms!r}")
+        if consumer_heartbeat_ms is not None and not (
+                is_int(consumer_heartbeat_ms) and 2 * host_heartbeat_ms <= consumer_heartbeat_ms
+                <= cia301.CONSUMER_HEARTBEAT_TIME_MS_MAX):
+            raise ValueError(f"consumer_heartbeat_ms must be an integer from twice host_heartbeat_ms "
+                             f"({2 * host_heartbeat_ms}) to {cia301.CONSUMER_HEARTBEAT_TIME_MS_MAX}, got "
+                             f"{consumer_heartbeat_ms!r}")
+        if not is_int(abort_option) or abort_option not in set(cia402.AbortConnectionOption):
+            known = ", ".join(f"{o.value} {o.name.lower()}" for o in cia402.AbortConnectionOption)
+            raise ValueError(f"abort_option (6007h) must be one of {known}, got {abort_option!r}")
 
     # ----------------------------------------------------------------------------------------- public API
 
@@ -306,16 +376,100 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
                 if status is not None and status.state in cia402.FAULT_STATES:
                     raise self._fault_error(status, f"{what} not accepted") from exc
                 raise
+        self._drive_error_code = None
         log.info("conveyor.fault_reset", node_id=self.node_id, status=str(self._status))
 
     async def close(self) -> None:
-        """Release the bus (the drive keeps its speed unless stop() was called). Idempotent; final."""
+        """Release the bus (the drive keeps its speed unless stop() was called). Idempotent; final.
+
+        With a host heartbeat: if the belt is known stopped (commanded 0, no command in progress) the drive
+        is told first to stop supervising this host (1016h sub 1 := 0, best effort, bounded), so that an
+        orderly exit does not fault it; otherwise the heartbeat just stops and the drive's 6007h reaction
+        stops the belt."""
         if self._closed:
+            return
+        await self._disarm_consumer_if_stopped()
+        if self._closed:  # closed by someone else meanwhile
             return
         self._closed = True
         self._sdo.fail_pending(ConveyorError(f"{self._name}: closed during an SDO transfer"))
         self._tpdo_event.set()
+        await self._stop_host_heartbeat()
         await self._close_rx()
+
+    # ------------------------------------------------------------------------------- host heartbeat
+
+    @property
+    def host_heartbeat_running(self) -> bool:
+        """The host's heartbeat producer is running (bus open, host_node_id set)."""
+        return self._host_hb_task is not None and not self._host_hb_task.done()
+
+    def _start_host_heartbeat(self) -> None:
+        """The first heartbeat now (before anything else this bus opening sends), then every
+        host_heartbeat_ms (wall length: clock.watchdog_s, as the drive's periods)."""
+        if self._cob_host_heartbeat is None or self.host_heartbeat_running:
+            return
+        self._send_host_heartbeat()
+        self._host_hb_task = asyncio.get_running_loop().create_task(
+            self._host_heartbeat_loop(), name=f"conveyor-{self.node_id}-host-heartbeat")
+
+    async def _stop_host_heartbeat(self) -> None:
+        task, self._host_hb_task = self._host_hb_task, None
+        if task is not None:
+            await cancel_and_wait([task], swallow_errors=True)
+
+    async def _host_heartbeat_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        next_s = loop.time()
+        while True:
+            period_s = clock.watchdog_s(self.host_heartbeat_ms / 1000.0)
+            next_s += period_s
+            now = loop.time()
+            if next_s <= now:  # late by a period or more (a stalled loop): re-align, do not burst
+                next_s = now + period_s
+            await asyncio.sleep(next_s - now)
+            self._send_host_heartbeat()
+
+    def _send_host_heartbeat(self) -> None:
+        assert self._cob_host_heartbeat is not None
+        try:
+            self._send(self._cob_host_heartbeat, cia301.encode_host_heartbeat(), "host heartbeat")
+        except ConveyorError as exc:  # the bus refused one; the next period tries again
+            self._stats["host_heartbeat_send_errors"] += 1
+            n = self._stats["host_heartbeat_send_errors"]
+            if n == 1 or n % 100 == 0:
+                log.warning("conveyor.host_heartbeat_send_failed", node_id=self.node_id, error=str(exc),
+                            count=n)
+            return
+        self._stats["host_heartbeats_sent"] += 1
+
+    async def _configure_supervision(self, what: str) -> None:
+        """6007h := abort_option, then 1016h sub 1 := this host's heartbeat, so that the reaction is set
+        before the supervision starts."""
+        assert self.host_node_id is not None
+        await self._sdo_write(cia402.OD_ABORT_CONNECTION_OPTION, int(self.abort_option), 2, what)
+        entry = cia301.encode_consumer_heartbeat(self.host_node_id, self.consumer_heartbeat_ms)
+        await self._sdo.write(cia301.OD_CONSUMER_HEARTBEAT_TIME, 1, entry, 4,
+                              timeout_s=self.command_timeout_s, retries=self.SDO_RETRIES, what=what)
+        self._consumer_set = True
+
+    async def _disarm_consumer_if_stopped(self) -> None:
+        if (not self._consumer_set or self._bus is None or self._reader_dead() is not None
+                or self._command_lock.locked() or self._commanded_mm_s != 0.0):
+            return
+        what = "close()"
+        async with self._command_lock:  # free, so taken at once: no command starts meanwhile
+            try:
+                async with asyncio.timeout(clock.watchdog_s(self.command_timeout_s)):
+                    await self._sdo.write(cia301.OD_CONSUMER_HEARTBEAT_TIME, 1,
+                                          cia301.CONSUMER_HEARTBEAT_DISABLED, 4,
+                                          timeout_s=self.command_timeout_s, retries=0, what=what)
+            except (ConveyorError, TimeoutError) as exc:
+                log.warning("conveyor.consumer_disarm_failed", node_id=self.node_id,
+                            error=str(exc) or "timed out")
+                return
+            self._consumer_set = False
+            self._stats["consumer_disarms"] += 1
 
     # ------------------------------------------------------------------------------------------- bring-up
 
@@ -335,7 +489,11 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
             except ConveyorSdoAbortError as exc:
                 log.info("conveyor.no_profile_acceleration", node_id=self.node_id, error=str(exc))
             self._accel_asked = True  # once: ramp_s stays None for a drive without 6083h
+        if self.host_node_id is not None:
+            await self._configure_supervision(what)
         status = await self._read_status(what)
+        if status.state in cia402.FAULT_STATES and self._last_emcy_code is None:
+            await self._read_error_code(what)  # an EMCY sent before this host listened: 603Fh says why
         self._send_nmt(cia301.NmtCommand.START, what)
         for _ in range(self.MAX_BRING_UP_STEPS):
             self._check_superseded(stop_seq, what)
@@ -373,6 +531,15 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
         self._status = status
         return status
 
+    async def _read_error_code(self, what: str) -> None:
+        """603Fh into _drive_error_code, best effort (a drive without it leaves it None)."""
+        try:
+            self._drive_error_code = await self._sdo.read(cia402.OD_ERROR_CODE, 0,
+                                                          timeout_s=self.command_timeout_s, retries=0,
+                                                          what=what)
+        except ConveyorError as exc:
+            log.info("conveyor.no_error_code", node_id=self.node_id, error=str(exc))
+
     def _check_superseded(self, stop_seq: int, what: str) -> None:
         if self._stop_seq != stop_seq:
             raise ConveyorError(f"{self._name}: {what} abandoned: stop() was called meanwhile")
@@ -393,10 +560,25 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
 
     def _fault_error(self, status: Status, doing: str) -> ConveyorFaultError:
         code = self._last_emcy_code
-        emcy = "no EMCY seen" if code is None else f"last EMCY error code 0x{code:04X}"
+        if code is not None:
+            emcy = f"last EMCY error code {cia301.describe_emcy(code)}"
+        elif self._drive_error_code is not None:
+            code = self._drive_error_code
+            emcy = f"no EMCY seen, error code 603Fh {cia301.describe_emcy(code)}"
+        else:
+            emcy = "no EMCY seen"
+        cause = ""
+        if code == cia301.EMCY_HEARTBEAT:
+            if self.host_node_id is not None:
+                cause = (f"; the drive lost the host's heartbeat (COB-ID 0x{self._cob_host_heartbeat:03X}) "
+                         f"for longer than its consumer time of {self.consumer_heartbeat_ms} ms and reacted "
+                         f"as 6007h = {int(self.abort_option)} ({self.abort_option.name.lower()}): the host "
+                         "stalled or exited, or its CAN link was cut")
+            else:
+                cause = "; the drive lost a heartbeat it supervises (1016h), e.g. a host's that has gone"
         return ConveyorFaultError(
-            f"{self._name} is in {status.state.name} (statusword 0x{status.raw:04X}, {emcy}): {doing}; "
-            "reset_fault() clears it once the cause is gone", status=status, emcy_code=code)
+            f"{self._name} is in {status.state.name} (statusword 0x{status.raw:04X}, {emcy}): {doing}"
+            f"{cause}; reset_fault() clears it once the cause is gone", status=status, emcy_code=code)
 
     async def _await_status(self, since_seq: int, accept: Callable[[Status], bool], what: str,
                             waiting_for: str, *, fail_on_fault: bool = True) -> Status:
@@ -453,13 +635,16 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
         if self._bus is not None:
             log.warning("conveyor.reader_dead", node_id=self.node_id, reason=dead)
             self._ready = False
+            await self._stop_host_heartbeat()
             await self._close_rx()
         self._loop = asyncio.get_running_loop()
         self._start_rx(self._loop, lambda why: ConveyorError(f"{self._name}: {what}: {why}"),
                        (self._cob_tpdo1, self._cob_heartbeat, self._cob_sdo_response, self._cob_emcy))
         self._bus_opened_mono = clock.monotonic_s()
         self._last_heartbeat_mono = None
+        self._consumer_set = False
         self._stats["bus_opens"] += 1
+        self._start_host_heartbeat()
 
     def _send(self, cob_id: int, data: bytes, what: str) -> None:
         self._send_frame(cob_id, data, lambda why: ConveyorError(f"{self._name}: {what}: {why}"))
@@ -511,6 +696,7 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
             self._ready = False
             self._status = None
             self._commanded_mm_s = 0.0
+            self._consumer_set = False  # a reset drive supervises nothing until the next bring-up
         elif state is not cia301.NmtState.OPERATIONAL and self._ready:
             log.warning("conveyor.left_operational", node_id=self.node_id, state=state.name,
                         was=None if previous is None else previous.name)
@@ -521,7 +707,12 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
         self._stats["emcy"] += 1
         self._last_emcy_code = code
         if code == cia301.EMCY_ERROR_RESET:
+            self._drive_error_code = None
             log.info("conveyor.emcy_reset", node_id=self.node_id)
+        elif code == cia301.EMCY_HEARTBEAT:
+            log.error("conveyor.drive_lost_heartbeat", node_id=self.node_id, host_node_id=self.host_node_id,
+                      consumer_heartbeat_ms=self.consumer_heartbeat_ms if self.host_node_id else None,
+                      abort_option=int(self.abort_option) if self.host_node_id else None)
         else:
             log.warning("conveyor.emcy", node_id=self.node_id, error_code=f"0x{code:04X}",
                         error_register=f"0x{register:02X}")

@@ -8,6 +8,8 @@ had (RPDO1/EMCY COB-IDs, the EMCY codec and codes, the signed SDO value helpers)
 
 Objects (CiA 402):
 
+    6007h abort connection      INTEGER16   what the drive does when it loses the host (a consumed heartbeat,
+          option code                       1016h, times out): AbortConnectionOption; written at bring-up
     6040h controlword           UNSIGNED16  host -> drive: the state-machine command (bits 0-3, 7)
     6041h statusword            UNSIGNED16  drive -> host: the state (bits 0-3, 5, 6) and flags
     6060h modes of operation    INTEGER8    3 = profile velocity; written once at bring-up
@@ -91,6 +93,7 @@ __all__ = [  # the CiA 301 names re-exported from firmware_io.canopen.cia301 for
 ]
 
 # --- Object dictionary (CiA 402) ---
+OD_ABORT_CONNECTION_OPTION = 0x6007  # INTEGER16, AbortConnectionOption
 OD_ERROR_CODE = 0x603F  # UNSIGNED16, the last error (EMCY code)
 OD_CONTROLWORD = 0x6040  # UNSIGNED16
 OD_STATUSWORD = 0x6041  # UNSIGNED16
@@ -109,6 +112,18 @@ INT32_MIN = -(1 << 31)
 INT32_MAX = (1 << 31) - 1
 
 _PDO = struct.Struct("<Hi")
+
+
+
+
+class AbortConnectionOption(enum.IntEnum):
+    """6007h: the drive's reaction to a communication loss (here: the host's heartbeat, 1016h, timing out).
+    The standard's values; negative ones are manufacturer-specific and not used by this cell."""
+
+    NO_ACTION = 0
+    FAULT_SIGNAL = 1  # fault reaction, then FAULT
+    DISABLE_VOLTAGE = 2  # as the disable voltage command: the power stage goes off
+    QUICK_STOP = 3  # as the quick stop command: the motor stops on the quick stop ramp
 
 
 # ------------------------------------------------------------------------------------------- controlword

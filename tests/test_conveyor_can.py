@@ -644,11 +644,8 @@ TPDO1_COB = 0x180 + NODE_ID
 SUPERVISED = {"host_node_id": HOST_NODE_ID, "host_heartbeat_ms": 20, "consumer_heartbeat_ms": 1000}
 # What the host is told: by a fresh driver after a restart (603Fh: the EMCY went before it listened), and by
 # the driver that lived on (the EMCY).
-FRESH_HOST_FAULT = (r"conveyor node 30 .* is in FAULT .*error code 603Fh 0x8130 \(life guard error or "
-                    r"heartbeat error\)\): set_speed\(50 mm/s\) refused; the drive lost the host's heartbeat "
-                    r"\(COB-ID 0x77F\)")
 STALLED_HOST_FAULT = (r"conveyor node 30 on virtual:conv-\w+ is in FAULT \(statusword 0x...., last EMCY "
-                      r"error code 0x8130 \(life guard error or heartbeat error\)\): set_speed\(80 mm/s\) "
+                      r"error code 0x8130 \(life guard error or heartbeat error\)\): set_speed\(\d+ mm/s\) "
                       r"refused; the drive lost the host's heartbeat \(COB-ID 0x77F\) for longer than its "
                       r"consumer time of 1000 ms and reacted as 6007h = 3 \(quick_stop\)")
 
@@ -784,16 +781,26 @@ async def test_a_host_that_leaves_the_belt_running_has_the_drive_stop_it_and_fau
         finally:
             sniffer.shutdown()
 
-        # The daemon comes back: a fresh driver is told why (603Fh, the EMCY went before it listened).
+        # The daemon comes back (systemd restarts it): a fresh driver reads why from 603Fh (the EMCY went
+        # before it listened); the host that was lost was the one before it, so it clears the fault once by
+        # itself and runs the belt, no operator needed.
         second = CanConveyorDrive(plant.node.channel, "virtual", NODE_ID, command_timeout_s=OK_TIMEOUT_S,
                                   **SUPERVISED)
         try:
-            with pytest.raises(ConveyorFaultError, match=FRESH_HOST_FAULT) as info:
-                await second.set_speed(50.0)
-            assert isinstance(info.value, ConveyorError) and info.value.emcy_code == 0x8130
-            await second.reset_fault()
             await second.set_speed(50.0)
             await until(lambda: plant.belt_target_mm_s() == 50.0, "belt running again")
+            assert second.stats["fault_resets"] == 1 and plant.node.state is DriveState.OPERATION_ENABLED
+            # Its own heartbeat loss, once it has run the belt, is reported and not cleared. (The drive
+            # supervises from the first heartbeat after 1016h was written: wait for one.)
+            seen = plant.node.stats["host_heartbeats"]
+            await until(lambda: plant.node.stats["host_heartbeats"] > seen, "the drive supervising the host")
+            await second._stop_host_heartbeat()
+            await until(lambda: second.status is not None and second.status.state is DriveState.FAULT,
+                        "the host saw the drive fault")
+            with pytest.raises(ConveyorFaultError, match=STALLED_HOST_FAULT) as info:
+                await second.set_speed(50.0)
+            assert isinstance(info.value, ConveyorError) and info.value.emcy_code == 0x8130
+            assert second.stats["fault_resets"] == 1
         finally:
             await second.close()
 

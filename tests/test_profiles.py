@@ -364,3 +364,17 @@ def test_the_placement_table_is_the_planners_edge_margin(tmp_path: Path) -> None
     omitted = tmp_path / "omitted.toml"
     omitted.write_text(text[:start] + text[text.index("[[stages]]", start):])
     assert edge_margin_policy(load_product_profile(omitted)) == EdgeMargin()
+
+
+@pytest.mark.parametrize(("old", "new", "expected"), [
+    ("host_node_id = 127", "host_node_id = 30",
+     "[conveyor] host_node_id = 30 is already the encoder's, the panel's or the drive's node id"),
+    ("consumer_heartbeat_ms = 1000", "consumer_heartbeat_ms = 150",
+     "[conveyor] consumer_heartbeat_ms = 150 must be at least twice host_heartbeat_ms (100)"),
+    ("abort_option = 3", "abort_option = 4", "[conveyor] abort_option = 4 must be one of 0, 1, 2, 3"),
+])
+def test_the_drives_host_supervision_is_checked(tmp_path: Path, old: str, new: str, expected: str) -> None:
+    real = PROFILES_DIR / "cell_example_real.toml"
+    assert load_cell_profile(real).conveyor.host_node_id == 127
+    message = _refusal(load_cell_profile, _edited(tmp_path, real, old, new))
+    assert message.startswith(f"{tmp_path / real.name}: {expected}")

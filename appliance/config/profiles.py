@@ -132,6 +132,15 @@ class ConveyorSection:
     node_id: int = key(30, ge=1, le=127)
     heartbeat_timeout_ms: float = key(1000.0, ge=50, le=60_000)
     command_timeout_ms: float = key(200.0, ge=10, le=10_000, doc="a speed command unanswered this long fails")
+    host_node_id: int = key(0, ge=0, le=127, doc="can: the host's own heartbeat id, which the drive "
+                                                 "supervises (1016h) and stops the belt without; 0: not "
+                                                 "supervised")
+    host_heartbeat_ms: int = key(100, ge=10, le=65_535, doc="can: the host's heartbeat period")
+    consumer_heartbeat_ms: int = key(1000, ge=20, le=65_535,
+                                     doc="can: the drive reacts after this long without the host's heartbeat "
+                                         "(longer than the host's worst stall)")
+    abort_option: int = key(3, choices=(0, 1, 2, 3), doc="can: 6007h, the drive's reaction to a lost host: "
+                                                          "0 none, 1 fault, 2 disable voltage, 3 quick stop")
 
 
 def min_reach_mm(link1_mm: float, link2_mm: float, joint2_limit_deg: float) -> float:
@@ -252,6 +261,14 @@ class CellProfile:
         if self.conveyor.backend == "can" and self.conveyor.node_id in (self.encoder.node_id,
                                                                          self.panel.node_id):
             raise Invalid("node_id", "is already the encoder's or the panel's node id", table="conveyor")
+        cv = self.conveyor
+        if cv.backend == "can" and cv.host_node_id:
+            if cv.host_node_id in (self.encoder.node_id, self.panel.node_id, cv.node_id):
+                raise Invalid("host_node_id", "is already the encoder's, the panel's or the drive's node id",
+                              table="conveyor")
+            if cv.consumer_heartbeat_ms < 2 * cv.host_heartbeat_ms:
+                raise Invalid("consumer_heartbeat_ms", f"must be at least twice host_heartbeat_ms "
+                              f"({cv.host_heartbeat_ms})", table="conveyor")
         can_nodes = (self.encoder.backend, self.panel.backend, self.conveyor.backend)
         if self.can.interface == "virtual" and "can" in can_nodes:
             raise Invalid("interface", "is in-process only and has no real node; use backend = \"sim\" on "

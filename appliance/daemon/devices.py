@@ -211,7 +211,11 @@ class DeviceFactory:
             self._conveyor = CanConveyorDrive(self.can_channel, self.cell.can.interface, c.node_id,
                                               command_timeout_s=c.command_timeout_ms / 1000.0,
                                               heartbeat_timeout_s=c.heartbeat_timeout_ms / 1000.0,
-                                              bus_kwargs=self.cell.can.bus_kwargs)
+                                              bus_kwargs=self.cell.can.bus_kwargs,
+                                              host_node_id=c.host_node_id or None,
+                                              host_heartbeat_ms=c.host_heartbeat_ms,
+                                              consumer_heartbeat_ms=c.consumer_heartbeat_ms,
+                                              abort_option=c.abort_option)
         return self._conveyor
 
 

@@ -51,6 +51,7 @@ log = structlog.get_logger(__name__)
 CAN_INTERFACE = "udp_multicast"
 GROUP_PREFIX = "ff15:7079:7468:6f6e:6465:6d6f"  # python-can udp_multicast default, less low 32 bits
 LOOPBACK = "127.0.0.1"
+HOST_NODE_ID = 127  # the daemon's heartbeat id on the plant's bus, unless the cell profile names one
 DEFAULT_CELL = Path(__file__).resolve().parents[3] / "profiles" / "cell_sim.toml"
 
 
@@ -87,7 +88,9 @@ def wire_profile(cell: CellProfile, *, channel: str, udp_port: int, robot_port: 
     raw["camera"] = {**raw.get("camera", {}), "backend": "stream", "stream_host": LOOPBACK,
                      "stream_port": camera_port}
     raw["robot"] = {**raw.get("robot", {}), "backend": "serial", "port": robot_port}
-    raw["conveyor"] = {**raw.get("conveyor", {}), "backend": "can", "node_id": cell.conveyor.node_id}
+    # The simulated drive supervises the daemon's heartbeat as a real one would (1016h, 6007h quick stop).
+    raw["conveyor"] = {**raw.get("conveyor", {}), "backend": "can", "node_id": cell.conveyor.node_id,
+                       "host_node_id": cell.conveyor.host_node_id or HOST_NODE_ID}
     return raw
 
 

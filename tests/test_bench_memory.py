@@ -60,14 +60,13 @@ def test_another_processs_memory_and_its_peak_reset():
     import subprocess
     import sys
 
+    # 64 MB written page by page (a calloc'd bytearray may stay unbacked zero pages), then "ready".
     child = subprocess.Popen([sys.executable, "-c", "import sys, numpy; b = bytearray(64 << 20); "
-                              "sys.stdin.read()"], stdin=subprocess.PIPE)
+                              "b[::4096] = b'x' * len(b[::4096]); print('ready', flush=True); "
+                              "sys.stdin.read()"], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     try:
-        for _ in range(100):  # until its 64 MB are resident
-            m = bench_plant.memory_mb(child.pid)
-            if m["VmRSS"] > 64:
-                break
-            threading_wait(0.05)
+        assert child.stdout is not None and child.stdout.readline() == b"ready\n"
+        m = bench_plant.memory_mb(child.pid)
         assert m["VmRSS"] > 64 and m["VmHWM"] >= m["VmRSS"] and m["RssAnon"] > 60
         assert bench_plant.reset_peak_rss(child.pid)
     finally:
@@ -92,9 +91,3 @@ def test_the_daemon_alone_bench_reads_its_childrens_logs():
     with pytest.raises(alone.BenchError, match=r"child exited with status 0; its last lines:\nnot json"):
         reader.wait_for(lambda e: e.get("event") == "never", 10.0, proc)
     proc.wait()
-
-
-def threading_wait(seconds: float) -> None:
-    import threading
-
-    threading.Event().wait(seconds)

@@ -148,7 +148,13 @@ async def test_silent_period_gives_stale_fault_then_recovers() -> None:
             node.silence(0.1, heartbeats=True)  # TPDO1 stops, heartbeats go on
             after, faults = await collect(stream, 0.25)
             assert [type(f) for f in faults] == [StaleEncoderFault]
-            assert faults[0].last_good_t_s == pytest.approx(before[-1].t_s, abs=0.01)
+            # The fault names the edge of the gap: the last sample delivered before it (one may still have
+            # come after the first collect ended), and the next one came only after the stale limit.
+            times_s = sorted(s.t_s for s in before + after)
+            edge_s = faults[0].last_good_t_s
+            assert edge_s in times_s and edge_s >= before[-1].t_s
+            next_s = times_s[times_s.index(edge_s) + 1]
+            assert next_s - edge_s >= 15 * 0.002  # stale_periods x the node's 2 ms cycle
             assert "stale" not in enc.active_faults  # cleared by the positions after the silence
             node.silence(0.2)  # everything stops: stale and heartbeat faults (below the rx watchdog)
             after2, faults2 = await collect(stream, 0.5)
@@ -302,6 +308,64 @@ async def test_hung_reader_is_caught_by_the_watchdog() -> None:
         assert len(enc.buses) == 2 and len(after) > 30
     finally:
         await close(node, enc)
+
+
+@pytest.mark.asyncio
+async def test_reconnect_keeps_the_exact_count_when_the_node_did_not_reset() -> None:
+    """The host was deaf (a hung reader; a host stall looks the same) while the node ran on and the belt
+    sped up: the position value after the reconnect still is the belt's, and the count must stay on it. The
+    extrapolation at the old speed would leave every later count 50 mm/s times the gap behind the belt (and
+    behind the robot's tracking input, which counts the same encoder): placements shifted along the belt."""
+    t0_s = time.time() - 100.0  # the belt has run 10 m: its position value is nowhere near a restart's
+    ch = channel()
+    belt = StepBelt(t0_s, 100.0)
+    node = SimEncoderNode(belt, ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM)
+    await node.start()
+    enc = FlakyEncoder(ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, stale_periods=25)
+    await enc.start()
+    try:
+        async with enc.samples() as stream:
+            before, _ = await collect(stream, 0.05)
+            enc.buses[0].hang = True  # nothing arrives: the watchdog reconnects after 0.3 s
+            belt.set_speed(time.time(), 150.0)
+            after, faults = await collect(stream, 0.8)
+        assert any(isinstance(f, ReceivePathFault) for f in faults)
+        assert enc.stats["reconnects"] == 1
+        reconnected = [s for s in after if s.t_s > before[-1].t_s]
+        assert len(reconnected) > 30
+        assert len(offsets_to_truth(node, before + reconnected)) == 1  # one offset across the gap: exact
+        assert (enc.stats["rebases"], enc.stats["rebases_continued"]) == (0, 1)
+    finally:
+        await close(node, enc)
+
+
+def test_a_host_stall_under_a_time_scale_is_not_a_dead_receive_path() -> None:
+    """At time scale 5, 0.12 wall s without frames (a loaded host that handles none) is 0.6 cell s: the
+    receive path watchdog is a wall-length guard (clock.watchdog_s) like the stale and heartbeat ones, so it
+    must not declare the path dead and reconnect (which costs the frames of a bring-up and a re-base)."""
+    from firmware_io import clock
+
+    async def main() -> tuple[dict[str, int], int]:
+        ch = channel()
+        node = SimEncoderNode(StepBelt(clock.now_s() - 100.0, 100.0), ch, node_id=NODE_ID,
+                              ticks_per_mm=TICKS_PER_MM)
+        await node.start()
+        enc = FlakyEncoder(ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, stale_periods=25)
+        await enc.start()
+        try:
+            async with enc.samples(raise_faults=False) as stream:
+                await collect(stream, 0.05)
+                enc.buses[0].hang = True
+                await asyncio.sleep(0.6)  # cell s: twice the 0.3 s watchdog, 0.12 wall s
+                enc.buses[0].hang = False
+                await collect(stream, 0.2)
+        finally:
+            await close(node, enc)
+        return enc.stats, len(enc.buses)
+
+    stats, buses = clock.run(main(), time_scale=5.0)
+    assert stats["faults_rx"] == 0 and stats["reconnects"] == 0 and buses == 1
+    assert stats["positions"] > 0
 
 
 @pytest.mark.asyncio

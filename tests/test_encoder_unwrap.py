@@ -53,6 +53,44 @@ def test_rebase_continues_the_count_at_the_last_speed() -> None:
     assert u.rebases == 1
 
 
+def test_rebase_keeps_the_exact_count_when_the_position_value_continued() -> None:
+    """A reconnect after a host stall re-bases, but the node never reset: its position value is still the
+    belt's, so the count must follow it, not the extrapolation (which a belt that ran 20 % faster over the
+    1.5 s gap puts 750 ticks, 19 mm at 40 ticks/mm, behind: every later placement would be off by that)."""
+    u = Unwrapper(2**24)
+    truth = list(range(240_000, 240_200, 5))  # 2500 ticks/s
+    counts = [u.feed(i * 0.002, c) for i, c in enumerate(truth)]
+    origin = counts[0] - truth[0]
+    u.rebase()
+    t_last = (len(truth) - 1) * 0.002
+    true_after = truth[-1] + round(3000 * 1.5)  # faster than the last speed over the gap
+    assert u.feed(t_last + 1.5, true_after) - origin == true_after
+    assert u.feed(t_last + 1.502, true_after + 6) - origin == true_after + 6
+    assert (u.rebases, u.rebases_continued) == (0, 1)
+    assert u.last_rebase_gap_s == pytest.approx(1.5)
+    # A stopped belt (the prediction was the whole travel) continues too.
+    u.rebase()
+    assert u.feed(t_last + 3.0, true_after + 6) - origin == true_after + 6
+    assert (u.rebases, u.rebases_continued) == (0, 2)
+
+
+def test_rebase_extrapolates_when_the_position_value_restarted() -> None:
+    u = Unwrapper(2**24)
+    truth = list(range(240_000, 240_200, 5))
+    counts = [u.feed(i * 0.002, c) for i, c in enumerate(truth)]
+    u.rebase()
+    t_last = (len(truth) - 1) * 0.002
+    # The node reset during the gap: its position restarted at 0 and is where the travel since took it.
+    assert u.feed(t_last + 0.1, 120) == counts[-1] + 250
+    assert (u.rebases, u.rebases_continued) == (1, 0)
+    # Near 0 a restart and a continuation cannot be told apart: the restart is assumed.
+    u = Unwrapper(2**24)
+    counts = [u.feed(i * 0.002, c) for i, c in enumerate(range(0, 200, 5))]
+    u.rebase()
+    assert u.feed(t_last + 0.1, 195 + 250) == counts[-1] + 250
+    assert (u.rebases, u.rebases_continued) == (1, 0)
+
+
 def test_bad_input() -> None:
     with pytest.raises(ValueError, match="measuring range"):
         Unwrapper(1)

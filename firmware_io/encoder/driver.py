@@ -12,7 +12,9 @@ total measuring range (unless given) -> NMT start; start() returns once the firs
 Faults (EncoderFault subclasses in stream.py, re-exported here) are delivered in band: each `samples()`
 stream raises the fault at the point of the sample stream where it happened, and can be iterated again
 afterwards. Samples on both sides of a fault are still continuous counts, but the positions across the gap
-are untrusted (after a node reset or a reconnect they are extrapolated at the last speed, see unwrap.py).
+are untrusted (after a node reset or a reconnect they are extrapolated at the last speed, unless the position
+value itself continues across the gap, see unwrap.py; logged encoder.count_continued or
+encoder.count_extrapolated, counted in stats["rebases_continued"] and stats["rebases"]).
 The same faults are counted in `stats`, kept in `recent_faults`, and the conditions still present are in
 `active_faults`.
 
@@ -23,9 +25,9 @@ The same faults are counted in `stats`, kept in `recent_faults`, and the conditi
               positions arriving before its NMT start are discarded (stats["positions_before_start"]).
               Cleared by the first position after the restart.
 - rx:         the notifier's reader thread died (bus raised in recv), or no frame at all arrived for
-              RX_WATCHDOG_TIMEOUT_S (a hung reader cannot be told apart from a silent bus, and reopening
-              a healthy bus is harmless); the bus is re-opened with exponential back-off and the node
-              re-started.
+              RX_WATCHDOG_TIMEOUT_S of wall length (clock.watchdog_s; a hung reader cannot be told apart
+              from a silent bus, and reopening a healthy bus costs only the frames missed meanwhile); the
+              bus is re-opened with exponential back-off and the node re-started.
 
 Malformed frames (wrong DLC, bad SDO, unknown state) and frames on unknown COB-IDs are logged and counted in
 `stats`, never fatal.
@@ -77,7 +79,7 @@ class CanEncoder(NodeBus):
     FIRST_POSITION_TIMEOUT_S = 1.0  # start(): from NMT start to the first TPDO1
     START_BRINGUP_ATTEMPTS = 2  # start(): bring-ups tried if the node reboots during the first one
     BRINGUP_RETRY_S = 0.2  # between failed node re-starts after a reset or reconnect
-    RX_WATCHDOG_TIMEOUT_S = 1.0  # no frame of any kind for this long: receive path presumed dead
+    RX_WATCHDOG_TIMEOUT_S = 1.0  # no frame of any kind for this long (wall length): receive path dead
     RECONNECT_BACKOFF_INITIAL_S = 0.1
     RECONNECT_BACKOFF_MAX_S = 5.0
     RECONNECT_BACKOFF_FACTOR = 2.0
@@ -195,6 +197,7 @@ class CanEncoder(NodeBus):
         out["wraps_forward"] = 0 if u is None else u.wraps_forward
         out["wraps_backward"] = 0 if u is None else u.wraps_backward
         out["rebases"] = 0 if u is None else u.rebases
+        out["rebases_continued"] = 0 if u is None else u.rebases_continued
         return out
 
     def samples(self, maxsize: int | None = None, *, raise_faults: bool = True) -> SampleStream:
@@ -369,7 +372,10 @@ class CanEncoder(NodeBus):
             raise FrameError(
                 f"TPDO1 position {raw} outside the measuring range 0..{unwrapper.measuring_range - 1}"
             )
+        rebasing, continued = unwrapper.rebase_pending, unwrapper.rebases_continued
         sample = EncoderSample(t_s=msg.timestamp, count=unwrapper.feed(msg.timestamp, raw))
+        if rebasing:
+            self._log_rebase(unwrapper, continued=unwrapper.rebases_continued > continued)
         self._stats["positions"] += 1
         self._latest = sample
         self._last_position_mono = now
@@ -380,6 +386,18 @@ class CanEncoder(NodeBus):
         self._first_position.set()
         for stream in self._subs:
             stream._put(sample)
+
+    def _log_rebase(self, unwrapper: Unwrapper, *, continued: bool) -> None:
+        """The first position after a reset or a reconnect: did the count stay exact?"""
+        gap_s = round(unwrapper.last_rebase_gap_s, 3)
+        if continued:
+            log.info("encoder.count_continued", node_id=self.node_id, gap_s=gap_s,
+                     note="the position value continued across the gap: the count stays exact")
+        else:
+            log.warning("encoder.count_extrapolated", node_id=self.node_id, gap_s=gap_s,
+                        note="the position value restarted: the count continues from the last speed over the "
+                             "gap, an estimate off by however far the belt's travel over it differed, from "
+                             "here on")
 
     def _on_heartbeat(self, msg: can.Message) -> None:
         now = self._last_frame_mono  # this frame's arrival on the loop
@@ -440,7 +458,10 @@ class CanEncoder(NodeBus):
         while self._running:
             now = loop.time()
             dead = self._reader_dead()
-            rx_deadline = self._last_frame_mono + self.RX_WATCHDOG_TIMEOUT_S + self._reconnect_backoff_s
+            # A wall-length guard (clock.watchdog_s): at a time scale k a host stall of L wall seconds is
+            # k*L cell seconds without frames, and a stall is not a dead receive path.
+            rx_deadline = (self._last_frame_mono + clock.watchdog_s(self.RX_WATCHDOG_TIMEOUT_S)
+                           + self._reconnect_backoff_s)
             if dead is None and now >= rx_deadline:
                 dead = f"no frame for {now - self._last_frame_mono:.3f} s (watchdog)"
             if dead is not None:

@@ -9,8 +9,16 @@ was roughly steady.
 
 After a node reset (or anything else that makes the raw position untrustworthy, e.g. a bus reconnect during
 which a reset may have been missed) the raw value may restart anywhere. `rebase()` then makes the next raw
-value continue from the count extrapolated at the last measured speed over the gap, so the count never
-jumps. The positions across such a gap are an estimate; the driver flags the gap with a fault.
+value decide: if it still continues the count (its step differs from the one predicted at the last speed
+by at most REBASE_TOLERANCE times that step, so a belt that stopped or ran up to twice as fast over the gap
+qualifies, and it is not where a position restarted at 0 could be by then: an absolute encoder, or a node
+that never reset while the host was deaf, e.g. through a host stall), it is unwrapped as usual and the count
+stays exact (`rebases_continued`). Otherwise the count continues from the extrapolation at the
+last measured speed over the gap, so it never jumps (`rebases`); that count is an estimate, off by however
+much the belt's real travel over the gap differed from the extrapolation (`last_rebase_gap_s`), and the
+driver logs it. Extrapolating when the raw value was exact would shift every later position by that error
+(at 100 mm/s and +-10 % speed variation a 2.5 s gap is up to 25 mm), relative to anything that counts the
+same encoder (the robot's tracking input).
 """
 
 from __future__ import annotations
@@ -18,6 +26,8 @@ from __future__ import annotations
 from collections import deque
 
 VELOCITY_WINDOW_S = 0.05  # s of history used for the speed estimate that predicts steps across gaps
+REBASE_TOLERANCE = 1.0  # after rebase(): a raw step within this share of the predicted step of it continues
+REBASE_MIN_TOLERANCE_TICKS = 64  # ... or within this many ticks (a belt that stood still before the gap)
 
 
 class Unwrapper:
@@ -31,7 +41,9 @@ class Unwrapper:
         self._history: deque[tuple[float, int]] = deque()
         self.wraps_forward = 0
         self.wraps_backward = 0
-        self.rebases = 0
+        self.rebases = 0  # re-based by extrapolation: the count is an estimate since
+        self.rebases_continued = 0  # rebase() requests the raw value answered by continuing the count
+        self.last_rebase_gap_s = 0.0  # the gap the last rebase() request bridged
 
     @property
     def count(self) -> int | None:
@@ -59,15 +71,39 @@ class Unwrapper:
             dt_s = t_s - self._history[-1][0]
             predicted = round(self.velocity_ticks_s() * dt_s) if dt_s > 0 else 0
             if self._rebase_pending:
-                self._count += predicted
-                self._history.clear()
                 self._rebase_pending = False
-                self.rebases += 1
+                self.last_rebase_gap_s = dt_s
+                if self._continues(raw, predicted):
+                    self._count += self._step(raw - self._last_raw, predicted)
+                    self.rebases_continued += 1
+                else:
+                    self._count += predicted
+                    self._history.clear()
+                    self.rebases += 1
             else:
                 self._count += self._step(raw - self._last_raw, predicted)
         self._last_raw = raw
         self._remember(t_s)
         return self._count
+
+    @property
+    def rebase_pending(self) -> bool:
+        return self._rebase_pending
+
+    def _fold(self, ticks: int) -> int:
+        """ticks modulo the range, into (-range/2, range/2]."""
+        rng = self.measuring_range
+        ticks %= rng
+        return ticks - rng if ticks > rng // 2 else ticks
+
+    def _continues(self, raw: int, predicted: int) -> bool:
+        """Whether raw, the first value after rebase(), continues the count rather than restarting it."""
+        tol = max(REBASE_TOLERANCE * abs(predicted), REBASE_MIN_TOLERANCE_TICKS)
+        if abs(self._fold(raw - self._last_raw - predicted)) > tol:
+            return False  # the raw value jumped: the node restarted its position
+        # A position restarted at 0 during the gap would be within the gap's travel of 0 now: where the
+        # raw value is, both are possible (a small measuring range, a count near 0), the restart is assumed.
+        return abs(self._fold(raw)) > abs(predicted) + tol
 
     def _step(self, raw_delta: int, predicted: int) -> int:
         rng = self.measuring_range

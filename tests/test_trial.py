@@ -391,6 +391,10 @@ def test_one_row_prints_one_json_object(short_row):
     _check_row(row, "B", "ctrl", 1)
     assert row["time_scale"] == trial_cmd.DEFAULT_TIME_SCALE and row["seed"] == 1
     assert set(row["loop_lag"]) == {"p50_ms", "p99_ms", "max_ms"}
+    # The daemon's encoder driver ran (it brought the node up) and says whether the count was ever re-based.
+    enc = row["encoder_driver"]
+    assert enc["bringups"] >= 1 and enc["rebases_continued"] <= enc["rebases"]
+    assert set(enc) >= {"faults_stale", "faults_rx", "reconnects", "rebases", "rebases_continued"}
     assert list(row["phases_s"]) == ["calibrated", "taught", "target_practice", "assembled"]
     assert row["inspection"] is not None and row["inspection"]["n"] == 2
     # every planned placement of the row has an edge-margin status (B: two stages on one product)

@@ -38,6 +38,7 @@ from appliance.scanfile import Scan
 from firmware_io import clock
 from firmware_io.camera.base import ProfileBatch
 from firmware_io.encoder.base import EncoderSample
+from firmware_io.encoder.driver import CanEncoder
 from firmware_io.errors import DeviceError
 from firmware_io.panel.driver import PanelDriver, PanelEvent, PanelEventKind
 from firmware_io.robot.link import RobotLink
@@ -132,6 +133,7 @@ class AcquisitionTask:
         self._stream = None
         self.runs = 0
         self.rearms = 0
+        self._encoder: CanEncoder | None = None  # the latest run's encoder driver (for its counters)
 
     async def rearm(self) -> None:
         """Restart the acquisition on the running devices, so belt positions already scanned are scanned
@@ -165,9 +167,15 @@ class AcquisitionTask:
             self._last_batch_s = clock.monotonic_s()
             yield b
 
+    @property
+    def encoder_stats(self) -> dict[str, int]:
+        """The latest run's encoder driver counters (faults, reconnects, count re-bases); {} before a run."""
+        return {} if self._encoder is None else self._encoder.stats
+
     async def run(self) -> None:
         self.runs += 1
         encoder = self.devices.encoder()
+        self._encoder = encoder
         camera = self.devices.camera()
         acq: asyncio.Task | None = None
         try:

@@ -500,6 +500,11 @@ class Trial:
                        "overflow_batches": sim.camera.overflow_batches},
             "encoder_node": {k: sim.encoder_node.stats[k] for k in ("tpdo_sent", "tpdo_realigned")
                              if k in sim.encoder_node.stats},
+            # The daemon's encoder driver: a reconnect or reset re-bases the count (exact when the position
+            # value continued it, else extrapolated; every placement after an extrapolated one may be off).
+            "encoder_driver": {k: svc.acquisition.encoder_stats.get(k, 0) for k in (
+                "bringups", "faults_stale", "faults_heartbeat", "faults_node_reset", "faults_rx",
+                "reconnects", "rebases", "rebases_continued")},
             "inspection": inspection,
             "stage_errors_uv": stage_bias,
             "edge_margin": edge,

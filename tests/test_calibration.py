@@ -361,6 +361,15 @@ def test_target_tool_yaws_turns_half_spread_over_the_pattern():
     assert offset_gain(TARGETS_ROBOT_XY, yaws) < 0.7
     with pytest.raises(CalibrationError, match="at least 3"):
         target_tool_yaws(TARGETS_ROBOT_XY[:2])
+    # Three or four targets (the reach can leave so few): every one at yaw 0, fitted without the offset,
+    # decided before the robot moves; mixed yaws on so few points do not determine it (inf, no exception).
+    for n in (3, 4):
+        few = TARGETS_ROBOT_XY[:n]
+        assert target_tool_yaws(few) == [0.0] * n
+        assert offset_gain(few, [0.0, 180.0, 0.0, 180.0][:n]) == math.inf
+        uv = np.asarray(few, float) @ np.diag([1.0, -1.0]).T + 3.0
+        cal = fit(uv, few, ticks_per_mm=TPM, tool_yaw_deg=target_tool_yaws(few))
+        assert cal.target_offset_tool_mm is None and cal.rms_mm < 1e-6
 
 
 def test_a_format_1_calibration_file_still_loads(tmp_path):

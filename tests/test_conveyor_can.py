@@ -946,3 +946,19 @@ def test_host_heartbeat_supervision_under_a_time_scale() -> None:
 
     timeouts, beats, target = clock.run(main(), time_scale=10.0)
     assert timeouts == 0 and beats >= 30 and target == 0.0
+
+
+@pytest.mark.asyncio
+async def test_a_heartbeat_fault_after_this_driver_armed_the_drive_is_its_own_though_it_never_ran() -> None:
+    # Brought up at 0 mm/s (the drive supervises this host from then on), never run: a stall of this host
+    # that trips the drive is reported, not cleared as a predecessor's.
+    async with rig(**SUPERVISED) as (plant, drive):
+        await drive.set_speed(0.0)
+        seen = plant.node.stats["host_heartbeats"]
+        await until(lambda: plant.node.stats["host_heartbeats"] > seen, "the drive supervising the host")
+        await drive._stop_host_heartbeat()
+        await until(lambda: plant.node.state is DriveState.FAULT, "the drive faulted")
+        with pytest.raises(ConveyorFaultError, match="lost the host's heartbeat") as info:
+            await drive.set_speed(50.0)
+        assert info.value.emcy_code == 0x8130 and drive.stats["fault_resets"] == 0
+        assert plant.belt_target_mm_s() == 0.0

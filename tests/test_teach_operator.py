@@ -33,7 +33,7 @@ NODE_ID = 22
 LONG_PRESS_S = 0.4
 SCAN_TIMEOUT_S = 6.0
 PLACEMENT_TOLERANCE_MM = 1.5
-RESULT_HOLD_S = 2.5       # a result is read after 1.5 s of watching (teach_operator.RESULT_EVIDENCE_S)
+RESULT_HOLD_S = 2.5       # a result is read after 1.7 s of watching (teach_operator.RESULT_EVIDENCE_S)
 
 
 # ------------------------------------------------------------------------------------ reading the LEDs
@@ -69,16 +69,16 @@ def test_reader_tells_every_display_apart(shown):
     before = list(Indication)[list(Indication).index(shown) - 1]   # some other display first
     epoch_s = 1000.0
     frames = _frames(LED_TABLE[before].display, epoch_s - 2.0, epoch_s, rng)
-    frames += _frames(LED_TABLE[shown].display, epoch_s, epoch_s + 1.6, rng)
+    frames += _frames(LED_TABLE[shown].display, epoch_s, epoch_s + 1.8, rng)
     reader = LedReader(_FramesOnly(frames))
     everything = list(Indication)
     # Too early to tell anything: nothing is read.
     assert reader.read(everything, since_s=epoch_s - 0.001, now_s=epoch_s + 0.1) is None
-    # Watched long enough: exactly the display shown, and only one that began after since_s.
-    assert reader.read(everything, since_s=epoch_s - 0.001, now_s=epoch_s + 1.6) is shown
+    # Watched long enough (a result 1.7 s): exactly the display shown, and only one that began after since_s.
+    assert reader.read(everything, since_s=epoch_s - 0.001, now_s=epoch_s + 1.8) is shown
     assert reader.read([i for i in everything if i is not shown], since_s=epoch_s - 0.001,
-                       now_s=epoch_s + 1.6) is None
-    assert reader.read([before], since_s=epoch_s - 0.001, now_s=epoch_s + 1.6) is None
+                       now_s=epoch_s + 1.8) is None
+    assert reader.read([before], since_s=epoch_s - 0.001, now_s=epoch_s + 1.8) is None
 
 
 def test_a_late_edge_does_not_turn_a_fast_blink_into_a_double_blink():
@@ -101,7 +101,7 @@ def test_a_stalled_fast_blink_is_not_read_as_cancelled(monkeypatch):
     # operator walks away on). Read as scanning once the blinking resumes; never as cancelled.
     epoch_s = 1000.0
     fast = LED_TABLE[Indication.TEACH_SCANNING].display
-    stall_s = (epoch_s + 0.375, epoch_s + 1.175)
+    stall_s = (epoch_s + 0.375, epoch_s + 1.175)  # 0.8 s without a frame (1.2 s still fools the reader)
     frames = [f for f in _frames(fast, epoch_s, epoch_s + 3.0, np.random.default_rng(3), jitter_s=0.0)
               if not stall_s[0] < f.t_s < stall_s[1]]
     reader = LedReader(_FramesOnly(frames))
@@ -116,10 +116,10 @@ def test_a_stalled_fast_blink_is_not_read_as_cancelled(monkeypatch):
                  for t in np.arange(epoch_s + 0.3, epoch_s + 1.3, 0.02)}
     assert Indication.TEACH_CANCELLED in hasty
     # A real result is still read while it is held.
-    cancelled = _frames(LED_TABLE[Indication.TEACH_CANCELLED].display, epoch_s, epoch_s + 1.7,
+    cancelled = _frames(LED_TABLE[Indication.TEACH_CANCELLED].display, epoch_s, epoch_s + 1.8,
                         np.random.default_rng(4))
     assert LedReader(_FramesOnly(cancelled)).read(list(Indication), since_s=epoch_s,
-                                                  now_s=epoch_s + 1.7) is Indication.TEACH_CANCELLED
+                                                  now_s=epoch_s + 1.8) is Indication.TEACH_CANCELLED
 
 
 @pytest.mark.parametrize("shown", [Indication.TEACH_WAIT_SUBSTRATE, Indication.TEACH_WAIT_COMPONENT,

@@ -215,10 +215,15 @@ def offset_gain(robot_xy_mm: Any, tool_yaw_deg: Any) -> float:
     xy = np.asarray(robot_xy_mm, dtype=float)
     yaw = np.asarray(tool_yaw_deg, dtype=float)
     j = _design(xy, yaw, "affine")
+    if j.shape[0] <= j.shape[1]:
+        return math.inf  # no more equations than unknowns: nothing is left to tell noise from the offset
     sv = np.linalg.svd(j, compute_uv=False)
     if sv[-1] <= 1e-9 * sv[0]:
         return math.inf
-    cov = np.linalg.inv(j.T @ j)[6:, 6:]
+    try:
+        cov = np.linalg.inv(j.T @ j)[6:, 6:]
+    except np.linalg.LinAlgError:
+        return math.inf
     return float(math.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0)))
 
 

@@ -121,6 +121,7 @@ POLL_S = 0.005  # s between encoder polls while the belt travels
 ENCODER_FRESH_S = 0.1  # a sample older than this does not say where the belt is now
 ENCODER_WAIT_S = 2.0  # s to wait for a fresh sample before giving up
 TURNED_YAW_DEG = 180.0  # tool yaw of the turned half of the calibration targets
+MIN_OFFSET_TARGETS = 5  # fewer: no offset fit (an affine fit with the offset has 8 parameters)
 MAX_YAW_SEARCH_TARGETS = 14  # up to this many targets every balanced choice is tried (3432 for 14)
 MAX_PICK_ATTEMPTS = 3  # per target (NO_VACUUM / DROPPED retried from the dispenser)
 LEARN_SPACING_MM = 110.0  # learning samples this far apart along the belt: one item scan each, even for
@@ -337,12 +338,18 @@ def match_targets(predicted: np.ndarray, blobs: Sequence[Blob],
 def target_tool_yaws(targets_robot_xy: Sequence[tuple[float, float]]) -> list[float]:
     """Tool yaws for calibration targets at these robot points: half of them (the larger half at 0)
     TURNED_YAW_DEG, the rest 0, chosen so the fit determines the target's offset on the tool best (the
-    turned ones spread over the pattern, not along one side). Raises CalibrationError if no choice does."""
+    turned ones spread over the pattern, not along one side). Fewer than MIN_OFFSET_TARGETS targets: all at
+    0 (the offset is not fitted; with the 8 parameters of an affine fit and its offset nothing would be left
+    to judge the fit by). Raises CalibrationError if no choice determines it."""
     xy = np.asarray(targets_robot_xy, dtype=float)
     n = len(xy)
     if xy.ndim != 2 or xy.shape[1] != 2 or n < 3:
         raise CalibrationError(f"calibration: target_tool_yaws needs at least 3 (x, y) points, got shape "
                                f"{xy.shape}")
+    if n < MIN_OFFSET_TARGETS:
+        log.warning("calibration.offset_not_fitted", targets=n, need=MIN_OFFSET_TARGETS,
+                    reason="too few targets: every target at tool yaw 0, the frames keep the target's offset")
+        return [0.0] * n
     if n <= MAX_YAW_SEARCH_TARGETS:
         choices: Any = itertools.combinations(range(1, n), n // 2)  # target 1 stays at 0: halves the search
     else:

@@ -57,9 +57,9 @@ The heartbeat comes from the loop on purpose: a loop too stalled to send it is t
 belt, so consumer_heartbeat_ms must exceed the longest stall the host may have (default 3 periods). The host
 learns of the trip from the EMCY and the FAULT TPDO1 (a fresh driver after a restart from 603Fh): the next
 command raises ConveyorFaultError naming the lost heartbeat; reset_fault() clears it and the next set_speed()
-brings the drive up and configures it again. One exception: a heartbeat fault the driver finds at bring-up
-before it has ever run the belt is the previous host's (a daemon that crashed or was killed with the belt
-running); this host is alive, so the driver clears it once by itself and logs
+brings the drive up and configures it again. One exception: a heartbeat fault the driver finds before it
+first has the drive supervise it (1016h) is the previous host's (a daemon that crashed or was killed with the
+belt running); this host is alive, so the driver clears it once by itself and logs
 conveyor.previous_host_lost_cleared. A restarted daemon (systemd Restart=on-failure) thus runs the belt again
 without an operator; a heartbeat fault of its own is reported as above. An orderly close() after the belt
 was stopped first sets 1016h:1 = 0, so that leaving does not fault the drive.
@@ -209,8 +209,9 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
         self._accel_asked = False
         self._last_emcy_code: int | None = None
         self._drive_error_code: int | None = None  # 603Fh, read when a bring-up finds FAULT and no EMCY came
-        self._host_loss_cleared = False  # a heartbeat fault found at the first bring-up was cleared
-        self._has_run = False  # this driver has had the belt running (a heartbeat fault since is its own)
+        # Whether the drive's state was looked at before this driver first configured its supervision: a
+        # heartbeat fault found then is its predecessor's (see the module doc); any later one is its own.
+        self._predecessor_checked = False
         self._stats: dict[str, int] = dict.fromkeys(
             ("frames", "tpdo1", "heartbeats", "sdo_responses", "emcy", "unknown_cob_id", "error_frames",
              "malformed_tpdo1", "malformed_heartbeat", "malformed_sdo", "malformed_emcy", "unexpected_sdo",
@@ -319,7 +320,6 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
                 raise
             self._check_superseded(stop_seq, what)  # a stop() overtook this target on the bus
             self._commanded_mm_s = v_mm_s
-            self._has_run = self._has_run or v_mm_s != 0.0
         log.info("conveyor.speed", node_id=self.node_id, speed_mm_s=v_mm_s)
 
     async def stop(self) -> None:
@@ -501,19 +501,12 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
                 log.info("conveyor.no_profile_acceleration", node_id=self.node_id, error=str(exc))
             self._accel_asked = True  # once: ramp_s stays None for a drive without 6083h
         if self.host_node_id is not None:
+            if not self._predecessor_checked:
+                await self._clear_predecessors_fault(what)
             await self._configure_supervision(what)
         status = await self._read_status(what)
         if status.state in cia402.FAULT_STATES and self._last_emcy_code is None:
             await self._read_error_code(what)  # an EMCY sent before this host listened: 603Fh says why
-        if status.state in cia402.FAULT_STATES and self._previous_host_lost(status):
-            # The drive stopped the belt because the host before this one (a crashed or killed daemon) went
-            # silent; that cause is gone now that this host sends its heartbeat. Cleared once per driver:
-            # a heartbeat fault of this host's own is reported, not cleared.
-            self._host_loss_cleared = True
-            log.warning("conveyor.previous_host_lost_cleared", node_id=self.node_id,
-                        status=str(status), error_code=f"0x{cia301.EMCY_HEARTBEAT:04X}")
-            await self._fault_reset_steps(what)
-            status = await self._read_status(what)
         self._send_nmt(cia301.NmtCommand.START, what)
         for _ in range(self.MAX_BRING_UP_STEPS):
             self._check_superseded(stop_seq, what)
@@ -560,12 +553,21 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
         except ConveyorError as exc:
             log.info("conveyor.no_error_code", node_id=self.node_id, error=str(exc))
 
-    def _previous_host_lost(self, status: Status) -> bool:
-        """A heartbeat fault (8130h) that this driver did not cause: found at its first bring-up, before it
-        ever ran the belt (a fault while this host ran it is its own, and is reported)."""
-        code = self._last_emcy_code if self._last_emcy_code is not None else self._drive_error_code
-        return (self.host_node_id is not None and code == cia301.EMCY_HEARTBEAT
-                and not self._host_loss_cleared and not self._has_run)
+    async def _clear_predecessors_fault(self, what: str) -> None:
+        """Before this driver first has the drive supervise it: a heartbeat fault (8130h) the drive is in now
+        was caused by the host before this one (a crashed or killed daemon) going silent, a cause gone now
+        that this host sends its heartbeat: reset it (module doc). Checked once; a reset that fails leaves
+        it to be checked at the next bring-up."""
+        status = await self._read_status(what)
+        if status.state in cia402.FAULT_STATES:
+            if self._last_emcy_code is None:
+                await self._read_error_code(what)
+            code = self._last_emcy_code if self._last_emcy_code is not None else self._drive_error_code
+            if code == cia301.EMCY_HEARTBEAT:
+                log.warning("conveyor.previous_host_lost_cleared", node_id=self.node_id, status=str(status),
+                            error_code=f"0x{cia301.EMCY_HEARTBEAT:04X}")
+                await self._fault_reset_steps(what)
+        self._predecessor_checked = True
 
     def _check_superseded(self, stop_seq: int, what: str) -> None:
         if self._stop_seq != stop_seq:

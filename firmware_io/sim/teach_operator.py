@@ -48,11 +48,13 @@ READ_HISTORY_S = 3.0     # frames older than this are not looked at
 READ_LAG_S = 0.05        # the last moments are not judged yet: an edge may still be on its way
 EDGE_TOLERANCE_S = 0.04  # a disagreement shorter than this is an LED edge a little early or late
 MIN_EVIDENCE_S = 0.3     # a display is read only after it has been watched at least this long
-# ... and a result (done, cancelled, failed) only after one whole double-blink period: the operator walks away
-# on a result, so a person looks twice. A stalled event loop sends no LED frames for a while, and a fast blink
-# (scanning) whose frames stop in an off phase looks like the double blink of "cancelled" for up to a second
-# (seen in the Table 2 trial under load). Results are held 3 s (appliance.teachflow.RESULT_HOLD_S).
-RESULT_EVIDENCE_S = 1.5
+# ... and a result (done, cancelled, failed) only once the next double blink has begun (one period, 1.5 s,
+# and its first flash): the operator walks away on a result, so a person looks twice. A stalled event loop
+# sends no LED frames for a while, and a fast blink (scanning) whose frames stop in an off phase looks like
+# the double blink of "cancelled" (seen in the Table 2 trial under load). Results are held 3 s
+# (appliance.teachflow.RESULT_HOLD_S). A stall of more than about 1.2 s of cell time in an off phase still
+# reads as "cancelled" (the trial then reruns the row).
+RESULT_EVIDENCE_S = 1.7
 READ_MARGIN_S = 0.1      # every rival display must disagree with what was seen this much longer
 LOOK_EVERY_S = 0.04      # how often the operator glances at the panel
 # Handling

@@ -43,7 +43,7 @@ def _assembler(monkeypatch, robot: FakeRobot, outcome: str, residual: float = 0.
     cell = load_cell_profile(PROFILES / "cell_sim.toml")
     product = load_product_profile(PROFILES / "product_A.toml")
     stub = StubPlanner(robot, outcome, residual)
-    monkeypatch.setattr(pipeline, "Planner", lambda *a, **k: stub)
+    monkeypatch.setattr(pipeline, "product_planner", lambda *a, **k: stub)
     tracker = BeltTracker(40.0)
     now = time.time()
     for k in range(101):  # the belt at 100 mm/s has carried it from 100 to 200 mm over the last second

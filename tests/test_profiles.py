@@ -350,8 +350,8 @@ def test_a_reject_bin_out_of_reach_is_refused_with_its_keys():
 
 
 def test_the_placement_table_is_the_planners_edge_margin(tmp_path: Path) -> None:
-    from appliance.daemon.pipeline import edge_margin_policy
     from appliance.teaching.edge_margin import EdgeMargin
+    from appliance.teaching.planner import edge_margin_policy
 
     # The shipped numbers are the planner's own defaults; a product may change them or turn the margin off.
     assert edge_margin_policy(load_product_profile(PRODUCT_A)) == EdgeMargin()

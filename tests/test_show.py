@@ -103,6 +103,7 @@ def test_all_missing_scan_still_renders_marked():
 
 import json  # noqa: E402
 import math  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 from teaching_synth import Component, Pose, Substrate, render  # noqa: E402
 
@@ -118,6 +119,8 @@ from appliance.teaching.render_template import (  # noqa: E402
     stage_colour,
 )
 from appliance.teaching.template import LearnedComponent, StageTemplate, Template  # noqa: E402
+
+PRODUCT_A = Path(__file__).resolve().parents[1] / "profiles" / "product_A.toml"
 
 PX_PER_MM = 4.0
 DISC_R_MM = 16.0
@@ -386,6 +389,12 @@ def test_show_refuses_bad_templates_plans_and_option_mixes(taught, capsys, tmp_p
     assert "not for --plan 'other'" in refused(str(f["new"]), "--plan-json", str(pj), "--plan", "other",
                                                "--store", store)
     assert "--method" in refused(str(f["new"]), "--plan-json", str(pj), "--store", store, "--method", "paper")
+    assert "--product-profile applies when planning" in refused(
+        str(f["new"]), "--plan-json", str(pj), "--store", store, "--product-profile", str(PRODUCT_A))
+    # a product profile for another product is refused before anything is drawn
+    assert "is for product 'A', but the template is 'discs'" in refused(
+        str(f["new"]), "--plan", "discs", "--store", store, "--product-profile",
+        str(PRODUCT_A))
     assert "no such plan file" in refused(str(f["new"]), "--plan-json", str(tmp_path / "none.json"),
                                           "--store", store)
     # options that do not go together

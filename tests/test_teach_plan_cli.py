@@ -189,3 +189,50 @@ def test_installed_command_in_a_subprocess(store, scans):
                           "--json"], capture_output=True, text=True, timeout=120, env=env)
     assert bad.returncode != 0 and bad.stdout == ""
     assert len(bad.stderr.strip().splitlines()) == 1 and "unknown product" in bad.stderr
+
+
+def _product_profile(tmp_path: Path, name: str, label: str, *, search: str = "improved",
+                     placement: str = "") -> Path:
+    """A product profile for the two-stage test product (the shipped ones are for A, B and C)."""
+    path = tmp_path / name
+    path.write_text(f'[product]\nlabel = "{label}"\n[substrate]\nkind = "bread_slice"\n'
+                    f'[component]\ntype = "sausage_slice"\ncount = 2\nsymmetry = "auto"\n'
+                    f'[matching]\nsearch = "{search}"\n[placement]\n{placement}\n')
+    return path
+
+
+def test_plan_with_a_product_profile_plans_as_the_daemon(store, scans, capsys, tmp_path):
+    # Without a profile: the template's search and the planner's default margin.
+    rc, out, err = _run(capsys, "plan", "sandwich_b", "--scan", scans["new"], "--store", store, "--json")
+    assert rc == 0, err
+    default = json.loads(out)
+    assert default["edge_margin"]["policy"] is not None
+    # The profile's search and its [placement] table (margin off: placements exactly as matched).
+    off = _product_profile(tmp_path, "off.toml", "sandwich_b", search="paper",
+                           placement="edge_margin = false")
+    rc, out, err = _run(capsys, "plan", "sandwich_b", "--scan", scans["new"], "--store", store, "--json",
+                        "--product-profile", off)
+    assert rc == 0, err
+    doc = json.loads(out)
+    assert doc["edge_margin"]["policy"] is None
+    assert [p["method"] for p in doc["placements"]] == ["paper", "paper"]
+    assert {p["edge"]["status"] for p in doc["placements"]} == {"off"}
+    # --method still overrides the profile's search; the margin's numbers come from the profile.
+    wide = _product_profile(tmp_path, "wide.toml", "sandwich_b", search="paper",
+                            placement="edge_margin_mm = 1.25\nedge_max_shift_mm = 4.0")
+    rc, out, err = _run(capsys, "plan", "sandwich_b", "--scan", scans["new"], "--store", store, "--json",
+                        "--product-profile", wide, "--method", "improved")
+    assert rc == 0, err
+    doc = json.loads(out)
+    assert doc["edge_margin"]["policy"]["margin_mm"] == 1.25
+    assert doc["edge_margin"]["policy"]["max_shift_mm"] == 4.0
+    assert [p["method"] for p in doc["placements"]] == ["improved", "improved"]
+
+
+def test_plan_refuses_a_product_profile_for_another_product(store, scans, capsys, tmp_path):
+    other = _product_profile(tmp_path, "other.toml", "pizza")
+    _refused(capsys, "other.toml is for product 'pizza', but the template is 'sandwich_b'", "plan",
+             "sandwich_b", "--scan", scans["new"], "--store", store, "--json", "--product-profile", other)
+    bad = _product_profile(tmp_path, "bad.toml", "sandwich_b", placement="edge_margin_mm = -1")
+    _refused(capsys, "edge_margin_mm", "plan", "sandwich_b", "--scan", scans["new"], "--store", store,
+             "--json", "--product-profile", bad)

@@ -48,8 +48,7 @@ from appliance.frames import Frames
 from appliance.motion.jobs import PickPlaceJob, job_for, reject_point_mm, reject_point_problem
 from appliance.motion.queue import MotionQueue, PickAhead
 from appliance.scanfile import Scan
-from appliance.teaching.edge_margin import EdgeMargin
-from appliance.teaching.planner import Placement, Plan, Planner
+from appliance.teaching.planner import Placement, Plan, product_planner
 from appliance.teaching.template import Template
 from firmware_io import clock
 from firmware_io.robot.base import RobotPose
@@ -61,15 +60,6 @@ MIN_SPEED_MM_S = 1.0  # below this the belt counts as stopped for deadlines (nom
 LATENCIES_KEPT = 10_000
 RECORDS_KEPT = 1_000  # the most recent ProductRecords (a plant runs for days: older ones are dropped)
 ITEM_MIN_HEIGHT_MM = 3.0  # above the belt: part of the item, for the pick ahead's deadline estimate
-
-
-def edge_margin_policy(product: ProductProfile) -> EdgeMargin | None:
-    """The product's [placement] edge margin as the planner's policy (None: placements as matched)."""
-    p = product.placement
-    if not p.edge_margin:
-        return None
-    return EdgeMargin(margin_mm=p.edge_margin_mm, max_shift_mm=p.edge_max_shift_mm,
-                      taught_overhang_mm=p.edge_taught_overhang_mm)
 
 
 @dataclass
@@ -133,11 +123,7 @@ class Assembler:
         self.stats = PipelineStats()
         self.records: deque[ProductRecord] = deque(maxlen=RECORDS_KEPT)  # the most recent, oldest first
         # Built once per template: the taught substrate's preparation is not paid per item.
-        sym = product.component.symmetry
-        self.planner = Planner(template, method=product.matching.search,
-                               symmetry=None if sym == "auto" else int(sym),
-                               morph_scale=product.matching.morph_substrate,
-                               edge_margin=edge_margin_policy(product))
+        self.planner = product_planner(template, product)
         self.reject_pose = self._reject_pose()
 
     def _reject_pose(self) -> RobotPose | None:

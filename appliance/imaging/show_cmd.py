@@ -4,7 +4,7 @@
     appliance show SCAN.npz -o OUT.png [--repair]                   a scan
     appliance show FILE.template.npz -o OUT.png                     a template file (told by its kind key)
     appliance show --template PRODUCT [--store DIR] -o OUT.png      a product's template from the store
-    appliance show NEW.npz --plan PRODUCT [--store DIR] [--method M] -o OUT.png
+    appliance show NEW.npz --plan PRODUCT [--store DIR] [--method M] [--product-profile P.toml] -o OUT.png
                                                                     plan on NEW.npz, and draw it
     appliance show NEW.npz --plan-json PLAN.json [--plan PRODUCT] [--store DIR] -o OUT.png
                                                                     draw a plan printed by `appliance plan
@@ -26,7 +26,7 @@ from appliance.imaging.render import COLORMAPS, MmToPx, height_image, save_png
 from appliance.imaging.repair import repair_scan
 from appliance.matching.api import METHODS
 from appliance.scanfile import Scan, read_scan
-from appliance.teaching.planner import plan
+from appliance.teaching.commands import add_product_profile_option, plan_as_asked
 from appliance.teaching.render_template import (
     check_fits_template,
     draw_plan,
@@ -90,6 +90,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="state directory of the templates (default: $STATE_DIRECTORY, else ./state)")
     p.add_argument("--method", choices=METHODS, default=None,
                    help="search for --plan (default: the one the product was taught with)")
+    add_product_profile_option(p)
     p.set_defaults(func=run)
 
 
@@ -113,7 +114,8 @@ def _check_options(args: argparse.Namespace, template_file: bool) -> None:
     if template_file or args.template_product is not None:
         what = f"{args.scan} is a template" if template_file else "--template draws a template"
         for flag, given in (("--plan", args.plan_product), ("--plan-json", args.plan_json),
-                            ("--repair", args.repair or None), ("--method", args.method)):
+                            ("--repair", args.repair or None), ("--method", args.method),
+                            ("--product-profile", args.product_profile)):
             if given is not None:
                 raise ShowUsageError(f"{what}: {flag} applies to a scan, not to a template")
         if template_file and args.store is not None:
@@ -122,6 +124,9 @@ def _check_options(args: argparse.Namespace, template_file: bool) -> None:
     if args.method is not None and (args.plan_product is None or args.plan_json is not None):
         raise ShowUsageError("--method applies when planning with --plan PRODUCT (a --plan-json plan is "
                              "drawn as printed, not recomputed)")
+    if args.product_profile is not None and (args.plan_product is None or args.plan_json is not None):
+        raise ShowUsageError("--product-profile applies when planning with --plan PRODUCT (a --plan-json "
+                             "plan is drawn as printed, not recomputed)")
     if args.store is not None and not planning:
         raise ShowUsageError("--store applies to --template, --plan or --plan-json")
 
@@ -148,7 +153,7 @@ def _show_plan(args: argparse.Namespace, scan: Scan) -> tuple[np.ndarray, MmToPx
         summary = f"plan for {product} from {args.plan_json.name} (as printed, not recomputed)"
     else:
         template = store.load(check_label(args.plan_product))
-        result = plan(template, scan, method=args.method, what=str(args.scan))
+        result = plan_as_asked(template, scan, args)
         placements, summary = placements_from_plan(result), plan_summary(result)
     image_scan = repair_scan(scan) if args.repair else scan
     return draw_plan(image_scan, template, placements, title=Path(args.scan).name, summary=summary,

@@ -8,6 +8,10 @@ Several examples of the product make a composite template: repeat the set, each 
 its own --stage scans (`--substrate A0 --stage A1 --stage A2 --substrate B0 --stage B1 --stage B2`). With
 one --substrate, every --stage belongs to it wherever it stands.
     appliance plan PRODUCT --scan NEW.npz [--store DIR] --json [--method paper|improved|exhaustive]
+                   [--product-profile profiles/product_PRODUCT.toml]
+
+Without --product-profile, plan uses the template's search and the planner's default edge margin; with it,
+the profile's [matching], [component] symmetry and [placement] tables, exactly as the daemon plans.
 
 `plan --json` prints one JSON object on stdout:
 {"product": ..., "placements": [{"stage": 1, "x_mm": ..., "y_mm": ..., "theta_deg": ..., ...}, ...]}
@@ -22,13 +26,15 @@ import json
 import sys
 from pathlib import Path
 
+from appliance.config.profiles import load_product_profile
 from appliance.errors import ApplianceError
 from appliance.matching.api import METHODS
-from appliance.scanfile import read_scan
+from appliance.scanfile import Scan, read_scan
 from appliance.teaching.composite import composite
-from appliance.teaching.planner import plan
+from appliance.teaching.planner import Plan, plan, product_planner
 from appliance.teaching.store import TemplateStore, check_label
 from appliance.teaching.teach import teach
+from appliance.teaching.template import Template
 
 
 class UsageError(ApplianceError):
@@ -106,7 +112,7 @@ def run_plan(args: argparse.Namespace) -> int:
     product = check_label(args.product)
     template = _store(args).load(product)
     scan = read_scan(args.scan)
-    result = plan(template, scan, method=args.method, what=str(args.scan))
+    result = plan_as_asked(template, scan, args)
     if args.json:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         sys.stdout.flush()
@@ -118,6 +124,20 @@ def run_plan(args: argparse.Namespace) -> int:
         print(f"  stage {p.stage}: x {p.x_mm:.2f} mm, y {p.y_mm:.2f} mm, theta {p.theta_deg:.2f} deg, "
               f"residual {p.residual_frac:.3f}")
     return 0
+
+
+def plan_as_asked(template: Template, scan: Scan, args: argparse.Namespace) -> Plan:
+    """Plan ``scan`` as the command line asks; with --product-profile, as the daemon plans that product."""
+    if args.product_profile is None:
+        return plan(template, scan, method=args.method, what=str(args.scan))
+    product = load_product_profile(args.product_profile)
+    return product_planner(template, product, method=args.method).plan(scan, what=str(args.scan))
+
+
+def add_product_profile_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--product-profile", type=Path, default=None, metavar="PRODUCT.toml",
+                        help="plan as the daemon does for this product profile (its search, symmetry and "
+                             "[placement] edge margin; --method still overrides the search)")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -149,4 +169,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--method", choices=METHODS, default=None,
                    help="search to use (default: the one the product was taught with)")
+    add_product_profile_option(p)
     p.set_defaults(func=run_plan)

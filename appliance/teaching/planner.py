@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import structlog
@@ -229,6 +229,32 @@ class Planner:
                 mapped_x_mm=float(mapped_xy[0]), mapped_y_mm=float(mapped_xy[1]),
                 mapped_theta_deg=float(mapped_theta), method=method, **edge))
         return Plan(template.product, tuple(placements), morph, self.edge_margin)
+
+
+if TYPE_CHECKING:
+    from appliance.config.profiles import ProductProfile
+
+
+def edge_margin_policy(product: ProductProfile) -> EdgeMargin | None:
+    """The product profile's [placement] edge margin as the planner's policy (None: placements as matched)."""
+    p = product.placement
+    if not p.edge_margin:
+        return None
+    return EdgeMargin(margin_mm=p.edge_margin_mm, max_shift_mm=p.edge_max_shift_mm,
+                      taught_overhang_mm=p.edge_taught_overhang_mm)
+
+
+def product_planner(template: Template, product: ProductProfile, *, method: str | None = None) -> Planner:
+    """The Planner a product profile asks for: its [matching] search (unless ``method`` overrides it),
+    [component] symmetry, [matching] morph_substrate and [placement] edge margin. The daemon and the offline
+    `appliance plan/show --product-profile` both build theirs here, so the two plan alike."""
+    if template.product != product.label:
+        raise MatchError(f"{product.source or 'the product profile'} is for product {product.label!r}, "
+                         f"but the template is {template.product!r}")
+    sym = product.component.symmetry
+    return Planner(template, method=method or product.matching.search,
+                   symmetry=None if sym == "auto" else int(sym),
+                   morph_scale=product.matching.morph_substrate, edge_margin=edge_margin_policy(product))
 
 
 def plan(template: Template, new_scan: Scan, *, method: str | None = None, symmetry: int | None = None,

@@ -752,6 +752,26 @@ async def test_the_host_heartbeats_from_bus_opening_and_configures_the_drive_bef
 
 
 @pytest.mark.asyncio
+async def test_an_orderly_exit_after_the_bus_was_reopened_still_disarms_the_drive() -> None:
+    # Re-opening the bus (a dead reader) does not change what the drive supervises: a stop() and close()
+    # after it must still tell the drive to stop watching this host, or the exit faults the drive.
+    async with rig(**SUPERVISED) as (plant, drive):
+        await drive.set_speed(100.0)
+        await until(lambda: plant.node.stats["host_heartbeats"] > 0, "the drive supervising the host")
+        await drive.stop()
+        notifier = drive._notifier
+        assert notifier is not None
+        await asyncio.to_thread(notifier.stop)  # its reader thread ends, as if the bus had raised
+        await drive.stop()  # notices the dead reader and re-opens the bus; no bring-up (the belt stays off)
+        assert drive.stats["bus_opens"] == 2 and plant.node.consumer == (HOST_NODE_ID, 1000)
+        await drive.close()
+        assert drive.stats["consumer_disarms"] == 1 and plant.node.consumer is None
+        await asyncio.sleep(clock.watchdog_s(1.2))  # past the consumer time it had
+        assert plant.node.stats["host_heartbeat_timeouts"] == 0
+        assert plant.node.state is not DriveState.FAULT
+
+
+@pytest.mark.asyncio
 @pytest.mark.parametrize(("option", "on_the_way"), [
     (cia402.AbortConnectionOption.QUICK_STOP, [DriveState.QUICK_STOP_ACTIVE]),
     (cia402.AbortConnectionOption.FAULT_SIGNAL, [DriveState.FAULT_REACTION_ACTIVE]),

@@ -188,7 +188,9 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
         self.abort_option = cia402.AbortConnectionOption(abort_option)
         self._cob_host_heartbeat = None if host_node_id is None else cia301.heartbeat_cob_id(host_node_id)
         self._host_hb_task: asyncio.Task[None] | None = None
-        self._consumer_set = False  # 1016h names this host at the drive (since its last reset or bus opening)
+        # 1016h names this host at the drive: set by a bring-up, cleared by the drive's reset (boot-up) or a
+        # disarm. Not by re-opening the bus: the drive still supervises this host through that.
+        self._consumer_set = False
         self._name = f"conveyor node {self.node_id} on {interface}:{channel}"
         self._cob_rpdo1 = cia301.rpdo1_cob_id(node_id)
         self._cob_emcy = cia301.emcy_cob_id(node_id)
@@ -671,7 +673,6 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
                        (self._cob_tpdo1, self._cob_heartbeat, self._cob_sdo_response, self._cob_emcy))
         self._bus_opened_mono = clock.monotonic_s()
         self._last_heartbeat_mono = None
-        self._consumer_set = False
         self._stats["bus_opens"] += 1
         self._start_host_heartbeat()
 

@@ -55,7 +55,10 @@ def _frames(display, start_s: float, end_s: float, rng: np.random.Generator, jit
         phase = display_next_edge_s(display, phase)
         if start_s + phase >= end_s:
             break
-        out.append(LedFrame(start_s + phase + rng.uniform(0.0, jitter_s), display_bits(display, phase), 0))
+        # The state just after the edge: at the edge itself, float error after many periods can give the
+        # state before it.
+        out.append(LedFrame(start_s + phase + rng.uniform(0.0, jitter_s), display_bits(display, phase + 1e-6),
+                            0))
     t = start_s + 0.5
     while t < end_s:
         out.append(LedFrame(t, display_bits(display, t - start_s), 0))

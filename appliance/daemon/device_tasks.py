@@ -42,6 +42,7 @@ from firmware_io.encoder.driver import CanEncoder
 from firmware_io.errors import DeviceError
 from firmware_io.panel.driver import PanelDriver, PanelEvent, PanelEventKind
 from firmware_io.robot.link import RobotLink
+from firmware_io.tasks import wait_within
 
 log = structlog.get_logger(__name__)
 
@@ -141,7 +142,7 @@ class AcquisitionTask:
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._rearm = fut
         try:
-            await asyncio.wait_for(asyncio.shield(fut), REARM_TIMEOUT_S)
+            await wait_within(asyncio.shield(fut), REARM_TIMEOUT_S)
         except TimeoutError:
             raise DeviceTaskError("camera", f"acquisition not re-armed within {REARM_TIMEOUT_S:g} s") \
                 from None

@@ -60,6 +60,7 @@ from appliance.teaching.store import TemplateStore
 from appliance.teaching.template import Template
 from firmware_io import clock
 from firmware_io.encoder.base import EncoderSample
+from firmware_io.tasks import wait_within
 
 log = structlog.get_logger(__name__)
 
@@ -159,7 +160,7 @@ class Service:
         fut: asyncio.Future[Scan] = asyncio.get_running_loop().create_future()
         self._scan_waiters.append(fut)
         try:
-            return await asyncio.wait_for(fut, timeout_s)
+            return await wait_within(fut, timeout_s)
         finally:
             with contextlib.suppress(ValueError):
                 self._scan_waiters.remove(fut)

@@ -36,6 +36,7 @@ from firmware_io import clock
 from firmware_io.camera.base import CameraGeometry, ProfileBatch
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.errors import DeviceError
+from firmware_io.tasks import wait_within
 
 __all__ = [
     "AcquisitionStats",
@@ -372,7 +373,7 @@ async def acquire(encoder_samples: AsyncIterator[EncoderSample], batches: AsyncI
             while waiting:
                 item = waiting[0]
                 try:
-                    await asyncio.wait_for(out.put(item), put_timeout_s)
+                    await wait_within(out.put(item), put_timeout_s)
                     stats.items_out += 1
                 except TimeoutError:
                     stats.items_dropped += 1

@@ -92,6 +92,7 @@ from firmware_io.robot.base import (
     RobotPose,
 )
 from firmware_io.robot.errors import DroppedError, NotHoldingError, NoVacuumError, RobotCommandError
+from firmware_io.tasks import wait_within
 
 log = structlog.get_logger(__name__)
 
@@ -270,7 +271,7 @@ class MotionQueue:
                 self.stats.backpressure_waits += 1
             self._changed.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._changed.wait(), BACKPRESSURE_POLL_S)
+                await wait_within(self._changed.wait(), BACKPRESSURE_POLL_S)
         self._jobs.append(job)
         self.stats.queued += 1
         self._changed.set()
@@ -283,7 +284,7 @@ class MotionQueue:
                 return
             self._changed.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._changed.wait(), BACKPRESSURE_POLL_S)
+                await wait_within(self._changed.wait(), BACKPRESSURE_POLL_S)
 
     async def stop(self, finish_current: bool = True) -> MotionStats:
         """No more jobs; jobs not yet submitted are cancelled. finish_current: wait for the motions already
@@ -390,7 +391,7 @@ class MotionQueue:
             self.stats.picks_ahead += 1
         self._holding_for = ticket
         try:
-            await asyncio.wait_for(ticket.wait(), self.hold_timeout_s)
+            await wait_within(ticket.wait(), self.hold_timeout_s)
         except TimeoutError:
             ticket.cancel(f"no plan within {self.hold_timeout_s:g} s")
         except asyncio.CancelledError:

@@ -30,6 +30,7 @@ from firmware_io import clock
 from firmware_io.camera.base import CameraGeometry, ProfileBatch, RangeCamera, decode_counts, encode_heights
 from firmware_io.errors import CameraError
 from firmware_io.npz_safe import NpzProblem, load_npz
+from firmware_io.tasks import wait_within
 
 FORMAT_NAME = "profile-stream"
 FORMAT_VERSION = 1
@@ -201,7 +202,7 @@ class ReplayCamera(RangeCamera):
             delay_s = (wall0 + (b.t_rx_s - t_rx0) - clock.monotonic_s()) if self.realtime else 0.0
             if delay_s > 0:
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._stopped.wait(), timeout=delay_s)
+                    await wait_within(self._stopped.wait(), delay_s)
                 if self._stopped.is_set():
                     return
             else:

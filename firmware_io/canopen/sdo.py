@@ -21,6 +21,7 @@ import structlog
 from firmware_io import clock
 from firmware_io.canopen import cia301
 from firmware_io.errors import DeviceOperationError, DeviceTimeoutError
+from firmware_io.tasks import wait_within
 
 __all__ = ["SdoAbortError", "SdoClient"]
 
@@ -89,7 +90,7 @@ class SdoClient:
                 self._pending = (expect, index, subindex, future)
                 try:
                     self._send(request, what)
-                    return await asyncio.wait_for(future, wait_s)
+                    return await wait_within(future, wait_s)
                 except TimeoutError:
                     self._stats["sdo_timeouts"] += 1
                 finally:

@@ -92,7 +92,7 @@ from firmware_io.conveyor import cia402
 from firmware_io.conveyor.base import ConveyorDrive, ConveyorError, check_speed
 from firmware_io.conveyor.cia402 import Controlword, DriveState, Status
 from firmware_io.errors import DeviceTimeoutError, FrameError
-from firmware_io.tasks import cancel_and_wait
+from firmware_io.tasks import cancel_and_wait, wait_within
 
 __all__ = ["CanConveyorDrive", "ConveyorFaultError", "ConveyorSdoAbortError", "ConveyorTimeoutError"]
 
@@ -636,7 +636,7 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
                                            f"{self.command_timeout_s:g} s for {waiting_for} ({last}; {nmt})")
             self._tpdo_event.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._tpdo_event.wait(), remaining)
+                await wait_within(self._tpdo_event.wait(), remaining)
 
     # ------------------------------------------------------------------------------------------------ SDO
 

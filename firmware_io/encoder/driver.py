@@ -61,7 +61,7 @@ from firmware_io.encoder.stream import (
 )
 from firmware_io.encoder.unwrap import Unwrapper
 from firmware_io.errors import DeviceError, DeviceInitError, DeviceOperationError, FrameError
-from firmware_io.tasks import cancel_and_wait
+from firmware_io.tasks import cancel_and_wait, wait_within
 
 __all__ = [
     "CanEncoder", "EncoderFaultEvent", "FaultRecord", "HeartbeatFault", "NodeResetFault", "ReceivePathFault",
@@ -221,7 +221,7 @@ class CanEncoder(NodeBus):
                 self._bringup_invalidated = False
                 await self._bring_up()
                 try:
-                    await asyncio.wait_for(self._first_position.wait(), self.FIRST_POSITION_TIMEOUT_S)
+                    await wait_within(self._first_position.wait(), self.FIRST_POSITION_TIMEOUT_S)
                     break
                 except TimeoutError as exc:
                     if self._bringup_invalidated and attempt < self.START_BRINGUP_ATTEMPTS:

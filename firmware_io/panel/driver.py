@@ -25,7 +25,7 @@ from firmware_io.errors import DeviceInitError, DeviceOperationError, FrameError
 from firmware_io.panel import dio_frames as f
 from firmware_io.panel.dio_frames import Button, LedColour, NmtCommand, NmtState
 from firmware_io.panel.leds import Display, LedPattern, display_bits, display_next_edge_s
-from firmware_io.tasks import cancel_and_wait
+from firmware_io.tasks import cancel_and_wait, wait_within
 
 log = structlog.get_logger(__name__)
 
@@ -207,7 +207,7 @@ class PanelDriver:
             self._notifier.add_listener(self._listener)
         self._send_nmt_start()
         try:
-            await asyncio.wait_for(self._operational.wait(), self.start_timeout_s)
+            await wait_within(self._operational.wait(), self.start_timeout_s)
         except TimeoutError:
             await self.stop()
             seen = "no heartbeat" if self._node_state is None else f"state {self._node_state.name}"
@@ -256,7 +256,7 @@ class PanelDriver:
         """The next button or fault event; TimeoutError after timeout_s."""
         if timeout_s is None:
             return await self._events.get()
-        return await asyncio.wait_for(self._events.get(), timeout_s)
+        return await wait_within(self._events.get(), timeout_s)
 
     async def events(self) -> AsyncIterator[PanelEvent]:
         while True:
@@ -482,7 +482,7 @@ class PanelDriver:
             deadline_s = min(edge_s, next_refresh_s)
             self._output_wake.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._output_wake.wait(), max(0.0, deadline_s - loop.time()))
+                await wait_within(self._output_wake.wait(), max(0.0, deadline_s - loop.time()))
 
     # ------------------------------------------------------------ supervision
 

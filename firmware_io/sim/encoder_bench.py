@@ -28,6 +28,7 @@ from firmware_io.encoder.driver import CanEncoder, NodeResetFault, ReceivePathFa
 from firmware_io.errors import EncoderFault
 from firmware_io.sim.belt import Belt
 from firmware_io.sim.encoder_node import SimEncoderNode
+from firmware_io.tasks import wait_within
 
 NODE_ID = 3
 TICKS_PER_MM = 40.0
@@ -60,7 +61,7 @@ async def _recovery_s(stream, t_s: float, fault_cls: type[EncoderFault], timeout
     seen = False
     while clock.monotonic_s() < deadline:
         try:
-            sample = await asyncio.wait_for(stream.__anext__(), deadline - clock.monotonic_s())
+            sample = await wait_within(stream.__anext__(), deadline - clock.monotonic_s())
         except TimeoutError:
             break
         except EncoderFault as fault:  # raised in band

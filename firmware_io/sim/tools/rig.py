@@ -24,6 +24,7 @@ from firmware_io.sim.encoder_node import SimEncoderNode
 from firmware_io.sim.items import Item
 from firmware_io.sim.ranger import SimRanger
 from firmware_io.sim.world import PlacedItem, World
+from firmware_io.tasks import wait_within
 
 ENCODER_NODE_ID = 5
 LEAD_S = 0.6  # an item placed ahead reaches the laser this long after placement (clock sync settles first)
@@ -75,7 +76,7 @@ class ScanRig:
         await self.camera.stop()
         if self._task is not None:
             with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError, Exception):
-                await asyncio.wait_for(self._task, 2.0)
+                await wait_within(self._task, 2.0)
             self._task.cancel()
         await self.encoder.stop()
         await self.node.stop()
@@ -99,4 +100,4 @@ class ScanRig:
 
     async def next_scan(self, timeout_s: float) -> Scan:
         """The next item scan the acquisition hands on; TimeoutError if none within timeout_s."""
-        return await asyncio.wait_for(self.scans.get(), timeout_s)
+        return await wait_within(self.scans.get(), timeout_s)

@@ -69,6 +69,10 @@ class Cell:
         # The robot first: the rig's first scans compile (or load) Numba kernels, which holds the loop.
         self.sim = SimRobot(self.rig.world, self.dispenser, supply=self.supply,
                             speed_factor=ROBOT_SPEED_FACTOR, seed=self.seed, **self.robot_kw)
+        # The procedures get host counts (the rig's CAN encoder) and the raw link: this controller's counter
+        # shares the encoder's origin here. The daemon converts through its count sync (count_sync.py), which
+        # the daemon scenario tests and the trial exercise.
+        self.sim.count_origin_ticks = 0
         await self.sim.start()
         try:
             self.link = await RobotLink.connect(self.sim.port_path)

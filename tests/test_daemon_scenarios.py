@@ -67,11 +67,19 @@ async def assemble_one(cell, sim: SimCell, svc: Service) -> None:
     assert record.error == "" and record.refused == []
     assert len(record.jobs) == 3
     await until(lambda: len(components_on(sim, fed.placed)) == 3, "three components on the substrate")
+    shift_mm = host_minus_true_mm(sim, svc)
     for job in record.jobs:
-        y_b = job.y_s_mm + cell.camera.y_col0_mm
-        nearest = min(components_on(sim, fed.placed), key=lambda p: math.hypot(p.x_b_mm - job.x_belt_mm,
-                                                                               p.y_b_mm - y_b))
-        assert math.hypot(nearest.x_b_mm - job.x_belt_mm, nearest.y_b_mm - y_b) < POSITION_LIMIT_MM
+        x_b, y_b = job.x_belt_mm - shift_mm, job.y_s_mm + cell.camera.y_col0_mm
+        nearest = min(components_on(sim, fed.placed),
+                      key=lambda p, x_b=x_b, y_b=y_b: math.hypot(p.x_b_mm - x_b, p.y_b_mm - y_b))
+        assert math.hypot(nearest.x_b_mm - x_b, nearest.y_b_mm - y_b) < POSITION_LIMIT_MM
+
+
+def host_minus_true_mm(sim: SimCell, svc: Service) -> float:
+    """How far the host's belt coordinates (its encoder count) are ahead of the world's: 0 until the host's
+    count is re-based by an estimate."""
+    t_s, count = svc.tracker.latest
+    return (count - sim.encoder_node.true_count_at(t_s)) / sim.encoder_node.ticks_per_mm
 
 
 @pytest.mark.asyncio
@@ -92,6 +100,48 @@ async def test_assembles_then_restart_resumes_from_stored_template_and_calibrati
             assert svc.motion.finished_stats[-1]["done"] == 3
     assert sorted(os.listdir(state)) == ["calibration.json", "grasp_A.json", "target_practice.json",
                                          "templates"]
+
+
+@pytest.mark.asyncio
+async def test_an_encoder_reset_that_restarts_its_position_is_resynchronised_with_the_robot(tmp_path):
+    # The robot controller's counter has its own origin (the sim's is random); the daemon converts its counts
+    # through the offset measured from the PONGs. When the encoder node resets and its position value
+    # restarts at 0, the host's count is re-based; the sync must start over, or every later placement would
+    # be off by the belt's travel since power-on (far out of reach) or by the extrapolation's error.
+    cell, product, _ = daemon_sim.profiles(tmp_path)
+    daemon_sim.store_all(cell, cell.state_path)
+    async with SimCell(cell, product, speed_factor=ROBOT_SPEED) as sim:
+        assert sim.robot.count_origin_ticks != 0
+        svc = service(cell, product, sim, cell.state_path)
+        task = asyncio.create_task(svc.run())
+        await until(lambda: svc.indication is Indication.ASSEMBLING, "assembling")
+        await assemble_one(cell, sim, svc)
+        sync = svc.count_sync
+        assert sync.offset is not None and sync.stats["changes"] == 0
+        before = sync.offset.offset_ticks
+        resets, rebases = sync.stats["resets"], svc.acquisition.encoder_stats.get("rebases", 0)
+        # The node loses power for 0.4 s while the belt slows to a third: the driver's extrapolation over
+        # the gap at the last speed overshoots the belt's travel by ~25 mm.
+        belt, now = sim.world.belt, time.time()
+        speed = float(belt.nominal_speed_mm_s(now))
+        sim.encoder_node.silence(0.4)
+        belt.set_speed(now, speed / 3.0, ramp_s=0.05)
+        await asyncio.sleep(0.4)
+        sim.encoder_node.reset(keep_position=False)
+        belt.set_speed(time.time(), speed, ramp_s=0.05)
+        await until(lambda: sync.stats["resets"] > resets and sync.offset is not None,
+                    "the counts re-synchronised")
+        assert svc.acquisition.encoder_stats.get("rebases", 0) > rebases or svc.acquisition.runs > 1
+        # The host's count now runs ahead of the belt by the extrapolation's error; the new offset takes it
+        # out (tick for tick, within the readings' bounds), so the robot still places where the scan said.
+        error_mm = host_minus_true_mm(sim, svc)
+        moved_mm = (before - sync.offset.offset_ticks) / sim.encoder_node.ticks_per_mm
+        assert abs(error_mm) > 5.0 and moved_mm == pytest.approx(error_mm, abs=0.3)
+        await until(lambda: svc.indication is Indication.ASSEMBLING, "assembling again")
+        await assemble_one(cell, sim, svc)
+        assert sync.stats["refused"] == 0  # nothing was planned while unsynchronised
+        svc.request_stop("test")
+        assert await asyncio.wait_for(task, WAIT_S) == 0
 
 
 @pytest.mark.asyncio

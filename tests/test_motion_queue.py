@@ -505,6 +505,7 @@ async def test_jobs_on_the_moving_belt_land_where_they_were_aimed(tmp_path):
     world = World(belt)
     sim = SimRobot(world, lambda rng: sausage_slice(rng, artificial=True), speed_factor=20.0,
                    supply=SupplyStation(sigma_xy_mm=0.0, sigma_theta_deg=0.0), link_dir=tmp_path, seed=2)
+    sim.count_origin_ticks = 0  # the queue is given the controller's own counts here
     await sim.start()
     link = await RobotLink.connect(sim.port_path)
     try:
@@ -547,6 +548,7 @@ async def test_a_part_picked_ahead_for_a_refused_plan_never_lands_on_the_belt(tm
     world = World(belt)
     sim = SimRobot(world, lambda rng: sausage_slice(rng, artificial=True), speed_factor=20.0,
                    link_dir=tmp_path, seed=3)
+    sim.count_origin_ticks = 0  # the queue is given the controller's own counts here
     await sim.start()
     link = await RobotLink.connect(sim.port_path)
     try:

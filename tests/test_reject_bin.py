@@ -341,6 +341,7 @@ async def test_an_unreachable_place_on_the_sim_leaves_nothing_on_the_gripper_and
     world = World(belt)
     sim = SimRobot(world, lambda rng: sausage_slice(rng, artificial=True), speed_factor=20.0,
                    supply=SupplyStation(sigma_xy_mm=0.0, sigma_theta_deg=0.0), link_dir=tmp_path, seed=4)
+    sim.count_origin_ticks = 0  # the queue is given the controller's own counts here
     await sim.start()
     link = await RobotLink.connect(sim.port_path)
     xy = reject_point_mm(FRAMES, centre_y_s_mm=125.0, half_width_mm=150.0, reach_min_mm=240.0,

@@ -490,3 +490,26 @@ async def test_heartbeat_keeps_status_fresh_and_close_fails_pending(cell):
     await link.close()
     with pytest.raises(DeviceOperationError, match="closed"):
         await handle.result()
+
+
+@pytest.mark.asyncio
+async def test_pongs_carry_the_controllers_own_count_to_the_count_listeners(cell):
+    sim, link = cell
+    readings: list = []
+    link.count_listeners.append(readings.append)
+    status = await link.status()
+    assert status.count is not None
+    await _until_true(lambda: len(readings) >= 3)
+    for r in readings:
+        assert r.t_send_s <= r.t_rx_s and r.boot_id == sim.boot_id
+        # The controller read its counter within the round trip; its origin is its own, not the belt's.
+        lo, hi = sim.encoder_count(r.t_send_s), sim.encoder_count(r.t_rx_s)
+        assert lo <= r.count <= hi
+    assert sim.encoder_count(time.time()) != round(sim.world.belt.position_mm(time.time()) * 40.0)
+
+
+async def _until_true(condition, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "condition not met in time"
+        await asyncio.sleep(0.01)

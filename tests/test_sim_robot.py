@@ -352,7 +352,7 @@ async def test_place_track_lands_where_the_belt_point_is(tmp_path):
         assert travelled_mm > 25.0  # it really tracked a moving point
         assert float(fields["x"]) > -150.0 + 25.0
         (placed,) = world.items
-        want_x, want_y, want_th = robot.mount.to_belt(-150.0, 430.0, 25.0, count / 40.0)
+        want_x, want_y, want_th = robot.mount.to_belt(-150.0, 430.0, 25.0, robot.belt_mm_at_count(count))
         assert placed.x_b_mm == pytest.approx(want_x, abs=0.05)
         assert placed.y_b_mm == pytest.approx(want_y, abs=0.05)
         assert (placed.theta_deg - want_th + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-6)
@@ -378,7 +378,7 @@ async def test_wrong_tracking_setup_misplaces_and_noise_is_small(tmp_path):
         port.send(3, "PLACE_TRACK", "-150.000", "430.000", "0.000", count)
         done = await port.until(3, ("DONE",))
         travelled_mm = (int(P.parse_fields(done.args)["count"]) - count) / 40.0
-        want_x, want_y, _ = robot.mount.to_belt(-150.0, 430.0, 0.0, count / 40.0)
+        want_x, want_y, _ = robot.mount.to_belt(-150.0, 430.0, 0.0, robot.belt_mm_at_count(count))
         (placed,) = world.items
         assert placed.y_b_mm - want_y == pytest.approx(-travelled_mm * math.sin(math.radians(3.0)), abs=0.1)
     finally:
@@ -396,7 +396,7 @@ async def test_wrong_tracking_setup_misplaces_and_noise_is_small(tmp_path):
             count = robot.encoder_count(time.time())
             port.send(2 + 2 * k, "PLACE_TRACK", "-100.000", "450.000", "0.000", count)
             await port.until(2 + 2 * k, ("DONE",))
-            want_x, want_y, _ = robot.mount.to_belt(-100.0, 450.0, 0.0, count / 40.0)
+            want_x, want_y, _ = robot.mount.to_belt(-100.0, 450.0, 0.0, robot.belt_mm_at_count(count))
             placed = robot.world.items[-1]
             errors.append(math.hypot(placed.x_b_mm - want_x, placed.y_b_mm - want_y))
         assert 0.01 < max(errors) < 8.0, errors  # dispenser variation (1.5 mm sigma) through the grasp

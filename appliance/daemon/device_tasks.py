@@ -33,6 +33,7 @@ from appliance.daemon.supervisor import DaemonError, Heartbeats
 from appliance.frames import Frames
 from appliance.imaging.acquisition import AcquisitionStats, acquire
 from appliance.leds import Indication, display_for
+from appliance.motion.count_sync import CountSync, CountSyncedRobot, interpolate_count
 from appliance.motion.queue import MotionQueue
 from appliance.scanfile import Scan
 from firmware_io import clock
@@ -47,6 +48,7 @@ from firmware_io.tasks import wait_within
 log = structlog.get_logger(__name__)
 
 MONITOR_PERIOD_S = 0.05  # device tasks look at their inputs this often
+COUNT_SYNC_WAIT_S = 3.0  # at most this long for the first count-offset reading after the link comes up
 TRACKER_KEEP = 4096  # encoder samples kept by the BeltTracker (8 s at a 2 ms cycle)
 SPEED_WINDOW_S = 0.2  # belt speed estimated over this much encoder history
 PANEL_EVENT_QUEUE = 32
@@ -100,6 +102,10 @@ class BeltTracker:
         if t1 <= t0:
             return 0.0
         return (c1 - c0) / self.ticks_per_mm / (t1 - t0)
+
+    def count_at(self, t_s: float) -> tuple[float, float] | None:
+        """(count, ticks/s) at host time t_s from the kept samples (None: not covered; count_sync.py)."""
+        return interpolate_count(self._samples, t_s)
 
     def time_at_mm(self, p_mm: float) -> float | None:
         """Host time at which the belt first reached p_mm within the kept history (None: not in it)."""
@@ -239,13 +245,17 @@ class MotionTask:
     """Owns the robot link and the motion queue of the current run (None between runs)."""
 
     def __init__(self, devices: DeviceFactory, heartbeats: Heartbeats, frames: Callable[[], Frames], *,
-                 timeouts: DeviceTimeouts, grasp: Callable[[], object | None] = lambda: None) -> None:
+                 timeouts: DeviceTimeouts, grasp: Callable[[], object | None] = lambda: None,
+                 count_sync: CountSync | None = None) -> None:
         self.devices = devices
         self.heartbeats = heartbeats
         self.frames = frames
         self.grasp = grasp
         self.timeouts = timeouts
+        self.count_sync = count_sync
         self.link: RobotLink | None = None
+        # What the queue and the procedures drive: the link in the host's encoder counts (count_sync.py).
+        self.robot: CountSyncedRobot | RobotLink | None = None
         self.queue: MotionQueue | None = None
         self.ready = asyncio.Event()  # link up, arm homed, queue running
         self.runs = 0
@@ -258,15 +268,18 @@ class MotionTask:
         except DeviceError as exc:
             raise DeviceTaskError("robot", f"robot link did not open: {exc}") from exc
         self.link = link
+        robot = link if self.count_sync is None else CountSyncedRobot(link, self.count_sync)
         try:
             try:
-                status = await link.status()
+                status = await robot.status()
                 if not status.homed:
                     await link.home()
                 await self.configure_belt()
             except DeviceError as exc:
                 raise DeviceTaskError("robot", f"robot set-up failed: {exc}") from exc
-            self.queue = MotionQueue(link, self.frames(), grasp=self.grasp())  # type: ignore[arg-type]
+            await self._await_count_sync(status)
+            self.robot = robot
+            self.queue = MotionQueue(robot, self.frames(), grasp=self.grasp())  # type: ignore[arg-type]
             self.queue.start()
             self.ready.set()
             log.info("daemon.motion_started", run=self.runs, boot_id=link.boot_id)
@@ -286,6 +299,19 @@ class MotionTask:
             self.ready.clear()
             self.heartbeats.forget("motion")
             await self._close(finish_current=False)
+
+    async def _await_count_sync(self, status: object) -> None:
+        """Until the first PONG has given the counts' offset (a heartbeat period), so that the first place
+        is not refused; bounded: without an encoder the sync cannot come, and a place then says why."""
+        sync = self.count_sync
+        if sync is None or getattr(status, "count", None) is None:
+            return
+        limit_s = clock.monotonic_s() + clock.watchdog_s(COUNT_SYNC_WAIT_S)
+        while sync.offset is None and clock.monotonic_s() < limit_s:
+            await asyncio.sleep(0.05)
+        if sync.offset is None:
+            log.warning("daemon.count_sync_pending", reason=sync.reset_reason,
+                        note="placing is refused until the robot's and the host's counts are synchronised")
 
     async def configure_belt(self) -> None:
         """Tell the controller the belt direction and scale of the current frames."""
@@ -313,9 +339,10 @@ class MotionTask:
                 stats = await queue.stop(finish_current=finish_current)
                 self.finished_stats.append(stats.as_dict())
         link, self.link = self.link, None
+        robot, self.robot = self.robot, None
         if link is not None:
             with contextlib.suppress(Exception):
-                await link.close()
+                await (link if robot is None else robot).close()
 
 
 # ---- panel -----------------------------------------------------------------------------------------------

@@ -55,6 +55,7 @@ from appliance.errors import ApplianceError, TemplateError
 from appliance.frames import ComponentGrasp, Frames
 from appliance.imaging.acquisition import AcquisitionStats
 from appliance.leds import Indication, safe_stop_for
+from appliance.motion.count_sync import CountSync
 from appliance.scanfile import Scan
 from appliance.teaching.store import TemplateStore
 from appliance.teaching.template import Template
@@ -114,8 +115,14 @@ class Service:
         self.assembler: Assembler | None = None
         self.acquisition = AcquisitionTask(self.devices, self.scans, self.heartbeats, self.tracker,
                                            timeouts=self.options.timeouts, stats=self.acq_stats)
+        # The robot controller's count against the host's; reset when the host's count is re-based by
+        # extrapolation or a new encoder driver (acquisition run) starts counting.
+        self.count_sync = CountSync(self.tracker.count_at, ticks_per_mm=cell.encoder.ticks_per_mm,
+                                    host_rebases=lambda: self.acquisition.encoder_stats.get("rebases", 0),
+                                    host_epoch=lambda: self.acquisition.runs)
         self.motion = MotionTask(self.devices, self.heartbeats, lambda: self.frames,
-                                 timeouts=self.options.timeouts, grasp=lambda: self.grasp)
+                                 timeouts=self.options.timeouts, grasp=lambda: self.grasp,
+                                 count_sync=self.count_sync)
         self.panel = PanelTask(self.devices, self.heartbeats, lambda: self.indication) \
             if self.devices.has_panel else None
         self.indication = Indication.STARTING
@@ -232,7 +239,7 @@ class Service:
         return await self.next_scan(PROCEDURE_SCAN_WAIT_S)
 
     def _robot_and_conveyor(self, what: str) -> tuple[Any, Any]:
-        link, conveyor = self.motion.link, self.devices.conveyor
+        link, conveyor = self.motion.robot, self.devices.conveyor
         if link is None:
             raise SafeStopRequest(f"{what}: the robot link is not up", kind="robot")
         if conveyor is None:

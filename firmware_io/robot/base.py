@@ -28,6 +28,18 @@ class RobotStatus:
     slots: int  # controller queue capacity
     boot_id: str
     t_s: float  # host time the status arrived
+    count: int | None = None  # the controller's encoder count as it answered (None: it does not say)
+
+
+@dataclass(frozen=True, slots=True)
+class CountReading:
+    """The controller's encoder count (``cnt`` of a PONG), read somewhere between the host sending the PING
+    (t_send_s) and the PONG arriving (t_rx_s), both host time (firmware_io.clock)."""
+
+    count: int
+    t_send_s: float
+    t_rx_s: float
+    boot_id: str
 
 
 @dataclass(frozen=True, slots=True)

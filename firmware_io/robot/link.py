@@ -28,6 +28,7 @@ from firmware_io.clock import now_s, watchdog_s
 from firmware_io.errors import DeviceInitError, DeviceOperationError, DeviceTimeoutError
 from firmware_io.robot import protocol as P
 from firmware_io.robot.base import (
+    CountReading,
     Home,
     MotionHandle,
     MotionResult,
@@ -77,8 +78,10 @@ def _pose(fields: dict[str, str]) -> RobotPose:
 
 
 def _status(fields: dict[str, str], t_s: float) -> RobotStatus:
+    cnt = fields.get("cnt")
     return RobotStatus(_pose(fields), fields["vac"] == "1", fields["hold"] == "1", fields["homed"] == "1",
-                       int(fields["free"]), int(fields["slots"]), fields["boot"], t_s)
+                       int(fields["free"]), int(fields["slots"]), fields["boot"], t_s,
+                       None if cnt is None else int(cnt))
 
 
 def _quiet(fut: asyncio.Future[Any]) -> None:
@@ -155,7 +158,10 @@ class RobotLink(Robot):
         self._backlog: deque[_Request] = deque()
         self._priority: deque[_Request] = deque()  # STATUS: not queued by the controller, needs no credit
         self._inflight: dict[int, _Request] = {}
-        self._pings: dict[int, tuple[asyncio.Future[dict[str, str]], int]] = {}
+        # PING seq -> (its PONG's future, the sent mark then, host time it was sent)
+        self._pings: dict[int, tuple[asyncio.Future[dict[str, str]], int, float]] = {}
+        # Called with every PONG that carries the controller's encoder count (the host's count sync).
+        self.count_listeners: list[Callable[[CountReading], None]] = []
         self._ping_seq = 0
         self._seq_next = 0
         self._sent_count = 0  # queued commands sent (first transmissions)
@@ -319,7 +325,7 @@ class RobotLink(Robot):
         self._inflight.clear()
         self._backlog.clear()
         self._priority.clear()
-        for fut, _ in self._pings.values():
+        for fut, _, _ in self._pings.values():
             if not fut.done():
                 fut.set_exception(_LinkLost("link closed"))
                 _quiet(fut)
@@ -384,11 +390,18 @@ class RobotLink(Robot):
         entry = self._pings.pop(f.seq, None)
         if entry is None:
             return
-        fut, mark = entry
+        fut, mark, t_send_s = entry
         fields = P.parse_fields(f.args)
         if self.boot_id is not None and fields.get("boot") == self.boot_id:
             self._credit_ref = (int(fields["free"]), mark, self._done_count)
             self.last_status = _status(fields, now)
+        if "cnt" in fields and "boot" in fields:
+            reading = CountReading(int(fields["cnt"]), t_send_s, now, fields["boot"])
+            for listener in list(self.count_listeners):
+                try:
+                    listener(reading)
+                except Exception:  # a listener's bug must not take the link down
+                    log.exception("robot_count_listener_failed", listener=repr(listener))
         if not fut.done():
             fut.set_result(fields)
 
@@ -527,9 +540,9 @@ class RobotLink(Robot):
         self._ping_seq = P.seq_next(seq)
         fut: asyncio.Future[dict[str, str]] = asyncio.get_running_loop().create_future()
         fut.add_done_callback(_quiet)
-        self._pings[seq] = (fut, self._sent_count)
+        self._pings[seq] = (fut, self._sent_count, self.clock())
         while len(self._pings) > 8:
-            old, _ = self._pings.pop(next(iter(self._pings)))
+            old, _, _ = self._pings.pop(next(iter(self._pings)))
             old.cancel()
         await self._write(P.encode(P.Frame(seq, "PING")))
         return fut

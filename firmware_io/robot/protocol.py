@@ -42,7 +42,10 @@ Controller -> host (SEQ = the SEQ of the host frame answered)
     Status fields (PONG, DONE of STATUS; the pose fields in every DONE): ``x``, ``y``, ``z`` (mm), ``th``
     (deg) tool pose in the robot frame; ``vac`` 0/1 vacuum sensed; ``hold`` 0/1; ``free`` and ``slots`` queue
     credits and capacity; ``homed`` 0/1; ``last`` newest queued-command SEQ it has seen (-1: none);
-    ``boot`` controller boot id (changes when the controller restarts).
+    ``boot`` controller boot id (changes when the controller restarts); ``cnt`` the controller's encoder count
+    as it made the reply (its own tracking counter: its origin is the controller's, not the host's, so the
+    host measures the offset between the two from PINGs and converts the counts it sends; optional for
+    controllers that do not report it).
     DONE of PICK has ``vac=1``; DONE of PLACE_TRACK has ``count`` = encoder count at release.
 
 Reliability

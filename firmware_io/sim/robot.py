@@ -201,6 +201,7 @@ class SimRobot(ArmCell):
         self._memory.clear()
         self._newest_seq = None
         self.boot_id = f"{int(self.rng.integers(0, 2**32)):08x}"
+        self.count_origin_ticks += self.encoder_count(self.clock())  # its counter restarts at 0
         if self._task is not None:
             self._task.cancel()
             self._task = asyncio.get_running_loop().create_task(self._executor(), name="simrobot-executor")
@@ -338,7 +339,7 @@ class SimRobot(ArmCell):
         return {"x": pose.x_mm, "y": pose.y_mm, "z": pose.z_mm, "th": pose.theta_deg, "vac": self.vacuum,
                 "hold": self.held is not None, "free": self._free(), "slots": self.queue_slots,
                 "homed": self.homed, "last": -1 if self._newest_seq is None else self._newest_seq,
-                "boot": self.boot_id}
+                "boot": self.boot_id, "cnt": self.encoder_count(self.clock())}
 
     def _estimate_s(self, frame: P.Frame) -> float:
         """Duration of `frame` queued behind the others, for ACK's ahead_ms: joint moves chained from where

@@ -61,7 +61,7 @@ async def measure(cycles: int, speed: float, n_status: int) -> list[str]:
                 count = sim.encoder_count(clock.now_s())
                 await link.place(-100.0, 450.0, 0.0, count)
                 cycle_s.append(time.perf_counter() - t0)
-                want = sim.mount.to_belt(-100.0, 450.0, 0.0, count / sim.encoder_ticks_per_mm)
+                want = sim.mount.to_belt(-100.0, 450.0, 0.0, sim.belt_mm_at_count(count))
                 got = world.items[-1]
                 err_mm.append(math.hypot(got.x_b_mm - want[0], got.y_b_mm - want[1]))
                 err_deg.append(abs((got.theta_deg - want[2] + 180.0) % 360.0 - 180.0))

@@ -138,6 +138,10 @@ class ArmCell:
         self.belt_half_width_mm = belt_half_width_mm
         self.clock = clock
         self.rng = np.random.default_rng(seed)
+        # The controller's tracking counter is its own: it counts the belt encoder's ticks from wherever it
+        # stood when the controller came up, so its origin is not the CAN encoder node's (the host measures
+        # the offset from the PONGs' cnt). Its own rng, so the other random draws stay as they were.
+        self.count_origin_ticks = int(np.random.default_rng([seed, 11]).integers(-2**30, 2**30))
         # Components are generated in a worker thread (some take ~50 ms) with an rng of their own.
         self._component_rng = np.random.default_rng([seed, 7])
         self._component_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="simrobot-dispenser")
@@ -176,7 +180,13 @@ class ArmCell:
         self.held = None
 
     def encoder_count(self, t_s: float) -> int:
-        return round(float(self.world.belt.position_mm(t_s)) * self.encoder_ticks_per_mm)
+        """The controller's tracking counter at t_s (its own origin, count_origin_ticks)."""
+        true_ticks = round(float(self.world.belt.position_mm(t_s)) * self.encoder_ticks_per_mm)
+        return true_ticks - self.count_origin_ticks
+
+    def belt_mm_at_count(self, count: float) -> float:
+        """The belt's true position (mm) when this controller's counter read ``count``."""
+        return (count + self.count_origin_ticks) / self.encoder_ticks_per_mm
 
     def _track_target(self, pose: Pose, count: int, count_now: int) -> Pose:
         d_mm = (count_now - count) / self.track_ticks_per_mm

@@ -153,7 +153,8 @@ async def _study_in(state: Path, product: str, test: str, seed: int, *, hold_s: 
                 tool_theta_deg=cell.dispenser.theta_robot_deg, latest_sample=svc.latest_sample,
                 rearm_scanner=svc.acquisition.rearm, symmetry=sym, samples=n, clear_belt_first=clear)
             learned = list(sim.robot.placed[-n:])
-            # The PlaceTrack commands that released them (tool pose and count; the belt stood still).
+            # The PlaceTrack commands that released them (tool pose and the controller's count; the belt
+            # stood still).
             places = [tuple(float(a) for a in args) for _, verb, args in sim.robot.executed
                       if verb == "PLACE_TRACK"][-n:]
             samples = []
@@ -161,7 +162,9 @@ async def _study_in(state: Path, product: str, test: str, seed: int, *, hold_s: 
                 for smp, item, (x, y, th, c) in zip(grasp.samples, learned, places, strict=True):
                     meas = np.array([x, y]) + _rot(th) @ np.array(smp.ref_tool_mm)  # see grasp_sample
                     samples.append({"ref_tool_mm": _round(smp.ref_tool_mm),
-                                    "measurement_error_xy_mm": _round(meas - truth.ref_robot(item, c)),
+                                    # c is the controller's count: the truth is in the host's
+                                    "measurement_error_xy_mm": _round(
+                                        meas - truth.ref_robot(item, svc.count_sync.to_host(round(c)))),
                                     "gap_mm": round(truth.gap_mm(item), 1)})
             res["grasp_learned"] = {"ref_tool_mm": _round(grasp.ref_tool_mm), **grasp.spread_summary(),
                                     "sample_truth": samples}

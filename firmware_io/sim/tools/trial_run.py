@@ -505,6 +505,8 @@ class Trial:
             "encoder_driver": {k: svc.acquisition.encoder_stats.get(k, 0) for k in (
                 "bringups", "faults_stale", "faults_heartbeat", "faults_node_reset", "faults_rx",
                 "reconnects", "rebases", "rebases_continued")},
+            # The robot controller's count against the host's (offset readings, changes, resets).
+            "count_sync": svc.count_sync.summary(),
             "inspection": inspection,
             "stage_errors_uv": stage_bias,
             "edge_margin": edge,

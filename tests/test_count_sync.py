@@ -29,6 +29,7 @@ class Belt:
     def __init__(self, speed_ticks_s: float = 4000.0) -> None:
         self.speed = speed_ticks_s
         self.rebases = 0  # the encoder driver's extrapolated re-bases
+        self.first_after_rebase: int | None = None  # the driver's first count after the last one
         self.driver = 1  # which encoder driver counts (the acquisition run)
 
     def host(self, t_s: float) -> float:
@@ -46,7 +47,7 @@ class Belt:
 
 def _sync(belt: Belt) -> CountSync:
     return CountSync(belt.count_at, ticks_per_mm=TPM, host_rebases=lambda: belt.rebases,
-                     host_epoch=lambda: belt.driver)
+                     host_epoch=lambda: belt.driver, host_rebase_count=lambda: belt.first_after_rebase)
 
 
 def test_a_standstill_reading_is_exact_whatever_the_round_trip() -> None:
@@ -91,6 +92,20 @@ def test_a_host_rebase_resets_the_sync_and_the_old_offset_stands_in_until_the_ne
     assert sync.offset is None and sync.to_robot(0) == OFFSET and sync.stats["provisional"] == 1
     sync.observe(belt.reading(2.0, 0.01, offset=OFFSET - 77))  # the extrapolation was 77 ticks short
     assert sync.to_robot(0) == OFFSET - 77 and sync.stats["resets"] == 1 and sync.stats["changes"] == 0
+
+
+def test_counts_from_before_an_extrapolated_rebase_keep_the_offset_that_was_right_for_them() -> None:
+    belt = Belt(0.0)
+    sync = _sync(belt)
+    sync.observe(belt.reading(1.0, 0.01))
+    belt.rebases, belt.first_after_rebase = 1, 50_000  # the driver re-based at count 50000
+    sync.observe(belt.reading(2.0, 0.01, offset=OFFSET - 77))
+    assert sync.to_robot(49_000) == 49_000 + OFFSET  # a job planned before the re-base, still queued
+    assert sync.to_robot(50_000) == 50_000 + OFFSET - 77  # counted since: the new offset
+    assert sync.stats["before_rebase"] == 1
+    belt.driver += 1  # a new driver: nothing from before carries over
+    sync.observe(belt.reading(3.0, 0.01, offset=OFFSET + 5))
+    assert sync.to_robot(49_000) == 49_000 + OFFSET + 5
 
 
 def test_a_new_encoder_driver_or_a_controller_restart_leaves_no_offset_until_the_next_reading() -> None:

@@ -179,6 +179,11 @@ class AcquisitionTask:
         """The latest run's encoder driver counters (faults, reconnects, count re-bases); {} before a run."""
         return {} if self._encoder is None else self._encoder.stats
 
+    @property
+    def last_extrapolated_count(self) -> int | None:
+        """The latest run's first count after its encoder driver's last extrapolated re-base (None: none)."""
+        return None if self._encoder is None else self._encoder.last_extrapolated_count
+
     async def run(self) -> None:
         self.runs += 1
         encoder = self.devices.encoder()

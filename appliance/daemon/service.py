@@ -119,7 +119,8 @@ class Service:
         # extrapolation or a new encoder driver (acquisition run) starts counting.
         self.count_sync = CountSync(self.tracker.count_at, ticks_per_mm=cell.encoder.ticks_per_mm,
                                     host_rebases=lambda: self.acquisition.encoder_stats.get("rebases", 0),
-                                    host_epoch=lambda: self.acquisition.runs)
+                                    host_epoch=lambda: self.acquisition.runs,
+                                    host_rebase_count=lambda: self.acquisition.last_extrapolated_count)
         self.motion = MotionTask(self.devices, self.heartbeats, lambda: self.frames,
                                  timeouts=self.options.timeouts, grasp=lambda: self.grasp,
                                  count_sync=self.count_sync)

@@ -19,7 +19,10 @@ Reset (every reading dropped, a new offset from the next PONG, within half a sec
 - the host's count was re-based by extrapolation (the encoder's position value restarted: the host's count
   is then off by however far the belt's travel over the gap differed from the estimate, and the new offset
   takes that out for everything counted from then on). Until the next reading the old offset stands in
-  (provisional: off by no more than that estimate, usually a fraction of a millimetre);
+  (provisional: off by no more than that estimate, usually a fraction of a millimetre). Counts from before
+  the re-base (below the driver's first extrapolated count: a job planned earlier, still in the queue) keep
+  the old offset, which was right for them (the belt runs forward while assembling; a procedure that
+  carries the belt back below that count after a re-base would get the old offset, off by the estimate);
 - a new encoder driver counts (the host's count starts from the position value afresh) or the controller
   restarted (its boot id changed: a new counter). The old offset means nothing then: a conversion is refused
   (CountSyncError) until the next reading.
@@ -74,16 +77,20 @@ class CountSync:
     ``host_count_at(t_s)``: the host's count at host time t_s and its speed (ticks/s), or None when the
     encoder history does not cover t_s. ``host_rebases()``: how often the encoder driver re-based its count
     by extrapolation (stats["rebases"]); ``host_epoch()``: changes when a new encoder driver counts (the
-    acquisition run). A change of either resets the sync (see the module doc).
+    acquisition run); ``host_rebase_count()``: the driver's first count after its last extrapolated re-base.
+    A change of either resets the sync (see the module doc).
     """
 
     def __init__(self, host_count_at: Callable[[float], tuple[float, float] | None], *, ticks_per_mm: float,
                  host_rebases: Callable[[], int] = lambda: 0, host_epoch: Callable[[], object] = lambda: 0,
-                 ) -> None:
+                 host_rebase_count: Callable[[], int | None] = lambda: None) -> None:
         self.host_count_at = host_count_at
         self.ticks_per_mm = float(ticks_per_mm)
         self.host_rebases = host_rebases
         self.host_epoch = host_epoch
+        self.host_rebase_count = host_rebase_count
+        # (first host count after the last extrapolated re-base, the offset for counts below it)
+        self._before_rebase: tuple[int, int] | None = None
         self._rebases_seen = host_rebases()
         self._epoch_seen = host_epoch()
         self._kept: CountOffset | None = None
@@ -91,7 +98,7 @@ class CountSync:
         self._boot_id: str | None = None
         self._shared_origin = False  # the controller gives no cnt: offset 0 assumed
         self.stats = {"readings": 0, "used": 0, "uncovered": 0, "changes": 0, "resets": 0, "no_cnt": 0,
-                      "provisional": 0, "refused": 0}
+                      "provisional": 0, "before_rebase": 0, "refused": 0}
         self.last_change_mm = 0.0
         self.reset_reason = "no reading yet"
 
@@ -148,10 +155,15 @@ class CountSync:
         self._check_rebase()
         return self._kept
 
-    def offset_ticks(self) -> int:
-        """What a conversion uses now: the measured offset, else the provisional one after a soft reset, else
-        0 for a controller without cnt; CountSyncError when none of them applies."""
+    def offset_ticks(self, host_count: int | None = None) -> int:
+        """What converting ``host_count`` uses: the old offset for a count from before the last extrapolated
+        re-base; else the measured offset, else the provisional one after a soft reset, else 0 for a
+        controller without cnt; CountSyncError when none of them applies."""
         kept = self.offset
+        before = self._before_rebase
+        if before is not None and host_count is not None and host_count < before[0]:
+            self.stats["before_rebase"] += 1
+            return before[1]
         if kept is not None:
             return kept.offset_ticks
         if self._provisional is not None:
@@ -165,7 +177,7 @@ class CountSync:
 
     def to_robot(self, host_count: int) -> int:
         """The controller's count for host count ``host_count`` (CountSyncError if no offset applies)."""
-        return int(host_count) + self.offset_ticks()
+        return int(host_count) + self.offset_ticks(int(host_count))
 
     def to_host(self, robot_count: int) -> int:
         return int(robot_count) - self.offset_ticks()
@@ -185,7 +197,11 @@ class CountSync:
         n = self.host_rebases()
         if n != self._rebases_seen:
             self._rebases_seen = n
+            old = self._kept or self._provisional
+            first = self.host_rebase_count()
             self._reset("the host's encoder count was re-based by extrapolation", soft=True)
+            if old is not None and first is not None:
+                self._before_rebase = (int(first), old.offset_ticks)
 
     def _reset(self, reason: str, *, soft: bool) -> None:
         if self._kept is not None:
@@ -193,6 +209,8 @@ class CountSync:
             log.warning("robot.count_sync_reset", reason=reason, was_ticks=self._kept.offset_ticks,
                         provisional=soft)
         self._provisional = (self._kept or self._provisional) if soft else None
+        if not soft:
+            self._before_rebase = None
         self._kept = None
         self.reset_reason = reason
 
@@ -265,7 +283,7 @@ class CountSyncedRobot(Robot):
 
     def submit(self, command: RobotCommand) -> MotionHandle:
         if isinstance(command, PlaceTrack):
-            offset = self.sync.offset_ticks()
+            offset = self.sync.offset_ticks(int(command.count))
             robot_cmd = PlaceTrack(command.x_mm, command.y_mm, command.theta_deg, int(command.count) + offset)
             return _ConvertedHandle(self.link.submit(robot_cmd), offset, command)
         return self.link.submit(command)

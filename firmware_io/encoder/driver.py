@@ -200,6 +200,11 @@ class CanEncoder(NodeBus):
         out["rebases_continued"] = 0 if u is None else u.rebases_continued
         return out
 
+    @property
+    def last_extrapolated_count(self) -> int | None:
+        """The first count after the last re-base by extrapolation (the counts below it were exact)."""
+        return None if self._unwrapper is None else self._unwrapper.last_extrapolated_count
+
     def samples(self, maxsize: int | None = None, *, raise_faults: bool = True) -> SampleStream:
         """A new subscription to the samples from now on (see SampleStream for the overflow policy)."""
         stream = SampleStream(maxsize or self.SAMPLE_STREAM_MAXSIZE, raise_faults, on_drop=self._count_drop,

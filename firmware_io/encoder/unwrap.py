@@ -44,6 +44,7 @@ class Unwrapper:
         self.rebases = 0  # re-based by extrapolation: the count is an estimate since
         self.rebases_continued = 0  # rebase() requests the raw value answered by continuing the count
         self.last_rebase_gap_s = 0.0  # the gap the last rebase() request bridged
+        self.last_extrapolated_count: int | None = None  # the first count after the last extrapolated re-base
 
     @property
     def count(self) -> int | None:
@@ -80,6 +81,7 @@ class Unwrapper:
                     self._count += predicted
                     self._history.clear()
                     self.rebases += 1
+                    self.last_extrapolated_count = self._count
             else:
                 self._count += self._step(raw - self._last_raw, predicted)
         self._last_raw = raw

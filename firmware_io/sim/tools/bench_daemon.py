@@ -93,6 +93,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="skip the daemon-alone memory phase (the plant in its own process)")
     p.add_argument("--alone-duration", type=float, default=None,
                    help="seconds of the daemon-alone memory phase (default: --duration)")
+    p.add_argument("--alone-from-scratch", action="store_true",
+                   help="start the daemon-alone phase on an empty state directory: the daemon calibrates, "
+                        "runs target practice and is taught through the panel first (at real time, a few "
+                        "minutes), and its peak memory over that is reported too")
     add_arena_argument(p)
 
 
@@ -265,9 +269,10 @@ def run(args: argparse.Namespace) -> int:
     figures = asyncio.run(assembling_figures(args, state_dir))
     figures["start_to_ready_s"] = ready_s
     if not args.in_process_only:
-        figures.update(daemon_alone_figures(cell_path, state_dir, tmp,
+        alone_state = tmp / "state_alone" if args.alone_from_scratch else state_dir
+        figures.update(daemon_alone_figures(cell_path, alone_state, tmp,
                                             duration_s=args.alone_duration or args.duration,
-                                            interval_s=args.interval))
+                                            interval_s=args.interval, from_scratch=args.alone_from_scratch))
     if args.json:
         print(json.dumps(figures, indent=1))
         return 0
@@ -298,6 +303,10 @@ def run(args: argparse.Namespace) -> int:
               f"{ok(peak <= TARGET_RSS_MB)}); the plant's process: {f['plant_process_rss_max_mb']:.0f} MB")
         print(f"  daemon-alone motion: {f['daemon_alone_motion']}; exit status after SIGTERM "
               f"{f['daemon_alone_exit_code']}")
+        what = ("calibrating, target practice and being taught through the panel"
+                if f["daemon_alone_from_scratch"] else "starting and loading the stored state")
+        print(f"  the daemon alone, peak before assembling ({what}): "
+              f"{f['daemon_alone_rss_peak_before_assembling_mb']:.0f} MB")
     print(f"resident memory while assembling, daemon + simulated plant in one process (an upper bound; "
           f"{f['malloc_arenas']}): peak {f['rss_peak_mb']:.0f} MB (VmHWM over both phases), sampled max "
           f"{f['rss_max_mb']:.0f} MB, {f['rss_before_assembling_mb']:.0f} MB before assembling")

@@ -34,6 +34,7 @@ from firmware_io.sim.tools.bench_plant import (
 
 PLANT_READY_TIMEOUT_S = 60.0
 ASSEMBLING_TIMEOUT_S = 180.0  # includes target practice when the stored calibration asks for it
+SCRATCH_TIMEOUT_S = 900.0  # calibration, target practice and teaching at real time first
 STOP_TIMEOUT_S = 30.0
 SAMPLE_S = 0.5
 
@@ -123,11 +124,14 @@ def _processes(sim_cell: Path, state_dir: Path, tmp: Path, interval_s: float) ->
 
 
 def daemon_alone_figures(sim_cell: Path, state_dir: Path, tmp: Path, *, duration_s: float,
-                         interval_s: float) -> dict[str, Any]:
-    """Peak and sampled RSS of `appliance run` alone while it assembles, the plant in its own process."""
+                         interval_s: float, from_scratch: bool = False) -> dict[str, Any]:
+    """Peak and sampled RSS of `appliance run` alone while it assembles, the plant in its own process.
+
+    from_scratch: state_dir is empty, so the daemon first calibrates and runs target practice, and the plant's
+    operator teaches the product through the panel; the peak until assembling starts is that phase's."""
     with _processes(sim_cell, state_dir, tmp, interval_s) as (plant, _plant_log, daemon, log):
         log.wait_for(lambda e: e.get("event") == "daemon.state" and e.get("indication") == "assembling",
-                     ASSEMBLING_TIMEOUT_S, daemon)
+                     SCRATCH_TIMEOUT_S if from_scratch else ASSEMBLING_TIMEOUT_S, daemon)
         before = memory_mb(daemon.pid)
         peak_reset = reset_peak_rss(daemon.pid)
         t0 = clock.monotonic_s()
@@ -158,6 +162,10 @@ def daemon_alone_figures(sim_cell: Path, state_dir: Path, tmp: Path, *, duration
         "daemon_alone_rss_anon_at_max_mb": at_max["RssAnon"],
         "daemon_alone_rss_file_at_max_mb": at_max["RssFile"],
         "daemon_alone_rss_before_assembling_mb": before["VmRSS"],
+        # The peak from start until assembling (VmHWM before its reset): calibration, practice and teaching
+        # when from_scratch, else loading the stored state.
+        "daemon_alone_rss_peak_before_assembling_mb": before["VmHWM"],
+        "daemon_alone_from_scratch": from_scratch,
         "daemon_alone_rss_growth_mb_per_min": growth_mb_per_min(rss),
         "daemon_alone_items_planned": planned,
         "daemon_alone_motion": stopped.get("motion"),

@@ -39,7 +39,7 @@ class StubPlanner:
         return Plan("A", tuple(p), None)  # type: ignore[arg-type]
 
 
-def _assembler(monkeypatch, robot: FakeRobot, outcome: str, residual: float = 0.01):
+def _assembler(monkeypatch, robot: FakeRobot, outcome: str, residual: float = 0.01, rebase_count=None):
     cell = load_cell_profile(PROFILES / "cell_sim.toml")
     product = load_product_profile(PROFILES / "product_A.toml")
     stub = StubPlanner(robot, outcome, residual)
@@ -49,7 +49,8 @@ def _assembler(monkeypatch, robot: FakeRobot, outcome: str, residual: float = 0.
     for k in range(101):  # the belt at 100 mm/s has carried it from 100 to 200 mm over the last second
         tracker.push(now - 1.0 + 0.01 * k, round(40.0 * (100.0 + k)))
     template = SimpleNamespace(stages=[1, 2])
-    return pipeline.Assembler(cell, product, template, FRAMES, tracker), stub  # type: ignore[arg-type]
+    return pipeline.Assembler(cell, product, template, FRAMES, tracker,  # type: ignore[arg-type]
+                              rebase_count=lambda: rebase_count), stub
 
 
 def _scan() -> Scan:
@@ -91,5 +92,30 @@ async def test_a_failed_or_wholly_refused_plan_sends_the_picked_part_to_the_reje
     assert (move.x_mm, move.y_mm, move.z_mm) == pytest.approx(
         (asm.reject_pose.x_mm, asm.reject_pose.y_mm, asm.reject_pose.z_mm))
     assert q.stats.discarded == 1 and asm.stats.picks_ahead_cancelled == 1
+    await q.stop()
+    await robot.close()
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("rebased_at_mm,refused", [
+    (None, False),  # never re-based
+    (20.0, False),  # before the item's first row: its scan and its jobs share the new base
+    (120.0, True),  # while it was scanned (rows from 50 mm on)
+    (195.0, True),  # after its scan, before its jobs were dated (the count is at 200 mm now)
+])
+async def test_an_item_scanned_or_planned_across_an_extrapolated_rebase_is_not_assembled(
+        monkeypatch, rebased_at_mm, refused):
+    robot = FakeRobot()
+    count = None if rebased_at_mm is None else round(rebased_at_mm * 40.0)
+    asm, _ = _assembler(monkeypatch, robot, "ok", rebase_count=count)
+    q = MotionQueue(robot, FRAMES, buffer_time_high_s=10.0)
+    q.start()
+    record = await asm.handle(_scan(), q)
+    await asyncio.wait_for(q.drain(), 5.0)
+    if refused:
+        assert record.jobs == [] and "re-based by an estimate" in record.error
+        assert asm.stats.rebased_items == 1 and q.stats.discarded == 1  # the part picked ahead: to the bin
+    else:
+        assert len(record.jobs) == 2 and record.error == "" and asm.stats.rebased_items == 0
     await q.stop()
     await robot.close()

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,6 +107,7 @@ class PipelineStats:
     jobs_queued: int = 0
     picks_ahead: int = 0
     picks_ahead_cancelled: int = 0  # plan failed or refused after its pick was queued
+    rebased_items: int = 0  # refused: the encoder count was re-based by an estimate while scanned or planned
     latencies_s: list[float] = field(default_factory=list)  # last profile -> first motion command queued
     place_latencies_s: list[float] = field(default_factory=list)  # last profile -> first place queued
 
@@ -114,8 +116,11 @@ class Assembler:
     """Plans scanned substrates and queues their jobs (see module doc)."""
 
     def __init__(self, cell: CellProfile, product: ProductProfile, template: Template, frames: Frames,
-                 tracker: BeltTracker) -> None:
+                 tracker: BeltTracker, *, rebase_count: Callable[[], int | None] = lambda: None) -> None:
         self.cell = cell
+        # The encoder driver's first count after its last extrapolated re-base (None: none): an item whose
+        # scan or planning spans it mixes counts from both sides, off by the estimate's error.
+        self.rebase_count = rebase_count
         self.product = product
         self.template = template
         self.frames = frames
@@ -174,6 +179,7 @@ class Assembler:
         if latest is None:
             raise ApplianceError("no encoder position yet: cannot date the jobs")
         t_count_s, count = latest
+        self._check_no_rebase_since_scan(record, count)
         speed = self.tracker.speed_mm_s()
         if speed < MIN_SPEED_MM_S:
             speed = self.cell.belt.speed_mm_s
@@ -190,6 +196,20 @@ class Assembler:
                                 speed_mm_s=speed, reach_max_mm=self.cell.robot.reach_max_mm,
                                 reach_margin_mm=REACH_MARGIN_MM, stage=p.stage))
         return jobs
+
+    def _check_no_rebase_since_scan(self, record: ProductRecord, count_now: int) -> None:
+        """ApplianceError if the encoder count was re-based by extrapolation between this item's first
+        scanned row and now: its scan's belt positions and the count its jobs are dated with would then not
+        share a base (an unknown error, the belt's travel over the gap that the estimate missed)."""
+        rebased = self.rebase_count()
+        if rebased is None:
+            return
+        first_row_count = record.belt_x0_mm * self.tracker.ticks_per_mm
+        if first_row_count <= rebased <= count_now:
+            self.stats.rebased_items += 1
+            raise ApplianceError(f"item {record.item_index}: the encoder count was re-based by an estimate "
+                                 f"(count {rebased}) while it was scanned or planned: its belt position is "
+                                 f"uncertain, it is not assembled")
 
     def _pick_ahead_deadline_s(self, record: ProductRecord, scan: Scan) -> float | None:
         """When the item is estimated to start leaving reach, before any placement is known (the pick ahead's

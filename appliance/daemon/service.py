@@ -396,7 +396,8 @@ class Service:
 
     def start_assembly(self) -> None:
         assert self.template is not None
-        self.assembler = Assembler(self.cell, self.product, self.template, self.frames, self.tracker)
+        self.assembler = Assembler(self.cell, self.product, self.template, self.frames, self.tracker,
+                                   rebase_count=lambda: self.acquisition.last_extrapolated_count)
         self.assembling.set()
         self.show(Indication.ASSEMBLING, f"assembling {self.product.label}")
 

@@ -41,11 +41,12 @@ during bring-up (SDO_RETRIES); the next call starts over, so a drive that comes 
 
 stop() is best effort and bounded (about 2 * command_timeout_s): it does not wait for a set_speed() in
 progress (which then gives up before sending its target), sends target velocity 0 by RPDO1 if the drive is
-known to be operation enabled, otherwise (or if that is not confirmed) writes 60FFh = 0 by SDO, which works in
-PRE-OPERATIONAL too and leaves the state machine alone; if neither is confirmed it sends a quick stop RPDO1
-blind (it never enables a drive) and raises ConveyorTimeoutError. A drive that is not OPERATION_ENABLED does
-not drive the belt, so finding it so counts as stopped. A hardwired stop input (the safety chain) is what a
-real cell must have besides.
+known to be operation enabled (confirmed by the second TPDO1 after it: the first may have crossed it on the
+bus, sent by a drive that had not yet read it), otherwise (or if that is not confirmed) writes 60FFh = 0 by
+SDO, which works in PRE-OPERATIONAL too and leaves the state machine alone; if neither is confirmed it sends a
+quick stop RPDO1 blind (it never enables a drive) and raises ConveyorTimeoutError. A drive that is not
+OPERATION_ENABLED does not drive the belt, so finding it so counts as stopped. A hardwired stop input (the
+safety chain) is what a real cell must have besides.
 
 Host supervision at the drive (optional: host_node_id). Without it a drive whose host died, hung or lost its
 cable keeps the belt running. With it the host produces its own CiA 301 heartbeat (a task on the event loop,
@@ -338,8 +339,9 @@ class CanConveyorDrive(ConveyorDrive, NodeBus):
             try:
                 self._send_rpdo1(Controlword.ENABLE_OPERATION, 0, what)
                 # Any state will do: OPERATION_ENABLED took the 0, any other state does not drive the belt.
-                await self._await_status(seq, lambda s: True, what, "a TPDO1 after RPDO1 target velocity 0",
-                                         fail_on_fault=False)
+                # The second TPDO1 after the RPDO1: a cyclic one may cross it, sent before the drive read it.
+                await self._await_status(seq + 1, lambda s: True, what,
+                                         "a second TPDO1 after RPDO1 target velocity 0", fail_on_fault=False)
                 self._commanded_mm_s = 0.0
                 return
             except ConveyorError as exc:

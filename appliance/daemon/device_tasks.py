@@ -42,6 +42,7 @@ from firmware_io.encoder.base import EncoderSample
 from firmware_io.encoder.driver import CanEncoder
 from firmware_io.errors import DeviceError
 from firmware_io.panel.driver import PanelDriver, PanelEvent, PanelEventKind
+from firmware_io.robot.base import RobotStatus
 from firmware_io.robot.link import RobotLink
 from firmware_io.tasks import wait_within
 
@@ -305,11 +306,11 @@ class MotionTask:
             self.heartbeats.forget("motion")
             await self._close(finish_current=False)
 
-    async def _await_count_sync(self, status: object) -> None:
+    async def _await_count_sync(self, status: RobotStatus) -> None:
         """Until the first PONG has given the counts' offset (a heartbeat period), so that the first place
         is not refused; bounded: without an encoder the sync cannot come, and a place then says why."""
         sync = self.count_sync
-        if sync is None or getattr(status, "count", None) is None:
+        if sync is None or status.count is None:
             return
         limit_s = clock.monotonic_s() + clock.watchdog_s(COUNT_SYNC_WAIT_S)
         while sync.offset is None and clock.monotonic_s() < limit_s:

@@ -121,12 +121,10 @@ def _check_options(args: argparse.Namespace, template_file: bool) -> None:
         if template_file and args.store is not None:
             raise ShowUsageError(f"{args.scan} is a template file: --store applies to --template or a plan")
         return
-    if args.method is not None and (args.plan_product is None or args.plan_json is not None):
-        raise ShowUsageError("--method applies when planning with --plan PRODUCT (a --plan-json plan is "
-                             "drawn as printed, not recomputed)")
-    if args.product_profile is not None and (args.plan_product is None or args.plan_json is not None):
-        raise ShowUsageError("--product-profile applies when planning with --plan PRODUCT (a --plan-json "
-                             "plan is drawn as printed, not recomputed)")
+    for flag, given in (("--method", args.method), ("--product-profile", args.product_profile)):
+        if given is not None and (args.plan_product is None or args.plan_json is not None):
+            raise ShowUsageError(f"{flag} applies when planning with --plan PRODUCT (a --plan-json plan is "
+                                 f"drawn as printed, not recomputed)")
     if args.store is not None and not planning:
         raise ShowUsageError("--store applies to --template, --plan or --plan-json")
 

@@ -35,7 +35,8 @@ A controller whose PONG has no ``cnt`` is assumed to share the host's origin (of
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import bisect
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import structlog
@@ -67,8 +68,6 @@ class CountSyncError(DeviceOperationError):
 class CountOffset:
     offset_ticks: int  # controller count minus host count
     bound_ticks: float  # the reading's half-width
-    t_s: float  # host time of the reading (the PING/PONG midpoint)
-    boot_id: str
 
 
 class CountSync:
@@ -119,7 +118,7 @@ class CountSync:
         count, speed_ticks_s = host
         bound = (abs(speed_ticks_s) * 0.5 * max(0.0, reading.t_rx_s - reading.t_send_s) + 1.0
                  + INTERPOLATION_MARGIN_MM * self.ticks_per_mm)
-        new = CountOffset(round(reading.count - count), bound, t_mid, reading.boot_id)
+        new = CountOffset(round(reading.count - count), bound)
         self.stats["used"] += 1
         kept = self._kept
         if kept is None:
@@ -215,7 +214,7 @@ class CountSync:
         self.reset_reason = reason
 
 
-def interpolate_count(samples: list[tuple[float, int]] | tuple[tuple[float, int], ...], t_s: float, *,
+def interpolate_count(samples: Sequence[tuple[float, int]], t_s: float, *,
                       max_extrapolation_s: float = MAX_EXTRAPOLATION_S) -> tuple[float, float] | None:
     """(count, ticks/s) at t_s from (t_s, count) samples in time order: interpolated between the two around
     t_s, extrapolated at the last speed for up to max_extrapolation_s past the newest. None if not covered."""
@@ -224,17 +223,11 @@ def interpolate_count(samples: list[tuple[float, int]] | tuple[tuple[float, int]
     t_first, t_last = samples[0][0], samples[-1][0]
     if t_s < t_first or t_s > t_last + max_extrapolation_s:
         return None
-    lo, hi = 0, len(samples) - 1
     if t_s >= t_last:
         (t0, c0), (t1, c1) = samples[-2], samples[-1]
     else:
-        while hi - lo > 1:  # samples[lo].t <= t_s < samples[hi].t
-            mid = (lo + hi) // 2
-            if samples[mid][0] <= t_s:
-                lo = mid
-            else:
-                hi = mid
-        (t0, c0), (t1, c1) = samples[lo], samples[hi]
+        hi = bisect.bisect_right(samples, t_s, key=lambda sample: sample[0])  # samples[hi - 1].t <= t_s
+        (t0, c0), (t1, c1) = samples[hi - 1], samples[hi]
     if t1 <= t0:
         return float(c1), 0.0
     speed = (c1 - c0) / (t1 - t0)

@@ -34,6 +34,9 @@ The panel (with the link, while the teach flow is idle): CANCEL/STOP pressed is 
 the state's next step (Stopped or Complete: Reset; Idle: Start; Held: Unhold; Aborted: Clear); a long TEACH
 teaches in Idle, Execute (after a Hold) or Held and is refused in any other state.
 
+Records: the newest production records as the records database holds them (plant_io.records_feed), read
+back after each product the production log submits to the record store.
+
 Counters (read on the loop each publish period): processed, every item scan assembled or refused while
 assembling; defective, those not planned and queued whole (a planning error, a refused placement, jobs that
 could not be made); the product label; the stop reason (STOP_REASON_* ids); the conveyor drive's fault.
@@ -66,6 +69,8 @@ from appliance.plant_io.packml import (
     Transition,
     UnitMode,
 )
+from appliance.plant_io.records_feed import RecordsFeed
+from appliance.records.schema import FILE_NAME as RECORDS_FILE
 from firmware_io.errors import DeviceError
 from firmware_io.runtime import clock
 
@@ -119,8 +124,11 @@ class PlantLink:
         self.service = service
         self.machine = PackMLMachine(state=State.STOPPED, modes=(UnitMode.PRODUCTION,))
         self.controller = CellController(self)
-        self.server = PackMLServer(opcua_config(service.cell, service.state_dir), self.machine,
-                                   self.controller, self.counters)
+        config = opcua_config(service.cell, service.state_dir)
+        self.records_feed = RecordsFeed(Path(service.state_dir) / RECORDS_FILE, slots=config.records_slots,
+                                        flush=self._flush_records, on_change=self._records_changed)
+        self.server = PackMLServer(config, self.machine, self.controller, self.counters,
+                                   records=lambda: self.records_feed.values)
         self.processed_total = 0
         self.defective_total = 0
         self.stop_reason_id = STOP_REASON_NONE
@@ -131,6 +139,7 @@ class PlantLink:
         self.started = False
         self._last_record: ProductRecord | None = None
         self._follower: asyncio.Task[None] | None = None
+        self._feeder: asyncio.Task[None] | None = None
         self._wake = asyncio.Event()
         self.machine.subscribe(self._on_transition)
 
@@ -153,22 +162,33 @@ class PlantLink:
             if previous is not None:
                 previous(record)
 
+        production = self.service.production
+        sink = production.sink
+
+        def recorded(entry: Any) -> object:
+            accepted = sink(entry) if sink is not None else False
+            self.records_feed.product_submitted()
+            return accepted
+
         await self.server.start()
         self.service.on_record = on_record
+        production.sink = recorded
         self.started = True
         self.machine.command(Command.RESET, source=DAEMON)
         self._follower = self.service.supervisor.spawn(self._follow(), "plant-link")
+        self._feeder = self.service.supervisor.spawn(self.records_feed.run(), "plant-records")
 
     async def stop(self) -> None:
         """The daemon stops: Stopped (stop reason shutdown) is published, then the server closes."""
         if not self.started:
             return
         self.started = False
-        if self._follower is not None:
-            self._follower.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._follower
-            self._follower = None
+        for task in (self._follower, self._feeder):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+        self._follower = self._feeder = None
         m = self.machine
         if not self.service.supervisor.safe_stopped:
             if m.state in STOPPABLE:
@@ -183,7 +203,16 @@ class PlantLink:
         """The daemon's state changed: follow it now rather than at the next period."""
         self._wake.set()
 
-    # ---- counters ---------------------------------------------------------------------------------------
+    # ---- counters and records ---------------------------------------------------------------------------
+
+    def _flush_records(self, timeout_s: float) -> bool:
+        """From the feed's reading thread: wait for the record store's writer (True: all committed)."""
+        store = self.service.records
+        return True if store is None else store.flush(timeout_s)
+
+    def _records_changed(self) -> None:
+        if self.started:
+            self.server.records_changed()
 
     def _count(self, record: ProductRecord) -> None:
         self._last_record = record

@@ -12,6 +12,8 @@ Address space (namespace `config.namespace_uri`, string node ids equal to the ta
              Parameter.Product (String: the product label to select), ResetConveyorFault() -> refusal ("" ok)
     Admin    ProdProcessedCount.{Count,AccCount}, ProdDefectiveCount.{Count,AccCount} (Count since the last
              Reset, AccCount since the daemon started), StopReason.{ID,Message}
+    Records  the newest production records as the database holds them (appliance.plant_io.records_feed),
+             read-only for every client; only when the server is given a records source
 
 A command is a write of CntrlCmd and CmdChangeRequest = true (one request or two); the server runs it,
 writes the outcome into the Status tags and sets CmdChangeRequest back to false before the write is
@@ -57,6 +59,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from appliance.errors import ApplianceError
 from appliance.plant_io import packml
 from appliance.plant_io.packml import ACTING_STATES, PackMLMachine, State, Transition
+from appliance.plant_io.records_feed import DEFAULT_SLOTS, record_tags
 from appliance.plant_io.users import UsersFileError, UserStore
 from firmware_io.runtime import clock
 from firmware_io.runtime.atomic import atomic_write
@@ -96,7 +99,7 @@ TAGS: dict[str, tuple[ua.VariantType, bool]] = {  # path -> (type, writable by c
     "Admin.StopReason.ID": (V.Int32, False),
     "Admin.StopReason.Message": (V.String, False),
 }
-_DEFAULTS = {V.Int32: 0, V.String: "", V.Boolean: False, V.Float: 0.0}
+_DEFAULTS = {V.Int32: 0, V.Int64: 0, V.String: "", V.Boolean: False, V.Float: 0.0}
 INT32_MAX = 2**31 - 1
 
 
@@ -117,6 +120,7 @@ class OpcUaConfig:
     publish_period_s: float = 0.1  # counters are sampled this often; state changes are published at once
     speed_window_s: float = 60.0
     command_timeout_s: float = 5.0  # a command the daemon's loop has not answered by then is refused
+    records_slots: int = DEFAULT_SLOTS  # the newest products shown under Records (with a records source)
 
 
 @dataclass(frozen=True)
@@ -295,8 +299,10 @@ class _CellSide:
     """Runs on the daemon's loop: commands into the machine, tag values out of the machine and counters."""
 
     def __init__(self, config: OpcUaConfig, machine: PackMLMachine, controller: object,
-                 counters: Callable[[], CellCounters]) -> None:
+                 counters: Callable[[], CellCounters],
+                 records: Callable[[], dict[str, Any]] | None = None) -> None:
         self.config, self.machine, self.controller, self.counters = config, machine, controller, counters
+        self.records = records
         self.refused_reason = ""
         self.changed = asyncio.Event()
         self._base = (0, 0)  # totals at the last Reset
@@ -338,6 +344,7 @@ class _CellSide:
             "Admin.ProdDefectiveCount.AccCount": clip(c.defective_total),
             "Admin.StopReason.ID": clip(c.stop_reason_id),
             "Admin.StopReason.Message": c.stop_reason,
+            **(self.records() if self.records is not None else {}),
         }
 
     async def _outcome(self, what: str, user: str, reason: str | None) -> tuple[str | None, dict[str, Any]]:
@@ -377,6 +384,10 @@ class _UaSide:
                                                                            Awaitable[T]]) -> None:
         self.config, self.cell, self.hop = config, cell, hop
         self.server = Server()
+        self.tags = dict(TAGS)
+        if cell.records is not None:
+            records = record_tags(config.records_slots)
+            self.tags.update({path: (vtype, False) for path, vtype in records.items()})
         self.nodes: dict[str, ua.NodeId] = {}
         self.values: dict[str, Any] = {}
         self._latest: dict[str, Any] | None = None
@@ -415,14 +426,14 @@ class _UaSide:
         root = await self.server.nodes.objects.add_object(ua.NodeId(self.config.server_name, idx),
                                                           ua.QualifiedName(self.config.server_name, idx))
         folders: dict[str, Any] = {"": root}
-        for path, (vtype, writable) in TAGS.items():
+        for path, (vtype, writable) in self.tags.items():
             parts = path.split(".")
             for depth in range(1, len(parts)):
                 key = ".".join(parts[:depth])
                 if key not in folders:
                     folders[key] = await folders[".".join(parts[:depth - 1])].add_object(
                         ua.NodeId(key, idx), ua.QualifiedName(parts[depth - 1], idx))
-            value = snapshot.get(path, _DEFAULTS[vtype])
+            value = snapshot[path] if path in snapshot else _DEFAULTS[vtype]
             var = await folders[".".join(parts[:-1])].add_variable(
                 ua.NodeId(path, idx), ua.QualifiedName(parts[-1], idx), ua.Variant(value, vtype))
             if writable:
@@ -460,7 +471,7 @@ class _UaSide:
     async def _write(self, path: str, value: Any) -> None:
         self.values[path] = value
         await self.server.write_attribute_value(self.nodes[path],
-                                                ua.DataValue(ua.Variant(value, TAGS[path][0])))
+                                                ua.DataValue(ua.Variant(value, self.tags[path][0])))
 
     # ---- client writes and calls ---------------------------------------------------------------------
 
@@ -507,16 +518,22 @@ class _UaSide:
 class PackMLServer:
     """The OPC UA server of one cell. start() and stop() on the daemon's loop; `machine` is the PackML
     machine the panel and the daemon command too, `controller` the cell (packml.Controller), `counters` a
-    callable returning CellCounters."""
+    callable returning CellCounters, `records` (optional) one returning the Records tags' values
+    (records_feed.RecordsFeed.values: call `records_changed()` when they change)."""
 
     def __init__(self, config: OpcUaConfig, machine: PackMLMachine, controller: object,
-                 counters: Callable[[], CellCounters]) -> None:
+                 counters: Callable[[], CellCounters],
+                 records: Callable[[], dict[str, Any]] | None = None) -> None:
         self.config = config
-        self.cell = _CellSide(config, machine, controller, counters)
+        self.cell = _CellSide(config, machine, controller, counters, records)
         self.ua: _UaSide | None = None
         self._cell_loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._publisher: asyncio.Task[None] | None = None
+
+    def records_changed(self) -> None:
+        """On the daemon's loop: the records source has new values; publish them now."""
+        self.cell.changed.set()
 
     @property
     def endpoint_url(self) -> str:

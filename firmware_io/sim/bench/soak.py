@@ -52,6 +52,8 @@ import tempfile
 import threading
 import time
 import tracemalloc
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -93,7 +95,16 @@ PLANT_RECORDS_KEPT = 50  # the plant's truth records kept after each sample (the
 LAG_BIN_MS = 0.25  # loop-lag histogram resolution (a bounded record of a run of any length)
 LAG_BINS = 40_000  # ... up to 10 s
 TRACEMALLOC_FRAMES = 8
+SETTLE_S = 120.0  # simulated s after feeding by which a substrate must have been scanned (or counted)
+FED_BEFORE_S = 5.0  # an unscanned substrate's context starts this long before it was fed
+SCANS_KEPT = 4_096  # scanned items' belt spans kept for matching (minutes of production)
+UNSCANNED_KEPT = 50  # substrates that no scan covers, listed in full (the rest only counted)
+LOOKS_KEPT = int(2 * SETTLE_S / QUEUE_LOOK_S) + 8  # recent looks at lag and acquisition counters
+LOOK_COUNTERS = ("profiles_in", "profiles_unpaired", "profiles_dropped", "gaps", "rows_missing",
+                 "items_out", "items_dropped", "items_discarded", "items_truncated", "clock_resets",
+                 "encoder_rejected", "encoder_samples")
 TRACEMALLOC_TOP = 15
+OUR_PACKAGES = (f"{os.sep}appliance{os.sep}", f"{os.sep}firmware_io{os.sep}")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -192,6 +203,11 @@ def queue_lengths(svc: Service, sim: SimCell) -> dict[str, float]:
     a = svc.assembler
     out["product_records"] = len(a.records) if a is not None else 0
     out["latencies_kept"] = len(a.stats.latencies_s) if a is not None else 0
+    prod = svc.production
+    out["production_open"] = len(prod._open)
+    out["production_outcomes_waiting"] = len(prod._outcomes)
+    out["production_jobs_waiting"] = len(prod._by_job)
+    out["records_write_queue"] = svc.records.queued if svc.records is not None else 0
     out["supervisor_background_tasks"] = len(svc.supervisor._background)
     out["supervisor_faults_kept"] = len(svc.supervisor.faults)
     out["controller_queue"] = len(sim.robot._queue)  # the simulated controller's own (plant)
@@ -231,7 +247,9 @@ class PlantTally:
     trimmed: int = 0
     gone: dict[str, int] = field(default_factory=dict)  # records trimmed so far, per list
 
-    def update(self, sim: SimCell, keep_all: bool) -> None:
+    def update(self, sim: SimCell, keep_all: bool, match: SubstrateMatch | None = None) -> None:
+        if match is not None:
+            match.fed(sim)
         lists = {"fed": sim.feeder.fed, "placed": sim.robot.placed, "executed": sim.robot.executed,
                  "picked_from": sim.robot.picked_from, "naks": sim.robot.naks}
         for name, lst in lists.items():
@@ -243,6 +261,65 @@ class PlantTally:
         self.fed = self.gone.get("fed", 0) + len(sim.feeder.fed)
         self.placed = self.gone.get("placed", 0) + len(sim.robot.placed)
         self.executed = self.gone.get("executed", 0) + len(sim.robot.executed)
+
+
+class SubstrateMatch:
+    """Every fed substrate (the plant's truth, its footprint along the belt) against the belt spans of the
+    items the daemon scanned (its product records: belt_x0_mm and length_mm, the same belt frame as the
+    encoder's count): which substrates no scan covered, when they were fed, and scans that covered more
+    than one. Bounded: the pending substrates are at most SETTLE_S of feeding, the spans SCANS_KEPT."""
+
+    def __init__(self) -> None:
+        self.pending: list[tuple[int, float, float, float]] = []  # (index, t_fed_s, x_lo_mm, x_hi_mm)
+        self.scans: list[tuple[float, float, int]] = []  # (x0_mm, x1_mm, item_index), sorted by x0
+        self.last_index = 0
+        self.matched = 0
+        self.unscanned = 0
+        self.unscanned_first: list[dict[str, Any]] = []
+        self.merged_scans = 0  # scans whose span held more than one fed substrate
+        self._hits: dict[int, int] = {}  # item_index -> substrates it covered (for the scans kept)
+
+    def scanned(self, r: ProductRecord) -> None:
+        self.scans.append((r.belt_x0_mm, r.belt_x0_mm + r.length_mm, r.item_index))
+        if len(self.scans) > SCANS_KEPT:
+            gone = self.scans[: len(self.scans) - SCANS_KEPT]
+            del self.scans[: len(gone)]
+            for _, _, k in gone:
+                self._hits.pop(k, None)
+
+    def fed(self, sim: SimCell) -> None:
+        """Take in the substrates fed since the last call (before the soak trims the plant's list)."""
+        for f in sim.feeder.fed:
+            if f.index > self.last_index:
+                x_lo, x_hi, _, _ = f.placed.bbox_b_mm()
+                self.pending.append((f.index, f.t_s, x_lo, x_hi))
+                self.last_index = f.index
+
+    def settle(self, now_s: float, t0_s: float, *, around: Callable[[float], dict[str, Any]],
+               all_: bool = False) -> None:
+        """Match the substrates fed more than SETTLE_S ago (all of them with all_) against the scans."""
+        keep = []
+        for index, t_s, x_lo, x_hi in self.pending:
+            if not all_ and now_s - t_s < SETTLE_S:
+                keep.append((index, t_s, x_lo, x_hi))
+                continue
+            covering = [k for x0, x1, k in self.scans if x0 < x_hi and x1 > x_lo]
+            if covering:
+                self.matched += 1
+                for k in covering:
+                    self._hits[k] = self._hits.get(k, 0) + 1
+                    if self._hits[k] == 2:
+                        self.merged_scans += 1
+                continue
+            self.unscanned += 1
+            if len(self.unscanned_first) < UNSCANNED_KEPT:
+                self.unscanned_first.append({"index": index, "t_fed_h": round((t_s - t0_s) / 3600.0, 4),
+                                             "x_mm": [round(x_lo, 1), round(x_hi, 1)], **around(t_s)})
+        self.pending = keep
+
+    def summary(self) -> dict[str, Any]:
+        return {"matched": self.matched, "unscanned": self.unscanned, "merged_scans": self.merged_scans,
+                "pending": len(self.pending), "unscanned_first": self.unscanned_first}
 
 
 def motion_totals(svc: Service) -> dict[str, int]:
@@ -383,6 +460,17 @@ def growth_mb_per_h(series: list[tuple[float, float]]) -> float:
     return float(((t - t.mean()) * (y - y.mean())).sum() / var) if var > 0 else math.nan
 
 
+def where_allocated(tb: tracemalloc.Traceback) -> str:
+    """The allocating line, and the innermost line of the project's own code that led to it (the line in a
+    library or the standard library alone rarely says whose structure grows)."""
+    frames = list(tb)[::-1]  # most recent first
+    text = f"{frames[0].filename}:{frames[0].lineno}"
+    ours = next((f for f in frames if any(d in f.filename for d in OUR_PACKAGES)), None)
+    if ours is not None and ours is not frames[0]:
+        text += f" <- {ours.filename}:{ours.lineno}"
+    return text
+
+
 # ---- the run ---------------------------------------------------------------------------------------------
 
 
@@ -400,16 +488,53 @@ class Soak:
         self.samples: list[dict[str, Any]] = []
         self.snap0: tracemalloc.Snapshot | None = None
         self.in_flight_max = 0
+        self.match = SubstrateMatch()
+        self.looks: deque[tuple[float, ...]] = deque(maxlen=LOOKS_KEPT)
+        self._lags_seen: list[float] | None = None
+        self._lags_from = 0
 
     async def _look_at_queues(self, svc: Service, sim: SimCell) -> None:
         while True:
             for k, v in queue_lengths(svc, sim).items():
                 if v > self.queue_max.get(k, -1):
                     self.queue_max[k] = v
+            self._look_at_acquisition(svc, sim)
             await asyncio.sleep(QUEUE_LOOK_S)
 
+    def _look_at_acquisition(self, svc: Service, sim: SimCell) -> None:
+        """The loop's worst lag since the last look and the acquisition's counters now (the recent ones
+        kept, for what happened around a substrate that no scan covered)."""
+        lags = self.lag.lags_wall_s
+        if lags is not self._lags_seen:
+            self._lags_seen, self._lags_from = lags, 0
+        new = lags[self._lags_from:]
+        self._lags_from = len(lags)
+        acq = svc.acq_stats
+        self.looks.append((clock.monotonic_s(), max(new) if new else 0.0, sim.camera.overflow_batches,
+                           *(getattr(acq, k) for k in LOOK_COUNTERS)))
+
+    def around(self, t0_s: float, t1_s: float) -> dict[str, Any]:
+        """The worst loop lag and what the acquisition counted between t0_s and t1_s (simulated)."""
+        inside = [x for x in self.looks if t0_s <= x[0] <= t1_s]
+        if len(inside) < 2:
+            return {}
+        first, last = inside[0], inside[-1]
+        out = {"lag_max_wall_ms": round(1000 * max(x[1] for x in inside), 1),
+               "camera_overflow_batches": last[2] - first[2]}
+        out.update({k: last[3 + i] - first[3 + i] for i, k in enumerate(LOOK_COUNTERS)})
+        return out
+
+    def _on_record(self, r: ProductRecord) -> None:
+        self.plans.add(r)
+        self.match.scanned(r)
+
+    def _settle(self, t0_s: float, *, all_: bool = False) -> None:
+        self.match.settle(clock.monotonic_s(), t0_s, all_=all_,
+                          around=lambda t_s: self.around(t_s - FED_BEFORE_S, t_s + SETTLE_S))
+
     def _sample(self, svc: Service, sim: SimCell, t0_s: float, wall0_s: float, cpu0_s: float) -> dict:
-        self.plant.update(sim, self.args.keep_plant_records)
+        self.plant.update(sim, self.args.keep_plant_records, self.match)
+        self._settle(t0_s)
         mem = memory_mb()
         c = counters(svc, sim, self.plans, self.plant)
         s = {"t_h": round((clock.monotonic_s() - t0_s) / 3600.0, 4),
@@ -435,7 +560,8 @@ class Soak:
         while clock.monotonic_s() - t0 < DRAIN_TIMEOUT_S:
             self.plant.update(sim, keep_all=True)
             c = counters(svc, sim, self.plans, self.plant)
-            scanned = c["items_scanned"] + c["items_dropped_by_acquisition"] >= c["truth_substrates_fed"]
+            scanned = (c["items_scanned"] + c["items_dropped_by_acquisition"]
+                       + c["items_discarded_by_acquisition"] >= c["truth_substrates_fed"])
             handled = c["product_records"] == c["products_taken_in"] == c["items_scanned"]
             if scanned and handled and c["in_flight"] == 0:
                 break
@@ -448,7 +574,7 @@ class Soak:
         async with SimCell(self.cell, self.product) as sim:
             svc = Service(self.cell, self.product, sim.endpoints,
                           options=ServiceOptions(state_dir=self.state_dir))
-            svc.on_record = self.plans.add
+            svc.on_record = self._on_record
             daemon = asyncio.create_task(svc.run(), name="daemon")
             deadline = loop.time() + ASSEMBLING_TIMEOUT_S
             while svc.indication.value != "assembling":
@@ -484,7 +610,8 @@ class Soak:
                             self.snap0 = tracemalloc.take_snapshot()
                 await sim.feeder.stop()
                 drain_s = await self._drain(svc, sim)
-                self.plant.update(sim, keep_all=True)
+                self.plant.update(sim, keep_all=True, match=self.match)
+                self._settle(t0, all_=True)
                 last = self._sample(svc, sim, t0, wall0, cpu0)
                 final = consistency(last["counters"], final=True, in_flight_max=self.in_flight_max)
                 top = self._tracemalloc_top()
@@ -505,8 +632,10 @@ class Soak:
         snap1 = tracemalloc.take_snapshot()
         tracemalloc.stop()
         base = self.snap0 if self.snap0 is not None else snap1
-        return [f"{st.size_diff / 1e6:+.3f} MB ({st.count_diff:+d} blocks) {st.traceback[0].filename}:"
-                f"{st.traceback[0].lineno}" for st in snap1.compare_to(base, "lineno")[:TRACEMALLOC_TOP]]
+        keep = [tracemalloc.Filter(False, tracemalloc.__file__), tracemalloc.Filter(False, __file__)]
+        diffs = snap1.filter_traces(keep).compare_to(base.filter_traces(keep), "traceback")
+        return [f"{st.size_diff / 1e6:+.3f} MB ({st.count_diff:+d} blocks) {where_allocated(st.traceback)}"
+                for st in diffs[:TRACEMALLOC_TOP]]
 
     def _figures(self, last: dict, final: list[dict], top: list[str], drain_s: float, error: str,
                  exit_code: int, around: dict[str, dict[str, int]]) -> dict[str, Any]:
@@ -551,6 +680,7 @@ class Soak:
             if c["jobs_queued"] else 0.0,
             "drain_s": round(drain_s, 1),
             "plant_records_trimmed": self.plant.trimmed,
+            "substrates": self.match.summary(),
             "daemon_exit_code": exit_code,
             "error": error,
             "malloc_arenas": arena_note(),
@@ -587,6 +717,13 @@ def print_figures(f: dict[str, Any]) -> None:
         f"{x['check']} {'ok' if x['ok'] else 'FAILED'}: {x['detail']}" for x in f["checks"]) + ")")
     for s in f["sample_checks_failed"]:
         print(f"  at {s['t_h']:.2f} h: " + "; ".join(x["detail"] for x in s["failed"]))
+    m = f["substrates"]
+    print(f"substrates fed against the scans' belt spans: {m['matched']} covered by a scan, {m['unscanned']} "
+          f"by none (the acquisition dropped {c['items_dropped_by_acquisition']} and discarded "
+          f"{c['items_discarded_by_acquisition']} as too small), {m['merged_scans']} scans covering more "
+          f"than one substrate")
+    for u in m["unscanned_first"]:
+        print("  not scanned: " + ", ".join(f"{k} {v}" for k, v in u.items() if v))
     lag = f["loop_lag"]
     print(f"loop lag: p50 {lag['p50_wall_ms']:g} ms, p99 {lag['p99_wall_ms']:g} ms, max "
           f"{lag['max_wall_ms']:g} ms wall (p99 {lag['p99_cell_ms']:g} ms of cell time); jobs skipped late "

@@ -15,6 +15,7 @@ from firmware_io.robot.base import (
     MotionHandle,
     MotionResult,
     Move,
+    PendingHandle,
     Pick,
     PickResult,
     PlaceResult,
@@ -32,28 +33,12 @@ POSE = RobotPose(0.0, 0.0, 100.0, 0.0)
 FAR_S = math.inf  # a deadline nobody reaches in a test
 
 
-class FakeHandle(MotionHandle):
-    def __init__(self, command: RobotCommand) -> None:
-        loop = asyncio.get_running_loop()
-        self.command = command
-        self.seq = None
-        self._acc: asyncio.Future[None] = loop.create_future()
-        self._res: asyncio.Future[MotionResult] = loop.create_future()
-        self._res.add_done_callback(lambda f: f.exception() if not f.cancelled() else None)
-        self._ahead: float | None = None
-
-    async def accepted(self) -> None:
-        await asyncio.shield(self._acc)
-
-    async def result(self) -> MotionResult:
-        return await asyncio.shield(self._res)
-
-    def done(self) -> bool:
-        return self._res.done()
+class FakeHandle(PendingHandle):
+    """The fake controller's handle: the link's own (tests/test_reject_bin.py fails `_res` directly)."""
 
     @property
-    def ahead_s(self) -> float | None:
-        return self._ahead
+    def _res(self) -> asyncio.Future[MotionResult]:
+        return self._result
 
 
 class FakeRobot(Robot):
@@ -94,8 +79,7 @@ class FakeRobot(Robot):
             self.seq += 1
             self._queue.append(h)
             self.sent.append(h.command)
-            h._ahead = self.ahead_script if self.ahead_script is not None else 0.1 * len(self._queue)
-            h._acc.set_result(None)
+            h.accept(self.ahead_script if self.ahead_script is not None else 0.1 * len(self._queue))
             self.acked.set()
         self._wake.set()
 
@@ -117,33 +101,33 @@ class FakeRobot(Robot):
         cmd = h.command
         if isinstance(cmd, Pick):
             if self.holding:
-                h._res.set_exception(command_error("PICK", h.seq, "HOLDING"))
+                h.fail(command_error("PICK", h.seq, "HOLDING"))
                 return
             outcome = self.pick_outcomes.popleft() if self.pick_outcomes else "ok"
             self.holding = outcome == "ok"
             if outcome == "ok":
-                h._res.set_result(PickResult(h.seq, POSE, True))
+                h.finish(PickResult(h.seq, POSE, True))
             else:
-                h._res.set_exception(command_error("PICK", h.seq, outcome))
+                h.fail(command_error("PICK", h.seq, outcome))
         elif isinstance(cmd, PlaceTrack):
             if not self.holding:
-                h._res.set_exception(command_error("PLACE_TRACK", h.seq, "NOT_HOLDING"))
+                h.fail(command_error("PLACE_TRACK", h.seq, "NOT_HOLDING"))
                 return
             outcome = self.place_outcomes.popleft() if self.place_outcomes else "ok"
             if outcome in ("ok", "DROPPED"):
                 self.holding = False
             if outcome == "ok":
                 self.placed.append(cmd)
-                h._res.set_result(PlaceResult(h.seq, POSE, cmd.count))
+                h.finish(PlaceResult(h.seq, POSE, cmd.count))
             else:
-                h._res.set_exception(command_error("PLACE_TRACK", h.seq, outcome))
+                h.fail(command_error("PLACE_TRACK", h.seq, outcome))
         else:
             if isinstance(cmd, Move):
                 self.at = (cmd.x_mm, cmd.y_mm, cmd.z_mm)
             if isinstance(cmd, Release) and self.holding:
                 self.released_at.append(self.at)
                 self.holding = False
-            h._res.set_result(MotionResult(h.seq, POSE))
+            h.finish(MotionResult(h.seq, POSE))
 
     async def status(self) -> RobotStatus:
         free = self.slots - len(self._queue)

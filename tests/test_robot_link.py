@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 
 import pytest
@@ -18,7 +19,7 @@ from firmware_io.robot.errors import (
     RobotRejectedError,
     RobotRestartedError,
 )
-from firmware_io.robot.link import RobotLink
+from firmware_io.robot.link import RobotLink, RobotLinkStats
 from firmware_io.sim.plant.belt import Belt
 from firmware_io.sim.plant.items import cucumber_slice
 from firmware_io.sim.plant.robot import SimRobot
@@ -200,6 +201,31 @@ async def test_window_caps_unacknowledged_frames(peer_link):
 
 
 @pytest.mark.asyncio
+async def test_stats_are_a_frozen_snapshot_of_counters_and_queues(peer_link):
+    peer = ScriptedPeer(slots=16)
+    peer.never_ack = True
+    link = await peer_link(peer)
+    link.ACK_TIMEOUT_S = 10.0
+    handles = [link.submit(m) for m in _moves(6)]
+    await asyncio.sleep(0.1)
+    before = link.stats()
+    assert (before.in_flight, before.backlog, before.resends, before.frames) == (4, 2, 0, 1)  # 1: the PONG
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        before.resends = 1  # type: ignore[misc]
+    peer.never_ack = False
+    for f in [f for f in peer.frames if f.verb == "MOVE"]:
+        peer.on_frame(f)
+    await asyncio.wait_for(asyncio.gather(*(h.result() for h in handles)), 3.0)
+    after = link.stats()
+    assert (after.in_flight, after.backlog) == (0, 0) and after.frames > before.frames
+    assert before.in_flight == 4 and set(after.as_dict()) == {f.name for f in dataclasses.fields(after)}
+    with pytest.raises(ValueError, match="resends must be an integer >= 0, got -1"):
+        RobotLinkStats(resends=-1)
+    with pytest.raises(ValueError, match=r"naks must be an integer >= 0, got 1\.0"):
+        RobotLinkStats(naks=1.0)  # type: ignore[arg-type]
+
+
+@pytest.mark.asyncio
 async def test_resend_uses_the_same_seq_and_bytes(peer_link):
     peer = ScriptedPeer()
     peer.ignore_sends = {0: 2}
@@ -207,7 +233,7 @@ async def test_resend_uses_the_same_seq_and_bytes(peer_link):
     result = await asyncio.wait_for(link.move(1.0, 2.0, 3.0, 4.0), 2.0)
     assert isinstance(result, MotionResult) and result.seq == 0
     sent = [line for line, f in zip(peer.lines, peer.frames, strict=True) if f.verb == "MOVE"]
-    assert len(sent) == 3 and len(set(sent)) == 1 and link.resends == 2
+    assert len(sent) == 3 and len(set(sent)) == 1 and link.stats().resends == 2
     assert peer.executed == [0]
 
 
@@ -226,7 +252,7 @@ async def test_queue_full_nak_backs_off_and_resends(peer_link):
     link = await peer_link(peer)
     peer.nak = {0: "QUEUE_FULL"}
     await asyncio.wait_for(link.move(1, 2, 3, 4), 2.0)
-    assert [f.seq for f in peer.frames if f.verb == "MOVE"] == [0, 0] and link.naks == 1
+    assert [f.seq for f in peer.frames if f.verb == "MOVE"] == [0, 0] and link.stats().naks == 1
 
 
 @pytest.mark.asyncio
@@ -236,7 +262,7 @@ async def test_lost_done_is_recovered_by_a_poll_without_a_second_motion(peer_lin
     link = await peer_link(peer)
     t0 = time.time()
     result = await asyncio.wait_for(link.move(1, 2, 3, 4), 2.0)
-    assert result.seq == 0 and link.polls >= 1 and peer.executed == [0]
+    assert result.seq == 0 and link.stats().polls >= 1 and peer.executed == [0]
     assert time.time() - t0 >= FastLink.DONE_MARGIN_S  # it waited for the controller's estimate first
 
 
@@ -355,7 +381,7 @@ async def test_full_cycle_on_the_pty_robot(cell):
     assert len(sim.world.items) == 1
     status = await link.status()
     assert isinstance(status, RobotStatus) and status.homed and not status.holding and status.free_slots == 4
-    assert status.boot_id == sim.boot_id and sim.naks == [] and link.resends == 0
+    assert status.boot_id == sim.boot_id and sim.naks == [] and link.stats().resends == 0
 
 
 @pytest.mark.asyncio
@@ -375,8 +401,8 @@ async def test_garbage_on_the_line_is_skipped(cell):
     sim.inject_garbage(b"\x00" * 300 + b"\n")  # and an over-long line
     result = await asyncio.wait_for(link.move(400.0, 0.0, 50.0, 0.0), 2.0)
     assert result.pose.x_mm == pytest.approx(400.0)
-    stats = link.decoder_stats
-    assert stats["garbage_lines"] == 1 and stats["long_lines"] == 1
+    stats = link.stats()
+    assert (stats.garbage_lines, stats.long_lines) == (1, 1)
 
 
 @pytest.mark.asyncio
@@ -385,7 +411,7 @@ async def test_dropped_ack_is_resent_and_moves_once(cell):
     sim.speed_factor = 2.0  # the move outlasts ACK_TIMEOUT_S: only a resend brings an ACK
     sim.drop_replies("ACK")
     result = await asyncio.wait_for(link.move(400.0, 100.0, 50.0, 0.0), 3.0)
-    assert _count(sim, result.seq) == 1 and sim.duplicates >= 1 and link.resends >= 1
+    assert _count(sim, result.seq) == 1 and sim.duplicates >= 1 and link.stats().resends >= 1
 
 
 @pytest.mark.asyncio
@@ -394,7 +420,7 @@ async def test_dropped_done_is_polled_and_moves_once(cell):
     sim.drop_replies("DONE")
     result = await asyncio.wait_for(link.move(400.0, -100.0, 50.0, 0.0), 3.0)
     assert result.pose.y_mm == pytest.approx(-100.0)
-    assert _count(sim, result.seq) == 1 and link.polls >= 1 and sim.duplicates >= 1
+    assert _count(sim, result.seq) == 1 and link.stats().polls >= 1 and sim.duplicates >= 1
 
 
 @pytest.mark.asyncio
@@ -404,7 +430,7 @@ async def test_stalled_reply_causes_resends_but_one_motion(cell):
     await asyncio.sleep(0)
     sim.stall(0.35)  # longer than ACK_TIMEOUT_S, shorter than SILENCE_TIMEOUT_S
     result = await asyncio.wait_for(handle.result(), 3.0)
-    assert _count(sim, result.seq) == 1 and link.resends >= 1 and link.reconnects == 0
+    assert _count(sim, result.seq) == 1 and link.stats().resends >= 1 and link.stats().reconnects == 0
 
 
 @pytest.mark.asyncio
@@ -426,10 +452,10 @@ async def test_port_vanishing_reconnects_with_backoff_and_neither_repeats_nor_lo
     await asyncio.sleep(0.05)
     second = link.submit(Move(400.0, 300.0, 50.0, 0.0))  # submitted while the port is gone
     await asyncio.sleep(0.8)
-    assert not link.connected and 2 <= link.reconnect_attempts <= 6  # backing off, not spinning
+    assert not link.connected and 2 <= link.stats().reconnect_attempts <= 6  # backing off, not spinning
     sim.reappear()
     r1, r2 = await asyncio.wait_for(asyncio.gather(first.result(), second.result()), 5.0)
-    assert link.reconnects == 1 and link.connected
+    assert link.stats().reconnects == 1 and link.connected
     assert _count(sim, r1.seq) == 1 and _count(sim, r2.seq) == 1
     assert [e[0] for e in sim.executed][-2:] == [r1.seq, r2.seq] and r2.pose.y_mm == pytest.approx(300.0)
 
@@ -443,7 +469,7 @@ async def test_silent_controller_is_dropped_and_reconnected(cell):
     sim.stall(1.6)  # longer than SILENCE_TIMEOUT_S: the host gives the connection up and reopens it
     result = await asyncio.wait_for(handle.result(), 5.0)  # (its DONE may come within the new handshake)
     await asyncio.wait_for(link.wait_connected(), 2.0)
-    assert link.reconnects >= 1 and _count(sim, result.seq) == 1
+    assert link.stats().reconnects >= 1 and _count(sim, result.seq) == 1
 
 
 @pytest.mark.asyncio

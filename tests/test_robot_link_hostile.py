@@ -144,10 +144,10 @@ async def test_malformed_done_fails_the_command_at_once(peer, link, verb, comman
     handle = link.submit(command)
     exc = await _fails(handle.result(), RobotProtocolError, why, within_s=0.5)
     assert f"DONE {' '.join(done_args)}" in exc.reply and "malformed" in str(exc)
-    assert link.malformed_replies == 1 and link.resends == 0 and link.polls == 0
+    assert link.stats().malformed_replies == 1 and link.stats().resends == 0 and link.stats().polls == 0
     del peer.done_args[verb]
     result = await asyncio.wait_for(link.submit(command).result(), 1.0)
-    assert result.pose.x_mm == 1.0 and link.malformed_replies == 1  # the link goes on
+    assert result.pose.x_mm == 1.0 and link.stats().malformed_replies == 1  # the link goes on
 
 
 @pytest.mark.asyncio
@@ -158,7 +158,7 @@ async def test_well_formed_results_of_every_kind_still_read(peer, link):
     assert isinstance(picked, PickResult) and picked.vacuum
     assert isinstance(placed, PlaceResult) and placed.count == 1234
     assert isinstance(status, RobotStatus) and status.count == 1000 and status.homed and status.slots == 4
-    assert link.malformed_replies == 0 and link.stray_replies == 0
+    assert link.stats().malformed_replies == 0 and link.stats().stray_replies == 0
 
 
 @pytest.mark.asyncio
@@ -172,9 +172,9 @@ async def test_well_formed_results_of_every_kind_still_read(peer, link):
 async def test_malformed_ack_fails_the_command_at_once(peer, link, ack_args, why):
     peer.ack_args = ack_args
     exc = await _fails(link.move(1, 2, 3, 4), RobotProtocolError, why, within_s=0.5)
-    assert f"ACK {' '.join(ack_args)}" in exc.reply and link.malformed_replies == 1
+    assert f"ACK {' '.join(ack_args)}" in exc.reply and link.stats().malformed_replies == 1
     await asyncio.sleep(0.05)  # its DONE arrives after the command was failed: a late reply, counted
-    assert link.late_replies == 1
+    assert link.stats().late_replies == 1
     peer.ack_args = ("3", "10")
     assert (await asyncio.wait_for(link.move(1, 2, 3, 4), 1.0)).seq == 1
 
@@ -185,7 +185,7 @@ async def test_err_or_nak_without_its_code_is_malformed(peer, link, final):
     peer.answer = lambda f: (line(f.seq, "PONG", *peer.pong_args()) if f.verb == "PING"
                              else line(f.seq, *final))
     await _fails(link.move(1, 2, 3, 4), RobotProtocolError, "malformed", within_s=0.5)
-    assert link.malformed_replies == 1
+    assert link.stats().malformed_replies == 1
 
 
 @pytest.mark.asyncio
@@ -195,7 +195,7 @@ async def test_status_with_non_finite_or_inconsistent_fields_fails(peer, link):
         args = tuple(bad if a.startswith(key + "=") else a for a in peer.pong_args())
         peer.done_args["STATUS"] = args
         await _fails(link.status(), RobotProtocolError, f"{key}=", within_s=0.5)
-    assert link.malformed_replies == 6
+    assert link.stats().malformed_replies == 6
     del peer.done_args["STATUS"]
     assert (await asyncio.wait_for(link.status(), 1.0)).free_slots == 4
 
@@ -220,7 +220,7 @@ async def test_malformed_pongs_do_not_keep_the_link_alive(peer, link):
     peer.pong_args = lambda: (*POSE, "vac=0", "hold=0", "free=4", "slots=4", "homed=1", "last=-1",
                               "boot=0badc0de", "cnt=inf")
     await _until(lambda: not link.connected, FastLink.SILENCE_TIMEOUT_S + 0.5)
-    assert link.malformed_replies >= 3 and len(readings) == good  # no count from a bad PONG
+    assert link.stats().malformed_replies >= 3 and len(readings) == good  # no count from a bad PONG
 
 
 # ---- a controller that talks but never answers is a link fault --------------------------------------------
@@ -259,12 +259,12 @@ async def test_chatter_without_answers_is_a_link_fault(peer, link, make_answer, 
         exc = await _fails(handle.result(), DeviceOperationError, "no valid reply", within_s=limit_s + 0.8)
         assert "down for more than" in str(exc) and "MOVE seq 0" in str(exc)
         assert not isinstance(exc, RobotProtocolError)
-        assert link.reconnect_attempts >= 1
-        stats = link.decoder_stats
+        assert link.stats().reconnect_attempts >= 1
+        stats = link.stats()
         if counter == "garbage":
-            assert stats["garbage_lines"] >= 5 and stats["crc_errors"] >= 5
+            assert stats.garbage_lines >= 5 and stats.crc_errors >= 5
         else:
-            assert link.stray_replies >= 10 and stats["garbage_lines"] == 0
+            assert stats.stray_replies >= 10 and stats.garbage_lines == 0
         # the controller comes to its senses: the link reconnects and works
         streaming = False
         await task
@@ -285,7 +285,7 @@ async def test_over_long_reply_line_is_skipped(peer, link):
     peer.answer = lambda f: (b"7 DONE " + b"x=1.000 " * 40 + b"*0000\n" + normal(f)) if f.verb == "MOVE" \
         else normal(f)
     assert (await asyncio.wait_for(link.move(1, 2, 3, 4), 1.0)).seq == 0
-    assert link.decoder_stats["long_lines"] == 1 and link.malformed_replies == 0
+    assert link.stats().long_lines == 1 and link.stats().malformed_replies == 0
 
 
 @pytest.mark.asyncio
@@ -302,7 +302,7 @@ async def test_done_with_a_bad_crc_is_recovered_by_a_poll(peer, link):
 
     peer.answer = answer
     assert (await asyncio.wait_for(link.move(1, 2, 3, 4), 2.0)).seq == 0
-    assert link.decoder_stats["crc_errors"] == 1 and link.polls >= 1 and len(peer.sent("MOVE")) >= 2
+    assert link.stats().crc_errors == 1 and link.stats().polls >= 1 and len(peer.sent("MOVE")) >= 2
 
 
 @pytest.mark.asyncio
@@ -311,7 +311,8 @@ async def test_replies_to_unknown_sequence_numbers_are_counted_and_ignored(peer,
     peer.answer = lambda f: (line(200, "DONE", *POSE) + line(201, "ACK", "3", "10") + line(202, "ERR", "X")
                              + normal(f)) if f.verb == "MOVE" else normal(f)
     assert (await asyncio.wait_for(link.move(1, 2, 3, 4), 1.0)).seq == 0
-    assert link.stray_replies == 3 and link.late_replies == 0 and link.malformed_replies == 0
+    s = link.stats()
+    assert (s.stray_replies, s.late_replies, s.malformed_replies) == (3, 0, 0)
 
 
 @pytest.mark.asyncio
@@ -321,8 +322,8 @@ async def test_reply_after_the_command_timed_out_is_counted_late(peer, link):
     await _fails(link.move(1, 2, 3, 4), DeviceTimeoutError, "did not acknowledge MOVE seq 0",
                  within_s=FastLink.MAX_SENDS * FastLink.ACK_TIMEOUT_S + 0.5)
     peer.write(line(0, "ACK", "3", "10") + line(0, "DONE", *POSE))  # it wakes up at last
-    await _until(lambda: link.late_replies == 2, 1.0)
-    assert link.stray_replies == 0
+    await _until(lambda: link.stats().late_replies == 2, 1.0)
+    assert link.stats().stray_replies == 0
     peer.answer = normal
     assert (await asyncio.wait_for(link.move(1, 2, 3, 4), 1.0)).seq == 1
 

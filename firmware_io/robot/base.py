@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import abc
+import asyncio
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from firmware_io.errors import DeviceOperationError
 
@@ -124,6 +125,59 @@ class MotionHandle(abc.ABC):
     @abc.abstractmethod
     def ahead_s(self) -> float | None:
         """The controller's estimate at ACK of the time until this command finishes (None before the ACK)."""
+
+
+def quiet(fut: asyncio.Future[Any]) -> None:
+    # A failure nobody awaited (e.g. accepted() of a command whose result() was awaited) is not an error.
+    if not fut.cancelled():
+        fut.exception()
+
+
+class PendingHandle(MotionHandle):
+    """A MotionHandle resolved by its backend: `accept(ahead_s)` at the ACK, `finish(result)` at the end, or
+    `fail(exc)`; an outcome nobody awaits is not an unretrieved-exception error. Created on a running loop."""
+
+    def __init__(self, command: RobotCommand) -> None:
+        loop = asyncio.get_running_loop()
+        self.command = command
+        self.seq = None
+        self._ahead: float | None = None
+        self._accepted: asyncio.Future[None] = loop.create_future()
+        self._result: asyncio.Future[Any] = loop.create_future()
+        self._accepted.add_done_callback(quiet)
+        self._result.add_done_callback(quiet)
+
+    async def accepted(self) -> None:
+        await asyncio.shield(self._accepted)
+
+    async def result(self) -> Any:
+        return await asyncio.shield(self._result)
+
+    def done(self) -> bool:
+        return self._result.done()
+
+    @property
+    def ahead_s(self) -> float | None:
+        return self._ahead
+
+    def accept(self, ahead_s: float | None = None) -> None:
+        """The controller queued the command (ACK): `accepted()` returns; `ahead_s` is its estimate."""
+        if ahead_s is not None:
+            self._ahead = ahead_s
+        if not self._accepted.done():
+            self._accepted.set_result(None)
+
+    def finish(self, result: Any) -> None:
+        """The command finished with `result` (accepted too, if its ACK never came)."""
+        self.accept()
+        if not self._result.done():
+            self._result.set_result(result)
+
+    def fail(self, exc: BaseException) -> None:
+        """The command failed (or its fate is unknown): `accepted()` and `result()` raise `exc`."""
+        for fut in (self._accepted, self._result):
+            if not fut.done():
+                fut.set_exception(exc)
 
 
 class Robot(abc.ABC):

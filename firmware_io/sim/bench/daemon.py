@@ -188,7 +188,7 @@ async def assembling_figures(args: argparse.Namespace, state_dir: Path) -> dict:
             controller_idle = robot._running is None and not robot._queue  # sim truth
             link = svc.motion.link
             jobs_waiting = (q is not None and len(q._jobs) > 0) or (
-                link is not None and len(link._backlog) > 0)
+                link is not None and link.stats().backlog > 0)
             samples += 1
             now_starved = controller_idle and jobs_waiting
             starved += now_starved

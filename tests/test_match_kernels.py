@@ -77,7 +77,8 @@ def test_mismatch_count_equals_numpy_reference_including_parts_outside_the_hole_
         for theta, scale, ti, tj in _poses(rng, 8, hole.shape):
             qi, qj = _inverse_map(shape, origin, cref, theta, scale, (ti, tj))
             ref = int(np.count_nonzero(_nearest_ref(comp, qi, qj) ^ big_hole))
-            got = kernels.mismatch_count(comp, cref[0], cref[1], theta, scale, ti, tj, hole, int(hole.sum()))
+            got = kernels.mismatch_count(comp, cref[0], cref[1], theta, scale, ti, tj, hole, int(hole.sum()),
+                                         kernels.NO_UNKNOWN)
             assert got == ref
 
 
@@ -105,7 +106,7 @@ def test_soft_cost_equals_squared_difference_to_bilinear_rendering():
             qi, qj = _inverse_map(shape, origin, cref, theta, scale, (ti, tj))
             ref = float(np.sum((big_hole - _bilinear_ref(comp, qi, qj)) ** 2))
             got = kernels.soft_cost(field, cref[0] + pad, cref[1] + pad, theta, scale, ti, tj,
-                                    hole.astype(np.float32), float(hole.sum()))
+                                    hole.astype(np.float32), float(hole.sum()), kernels.NO_UNKNOWN_F)
             assert got == pytest.approx(ref, rel=1e-4, abs=1e-3)
 
 
@@ -133,13 +134,13 @@ def test_soft_cost_shifts_equal_soft_cost_at_each_shift(cross):
     out = np.zeros((2 * radius + 1, 2 * radius + 1))
     args = (field, 10.2 + pad, 7.9 + pad, 0.4, 1.05)
     hole_sq = float(hole.sum())
-    kernels.soft_cost_shifts(*args, 14.3, 16.6, hole, hole_sq, radius, cross, out)
+    kernels.soft_cost_shifts(*args, 14.3, 16.6, hole, hole_sq, radius, cross, out, kernels.NO_UNKNOWN_F)
     for di in range(-radius, radius + 1):
         for dj in range(-radius, radius + 1):
             if cross and di != 0 and dj != 0:
                 assert out[di + radius, dj + radius] == np.inf
                 continue
-            ref = kernels.soft_cost(*args, 14.3 + di, 16.6 + dj, hole, hole_sq)
+            ref = kernels.soft_cost(*args, 14.3 + di, 16.6 + dj, hole, hole_sq, kernels.NO_UNKNOWN_F)
             assert out[di + radius, dj + radius] == pytest.approx(ref, rel=1e-5, abs=1e-3)
 
 
@@ -179,25 +180,38 @@ def test_smoothed_field_keeps_area_and_centroid_inside_its_pad():
     assert float((f * jj).sum() / f.sum()) - p == pytest.approx(cj.mean(), abs=1e-4)
 
 
-def test_unknown_shares_equal_numpy_references():
+@pytest.mark.parametrize("cross", [False, True])
+def test_costs_with_unknown_pixels_equal_numpy_references_over_the_known_pixels(cross):
     rng = np.random.default_rng(8)
     pad = kernels.FIELD_PAD_PX
+    radius = 1
     for _ in range(4):
         comp = _blob(rng, int(rng.integers(12, 30)), int(rng.integers(12, 30)))
         unknown = rng.random((35, 30)) < 0.3
+        hole = _blob(rng, 35, 30) & ~unknown            # the hole is 0 where nobody saw
         field = kernels.pad_field(comp, smooth=False)
         cref = (rng.uniform(0, comp.shape[0]), rng.uniform(0, comp.shape[1]))
-        origin, shape, big_unknown = _canvas(comp, unknown)
-        radius = 1
+        origin, shape, big_hole = _canvas(comp, hole)
+        _, _, big_unknown = _canvas(comp, unknown)
+        known = ~big_unknown
         out = np.zeros((3, 3))
+        hole_f, unknown_f = hole.astype(np.float32), unknown.astype(np.float32)
         for theta, scale, ti, tj in _poses(rng, 5, unknown.shape):
             qi, qj = _inverse_map(shape, origin, cref, theta, scale, (ti, tj))
-            ref = int(np.count_nonzero(_nearest_ref(comp, qi, qj) & big_unknown))
-            assert kernels.unknown_count(comp, cref[0], cref[1], theta, scale, ti, tj, unknown) == ref
-            kernels.soft_unknown_shifts(field, cref[0] + pad, cref[1] + pad, theta, scale, ti, tj,
-                                        unknown.astype(np.float32), radius, False, out)
+            ref = int(np.count_nonzero((_nearest_ref(comp, qi, qj) ^ big_hole) & known))
+            assert kernels.mismatch_count(comp, cref[0], cref[1], theta, scale, ti, tj, hole, int(hole.sum()),
+                                          unknown) == ref
+            ref = float(np.sum(known * (big_hole - _bilinear_ref(comp, qi, qj)) ** 2))
+            got = kernels.soft_cost(field, cref[0] + pad, cref[1] + pad, theta, scale, ti, tj, hole_f,
+                                    float(hole.sum()), unknown_f)
+            assert got == pytest.approx(ref, rel=1e-4, abs=1e-3)
+            kernels.soft_cost_shifts(field, cref[0] + pad, cref[1] + pad, theta, scale, ti, tj, hole_f,
+                                     float(hole.sum()), radius, cross, out, unknown_f)
             for di in (-1, 0, 1):
                 for dj in (-1, 0, 1):
+                    if cross and di != 0 and dj != 0:
+                        assert out[di + 1, dj + 1] == np.inf
+                        continue
                     qi, qj = _inverse_map(shape, origin, cref, theta, scale, (ti + di, tj + dj))
-                    ref = float(np.sum(big_unknown * _bilinear_ref(comp, qi, qj) ** 2))
+                    ref = float(np.sum(known * (big_hole - _bilinear_ref(comp, qi, qj)) ** 2))
                     assert out[di + 1, dj + 1] == pytest.approx(ref, rel=1e-4, abs=1e-3)

@@ -47,7 +47,7 @@ def test_reported_residual_is_the_exact_mismatch_at_the_reported_pose():
     r = paper_search.search(prob)
     t_i, t_j = r.x_mm / PITCH_MM - prob.off_i, r.y_mm / PITCH_MM - prob.off_j
     exact = kernels.mismatch_count(prob.comp, prob.cref_i, prob.cref_j, math.radians(r.theta_deg), r.scale,
-                                   t_i, t_j, prob.hole, prob.hole_area)
+                                   t_i, t_j, prob.hole, prob.hole_area, kernels.NO_UNKNOWN)
     assert r.residual_px == exact
     assert r.residual_frac == pytest.approx(exact / prob.hole_area)
     # Five global rotations, then at least one pass of four moves, five rotation pairs and two resizes.

@@ -1,4 +1,4 @@
-# Template files with several component kinds (format 3), and formats 1 and 2 still loading as one kind.
+# Template files with several component kinds (formats 3 and 4), and formats 1 and 2 loading as one kind.
 from __future__ import annotations
 
 import json
@@ -123,7 +123,7 @@ def test_corrupt_kind_members_are_one_line_errors(changes, expect):
     assert msg.startswith("corrupt template:") and expect in msg and "\n" not in msg
 
 
-# Formats 1 and 2, written here with their own writer's layout (one unnamed component).
+# Formats 1 to 3, written here with their own writer's layout (the first kind as the component members).
 def _old_arrays(t: Template, version: int) -> dict[str, np.ndarray]:
     c = t.component
     arrays = {
@@ -143,6 +143,8 @@ def _old_arrays(t: Template, version: int) -> dict[str, np.ndarray]:
     }
     if version >= 2:
         arrays["stage_registration_json"] = np.str_(json.dumps([None] * len(t.stages)))
+    if version >= 3:
+        arrays.update(kind_arrays(t))
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     arrays["checksum"] = np.asarray(np.str_(checksum(arrays)))
     return arrays
@@ -165,7 +167,7 @@ def test_several_kinds_round_trip_through_the_store(tmp_path):
     t = _template(KINDS, ["ham", "cheese", "tomato"])
     path = TemplateStore(tmp_path).save(t)
     with np.load(path, allow_pickle=False) as npz:
-        assert int(npz["format_version"]) == 3
+        assert int(npz["format_version"]) == 4
         assert list(npz["component_kinds"]) == ["ham", "cheese", "tomato"]
     loaded = TemplateStore(tmp_path).load("sandwich")
     assert loaded.kinds == ("ham", "cheese", "tomato")
@@ -175,7 +177,7 @@ def test_several_kinds_round_trip_through_the_store(tmp_path):
         assert np.array_equal(loaded.components[kind].mask, KINDS[kind].mask)
 
 
-def test_a_one_kind_template_round_trips_in_format_3(tmp_path):
+def test_a_one_kind_template_round_trips_in_format_4(tmp_path):
     t = _template(None, [DEFAULT_KIND])
     TemplateStore(tmp_path).save(t)
     loaded = TemplateStore(tmp_path).load("sandwich")
@@ -186,7 +188,7 @@ def test_a_one_kind_template_round_trips_in_format_3(tmp_path):
     ("component_kinds", np.array([], dtype=np.str_), "no kind names"),
     ("stage_kinds", np.array(["ham", "salami"]), "stage 2 names component kind 'salami'"),
 ])
-def test_a_corrupt_format_3_file_is_one_line_naming_it(tmp_path, key, value, expect):
+def test_a_corrupt_format_4_file_is_one_line_naming_it(tmp_path, key, value, expect):
     t = _template(KINDS, ["ham", "cheese"])
     path = TemplateStore(tmp_path).save(t)
     with np.load(path, allow_pickle=False) as npz:
@@ -198,3 +200,13 @@ def test_a_corrupt_format_3_file_is_one_line_naming_it(tmp_path, key, value, exp
         TemplateStore(tmp_path).load("sandwich")
     msg = str(info.value)
     assert str(path) in msg and expect in msg and "\n" not in msg
+
+
+def test_a_format_3_file_with_several_kinds_loads(tmp_path):
+    t = _template(KINDS, ["ham", "cheese", "tomato"])
+    path = tmp_path / "v3.template.npz"
+    np.savez_compressed(path, **_old_arrays(t, 3))
+    loaded = read_template_file(path, "sandwich")
+    assert loaded.kinds == ("ham", "cheese", "tomato") and loaded.component is loaded.components["ham"]
+    assert [s.component for s in loaded.stages] == ["ham", "cheese", "tomato"]
+    assert all(s.unknown is None for s in loaded.stages)

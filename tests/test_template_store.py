@@ -37,6 +37,25 @@ def make_template(product: str = "sandwich_a", marker: float = 1.0, n_stages: in
                     method="improved", created_unix_s=1.7e9 + marker, source={"substrate": "sub.npz"})
 
 
+def legacy_arrays(t: Template, version: int) -> dict[str, np.ndarray]:
+    """``t`` as a format-1, -2 or -3 writer laid it out (re-signed): the first kind's ``component_*``
+    members, no unknown pixels; no kind members before 3, no registration record before 2."""
+    a = {k: v for k, v in to_arrays(t).items() if k not in ("stage_unknown", "checksum")}
+    c = t.component
+    a.update(component_mask=np.asarray(c.mask, np.bool_),
+             component_origin_mm=np.asarray(c.origin_mm, np.float64),
+             component_ref_mm=np.asarray(c.ref_xy_mm, np.float64),
+             component_symmetry=np.asarray(np.int64(c.symmetry)),
+             component_orientation_deg=np.asarray(np.float64(c.orientation_deg)),
+             component_thickness_mm=np.asarray(np.float64(c.thickness_mm)),
+             format_version=np.asarray(np.int64(version)))
+    if version < 3:
+        a = {k: v for k, v in a.items() if k not in KIND_FIELDS}
+    if version < 2:
+        del a["stage_registration_json"]
+    return _resign(a)
+
+
 def assert_same(a: Template, b: Template) -> None:
     assert a.product == b.product and a.method == b.method and a.created_unix_s == b.created_unix_s
     np.testing.assert_array_equal(a.substrate_mm, b.substrate_mm)
@@ -347,10 +366,8 @@ def test_stage_registration_round_trip_and_version_1_templates_still_load(tmp_pa
     back = store.load("sandwich_a")
     assert back.stages[0].registration == reg and back.stages[1].registration is None
     # A version-1 file: no stage registration record (nor component kinds); it loads, its stages without one.
-    a = {k: v for k, v in to_arrays(make_template()).items() if k not in KIND_FIELDS}
-    del a["stage_registration_json"]
-    a["format_version"] = np.int64(1)
-    _write_raw(path, _resign(a))
+    a = legacy_arrays(make_template(), 1)
+    _write_raw(path, a)
     old = store.load("sandwich_a")
     assert_same(old, make_template())
     assert all(s.registration is None for s in old.stages)
@@ -393,11 +410,14 @@ def test_several_kinds_round_trip_and_older_formats_load_as_one_kind(tmp_path):
         assert (b.origin_mm, b.ref_xy_mm, b.symmetry, b.thickness_mm) == (c.origin_mm, c.ref_xy_mm,
                                                                           c.symmetry, c.thickness_mm)
     # A format-2 file (written before kinds were named) loads as one kind, "component", on every stage.
-    a = {k: v for k, v in to_arrays(make_template()).items() if k not in KIND_FIELDS}
-    a["format_version"] = np.int64(2)
-    _write_raw(path, _resign(a))
+    _write_raw(path, legacy_arrays(make_template(), 2))
     old = store.load("sandwich_a")
     assert list(old.components) == ["component"] and {s.component for s in old.stages} == {"component"}
+    # A format-3 file (the first kind also as the component members) loads with every kind.
+    _write_raw(path, legacy_arrays(t, 3))
+    v3 = store.load("sandwich_a")
+    assert list(v3.components) == ["ham", "cheese", "tomato"] and v3.component is v3.components["ham"]
+    assert all(s.unknown is None for s in v3.stages)
 
 
 @pytest.mark.parametrize(("damage", "match"), [
@@ -408,8 +428,6 @@ def test_several_kinds_round_trip_and_older_formats_load_as_one_kind(tmp_path):
      r"component kind name '\.x' is not a kind name"),
     (lambda a: a.update(kind_mask_shapes=np.array([[12, 12], [99, 16], [9, 9]])),
      r"component kind 'cheese': mask shape \(99, 16\) does not fit"),
-    (lambda a: a.update(component_symmetry=np.int64(3)),
-     r"the component members and the first kind \('ham'\) differ"),
     (lambda a: a.pop("stage_kinds"), r"missing key\(s\) stage_kinds"),
 ])
 def test_a_corrupt_kind_record_is_one_error_naming_the_file(tmp_path, damage, match):
@@ -419,4 +437,40 @@ def test_a_corrupt_kind_record_is_one_error_naming_the_file(tmp_path, damage, ma
     damage(a)
     _write_raw(path, _resign(a))
     with pytest.raises(TemplateError, match=rf"{path}: corrupt template: {match}"):
+        store.load("sandwich_a")
+
+
+def test_a_format_3_file_whose_component_members_differ_from_its_first_kind_is_refused(tmp_path):
+    store = TemplateStore(tmp_path)
+    path = store.save(_kinds_template())
+    a = legacy_arrays(_kinds_template(), 3)
+    a["component_symmetry"] = np.asarray(np.int64(3))
+    _write_raw(path, _resign(a))
+    with pytest.raises(TemplateError, match=rf"{path}: corrupt template: the component members and the first "
+                                            r"kind \('ham'\) differ"):
+        store.load("sandwich_a")
+
+
+def test_format_4_keeps_each_stages_unknown_pixels_and_stores_the_first_kind_once(tmp_path):
+    from dataclasses import replace
+
+    t = make_template()
+    unknown = np.zeros(t.shape, bool)
+    unknown[20:24, 10:20] = True
+    t = replace(t, stages=(replace(t.stages[0], unknown=unknown), t.stages[1]))
+    store = TemplateStore(tmp_path)
+    path = store.save(t)
+    with np.load(path, allow_pickle=False) as npz:
+        assert int(npz["format_version"]) == 4 == FORMAT_VERSION
+        assert not any(k.startswith("component_") and k != "component_kinds" for k in npz.files)
+        assert npz["stage_unknown"].shape == (2, *t.shape)
+    back = store.load("sandwich_a")
+    np.testing.assert_array_equal(back.stages[0].unknown, unknown)
+    assert back.stages[1].unknown is None
+    assert_same(back, t)
+    # a stage_unknown of the wrong shape is one line naming the file
+    a = to_arrays(t)
+    a["stage_unknown"] = a["stage_unknown"][:, :-1]
+    _write_raw(path, _resign(a))
+    with pytest.raises(TemplateError, match=rf"{path}: corrupt template: key 'stage_unknown' has shape"):
         store.load("sandwich_a")

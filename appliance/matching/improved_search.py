@@ -61,12 +61,11 @@ class _Level:
     def __init__(self, field: np.ndarray, fref_i: float, fref_j: float, hole: np.ndarray, k: int,
                  unknown: np.ndarray | None = None) -> None:
         self.field, self.fref_i, self.fref_j, self.hole, self.k = field, fref_i, fref_j, hole, k
-        self.unknown = unknown  # float32, the hole's shape: the share of each pixel nobody saw, or None
+        # float32, the hole's shape: the share of each pixel nobody saw (NO_UNKNOWN_F: every pixel seen)
+        self.unknown = kernels.NO_UNKNOWN_F if unknown is None else unknown
         flat = hole.ravel()
         self.hole_sq = float(np.dot(flat, flat))  # same dtype on both sides keeps numpy on its fast path
         self.buf = np.zeros((3, 3), dtype=np.float64)
-        self.ubuf = np.zeros((3, 3), dtype=np.float64)
-        self.one = np.zeros((1, 1), dtype=np.float64)
         self.n = 0
 
     @classmethod
@@ -92,22 +91,16 @@ class _Level:
 
     def cost(self, theta_deg: float, scale: float, ti: float, tj: float) -> float:
         self.n += 1
-        c = kernels.soft_cost(self.field, self.fref_i, self.fref_j, math.radians(theta_deg), float(scale),
-                              float(ti), float(tj), self.hole, self.hole_sq)
-        if self.unknown is not None:
-            kernels.soft_unknown_shifts(self.field, self.fref_i, self.fref_j, math.radians(theta_deg),
-                                        float(scale), float(ti), float(tj), self.unknown, 0, False, self.one)
-            c -= self.one[0, 0]
-        return float(c)
+        return float(kernels.soft_cost(self.field, self.fref_i, self.fref_j, math.radians(theta_deg),
+                                       float(scale), float(ti), float(tj), self.hole, self.hole_sq,
+                                       self.unknown))
 
     def shifts(self, theta_deg: float, scale: float, ti: float, tj: float, radius: int,
                cross: bool = False) -> np.ndarray:
         out = self.buf if radius == 1 else np.zeros((2 * radius + 1, 2 * radius + 1), dtype=np.float64)
         kernels.soft_cost_shifts(self.field, self.fref_i, self.fref_j, math.radians(theta_deg), float(scale),
-                                 float(ti), float(tj), self.hole, self.hole_sq, radius, cross, out)
-        if self.unknown is not None:
-            _subtract_unknown(self.field, self.fref_i, self.fref_j, theta_deg, scale, ti, tj, self.unknown,
-                              radius, cross, out, self.ubuf if radius == 1 else None)
+                                 float(ti), float(tj), self.hole, self.hole_sq, radius, cross, out,
+                                 self.unknown)
         self.n += 4 * radius + 1 if cross else out.size
         return out
 
@@ -135,15 +128,6 @@ class _Level:
             ti += di
             tj += dj
             sub += 1
-
-
-def _subtract_unknown(field, fref_i, fref_j, theta_deg, scale, ti, tj, unknown, radius, cross, out,
-                      buf=None) -> None:
-    """out -= the share of each shift's soft cost that falls on unknown pixels."""
-    u = buf if buf is not None else np.zeros(out.shape, dtype=np.float64)
-    kernels.soft_unknown_shifts(field, fref_i, fref_j, math.radians(theta_deg), float(scale), float(ti),
-                                float(tj), unknown, radius, cross, u)
-    out -= u
 
 
 def _reduce(img: np.ndarray, k: int) -> np.ndarray:
@@ -207,15 +191,13 @@ def _coarse_stage(prob: Problem, angles_deg: np.ndarray) -> tuple[np.ndarray, np
     out = np.zeros((2 * radius + 1, 2 * radius + 1), dtype=np.float64)
     costs = np.empty(angles_deg.size)
     t_fine = np.empty((angles_deg.size, 2))
-    uc = None
+    uc = kernels.NO_UNKNOWN_F
     if prob.unknown_f is not None:
         uc = np.zeros(hc.shape, dtype=np.float32)
         kernels.block_mean(prob.unknown_f, k, 0, 0, uc)
     for n, theta in enumerate(angles_deg):
         kernels.soft_cost_shifts(fc, cref_i, cref_j, math.radians(float(theta)), 1.0, t0_i, t0_j, hc, hc_sq,
-                                 radius, False, out)
-        if uc is not None:
-            _subtract_unknown(fc, cref_i, cref_j, float(theta), 1.0, t0_i, t0_j, uc, radius, False, out)
+                                 radius, False, out, uc)
         a = int(np.argmin(out))
         costs[n] = out.flat[a]
         t_fine[n, 0] = (t0_i + a // out.shape[1] - radius) * k + half

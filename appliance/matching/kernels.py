@@ -46,10 +46,12 @@ def transformed_box(h, w, cref_i, cref_j, theta_rad, scale, t_i, t_j, margin_px)
 
 
 @numba.njit(cache=True, nogil=True)
-def mismatch_count(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_area):
-    """Exact |hole xor transformed component| in pixels (nearest neighbour inverse mapping)."""
+def mismatch_count(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_area, unknown):
+    """Exact |hole xor transformed component| in pixels (nearest neighbour inverse mapping), the
+    ``unknown`` pixels (bool, the hole's shape; NO_UNKNOWN: none) left out."""
     h, w = comp.shape
     nh, nw = hole.shape
+    has_unknown = unknown.size > 0
     i0, i1, j0, j1 = transformed_box(h, w, cref_i, cref_j, theta_rad, scale, t_i, t_j, 0.0)
     ci = math.cos(theta_rad) / scale
     si = math.sin(theta_rad) / scale
@@ -63,8 +65,11 @@ def mismatch_count(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_
             qi = math.floor(cref_i + ci * dx + si * dy + 0.5)
             qj = math.floor(cref_j - si * dx + ci * dy + 0.5)
             if 0 <= qi < h and 0 <= qj < w and comp[qi, qj]:
+                inside = inside_i and 0 <= jj < nw
+                if inside and has_unknown and unknown[ii, jj]:
+                    continue
                 n_comp += 1
-                if inside_i and 0 <= jj < nw and hole[ii, jj]:
+                if inside and hole[ii, jj]:
                     n_both += 1
     return hole_area + n_comp - 2 * n_both
 
@@ -96,6 +101,9 @@ _FAST = {"reassoc", "contract", "nsz", "arcp"}
 # The soft kernels take the component field padded by FIELD_PAD_PX zero pixels on every side (see
 # pad_field), so a sample needs no bounds checks once its row interval is clipped to the padded array.
 FIELD_PAD_PX = 3
+# The unknown argument of the cost kernels when every pixel is known.
+NO_UNKNOWN = np.zeros((0, 0), dtype=np.bool_)
+NO_UNKNOWN_F = np.zeros((0, 0), dtype=np.float32)
 
 
 def pad_field(comp: np.ndarray, smooth: bool = True) -> np.ndarray:
@@ -183,7 +191,7 @@ def render_bilinear(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, origin_i,
 
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, radius, cross,
-                     out):
+                     out, unknown):
     """Soft cost sum (H - T)^2 for the pose and every integer shift (di, dj) in [-radius, radius]^2.
 
     With cross set only the shifts on the two axes are computed (the others get +inf): enough for
@@ -191,10 +199,13 @@ def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, ho
 
     field is padded (pad_field) and cref in its coordinates. out[di + radius, dj + radius] receives the
     cost of translation (t_i + di, t_j + dj). The component is rendered once; each shift is a dot product
-    with the hole (a windowed correlation) over the rendered rows' non-zero spans only.
+    with the hole (a windowed correlation) over the rendered rows' non-zero spans only. ``unknown``
+    (float32, the hole's shape, the share of each pixel nobody saw; NO_UNKNOWN_F: none): the sum runs over
+    the known share, (1 - U) (H - T)^2, the hole being 0 where U is 1.
     """
     hp, wp = field.shape
     nh, nw = hole.shape
+    has_unknown = unknown.size > 0
     i0, i1, j0, j1 = transformed_box(hp, wp, cref_i, cref_j, theta_rad, scale, t_i, t_j, 0.0)
     th = i1 - i0 + 1
     tw = j1 - j0 + 1
@@ -233,18 +244,27 @@ def soft_cost_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, ho
                 hrow = hole[row]
                 # float32 row sums vectorise; a row is short enough for float32 to be exact to ~1e-6.
                 acc = np.float32(0.0)
-                for b in range(b0, b1):
-                    acc += trow[b] * hrow[off + b]
-                dot += acc
+                if has_unknown:
+                    # 2 H T + U T^2 over the row: what the known share takes off hole_sq_sum + s2.
+                    urow = unknown[row]
+                    for b in range(b0, b1):
+                        acc += trow[b] * (np.float32(2.0) * hrow[off + b] + trow[b] * urow[off + b])
+                    dot += 0.5 * acc
+                else:
+                    for b in range(b0, b1):
+                        acc += trow[b] * hrow[off + b]
+                    dot += acc
             out[di + radius, dj + radius] = hole_sq_sum + s2 - 2.0 * dot
     return s2
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
-def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum):
-    """Soft cost sum (H - T)^2 at one pose (padded field, no template buffer)."""
+def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_sum, unknown):
+    """Soft cost sum (H - T)^2 at one pose (padded field, no template buffer), over the known share as
+    soft_cost_shifts."""
     hp, wp = field.shape
     nh, nw = hole.shape
+    has_unknown = unknown.size > 0
     i0, i1, j0, j1 = transformed_box(hp, wp, cref_i, cref_j, theta_rad, scale, t_i, t_j, 0.0)
     ci = math.cos(theta_rad) / scale
     si = math.sin(theta_rad) / scale
@@ -271,84 +291,12 @@ def soft_cost(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, hole, hole_sq_s
             v = _bilinear_unchecked(field, q0i + si * b, q0j + ci * b)
             s2 += v * v
             dot += v * hole[ii, j0 + b]
+            if has_unknown:
+                s2 -= v * v * unknown[ii, j0 + b]
         for b in range(kb, k1):
             v = _bilinear_unchecked(field, q0i + si * b, q0j + ci * b)
             s2 += v * v
     return hole_sq_sum + s2 - 2.0 * dot
-
-
-# Unknown hole pixels (what neither scan saw): the costs leave them out. The hole is 0 there, so a component
-# pixel landing on one adds 1 (exact) or T^2 (soft) to the costs above; these kernels give that share, which
-# the searches subtract.
-
-@numba.njit(cache=True, nogil=True)
-def unknown_count(comp, cref_i, cref_j, theta_rad, scale, t_i, t_j, unknown):
-    """How many pixels of the transformed component (nearest neighbour, as mismatch_count) are unknown."""
-    h, w = comp.shape
-    nh, nw = unknown.shape
-    i0, i1, j0, j1 = transformed_box(h, w, cref_i, cref_j, theta_rad, scale, t_i, t_j, 0.0)
-    ci = math.cos(theta_rad) / scale
-    si = math.sin(theta_rad) / scale
-    n = 0
-    for ii in range(max(i0, 0), min(i1, nh - 1) + 1):
-        dx = ii - t_i
-        for jj in range(max(j0, 0), min(j1, nw - 1) + 1):
-            if not unknown[ii, jj]:
-                continue
-            dy = jj - t_j
-            qi = math.floor(cref_i + ci * dx + si * dy + 0.5)
-            qj = math.floor(cref_j - si * dx + ci * dy + 0.5)
-            if 0 <= qi < h and 0 <= qj < w and comp[qi, qj]:
-                n += 1
-    return n
-
-
-@numba.njit(cache=True, nogil=True, fastmath=_FAST)
-def soft_unknown_shifts(field, cref_i, cref_j, theta_rad, scale, t_i, t_j, unknown, radius, cross, out):
-    """sum U T^2 over the unknown pixels U (float32 0/1, the hole's shape) for every shift, laid out as
-    soft_cost_shifts' out (cross: the diagonal shifts get 0)."""
-    hp, wp = field.shape
-    nh, nw = unknown.shape
-    i0, i1, j0, j1 = transformed_box(hp, wp, cref_i, cref_j, theta_rad, scale, t_i, t_j, 0.0)
-    th = i1 - i0 + 1
-    tw = j1 - j0 + 1
-    tmpl = np.empty((th, tw), dtype=np.float32)
-    ci = math.cos(theta_rad) / scale
-    si = math.sin(theta_rad) / scale
-    span0 = np.empty(th, dtype=np.int64)
-    span1 = np.empty(th, dtype=np.int64)
-    for a in range(th):
-        dx = i0 + a - t_i
-        dy0 = j0 - t_j
-        q0i = cref_i + ci * dx + si * dy0
-        q0j = cref_j - si * dx + ci * dy0
-        k0, k1 = _row_span(q0i, q0j, si, ci, hp, wp, tw)
-        span0[a] = k0
-        span1[a] = k1
-        for b in range(k0, k1):
-            v = _bilinear_unchecked(field, q0i + si * b, q0j + ci * b)
-            tmpl[a, b] = v * v
-    for di in range(-radius, radius + 1):
-        for dj in range(-radius, radius + 1):
-            if cross and di != 0 and dj != 0:
-                out[di + radius, dj + radius] = 0.0
-                continue
-            dot = 0.0
-            for a in range(th):
-                row = i0 + di + a
-                if row < 0 or row >= nh:
-                    continue
-                b0 = max(span0[a], -(j0 + dj))
-                b1 = min(span1[a], nw - (j0 + dj))
-                off = j0 + dj
-                trow = tmpl[a]
-                urow = unknown[row]
-                acc = np.float32(0.0)
-                for b in range(b0, b1):
-                    acc += trow[b] * urow[off + b]
-                dot += acc
-            out[di + radius, dj + radius] = dot
-    return 0.0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -377,14 +325,11 @@ def warm_up() -> None:
     hole[2:5, 2:5] = True
     field = pad_field(comp)
     hole_f = hole.astype(np.float32)
-    mismatch_count(comp, 2.0, 2.0, 0.1, 1.0, 3.0, 3.0, hole, 9)
+    mismatch_count(comp, 2.0, 2.0, 0.1, 1.0, 3.0, 3.0, hole, 9, NO_UNKNOWN)
     render_nearest(comp, 2.0, 2.0, 0.1, 1.0, 3.0, 3.0, 0, 0, np.zeros((8, 8), dtype=np.bool_))
     render_bilinear(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, 0, 0, np.zeros((8, 8), dtype=np.float32))
     shifts = np.zeros((3, 3), dtype=np.float64)
-    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, True, shifts)
-    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, False, shifts)
-    soft_cost(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0)
+    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, True, shifts, NO_UNKNOWN_F)
+    soft_cost_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, 1, False, shifts, NO_UNKNOWN_F)
+    soft_cost(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 9.0, NO_UNKNOWN_F)
     block_mean(hole_f, 2, 0, 0, np.zeros((4, 4), dtype=np.float32))
-    unknown_count(comp, 2.0, 2.0, 0.1, 1.0, 3.0, 3.0, hole)
-    soft_unknown_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 1, True, shifts)
-    soft_unknown_shifts(field, 4.0, 4.0, 0.1, 1.0, 3.0, 3.0, hole_f, 1, False, shifts)

@@ -122,12 +122,9 @@ class Problem:
 
     def mismatch(self, theta_rad: float, scale: float, t_i: float, t_j: float) -> int:
         """Exact |hole xor placed component| in pixels, unknown pixels left out."""
-        n = int(kernels.mismatch_count(self.comp, self.cref_i, self.cref_j, theta_rad, float(scale),
-                                       float(t_i), float(t_j), self.hole, self.hole_area))
-        if self.unknown is not None:
-            n -= int(kernels.unknown_count(self.comp, self.cref_i, self.cref_j, theta_rad, float(scale),
-                                           float(t_i), float(t_j), self.unknown))
-        return n
+        unknown = kernels.NO_UNKNOWN if self.unknown is None else self.unknown
+        return int(kernels.mismatch_count(self.comp, self.cref_i, self.cref_j, theta_rad, float(scale),
+                                          float(t_i), float(t_j), self.hole, self.hole_area, unknown))
 
     def result(self, t_i: float, t_j: float, theta_deg: float, scale: float, residual: int,
                evaluations: int, method: str, elapsed_s: float, **extra) -> MatchResult:

@@ -40,7 +40,8 @@ class SymmetryReport:
 
 
 def _rotation_score(mask: np.ndarray, ci: float, cj: float, theta_deg: float, area: int) -> float:
-    n = kernels.mismatch_count(mask, ci, cj, math.radians(theta_deg), 1.0, ci, cj, mask, area)
+    n = kernels.mismatch_count(mask, ci, cj, math.radians(theta_deg), 1.0, ci, cj, mask, area,
+                               kernels.NO_UNKNOWN)
     return float(n) / float(area)
 
 

@@ -3,12 +3,13 @@
 
 The taught substrate is morphed onto the new one (morph.morph_substrate: rotation, shift, two scales), every
 taught hole is warped through that transform, and the learned component is matched to each morphed hole,
-starting from the taught placement's angle carried through the transform. A placement whose footprint would
-then hang over the new substrate's edge, or come nearer than a margin, is pulled inward by the smallest shift
-(edge_margin.py; a step beyond the paper): each Placement records what that did (edge_status, the shift, the
-clearance before and after), and the Plan counts it. A Planner keeps the per-template work (the taught
-substrate's crop, fill and pyramids, the component's outline, each stage's taught clearance) for a caller that
-plans many scans with one template.
+starting from the taught placement's angle carried through the transform. The pixels near a hole that the
+teaching scans did not see (StageTemplate.unknown) are warped with it and left out of the match. A placement
+whose footprint would then hang over the new substrate's edge, or come nearer than a margin, is pulled inward
+by the smallest shift (edge_margin.py; a step beyond the paper): each Placement records what that did
+(edge_status, the shift, the clearance before and after), and the Plan counts it. A Planner keeps the
+per-template work (the taught substrate's crop, fill and pyramids, the component's outline, each stage's
+taught clearance) for a caller that plans many scans with one template.
 
 Several component kinds: each stage is matched with the learned component of the kind it added, and its
 Placement names that kind (``component``); a template of one kind names "component" throughout.
@@ -170,6 +171,9 @@ class Planner:
         self.taught = prepare_taught(template.substrate_mm, template.substrate_mask, template.pitch_mm)
         # Each taught hole's bounding box, warped onto every new scan.
         self.hole_crops: tuple[MaskCrop | None, ...] = tuple(MaskCrop.of(st.hole) for st in template.stages)
+        # ... and the pixels near it the teaching scans did not see (None: every pixel was seen).
+        self.unknown_crops: tuple[MaskCrop | None, ...] = tuple(
+            None if st.unknown is None else MaskCrop.of(st.unknown) for st in template.stages)
         self.edge_margin = edge_margin
         self.outlines_mm: dict[str, np.ndarray] = {}
         self.taught_clearance_mm: tuple[float, ...] = ()
@@ -244,8 +248,13 @@ class Planner:
             if not hole.any():
                 raise MatchError(f"{what}: stage {k}'s place falls outside the scan "
                                  f"(at x = {mapped_xy[0]:.1f} mm, y = {mapped_xy[1]:.1f} mm)")
+            unknown = None
+            if self.unknown_crops[k - 1] is not None:
+                unknown = warp_mask_local(self.unknown_crops[k - 1], t, new.shape, pitch) & ~hole
+                unknown = unknown if unknown.any() else None
             try:
-                res = match(model, hole, method=method, theta0_deg=mapped_theta, hole_pitch_mm=pitch)
+                res = match(model, hole, method=method, theta0_deg=mapped_theta, hole_pitch_mm=pitch,
+                            unknown=unknown)
             except MatchError as exc:
                 raise MatchError(f"{what}: stage {k}: {exc}") from exc
             x_mm, y_mm, theta_deg = float(res.x_mm), float(res.y_mm), float(res.theta_deg)

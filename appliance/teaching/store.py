@@ -11,8 +11,10 @@
 Format versions: 1 has ``FIELDS_V1``; 2 adds ``stage_registration_json`` (each stage's registration: how
 many equally good turns there were and which was taken; a JSON list, one object per stage); 3 adds the
 component kinds (appliance.teaching.template.KIND_FIELDS: every kind's name and learned component, and the
-kind each stage added). Every version up to FORMAT_VERSION loads; a version-1 template's stages have no
-registration record, a version-1 or -2 template has one kind, "component".
+kind each stage added); 4 adds ``stage_unknown`` (each stage's pixels its scans did not see) and no longer
+writes the first kind a second time as the ``component_*`` members. Every version up to FORMAT_VERSION
+loads; a version-1 template's stages have no registration record, a version-1 or -2 template has one kind,
+"component", and a template before version 4 records no unknown pixels.
 
 Writes go through firmware_io.runtime.atomic.atomic_write with keep_previous=True, so the version being
 replaced stays as ``<file>.prev`` for rollback. Loading refuses anything unexpected with one TemplateError
@@ -57,7 +59,7 @@ from firmware_io.runtime.npz_safe import NpzProblem, load_npz
 log = structlog.get_logger(__name__)
 
 KIND = "appliance-template"
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 SUFFIX = ".template.npz"
 SUBDIR = "templates"
 LABEL_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -94,8 +96,11 @@ FIELDS_V1: dict[str, tuple[str, int]] = {
     "source_json": ("U", 0),
 }
 FIELDS_V2: dict[str, tuple[str, int]] = {**FIELDS_V1, "stage_registration_json": ("U", 0)}
-FIELDS: dict[str, tuple[str, int]] = {**FIELDS_V2, **KIND_FIELDS}
-FIELDS_BY_VERSION = {1: FIELDS_V1, 2: FIELDS_V2, 3: FIELDS}
+FIELDS_V3: dict[str, tuple[str, int]] = {**FIELDS_V2, **KIND_FIELDS}
+COMPONENT_FIELDS = tuple(k for k in FIELDS_V1 if k.startswith("component_"))  # the first kind, until 3
+FIELDS: dict[str, tuple[str, int]] = {**{k: v for k, v in FIELDS_V3.items() if k not in COMPONENT_FIELDS},
+                                      "stage_unknown": ("b1", 3)}  # [n, H, W]
+FIELDS_BY_VERSION = {1: FIELDS_V1, 2: FIELDS_V2, 3: FIELDS_V3, 4: FIELDS}
 
 
 def default_state_dir() -> Path:
@@ -124,7 +129,7 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
 
 
 def to_arrays(t: Template) -> dict[str, np.ndarray]:
-    c = t.component
+    shape = t.shape
     arrays: dict[str, np.ndarray] = {
         "kind": np.str_(KIND),
         "format_version": np.int64(FORMAT_VERSION),
@@ -138,12 +143,8 @@ def to_arrays(t: Template) -> dict[str, np.ndarray]:
         "stage_placements": np.array([[s.x_mm, s.y_mm, s.theta_deg] for s in t.stages], np.float64),
         "stage_fit": np.array([[s.scale, s.residual_frac, s.threshold_mm, s.noise_mm] for s in t.stages],
                               np.float64),
-        "component_mask": np.ascontiguousarray(c.mask, np.bool_),
-        "component_origin_mm": np.asarray(c.origin_mm, np.float64),
-        "component_ref_mm": np.asarray(c.ref_xy_mm, np.float64),
-        "component_symmetry": np.int64(c.symmetry),
-        "component_orientation_deg": np.float64(c.orientation_deg),
-        "component_thickness_mm": np.float64(c.thickness_mm),
+        "stage_unknown": np.stack([np.zeros(shape, np.bool_) if s.unknown is None else s.unknown
+                                   for s in t.stages]).astype(np.bool_),
         "method": np.str_(t.method),
         "created_unix_s": np.float64(t.created_unix_s),
         "source_json": np.str_(json.dumps(t.source, sort_keys=True, default=str)),
@@ -176,14 +177,15 @@ def _validate_shapes(a: dict[str, np.ndarray]) -> str | None:
     expected = {
         "substrate_mask": shape, "substrate_origin_mm": (2,), "stage_holes": (n, *shape),
         "stage_diff_mm": (n, *shape), "stage_placements": (n, 3), "stage_fit": (n, 4),
-        "component_origin_mm": (2,), "component_ref_mm": (2,),
+        "component_origin_mm": (2,), "component_ref_mm": (2,), "stage_unknown": (n, *shape),
     }
     for key, want in expected.items():
-        if a[key].shape != want:
+        if key in a and a[key].shape != want:
             return f"key {key!r} has shape {a[key].shape}, expected {want}"
-    cm = a["component_mask"].shape
-    if not 1 <= cm[0] * cm[1] <= MAX_PIXELS:
-        return f"component mask of shape {cm} is empty or too large"
+    if "component_mask" in a:
+        cm = a["component_mask"].shape
+        if not 1 <= cm[0] * cm[1] <= MAX_PIXELS:
+            return f"component mask of shape {cm} is empty or too large"
     return None
 
 
@@ -211,10 +213,12 @@ def from_arrays(a: dict[str, np.ndarray], where: str) -> Template:
             registrations = [None if r is None else StageRegistration.from_json(r) for r in raw]
         except (ValueError, KeyError, TypeError) as exc:
             raise TemplateError(f"{where}: corrupt template: stage_registration_json: {exc}") from exc
+    unknown = a.get("stage_unknown")
     stages = tuple(
         StageTemplate(hole=holes[k].copy(), diff_mm=diffs[k].copy(), x_mm=float(p[0]), y_mm=float(p[1]),
                       theta_deg=float(p[2]), scale=float(f[0]), residual_frac=float(f[1]),
-                      threshold_mm=float(f[2]), noise_mm=float(f[3]), registration=registrations[k])
+                      threshold_mm=float(f[2]), noise_mm=float(f[3]), registration=registrations[k],
+                      unknown=None if unknown is None or not unknown[k].any() else unknown[k].copy())
         for k, (p, f) in enumerate(zip(a["stage_placements"], a["stage_fit"], strict=True)))
     components: dict[str, LearnedComponent] | None = None
     if "component_kinds" in a:
@@ -224,20 +228,23 @@ def from_arrays(a: dict[str, np.ndarray], where: str) -> Template:
             raise TemplateError(f"{where}: {exc}") from exc
         stages = tuple(dataclasses.replace(s, component=kind) for s, kind in zip(stages, stage_kinds,
                                                                                  strict=True))
-    comp = LearnedComponent(
-        mask=a["component_mask"].copy(), pitch_mm=pitch,
-        origin_mm=tuple(float(v) for v in a["component_origin_mm"]),  # type: ignore[arg-type]
-        ref_xy_mm=tuple(float(v) for v in a["component_ref_mm"]),  # type: ignore[arg-type]
-        symmetry=int(a["component_symmetry"]), orientation_deg=float(a["component_orientation_deg"]),
-        thickness_mm=float(a["component_thickness_mm"]))
+    comp = None
+    if "component_mask" in a:
+        comp = LearnedComponent(
+            mask=a["component_mask"].copy(), pitch_mm=pitch,
+            origin_mm=tuple(float(v) for v in a["component_origin_mm"]),  # type: ignore[arg-type]
+            ref_xy_mm=tuple(float(v) for v in a["component_ref_mm"]),  # type: ignore[arg-type]
+            symmetry=int(a["component_symmetry"]), orientation_deg=float(a["component_orientation_deg"]),
+            thickness_mm=float(a["component_thickness_mm"]))
     if components is not None:
-        # The first kind is Template.component, stored twice (format 2's members stay what they were): both
-        # must say the same, or the file was assembled from two templates.
         first_name, first = next(iter(components.items()))
-        if not _same_component(first, comp):
+        # Format 3 stores the first kind twice (format 2's members stay what they were): both must say the
+        # same, or the file was assembled from two templates.
+        if comp is not None and not _same_component(first, comp):
             raise TemplateError(f"{where}: corrupt template: the component members and the first kind "
                                 f"({first_name!r}) differ")
         comp = first
+    assert comp is not None  # every version's fields hold the component members or the kinds
     try:
         return Template(product=str(a["product"]), pitch_mm=pitch, substrate_mm=a["substrate_mm"].copy(),
                         substrate_mask=a["substrate_mask"].copy(),

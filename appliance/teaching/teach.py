@@ -9,7 +9,9 @@ scan's origin, so mm agree).
 For stage k the difference S_k - S_(k-1) gives the hole in S_k's frame (difference.stage_difference). S_k is
 then registered directly onto S0 (starting from the chained estimate, with every earlier hole excluded), the
 hole is mapped into S0's frame, and the learned components are matched to it there: the taught placement. So
-all stages share one frame, and registration errors do not accumulate along the chain.
+all stages share one frame, and registration errors do not accumulate along the chain. Pixels near the hole
+that either scan missed (a box wall or the component itself hides them from the oblique camera, a dropout)
+are unknown: the match leaves them out, and the template keeps them (StageTemplate.unknown) for planning.
 
 Several component kinds (ham, cheese, tomato): which kind a stage added is decided by how well each fits its
 hole: a kind is tried when the hole is of its size (difference.AREA_RATIO_LIMITS), the one the matcher fits
@@ -29,6 +31,7 @@ turns there were, which was taken and the others.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import cv2
@@ -37,7 +40,7 @@ import numpy as np
 from appliance.config.profiles import DEFAULT_KIND
 from appliance.errors import ImagingError, MatchError, TemplateError
 from appliance.imaging.repair import repair_scan
-from appliance.matching.api import ComponentModel, MatchResult, match
+from appliance.matching.api import DEFAULT_MAX_SCALE_CHANGE, ComponentModel, MatchResult, match
 from appliance.scanfile import Scan
 from appliance.teaching.component import learn_component
 from appliance.teaching.difference import AREA_RATIO_LIMITS, stage_difference
@@ -84,9 +87,18 @@ def component_scans(components: Scan | Mapping[str, Scan]) -> dict[str, Scan]:
     return scans
 
 
+def unseen_near(diff_mm: np.ndarray, hole: np.ndarray, reach_px: int) -> np.ndarray:
+    """The pixels within ``reach_px`` of ``hole`` where the difference has no data (either scan missed
+    them: a wall's or the component's own shadow, a dropout): whether the component lies there is unknown."""
+    near = cv2.dilate(hole.astype(np.uint8), disc_kernel(int(reach_px))).astype(bool)
+    return near & ~np.isfinite(diff_mm) & ~hole
+
+
 def _fit_kind(models: Mapping[str, ComponentModel], areas_mm2: Mapping[str, float], hole: np.ndarray,
-              pitch_mm: float, method: str, what: str) -> tuple[str, MatchResult]:
-    """The kind that fits ``hole`` best, and its fit; MatchError naming every kind's fit when none does."""
+              pitch_mm: float, method: str, what: str,
+              unknown: np.ndarray | None = None) -> tuple[str, MatchResult]:
+    """The kind that fits ``hole`` best (``unknown``: pixels nobody saw, left out), and its fit; MatchError
+    naming every kind's fit when none does."""
     hole_mm2 = float(np.count_nonzero(hole)) * pitch_mm**2
     lo, hi = AREA_RATIO_LIMITS
     fits: list[tuple[float, str, MatchResult]] = []
@@ -97,7 +109,8 @@ def _fit_kind(models: Mapping[str, ComponentModel], areas_mm2: Mapping[str, floa
             why.append(f"{kind} the wrong size (the shape is {ratio:.2f} times its area)")
             continue
         try:
-            res = match(model, hole, method=method, hole_pitch_mm=pitch_mm)
+            res = match(model, hole, method=method, hole_pitch_mm=pitch_mm,
+                        unknown=unknown if unknown is not None and unknown.any() else None)
         except MatchError as exc:
             raise MatchError(f"{what}: {kind}: {exc}") from exc
         fits.append((float(res.residual_frac), kind, res))
@@ -148,7 +161,10 @@ def teach(product: str, substrate: Scan, stages: Sequence[Scan], components: Sca
     diffs0: list[np.ndarray] = []
     fits = []
     union0 = np.zeros(s0.shape, bool)
+    unknowns0: list[np.ndarray] = []
     dilate = disc_kernel(round(CHANGE_DILATE_MM / pitch_mm))
+    # Unseen pixels matter as far as a component could reach from its hole.
+    reach_px = math.ceil(max(max(c.mask.shape) for c in learned.values()) * (1.0 + DEFAULT_MAX_SCALE_CHANGE))
     for k, scan in enumerate(stages, 1):
         what = f"stage {k} ({stage_names[k - 1]})"
         after = to_system(scan, pitch_mm, what)
@@ -165,8 +181,10 @@ def teach(product: str, substrate: Scan, stages: Sequence[Scan], components: Sca
             raise ImagingError(f"{what}: the added component lies outside the bare substrate's scan")
         holes0.append(hole0)
         diffs0.append(warp_heights(d.diff_mm, k_to_0, s0.shape, pitch_mm))
+        unknown0 = warp_mask(unseen_near(d.diff_mm, d.hole, reach_px), k_to_0, s0.shape, pitch_mm) & ~hole0
+        unknowns0.append(unknown0)
         union0 |= hole0
-        kind, res = _fit_kind(models, areas, hole0, pitch_mm, method, what)
+        kind, res = _fit_kind(models, areas, hole0, pitch_mm, method, what, unknown0)
         prev_reg = d.registration
         fits.append((kind, res, d.threshold_mm, d.noise_mm, StageRegistration(
             prev_reg.orientations, prev_reg.theta_deg, prev_reg.alternatives_deg,
@@ -180,8 +198,8 @@ def teach(product: str, substrate: Scan, stages: Sequence[Scan], components: Sca
         StageTemplate(hole=np.ascontiguousarray(h[rows, cols]), diff_mm=np.ascontiguousarray(df[rows, cols]),
                       x_mm=res.x_mm - origin[0], y_mm=res.y_mm - origin[1], theta_deg=res.theta_deg,
                       scale=res.scale, residual_frac=res.residual_frac, threshold_mm=thr, noise_mm=noise,
-                      registration=reg, component=kind)
-        for h, df, (kind, res, thr, noise, reg) in zip(holes0, diffs0, fits, strict=True))
+                      registration=reg, component=kind, unknown=np.ascontiguousarray(u[rows, cols]))
+        for h, df, u, (kind, res, thr, noise, reg) in zip(holes0, diffs0, unknowns0, fits, strict=True))
     first = next(iter(learned))
     source = {"substrate": sub_name, "stages": stage_names, "component": comp_names[first],
               "component_orientation_deg": learned[first].orientation_deg}

@@ -11,8 +11,8 @@ component scan. ``Template.components`` maps each kind's name to its LearnedComp
 were given; ``Template.component`` is the first (a template of one kind has the single kind DEFAULT_KIND,
 "component"). Each stage names the kind it added, and its taught theta_deg is relative to that kind's scan.
 
-The file format's kind members (format 3; written and read by the template store) are built and checked
-here, beside the data model they describe: ``kind_arrays`` and ``kinds_from_arrays``.
+The file format's kind members (formats 3 and 4; written and read by the template store) are built and
+checked here, beside the data model they describe: ``kind_arrays`` and ``kinds_from_arrays``.
 """
 
 from __future__ import annotations
@@ -105,6 +105,10 @@ class StageTemplate:
     noise_mm: float         # robust sigma of the stage's difference noise
     registration: StageRegistration | None = None   # None: taught before it was recorded
     component: str = DEFAULT_KIND   # the kind this stage added (a key of Template.components)
+    # bool [H, W]: pixels near the hole that this stage's scans did not see (missing in either: a wall's
+    # shadow, a dropout), so whether the component covers them is unknown; None: none (or taught before
+    # they were recorded).
+    unknown: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -154,6 +158,8 @@ class Template:
                 return f"stage {k}: hole must be a non-empty bool array of shape {shape}"
             if st.diff_mm.shape != shape or st.diff_mm.dtype != np.float32:
                 return f"stage {k}: diff_mm must be float32 of shape {shape}"
+            if st.unknown is not None and (st.unknown.shape != shape or st.unknown.dtype != np.bool_):
+                return f"stage {k}: unknown must be a bool array of shape {shape}"
             nums = (st.x_mm, st.y_mm, st.theta_deg, st.scale, st.residual_frac, st.threshold_mm, st.noise_mm)
             if not all(math.isfinite(v) for v in nums):
                 return f"stage {k}: non-finite placement or fit values {nums}"
@@ -207,8 +213,8 @@ class Template:
         return self.components[self.stages[k - 1].component]
 
 
-# The file format's kind members (format 3). Kinds' masks differ in size: they are stored padded into one
-# array, with each one's own shape beside it.
+# The file format's kind members (formats 3 and 4). Kinds' masks differ in size: they are stored padded into
+# one array, with each one's own shape beside it.
 KIND_FIELDS: dict[str, tuple[str, int]] = {
     "component_kinds": ("U", 1),            # [m] names, in teaching order (the first is Template.component)
     "stage_kinds": ("U", 1),                # [n] the kind each stage added

@@ -24,6 +24,7 @@ from firmware_io.encoder.driver import (
     SdoAbortError,
     StaleEncoderFault,
 )
+from firmware_io.encoder.stats import EncoderStats
 from firmware_io.errors import DeviceInitError, DeviceTimeoutError
 from firmware_io.sim.plant.belt import Belt
 from firmware_io.sim.plant.encoder_node import SimEncoderNode
@@ -100,7 +101,7 @@ async def test_follows_belt_position_and_reads_range() -> None:
         assert all(b.count >= a.count and b.t_s > a.t_s for a, b in itertools.pairwise(samples))
         assert enc.position_mm == pytest.approx(belt.position_mm(enc.latest.t_s), abs=1 / TICKS_PER_MM)
         assert enc.active_faults == frozenset()
-        assert enc.stats["positions"] >= len(samples)
+        assert enc.stats.positions >= len(samples)
     finally:
         await close(node, enc)
 
@@ -119,7 +120,7 @@ async def test_wraps_forward_and_backward_into_continuous_count() -> None:
         assert len(offsets_to_truth(node, samples)) == 1
         assert backward[-1].count < forward[-1].count - 40 * TICKS_PER_MM  # went back more than 40 mm
         stats = enc.stats
-        assert stats["wraps_forward"] >= 4 and stats["wraps_backward"] >= 6
+        assert stats.wraps_forward >= 4 and stats.wraps_backward >= 6
     finally:
         await close(node, enc)
 
@@ -165,7 +166,7 @@ async def test_silent_period_gives_stale_fault_then_recovers() -> None:
         assert len(after) > 20 and len(after2) > 20
         assert enc.active_faults == frozenset()
         assert len(offsets_to_truth(node, before + after + after2)) == 1  # no jump across the gaps
-        assert enc.stats["faults_stale"] == 2 and enc.stats["faults_heartbeat"] == 1
+        assert enc.stats.faults_stale == 2 and enc.stats.faults_heartbeat == 1
     finally:
         await close(node, enc)
 
@@ -212,8 +213,8 @@ async def test_a_stalled_loop_with_frames_arriving_is_not_a_stale_encoder() -> N
             after, f1 = await collect(stream, 0.6)
         assert not f0 and not f1
         stats = enc.stats
-        assert stats["faults_stale"] == stats["faults_heartbeat"] == stats["faults_rx"] == 0, stats
-        assert stats["samples_dropped"] == 0
+        assert stats.faults_stale == stats.faults_heartbeat == stats.faults_rx == 0, stats
+        assert stats.samples_dropped == 0
         _assert_continuous(before + after, peer.node, 0.6)
     finally:
         await enc.stop()
@@ -234,8 +235,8 @@ async def test_a_stalled_loop_holding_up_a_node_on_it_is_not_a_stale_encoder() -
             after, faults = await collect(stream, 0.2)
         assert not faults
         stats = enc.stats
-        assert stats["faults_stale"] == stats["faults_heartbeat"] == stats["faults_rx"] == 0, stats
-        assert stats["watchdog_deferrals"] >= 3  # it did see the loop held up
+        assert stats.faults_stale == stats.faults_heartbeat == stats.faults_rx == 0, stats
+        assert stats.watchdog_deferrals >= 3  # it did see the loop held up
         _assert_continuous(before + after, node, 1.0)
     finally:
         await close(node, enc)
@@ -252,7 +253,7 @@ async def test_a_short_real_silence_is_seen_in_the_stamps() -> None:
             _, faults = await collect(stream, 0.2)
         assert [type(f) for f in faults] == [StaleEncoderFault]
         assert "seen in the receive stamps" in str(faults[0])
-        assert enc.stats["faults_stale"] == 1 and enc.active_faults == frozenset()
+        assert enc.stats.faults_stale == 1 and enc.active_faults == frozenset()
     finally:
         await close(node, enc)
 
@@ -274,11 +275,11 @@ async def test_malformed_and_unknown_frames_are_counted_not_fatal() -> None:
         stats = enc.stats
         assert not faults
         assert len(samples) > 30
-        assert stats["malformed_position"] == 5
-        assert stats["unknown_cob_id"] == 25
-        assert stats["malformed_heartbeat"] == 2
-        assert stats["malformed_sdo"] == 1
-        assert stats["unexpected_sdo"] == 1  # well-formed but nobody asked
+        assert stats.malformed_position == 5
+        assert stats.unknown_cob_id == 25
+        assert stats.malformed_heartbeat == 2
+        assert stats.malformed_sdo == 1
+        assert stats.unexpected_sdo == 1  # well-formed but nobody asked
         assert len(offsets_to_truth(node, samples)) == 1
     finally:
         await close(node, enc)
@@ -305,11 +306,32 @@ async def test_node_reset_faults_restarts_and_keeps_count_continuous() -> None:
         assert abs(first.count - expected) < 0.5 * TICKS_PER_MM
         # After the re-base the count follows the belt exactly again.
         assert len(offsets_to_truth(node, after)) == 1
-        assert enc.stats["faults_node_reset"] == 1 and enc.stats["rebases"] == 1
+        assert enc.stats.faults_node_reset == 1 and enc.stats.rebases == 1
         assert enc.active_faults == frozenset()
-        assert enc.stats["bringups"] == 2
+        assert enc.stats.bringups == 2
     finally:
         await close(node, enc)
+        # What the daemon logs and the trial reports reads the same snapshot by name.
+        snap = enc.stats
+        assert snap["rebases"] == snap.get("rebases", 0) == snap.as_dict()["rebases"] == 1
+        assert {k for k, v in snap.items() if k.startswith("faults_") and v} == {"faults_node_reset"}
+        assert snap.get("no_such_counter", 0) == 0 and "no_such_counter" not in snap
+        assert snap.bringups == 2 and enc.stats is not snap
+
+
+def test_stats_snapshot_is_frozen_and_checked() -> None:
+    snap = EncoderStats(positions=3, rebases=1)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        snap.positions = 4  # type: ignore[misc]
+    assert dict(snap) == snap.as_dict() and len(snap) == len(dataclasses.fields(EncoderStats))
+    assert set(EncoderStats.counters()) == set(snap) - {"wraps_forward", "wraps_backward", "rebases",
+                                                         "rebases_continued"}
+    with pytest.raises(ValueError, match="faults_rx must be an integer >= 0, got -1"):
+        EncoderStats(faults_rx=-1)
+    with pytest.raises(ValueError, match="frames must be an integer >= 0, got True"):
+        EncoderStats(frames=True)
+    with pytest.raises(TypeError):
+        EncoderStats(unknown_key=1)  # type: ignore[call-arg]
 
 
 @pytest.mark.asyncio
@@ -373,7 +395,7 @@ async def test_dead_notifier_becomes_fault_and_reconnect() -> None:
             after, faults = await collect(stream, 0.6)
         rx_faults = [f for f in faults if isinstance(f, ReceivePathFault)]
         assert len(rx_faults) == 1 and "reader raised" in str(rx_faults[0])
-        assert len(enc.buses) == 2 and enc.stats["reconnect_failures"] == 2 and enc.stats["reconnects"] == 1
+        assert len(enc.buses) == 2 and enc.stats.reconnect_failures == 2 and enc.stats.reconnects == 1
         reconnected = [s for s in after if s.t_s > rx_faults[0].t_s]
         assert len(reconnected) > 30
         # Continuous and forward across the gap (re-based at the last speed), then exact again.
@@ -420,11 +442,11 @@ async def test_reconnect_keeps_the_exact_count_when_the_node_did_not_reset() -> 
             belt.set_speed(time.time(), 150.0)
             after, faults = await collect(stream, 0.8)
         assert any(isinstance(f, ReceivePathFault) for f in faults)
-        assert enc.stats["reconnects"] == 1
+        assert enc.stats.reconnects == 1
         reconnected = [s for s in after if s.t_s > before[-1].t_s]
         assert len(reconnected) > 30
         assert len(offsets_to_truth(node, before + reconnected)) == 1  # one offset across the gap: exact
-        assert (enc.stats["rebases"], enc.stats["rebases_continued"]) == (0, 1)
+        assert (enc.stats.rebases, enc.stats.rebases_continued) == (0, 1)
     finally:
         await close(node, enc)
 
@@ -454,8 +476,8 @@ def test_a_host_stall_under_a_time_scale_is_not_a_dead_receive_path() -> None:
         return enc.stats, len(enc.buses)
 
     stats, buses = clock.run(main(), time_scale=5.0)
-    assert stats["faults_rx"] == 0 and stats["reconnects"] == 0 and buses == 1
-    assert stats["positions"] > 0
+    assert stats.faults_rx == 0 and stats.reconnects == 0 and buses == 1
+    assert stats.positions > 0
 
 
 @pytest.mark.asyncio
@@ -522,7 +544,7 @@ async def test_sdo_abort_overflow_policy_and_idempotent_stop() -> None:
         stream = enc.samples(maxsize=5)
         await asyncio.sleep(0.1)  # about 50 positions arrive, the consumer reads none
         got = [await stream.__anext__() for _ in range(5)]
-        assert stream.dropped > 10 and enc.stats["samples_dropped"] == stream.dropped
+        assert stream.dropped > 10 and enc.stats.samples_dropped == stream.dropped
         assert enc.latest is not None and enc.latest.t_s - got[-1].t_s < 0.02  # the newest were kept
     finally:
         await close(node, enc)
@@ -551,7 +573,7 @@ async def test_follows_the_world_belt_through_variation_stop_and_reversal() -> N
         assert len(offsets_to_truth(node, samples)) == 1
         counts = [s.count for s in samples]
         assert max(counts) - counts[0] > 15 * TICKS_PER_MM and counts[-1] < max(counts) - 15 * TICKS_PER_MM
-        assert enc.stats["wraps_forward"] >= 1 and enc.stats["wraps_backward"] >= 1
+        assert enc.stats.wraps_forward >= 1 and enc.stats.wraps_backward >= 1
     finally:
         await close(node, enc)
 

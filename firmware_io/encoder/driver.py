@@ -64,6 +64,7 @@ from firmware_io.canopen.sdo import SdoAbortError, SdoClient
 from firmware_io.encoder import cia406
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.encoder.config import EncoderConfig
+from firmware_io.encoder.stats import EncoderStats
 from firmware_io.encoder.stream import (
     EncoderFaultEvent,
     FaultRecord,
@@ -79,21 +80,12 @@ from firmware_io.runtime import clock
 from firmware_io.runtime.tasks import cancel_and_wait, wait_within
 
 __all__ = [
-    "CanEncoder", "EncoderConfig", "EncoderFaultEvent", "FaultRecord", "HeartbeatFault", "NodeResetFault",
-    "ReceivePathFault", "SampleStream", "SdoAbortError", "StaleEncoderFault",
+    "CanEncoder", "EncoderConfig", "EncoderFaultEvent", "EncoderStats", "FaultRecord", "HeartbeatFault",
+    "NodeResetFault", "ReceivePathFault", "SampleStream", "SdoAbortError", "StaleEncoderFault",
 ]
 
 log = structlog.get_logger(__name__)
 
-# The driver's counters (stats adds the unwrapping's wraps and re-bases).
-STAT_KEYS = (
-    "frames", "positions", "heartbeats", "sdo_responses", "unknown_cob_id", "error_frames",
-    "malformed_position", "malformed_heartbeat", "malformed_sdo", "unexpected_sdo",
-    "position_out_of_range", "positions_before_range", "positions_before_start", "handler_errors",
-    "sdo_timeouts", "samples_dropped", "faults_stale", "faults_heartbeat", "faults_node_reset", "faults_rx",
-    "reconnects", "reconnect_failures", "bringups", "bringup_failures", "watchdog_deferrals",
-    "stamps_replaced",
-)
 # A receive stamp this far from clock.now_s() at hand-over is not host time (a bus with another time base).
 STAMP_AHEAD_MAX_S = 1.0
 STAMP_BEHIND_MAX_S = 60.0
@@ -156,7 +148,7 @@ class CanEncoder(NodeBus):
         self._active_faults: set[str] = set()
         self._suspects: dict[str, float] = {}  # kind -> loop time a silence was first seen (see _confirmed)
         self.recent_faults: deque[FaultRecord] = deque(maxlen=self.RECENT_FAULTS_KEPT)
-        self._stats: dict[str, int] = dict.fromkeys(STAT_KEYS, 0)
+        self._stats: dict[str, int] = EncoderStats.counters()
         self._sdo = SdoClient(f"encoder node {self.node_id}", self.node_id,
                               lambda request, _what: self._send(self._cob_sdo_request, request), self._stats,
                               log_name=self.LOG_NAME)
@@ -186,15 +178,12 @@ class CanEncoder(NodeBus):
         return frozenset(self._active_faults)
 
     @property
-    def stats(self) -> dict[str, int]:
-        """Counters (a copy); wraps and re-bases of the unwrapping included."""
-        out = dict(self._stats)
+    def stats(self) -> EncoderStats:
+        """The counters now, the unwrapping's wraps and re-bases included (a frozen snapshot)."""
         u = self._unwrapper
-        out["wraps_forward"] = 0 if u is None else u.wraps_forward
-        out["wraps_backward"] = 0 if u is None else u.wraps_backward
-        out["rebases"] = 0 if u is None else u.rebases
-        out["rebases_continued"] = 0 if u is None else u.rebases_continued
-        return out
+        unwrap = {} if u is None else {"wraps_forward": u.wraps_forward, "wraps_backward": u.wraps_backward,
+                                       "rebases": u.rebases, "rebases_continued": u.rebases_continued}
+        return EncoderStats(**self._stats, **unwrap)
 
     @property
     def last_extrapolated_count(self) -> int | None:

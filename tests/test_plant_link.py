@@ -6,6 +6,7 @@ and the panel's buttons commanding the same machine (a refused press shown on th
 from __future__ import annotations
 
 import asyncio
+import json
 import re
 import socket
 import time
@@ -23,6 +24,9 @@ from appliance.daemon.service import Service, ServiceOptions
 from appliance.leds import Indication
 from appliance.plant_io import users
 from appliance.plant_io.packml import Command, State
+from appliance.records.model import file_sha256
+from appliance.records.query import RecordQuery, read_products
+from appliance.records.schema import FILE_NAME, open_for_reading
 from firmware_io.panel.dio_frames import Button
 from firmware_io.sim.plant.cell import SimCell
 
@@ -138,6 +142,27 @@ async def test_a_scada_client_follows_and_commands_the_daemon_on_the_sim_cell(tm
                 await until(two_processed, "two products counted")
                 assert await tag(watcher, "Admin.ProdDefectiveCount.Count").read_value() == 0
                 assert await tag(watcher, "Admin.ProdProcessedCount.AccCount").read_value() >= 2
+
+                # Their production records, as the records database holds them, newest first.
+                stored = tag(watcher, "Records.Stored")
+
+                async def two_recorded() -> bool:
+                    return await stored.read_value() >= 2
+
+                await until(two_recorded, "two products recorded")
+                await asyncio.sleep(0.2)  # the refresh after the second product's commit is published
+                latest = json.loads(await tag(watcher, "Records.Latest").read_value())
+                conn = open_for_reading(cell.state_path / FILE_NAME)
+                try:
+                    in_db = [e.to_json(i) for i, e in read_products(conn, RecordQuery(limit=10))][::-1]
+                finally:
+                    conn.close()
+                assert latest == in_db and len(latest) >= 2
+                assert [p["product"] for p in latest] == ["A"] * len(latest)
+                assert await tag(watcher, "Records.Slot00.Id").read_value() == latest[0]["id"]
+                assert await tag(watcher, "Records.Slot00.Incomplete").read_value() is latest[0]["incomplete"]
+                assert await tag(watcher, "Records.Slot00.TemplateSha256").read_value() == \
+                    file_sha256(svc.templates.path_for("A"))
 
                 # A command the state does not allow: the machine's reason; anonymous clients cannot write.
                 reason = await command(scada, Command.RESET)

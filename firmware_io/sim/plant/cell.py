@@ -12,6 +12,11 @@
 The daemon gets only `endpoints` (channel name, pty path, camera and conveyor objects); the simulation's
 truth (world, robot placements, the substrates fed) stays here for demos, tests and benchmarks to score.
 A unique virtual CAN channel per SimCell keeps several cells in one process (tests) apart.
+
+A station further down a line (``upstream=`` the first station's SimCell, ``offset_mm`` its laser downstream
+of the first's) shares the first station's belt, world and bus: it has its own camera, panel, arm and
+dispenser, reject gate, but no encoder (the line's one encoder is the first station's node) and no conveyor
+drive (the first station owns the belt's drive); its devices see the shared world through a StationWorld.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from firmware_io.sim.plant.ranger import SimRanger
 from firmware_io.sim.plant.reject_gate import SimRejectGate
 from firmware_io.sim.plant.robot import RobotMount, SimRobot, SupplyStation
 from firmware_io.sim.plant.robot_arm import ArmGeometry
+from firmware_io.sim.plant.station_view import StationWorld
 from firmware_io.sim.plant.world import PlacedItem, World, compose_pose
 from firmware_io.sim.plant.zoo import GENERATORS as PLANT_ITEMS
 
@@ -208,31 +214,43 @@ class SimCell:
                  make_component: Callable[[np.random.Generator], Item] | None = None,
                  make_components: Mapping[str, Callable[[np.random.Generator], Item]] | None = None,
                  nest: bool = False, can_interface: str = "virtual", can_channel: str | None = None,
-                 can_bus_kwargs: dict[str, object] | None = None) -> None:
+                 can_bus_kwargs: dict[str, object] | None = None, upstream: SimCell | None = None,
+                 offset_mm: float = 0.0, clear_downstream_mm: float = CLEAR_DOWNSTREAM_MM) -> None:
         """make_substrate / make_component replace the product profile's kinds (the trial's test
         conditions); make_components: what each dispenser kind of a cell with several [[dispensers]] holds
         (default: component_maker; make_component, when given, fills the first dispenser); nest: components
         come from a nest with the calibration jig's repeatability instead of the dispenser plate's [sim]
         variation (rigid artificial parts). can_interface / can_channel / can_bus_kwargs: the bus the
         simulated nodes join (default: a virtual channel of this process; "udp_multicast", a group address
-        and {"port": ...} for a plant in its own process, see firmware_io.sim.commands.plant)."""
+        and {"port": ...} for a plant in its own process, see firmware_io.sim.commands.plant). upstream,
+        offset_mm: this is a station offset_mm downstream of `upstream` on its line (module doc);
+        clear_downstream_mm: items this far past the (first) laser are retired from the world."""
         s = cell.sim
         self.cell = cell
         self.product = product
         # The belt has been running for a while, so belt positions stay positive even after a carry-back
         # (item scans at negative belt positions come out wrong: reported to the acquisition's owner).
-        self.t0_s = clock.now_s() - BELT_PREROLL_S if t0_s is None else t0_s
-        self.belt = Belt(self.t0_s, cell.belt.speed_mm_s, variation=s.belt_variation, seed=s.seed)
-        self.world = World(self.belt)
+        self.upstream = upstream
+        self.clear_downstream_mm = clear_downstream_mm
+        self.world: World | StationWorld
+        if upstream is None:
+            self.t0_s = clock.now_s() - BELT_PREROLL_S if t0_s is None else t0_s
+            self.belt = Belt(self.t0_s, cell.belt.speed_mm_s, variation=s.belt_variation, seed=s.seed)
+            self.world = World(self.belt)
+            self.channel = can_channel or f"{cell.can.channel}-{os.getpid()}-{next(_channels)}"
+        else:
+            self.t0_s, self.belt = upstream.t0_s, upstream.belt
+            self.world = StationWorld(upstream.world if isinstance(upstream.world, World)
+                                      else upstream.world.world, offset_mm)
+            self.channel = upstream.channel
         self.can_interface = can_interface
-        self.channel = can_channel or f"{cell.can.channel}-{os.getpid()}-{next(_channels)}"
         cam = cell.camera
         self.camera = SimRanger(self.world, geometry=CameraGeometry(cam.n_cols, cam.y_pitch_mm,
                                                                     cam.z_mm_per_count),
                                 y_col0_mm=cam.y_col0_mm, tilt_deg=cam.tilt_deg, rate_hz=cam.rate_hz,
                                 batch_size=cam.batch_size, seed=s.seed)
         e = cell.encoder
-        self.encoder_node = SimEncoderNode(
+        self.encoder_node = None if upstream is not None else SimEncoderNode(
             self.belt, self.channel, node_id=e.node_id, ticks_per_mm=e.ticks_per_mm,
             measuring_range=s.encoder_measuring_range, cycle_ms=e.cycle_ms,
             heartbeat_ms=e.heartbeat_producer_ms or 100, seed=s.seed, interface=can_interface,
@@ -272,7 +290,7 @@ class SimCell:
             pick_fail_rate=s.pick_fail_rate, drop_rate=s.drop_rate, encoder_ticks_per_mm=e.ticks_per_mm,
             belt_half_width_mm=cell.belt.half_width_mm, seed=s.seed)
         self.dispenser.robot, self.dispenser.supply_normal = self.robot, supply
-        self.conveyor = SimConveyorDrive(self.belt)
+        self.conveyor = SimConveyorDrive(self.belt) if upstream is None else None
         kind = product.substrate.kind if product is not None else "bread_slice"
         self.feeder = SubstrateFeeder(self.world, make_substrate or substrate_maker(kind),
                                       cell.belt.speed_mm_s, seed=s.seed)
@@ -288,8 +306,9 @@ class SimCell:
 
     async def start(self) -> None:
         try:
-            await self.encoder_node.start()
-            self._started.append(self.encoder_node)
+            if self.encoder_node is not None:
+                await self.encoder_node.start()
+                self._started.append(self.encoder_node)
             if self.panel_node is not None:
                 await self.panel_node.start()
                 self._started.append(self.panel_node)
@@ -301,7 +320,8 @@ class SimCell:
         except BaseException:
             await self.stop()
             raise
-        self._reaper = asyncio.get_running_loop().create_task(self._reap(), name="sim-reaper")
+        if self.upstream is None:  # the first station's world is the line's
+            self._reaper = asyncio.get_running_loop().create_task(self._reap(), name="sim-reaper")
         log.info("sim.cell_started", channel=self.channel, robot_port=self.robot.port_path)
 
     async def stop(self) -> None:
@@ -336,7 +356,7 @@ class SimCell:
             await asyncio.sleep(1.0)
             p = float(self.belt.position_mm(clock.now_s()))
             for placed in self.world.items:
-                if placed.bbox_b_mm()[1] < p - CLEAR_DOWNSTREAM_MM:
+                if placed.bbox_b_mm()[1] < p - self.clear_downstream_mm:
                     self.world.retire(placed.id)  # frees its rasters; scoring facts stay
 
 

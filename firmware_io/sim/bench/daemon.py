@@ -41,11 +41,10 @@ from pathlib import Path
 import numpy as np
 
 from appliance import logs
-from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import load_cell_profile, load_product_profile
 from appliance.daemon.service import Service, ServiceOptions
-from appliance.teaching.store import TemplateStore
 from firmware_io.runtime import clock
+from firmware_io.sim.bench.common import add_state_dir_argument, ensure_taught_state
 from firmware_io.sim.bench.daemon_alone import daemon_alone_figures
 from firmware_io.sim.bench.plant import (
     UNIT_MALLOC_ARENA_MAX,
@@ -75,9 +74,7 @@ WARMUP_RUNS = 1  # `appliance run` started this often before the measured start 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--state-dir", type=Path, default=None,
-                   help="calibrated and taught state (e.g. from `appliance demo --state-dir`); default: "
-                        "calibrate and teach first in a temporary one")
+    add_state_dir_argument(p)
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S,
                    help=f"seconds of assembling measured (default {DEFAULT_DURATION_S:g})")
     p.add_argument("--interval", type=float, default=DEFAULT_INTERVAL_S,
@@ -254,14 +251,8 @@ def run(args: argparse.Namespace) -> int:
     logs.configure(level=50)
     tmp = Path(tempfile.mkdtemp(prefix="appliance-bench-"))
     state_dir = args.state_dir or tmp / "state"
-    ready = CalibrationStore(state_dir).exists() and TemplateStore(state_dir).exists(demo_run.DEMO_PRODUCT)
-    if not ready:
-        print(f"preparing {state_dir}: calibrating and teaching product A (not part of the figures)...",
-              file=sys.stderr)
-        prep = argparse.Namespace(products=1, seed=args.seed, state_dir=state_dir, interval=10.0,
-                                  robot_speed=None, log=False)
-        if demo_run.run(prep) != 0:
-            return 1
+    if not ensure_taught_state(state_dir, args.seed):
+        return 1
     cell_path = _cell_profile_for(state_dir, tmp)
     for _ in range(WARMUP_RUNS):
         start_to_ready_s(cell_path, tmp)

@@ -37,11 +37,10 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from appliance import logs
-from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import load_cell_profile, load_product_profile
 from appliance.daemon.service import Service, ServiceOptions
-from appliance.teaching.store import TemplateStore
 from firmware_io.runtime import clock
+from firmware_io.sim.bench.common import add_state_dir_argument, ensure_taught_state
 from firmware_io.sim.plant.cell import SimCell
 from firmware_io.sim.trial import demo_run
 
@@ -58,9 +57,7 @@ REEXEC_MARK = "APPLIANCE_BENCH_REEXEC"  # set in the environment of a bench that
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--state-dir", type=Path, default=None,
-                   help="calibrated and taught state (e.g. from `appliance demo --state-dir`); default: "
-                        "calibrate and teach first in a temporary one")
+    add_state_dir_argument(p)
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S,
                    help=f"simulated seconds of assembly measured (default {DEFAULT_DURATION_S:g})")
     p.add_argument("--interval", type=float, default=DEFAULT_INTERVAL_S,
@@ -361,14 +358,8 @@ def run(args: argparse.Namespace) -> int:
     rss_imports = rss_mb()
     tmp = Path(tempfile.mkdtemp(prefix="appliance-bench-"))
     state_dir = args.state_dir or tmp / "state"
-    ready = CalibrationStore(state_dir).exists() and TemplateStore(state_dir).exists(demo_run.DEMO_PRODUCT)
-    if not ready:
-        print(f"preparing {state_dir}: calibrating and teaching product A (not part of the figures)...",
-              file=sys.stderr)
-        prep = argparse.Namespace(products=1, seed=1, state_dir=state_dir, interval=10.0,
-                                  robot_speed=None, log=False)
-        if demo_run.run(prep) != 0:
-            return 1
+    if not ensure_taught_state(state_dir, 1):
+        return 1
     f = clock.run(measure(args, state_dir, rss_imports), time_scale=args.time_scale)
     profile_top = f.pop("profile_top", None)
     if args.json:

@@ -36,7 +36,7 @@ async def test_device_task_restarts_with_growing_backoff_then_recovers():
 
     sup.add("encoder", flaky, device=True)
     await asyncio.wait_for(ok.wait(), 5)
-    assert sup.backoffs == [("encoder", 0.01), ("encoder", 0.02)]
+    assert list(sup.backoffs) == [("encoder", 0.01), ("encoder", 0.02)]
     assert sup.restarts("encoder") == 2
     assert not sup.safe_stopped
     assert [f.kind for f in sup.faults] == ["OSError", "OSError"]
@@ -172,4 +172,33 @@ async def test_background_tasks_are_kept_until_done():
     await asyncio.gather(task, return_exceptions=True)
     await asyncio.sleep(0)
     assert task not in sup._background
+    await sup.close()
+
+
+@pytest.mark.asyncio
+async def test_fault_history_stays_bounded_while_a_device_keeps_failing():
+    class Bounded(FastSupervisor):
+        RESTART_INITIAL_S = 0.0
+        RESTART_MAX_S = 0.0
+        STABLE_RUN_S = 0.0  # every run counts as healthy: it is restarted for ever, never safe-stopped
+        FAULT_HISTORY = 8
+
+    sup = Bounded()
+    runs: list[int] = []
+    done = asyncio.Event()
+
+    async def flapping() -> None:
+        runs.append(1)
+        if len(runs) > 50:
+            done.set()
+            await asyncio.Event().wait()
+        raise OSError(f"cable loose {len(runs)}")
+
+    sup.add("encoder", flapping, device=True)
+    await asyncio.wait_for(done.wait(), 5)
+    assert not sup.safe_stopped
+    assert len(sup.faults) == 8 and len(sup.backoffs) == 8
+    assert sup.fault_counts["encoder"] == 50 and sup.fault_total == 50
+    assert sup.restart_counts["encoder"] == 50
+    assert [f.message for f in sup.faults][-1] == "cable loose 50"  # the newest kept, oldest forgotten
     await sup.close()

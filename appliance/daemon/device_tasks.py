@@ -9,7 +9,12 @@ position).
 
 MotionTask: a connected RobotLink, homed, told the belt direction, and a MotionQueue on it. The link
 reconnects by itself; if it stays down for robot_outage_s the run ends (kind "robot"), so the supervisor
-opens the port afresh and, when that keeps failing, stops safely.
+opens the port afresh and, when that keeps failing, stops safely. A controller that restarted (a new boot id
+after a reconnect) ends the run too: its queue is stopped without waiting (the jobs not finished get their
+outcome, none is sent again) and the next run homes the arm and tells it the belt again.
+
+BeltTask: keeps the belt running forward while the daemon assembles (bounded fault resets and restarts of
+the drive, see its docstring).
 
 PanelTask: a PanelDriver showing the current indication; its events go to a bounded queue (the newest
 win); a panel fault ends the run (kind "panel").
@@ -275,6 +280,7 @@ class MotionTask:
         self.robot: CountSyncedRobot | RobotLink | None = None
         self.queue: MotionQueue | None = None
         self.ready = asyncio.Event()  # link up, arm homed, queue running
+        self._pong_boot_id: str | None = None  # the boot id the controller's latest PONG gave
         self.runs = 0
         self.finished_stats: list[dict[str, int]] = []
 
@@ -285,6 +291,10 @@ class MotionTask:
         except DeviceError as exc:
             raise DeviceTaskError("robot", f"robot link did not open: {exc}") from exc
         self.link = link
+        self._pong_boot_id = None
+        listeners = getattr(link, "count_listeners", None)
+        if listeners is not None:
+            listeners.append(self._note_boot)  # the boot id of every PONG with a count
         robot = link if self.count_sync is None else CountSyncedRobot(link, self.count_sync)
         try:
             try:
@@ -300,11 +310,19 @@ class MotionTask:
                                      grasps=self.grasps())
             self.queue.start()
             self.ready.set()
-            log.info("daemon.motion_started", run=self.runs, boot_id=link.boot_id)
+            boot_id = link.boot_id
+            log.info("daemon.motion_started", run=self.runs, boot_id=boot_id)
             down_since: float | None = None
             while True:
                 await asyncio.sleep(MONITOR_PERIOD_S)
                 now = clock.monotonic_s()
+                booted = self._new_boot(link, boot_id)
+                if booted is not None:
+                    # The controller restarted: unhomed, its belt settings and queue forgotten. This run's
+                    # queue ends (every job not finished gets its outcome, none is sent again) and the next
+                    # run, on a fresh link, homes the arm and resynchronises.
+                    raise DeviceTaskError("robot", f"robot controller restarted (boot {boot_id} -> "
+                                          f"{booted}): re-homing and resynchronising")
                 if link.connected:
                     down_since = None
                     self.heartbeats.beat("motion")
@@ -317,6 +335,17 @@ class MotionTask:
             self.ready.clear()
             self.heartbeats.forget("motion")
             await self._close(finish_current=False)
+
+    def _new_boot(self, link: RobotLink, boot_id: str | None) -> str | None:
+        """The controller's boot id when it is no longer ``boot_id`` (from the link's handshake after a
+        reconnect, or from a PONG on a line that never dropped), else None."""
+        if link.boot_id != boot_id:
+            return link.boot_id
+        seen = self._pong_boot_id
+        return seen if seen is not None and seen != boot_id else None
+
+    def _note_boot(self, reading: Any) -> None:
+        self._pong_boot_id = getattr(reading, "boot_id", None)
 
     async def _await_count_sync(self, status: RobotStatus) -> None:
         """Until the first PONG has given the counts' offset (a heartbeat period), so that the first place
@@ -413,3 +442,128 @@ class PanelTask:
             self.heartbeats.forget("panel")
             with contextlib.suppress(Exception):
                 await driver.stop()
+
+
+# ---- belt ------------------------------------------------------------------------------------------------
+
+
+BELT_CHECK_PERIOD_S = 0.1  # the drive's last reported state is looked at this often
+BELT_START_ATTEMPTS = 4  # commands (each after a fault reset when the drive is in FAULT) before a safe stop
+BELT_RETRY_INITIAL_S = 0.5  # back-off before the second attempt, doubling up to BELT_RETRY_MAX_S
+BELT_RETRY_FACTOR = 2.0
+BELT_RETRY_MAX_S = 4.0
+
+
+class BeltStartError(DaemonError):
+    """The belt could not be run forward within BELT_START_ATTEMPTS (the message names the last error)."""
+
+    kind = "conveyor"
+
+
+class BeltTask:
+    """Keeps the belt running forward at the production speed while the daemon wants it so.
+
+    ``forward(what)`` commands the speed with a bounded number of attempts and back-off (a fault reset first
+    whenever the drive reports FAULT: CiA 402 transition 15), so one SDO or TPDO1 lost under host load is
+    not a safe stop; BeltStartError once every attempt failed. ``run()`` (a supervised task) watches the
+    drive's last reported state while ``wanted()`` is true (assembling; a procedure that drives the belt
+    itself clears it): a drive seen in FAULT or no longer OPERATION_ENABLED at the commanded speed (a drive
+    fault, a trip of its supervision of this host's heartbeat after a stall) is logged once as
+    ``conveyor.belt_stopped`` with the reason, ``on_stopped(reason)`` is called (the daemon's safe thing for
+    the products on a belt that stopped), and the belt is started again as above, logged
+    ``conveyor.belt_restarted``; when that fails the task raises BeltStartError (not recoverable: safe stop
+    with the reason). A drive without a reported state (the simulated direct drive) is only commanded."""
+
+    START_ATTEMPTS = BELT_START_ATTEMPTS
+    RETRY_INITIAL_S = BELT_RETRY_INITIAL_S
+    RETRY_MAX_S = BELT_RETRY_MAX_S
+    CHECK_PERIOD_S = BELT_CHECK_PERIOD_S
+
+    def __init__(self, devices: DeviceFactory, speed_mm_s: float, *, wanted: Callable[[], bool],
+                 on_stopped: Callable[[str], None] | None = None,
+                 on_fault: Callable[[str, str], None] | None = None) -> None:
+        self.devices = devices
+        self.speed_mm_s = float(speed_mm_s)
+        self.wanted = wanted
+        self.on_stopped = on_stopped
+        self.on_fault = on_fault  # (kind, message): a fault the belt recovered from, for the records
+        self.stops = 0  # times the belt was found stopped while wanted
+        self.restarts = 0  # ... and started again
+        self.attempts_failed = 0  # speed commands that failed (every one logged)
+        self._lock = asyncio.Lock()
+
+    @staticmethod
+    def stopped_reason(conveyor: Any) -> str | None:
+        """Why the drive is not running the belt forward as commanded (None: it is, or it cannot tell)."""
+        status = getattr(conveyor, "status", None)
+        if status is None:
+            return None
+        from firmware_io.conveyor.cia402 import FAULT_STATES, DriveState  # only a CiA 402 drive has a status
+
+        code = getattr(conveyor, "last_emcy_code", None)
+        why = "" if not code else f", last EMCY error code 0x{code:04X}"
+        if status.state in FAULT_STATES:
+            return f"the drive is in {status.state.name} ({status}{why})"
+        if status.state is not DriveState.OPERATION_ENABLED or conveyor.commanded_mm_s == 0.0:
+            return f"the drive left OPERATION_ENABLED ({status}{why})"
+        return None
+
+    async def forward(self, what: str = "belt forward") -> None:
+        """The production speed, with bounded attempts (see the class doc); BeltStartError at the end."""
+        conveyor = self.devices.conveyor
+        if conveyor is None:
+            return
+        async with self._lock:
+            delay_s = self.RETRY_INITIAL_S
+            last: Exception | None = None
+            for attempt in range(1, self.START_ATTEMPTS + 1):
+                try:
+                    await self._reset_if_faulted(conveyor, what)
+                    await conveyor.set_speed(self.speed_mm_s)
+                    if attempt > 1:
+                        log.info("conveyor.started_after_retry", what=what, attempt=attempt)
+                    return
+                except DeviceError as exc:
+                    last = exc
+                    self.attempts_failed += 1
+                    if attempt == self.START_ATTEMPTS:
+                        break
+                    log.warning("conveyor.command_failed", what=what, attempt=attempt,
+                                attempts=self.START_ATTEMPTS, error=str(exc), retry_in_s=round(delay_s, 3))
+                    await asyncio.sleep(clock.watchdog_s(delay_s))
+                    delay_s = min(delay_s * BELT_RETRY_FACTOR, self.RETRY_MAX_S)
+            raise BeltStartError(f"conveyor: {what}: the belt could not be run at {self.speed_mm_s:g} mm/s "
+                                 f"in {self.START_ATTEMPTS} attempts: {last}")
+
+    @staticmethod
+    async def _reset_if_faulted(conveyor: Any, what: str) -> None:
+        reset = getattr(conveyor, "reset_fault", None)
+        status = getattr(conveyor, "status", None)
+        if reset is None or status is None:
+            return
+        from firmware_io.conveyor.cia402 import FAULT_STATES
+
+        if status.state in FAULT_STATES:
+            log.info("conveyor.fault_reset_requested", what=what, status=str(status))
+            await reset()
+
+    async def run(self) -> None:
+        while True:
+            await asyncio.sleep(self.CHECK_PERIOD_S)
+            conveyor = self.devices.conveyor
+            if conveyor is None or not self.wanted() or self._lock.locked():
+                continue
+            reason = self.stopped_reason(conveyor)
+            if reason is None:
+                continue
+            self.stops += 1
+            log.error("conveyor.belt_stopped", reason=reason, action="fault reset and restart, "
+                      f"at most {self.START_ATTEMPTS} attempts")
+            if self.on_fault is not None:
+                self.on_fault("conveyor", reason)
+            if self.on_stopped is not None:
+                self.on_stopped(reason)
+            t0 = clock.monotonic_s()
+            await self.forward("restart after the belt stopped")
+            self.restarts += 1
+            log.warning("conveyor.belt_restarted", after_s=round(clock.monotonic_s() - t0, 3), reason=reason)

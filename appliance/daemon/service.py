@@ -51,6 +51,7 @@ from appliance.config.profiles import DEFAULT_KIND, CellProfile, ProductProfile
 from appliance.daemon import warmup
 from appliance.daemon.device_tasks import (
     AcquisitionTask,
+    BeltTask,
     BeltTracker,
     DeviceTimeouts,
     MotionTask,
@@ -164,6 +165,8 @@ class Service:
         self.indication = Indication.STARTING
         self.status_text = "starting"
         self.assembling = asyncio.Event()
+        self.belt = BeltTask(self.devices, cell.belt.speed_mm_s, wanted=self.assembling.is_set,
+                             on_fault=self._recovered_fault("belt"))
         self._scan_waiters: list[asyncio.Future[Scan]] = []
         self.on_record: Callable[[ProductRecord], None] | None = None  # progress hook (the demo's lines)
         self.ready_s: float | None = None  # start -> READY
@@ -320,9 +323,9 @@ class Service:
         return link, conveyor
 
     async def belt_forward(self) -> None:
-        conveyor = self.devices.conveyor
-        if conveyor is not None:
-            await conveyor.set_speed(self.cell.belt.speed_mm_s)
+        """The production speed, with bounded attempts (BeltTask.forward): a command lost under load is
+        retried, a drive fault reset; BeltStartError (a safe stop naming the error) when that fails."""
+        await self.belt.forward()
 
     def calibration_targets_robot(self) -> list[tuple[float, float, float]]:
         """cell [calibration] targets poses (x_mm, y_mm, tool yaw deg) over the belt near the laser, zig-zag
@@ -551,6 +554,14 @@ class Service:
             return False
         return self.records.submit(entry)
 
+    def _recovered_fault(self, source: str) -> Callable[[str, str], None]:
+        """A hook that keeps a fault a task recovers from by itself in the supervisor's history (the
+        product records of the products it touched name it)."""
+        def record(kind: str, message: str) -> None:
+            self.supervisor.record_fault(Fault(source, kind, message, clock.now_s()))
+
+        return record
+
     def _faults_between(self, t0_s: float, t1_s: float) -> list[str]:
         return [f"{f.source}: {f.kind}: {f.message}" for f in self.supervisor.faults if t0_s <= f.t_s <= t1_s]
 
@@ -639,6 +650,8 @@ class Service:
         sup.add("acquisition", self.acquisition.run, device=True)
         sup.add("motion", self.motion.run, device=True)
         sup.add("planning", self._route_scans, device=False)
+        if self.devices.conveyor is not None:
+            sup.add("belt", self.belt.run, device=False)
         sup.spawn(sup.run_watchdog(self.notifier, ("acquisition", "motion")), "watchdog")
         stop = asyncio.ensure_future(sup.wait_stop_requested())
         safe = asyncio.ensure_future(sup.wait_safe_stop())

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections import Counter, deque
 from collections.abc import Awaitable, Callable, Coroutine, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +48,7 @@ MAX_RESTARTS = 4  # consecutive failed runs of one device task before its fault 
 STABLE_RUN_S = 30.0  # a device task that ran this long before failing starts its back-off afresh
 HEARTBEAT_MAX_AGE_S = 2.0  # a heartbeat older than this means the task is not alive
 STOP_TIMEOUT_S = 5.0  # tasks get this long to end after cancellation before we stop waiting
+FAULT_HISTORY = 256  # recent task failures (and restart back-offs) kept; older ones only counted
 
 
 class DaemonError(ApplianceError):
@@ -117,6 +119,7 @@ class Supervisor:
     MAX_RESTARTS = MAX_RESTARTS
     STABLE_RUN_S = STABLE_RUN_S
     STOP_TIMEOUT_S = STOP_TIMEOUT_S
+    FAULT_HISTORY = FAULT_HISTORY
 
     def __init__(self, *, on_safe_stop: Callable[[Fault], Awaitable[None]] | None = None,
                  clock: Callable[[], float] = clock.monotonic_s) -> None:
@@ -128,9 +131,14 @@ class Supervisor:
         self._safe_stopped = asyncio.Event()
         self.heartbeats = Heartbeats(clock)
         self.fault: Fault | None = None  # the fault that caused the safe stop
-        self.faults: list[Fault] = []  # every task failure seen (recovered or not)
+        # The most recent task failures (recovered or not) and restart back-offs (task, delay_s), oldest
+        # first, bounded: a device that keeps failing for days must not grow the daemon. Every one is
+        # counted by task in fault_counts / restart_counts.
+        self.faults: deque[Fault] = deque(maxlen=self.FAULT_HISTORY)
+        self.backoffs: deque[tuple[str, float]] = deque(maxlen=self.FAULT_HISTORY)
+        self.fault_counts: Counter[str] = Counter()
+        self.restart_counts: Counter[str] = Counter()
         self.stop_reason = ""
-        self.backoffs: list[tuple[str, float]] = []  # (task, delay_s) of every restart, in order
 
     # ---- tasks ---------------------------------------------------------------------------------------------
 
@@ -159,6 +167,16 @@ class Supervisor:
         spec = _Spec(name, factory, device, keep_in_safe_stop)
         self._specs[name] = spec
         spec.task = self.spawn(self._run(spec), name=f"supervised:{name}")
+
+    def record_fault(self, fault: Fault) -> None:
+        """Keep a fault in the bounded history and count it (also for faults a task recovered from by
+        itself, e.g. a conveyor drive fault reset)."""
+        self.faults.append(fault)
+        self.fault_counts[fault.source] += 1
+
+    @property
+    def fault_total(self) -> int:
+        return sum(self.fault_counts.values())
 
     def restarts(self, name: str) -> int:
         spec = self._specs.get(name)
@@ -195,7 +213,7 @@ class Supervisor:
                 error = TaskEnded(f"{spec.name} ended while the daemon was running")
             fault = Fault(spec.name, getattr(error, "kind", type(error).__name__), str(error) or repr(error),
                           clock.now_s())
-            self.faults.append(fault)
+            self.record_fault(fault)
             if self._stop.is_set():
                 log.info("daemon.task_failed_while_stopping", task=spec.name, error=repr(error))
                 return
@@ -218,6 +236,7 @@ class Supervisor:
             log.warning("daemon.task_failed", task=spec.name, error=repr(error), failures=spec.failures,
                         restart_in_s=round(delay_s, 3), recoverable=True)
             self.backoffs.append((spec.name, delay_s))
+            self.restart_counts[spec.name] += 1
             await asyncio.sleep(delay_s)
             delay_s = min(delay_s * self.RESTART_FACTOR, self.RESTART_MAX_S)
             if self.safe_stopped:

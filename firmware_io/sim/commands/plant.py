@@ -19,6 +19,22 @@ conveyor "can" on udp_multicast, robot "serial" on the pty, camera "stream" on t
 daemon's own loader before it is announced. The file is written atomically and removed when the plant stops
 (the devices it names are gone then). One JSON line on stdout, event "plant.ready", gives its path.
 SIGTERM or SIGINT stops the plant.
+
+A line of two stations (firmware_io.sim.plant.line):
+
+    appliance plant --stations 2 --cell profiles/cell_sim.toml --write-cell /tmp/line.toml &
+    appliance run --cell /tmp/line_station1.toml &
+    appliance run --cell /tmp/line_station2.toml
+
+one belt, one encoder and one bus; station 1 makes --product (default A) and owns the belt's drive;
+station 2, downstream, adds the parts of --product-2 (default: the product built on station 1's, B). Each
+station's daemon has its own wire profile (--write-cell as a prefix: <stem>_station1.toml and
+<stem>_station2.toml), its own state directory (<state dir>/station1, <state dir>/station2), its own panel
+node and, with [opcua] enabled, its own OPC UA port (station 2: station 1's + 1) and server name.
+Station 2 has no drive of its own, so its daemon cannot run what carries parts back under its laser
+(calibration, target practice, component learning): its state directory must hold them already; and it
+must read the line's encoder without bringing the node up itself (the encoder driver's listen-only mode).
+What is missing is refused at start with the reason.
 """
 
 from __future__ import annotations
@@ -108,6 +124,67 @@ def write_wire_profile(path: Path, raw: dict[str, Any]) -> Path:
     return path
 
 
+def station_path(write_cell: Path, station: int) -> Path:
+    """Station k's wire profile, --write-cell used as a prefix: /tmp/line.toml -> /tmp/line_station2.toml."""
+    return write_cell.with_name(f"{write_cell.stem}_station{station}{write_cell.suffix or '.toml'}")
+
+
+def line_wire_profiles(cell: CellProfile, second: CellProfile, labels: tuple[str, str], *, channel: str,
+                       udp_port: int, robot_ports: tuple[str, str], camera_ports: tuple[int, int],
+                       state_dirs: tuple[Path, Path]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Both stations' wire profiles: station 1 as a lone cell's; station 2 its own panel node, no drive, the
+    line's encoder read without bringing it up, its own OPC UA port and server name, its own product."""
+    raws = []
+    for k, (c, label) in enumerate(zip((cell, second), labels, strict=True)):
+        raw = wire_profile(c, channel=channel, udp_port=udp_port, robot_port=robot_ports[k],
+                           camera_port=camera_ports[k], state_dir=state_dirs[k])
+        raw["cell"]["start_product"] = label
+        raw["cell"]["name"] = f"{raw['cell'].get('name', 'cell')}-station{k + 1}"
+        raws.append(raw)
+    second_raw = raws[1]
+    second_raw["panel"]["node_id"] = second.panel.node_id
+    second_raw["conveyor"] = {key: v for key, v in second_raw["conveyor"].items() if key != "host_node_id"}
+    second_raw["conveyor"]["backend"] = "none"
+    # The line's encoder is station 1's to bring up; station 2 reads it, knowing its range from its data.
+    second_raw["encoder"]["listen_only"] = True
+    second_raw["encoder"]["measuring_range"] = cell.sim.encoder_measuring_range
+    second_raw.setdefault("sim", {})["seed"] = second.sim.seed
+    opcua = second_raw.setdefault("opcua", {})
+    opcua["port"] = cell.opcua.port + 1
+    opcua["server_name"] = f"{cell.opcua.server_name}_station2"
+    return raws[0], raws[1]
+
+
+def encoder_keys() -> frozenset[str]:
+    """The [encoder] keys this appliance's cell profiles accept."""
+    from dataclasses import fields
+
+    from appliance.config.profiles import EncoderSection
+
+    return frozenset(f.name for f in fields(EncoderSection))
+
+
+def check_line(state_dir: Path, label: str, keys: frozenset[str] | None = None) -> None:
+    """What station 2's daemon needs from this appliance (`keys`: its [encoder] keys) and in its state
+    directory before the line runs (PlantError naming what is missing and why)."""
+    if "listen_only" not in (encoder_keys() if keys is None else keys):
+        raise PlantError("--stations 2: station 2's daemon would bring the line's one encoder up itself (NMT "
+                         "pre-operational, SDO writes, NMT start), stopping its positions under station 1 "
+                         "and making station 1 re-start it in turn; this appliance's encoder driver has no "
+                         "listen-only mode ([encoder] listen_only) to read a node another host runs")
+    missing = []
+    if not CalibrationStore(state_dir).exists():
+        missing.append("a calibration")
+    if not (state_dir / "target_practice.json").exists():
+        missing.append("a target practice")
+    if not (state_dir / f"grasp_{label}.json").exists():
+        missing.append(f"the template and grasp of {label}")
+    if missing:
+        raise PlantError(f"--stations 2: station 2 has no belt drive of its own, so its daemon cannot run "
+                         f"what carries parts back under its laser; {state_dir} must already hold "
+                         f"{', '.join(missing)}")
+
+
 def check_simulated(cell: CellProfile) -> None:
     wrong = [f"[{name}] backend = {backend!r}" for name, backend in (
         ("encoder", cell.encoder.backend), ("camera", cell.camera.backend), ("robot", cell.robot.backend),
@@ -164,6 +241,75 @@ async def serve(cell: CellProfile, product_label: str | None, write_cell: Path, 
             log.info("plant.stopped", fed=len(sim.feeder.fed), placed=len(sim.robot.placed))
 
 
+async def serve_line(cell: CellProfile, labels: tuple[str | None, str | None], write_cell: Path,
+                     state_dir: Path, *, feed_interval_s: float, stop: asyncio.Event,
+                     spacing_mm: float | None = None, can_interface: str = CAN_INTERFACE) -> None:
+    """The line of two stations (module doc) until `stop` is set."""
+    from firmware_io.sim.plant.conveyor_node import SimConveyorNode
+    from firmware_io.sim.plant.line import DEFAULT_SPACING_MM, LineError, SimLine, line_operators
+    from firmware_io.sim.plant.line import station_profiles as line_profiles
+    from firmware_io.sim.plant.ranger_server import RangerStreamServer
+
+    products = load_all(cell.products_path).products
+    first = labels[0] or cell.cell.start_product or "A"
+    built_on_first = [p.label for p in products.values() if p.substrate.built_on == first]
+    second_label = labels[1] or (sorted(built_on_first)[0] if built_on_first else "")
+    for label in (first, second_label):
+        if label not in products:
+            raise PlantError(f"{cell.products_path}: no product {label!r} for the line (known: "
+                             f"{', '.join(sorted(products))})")
+    try:
+        _, second = line_profiles(cell)
+    except LineError as exc:
+        raise PlantError(str(exc)) from exc
+    dirs = (state_dir / "station1", state_dir / "station2")
+    check_line(dirs[1], second_label)
+    targets = 0 if CalibrationStore(dirs[0]).exists() else cell.calibration.targets
+    channel, udp_port = multicast_group(), free_udp_port()
+    try:
+        line = SimLine(cell, products[first], products[second_label], calibration_targets=(targets, 0),
+                       spacing_mm=DEFAULT_SPACING_MM if spacing_mm is None else spacing_mm,
+                       can_interface=can_interface, can_channel=channel, can_bus_kwargs={"port": udp_port})
+    except LineError as exc:
+        raise PlantError(str(exc)) from exc
+
+    paths = (station_path(write_cell, 1), station_path(write_cell, 2))
+    async with line:
+        s1, s2 = line.stations
+        cameras = [RangerStreamServer(st.camera, host=LOOPBACK, port=0) for st in line.stations]
+        assert s1.conveyor is not None
+        drive = SimConveyorNode(s1.conveyor, channel, cell.conveyor.node_id, interface=can_interface,
+                                seed=cell.sim.seed, bus_kwargs={"port": udp_port})
+        for camera in cameras:
+            await camera.start()
+        await drive.start()
+        operators: asyncio.Task[None] | None = None
+        try:
+            raws = line_wire_profiles(cell, second, (first, second_label), channel=channel, udp_port=udp_port,
+                                      robot_ports=(s1.robot.port_path, s2.robot.port_path),
+                                      camera_ports=(cameras[0].port, cameras[1].port), state_dirs=dirs)
+            for path, raw in zip(paths, raws, strict=True):
+                write_wire_profile(path, raw)
+            operators = asyncio.get_running_loop().create_task(line_operators(line, feed_interval_s),
+                                                               name="sim-line")
+            log.info("plant.ready", cell_profile=str(paths[0]), cell_profile_2=str(paths[1]), product=first,
+                     product_2=second_label, spacing_mm=line.spacing_mm, can_channel=channel,
+                     udp_port=udp_port, state_dirs=[str(d) for d in dirs], pid=os.getpid())
+            await stop.wait()
+        finally:
+            for path in paths:
+                path.unlink(missing_ok=True)
+            if operators is not None:
+                operators.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await operators
+            await drive.stop()
+            for camera in cameras:
+                await camera.stop()
+            log.info("plant.stopped", fed=len(line.feeder.fed), placed_1=len(s1.robot.placed),
+                     placed_2=len(s2.robot.placed))
+
+
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     from firmware_io.sim.plant.cell import DEFAULT_FEED_INTERVAL_S
 
@@ -179,6 +325,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--state-dir", type=Path, default=None,
                    help="the daemon's state directory (default: the profile's [cell] state_dir): a stored "
                         "calibration means no calibration targets in the dispenser")
+    p.add_argument("--stations", type=int, choices=(1, 2), default=1,
+                   help="1: one cell; 2: a line of two stations on one belt (see the description)")
+    p.add_argument("--product-2", default=None,
+                   help="--stations 2: station 2's product (default: the product built on station 1's)")
     p.add_argument("--feed-interval", type=float, default=DEFAULT_FEED_INTERVAL_S,
                    help=f"seconds between substrates while assembling (default {DEFAULT_FEED_INTERVAL_S:g})")
     p.set_defaults(func=run)
@@ -201,8 +351,12 @@ def run(args: argparse.Namespace) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)
-        await serve(cell, args.product, args.write_cell, state_dir, feed_interval_s=args.feed_interval,
-                    stop=stop)
+        if args.stations == 2:
+            await serve_line(cell, (args.product, args.product_2), args.write_cell, state_dir,
+                             feed_interval_s=args.feed_interval, stop=stop)
+        else:
+            await serve(cell, args.product, args.write_cell, state_dir, feed_interval_s=args.feed_interval,
+                        stop=stop)
 
     try:
         clock.run(main())

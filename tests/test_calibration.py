@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import time
 
 import numpy as np
@@ -12,7 +13,7 @@ from calibration_rig import FAST, TARGETS_ROBOT_XY, Cell
 
 from appliance.calibration import Calibration, CalibrationError, CalibrationStore, fit, umeyama
 from appliance.calibration.procedure import calibrate, target_tool_yaws
-from appliance.calibration.store import KIND, read_calibration_file
+from appliance.calibration.store import KIND, MAX_FILE_BYTES, read_calibration_file
 from appliance.frames import Frames
 from firmware_io.sim.plant.robot import RobotMount
 
@@ -128,6 +129,22 @@ def test_store_round_trip_keeps_previous(tmp_path):
     assert store.load(previous=True).frames == first.frames
 
 
+@pytest.mark.parametrize(("make", "message"), [
+    (lambda p: os.mkfifo(p), "cannot read calibration file: not a regular file"),
+    (lambda p: p.write_bytes(b" " * (MAX_FILE_BYTES + 1)), "is too large for a calibration file (at most"),
+    (lambda p: p.write_bytes(b'{"kind": "\xff"}'), "not UTF-8 text (invalid start byte at byte 10)"),
+    (lambda p: p.mkdir(), "cannot read calibration file: not a regular file"),
+], ids=["fifo", "huge", "not-utf8", "directory"])
+def test_a_calibration_file_that_is_not_one_is_refused_at_once(tmp_path, make, message):
+    path = tmp_path / "calibration.json"
+    make(path)
+    t0 = time.monotonic()
+    with pytest.raises(CalibrationError) as info:
+        read_calibration_file(path)
+    assert str(info.value).startswith(f"{path}: ") and message in str(info.value)
+    assert time.monotonic() - t0 < 1.0  # a FIFO is not opened (the read would wait for a writer)
+
+
 def _damage(path, change) -> None:
     doc = json.loads(path.read_text())
     change(doc)
@@ -154,7 +171,7 @@ def test_strict_loading_names_file_and_problem(tmp_path, change, problem):
 def test_loading_refuses_garbage_and_bad_values_even_with_a_fresh_checksum(tmp_path):
     p = tmp_path / "calibration.json"
     p.write_bytes(b"\x00\xffnot json")
-    with pytest.raises(CalibrationError, match=r"cannot read|not JSON"):
+    with pytest.raises(CalibrationError, match=r"not UTF-8 text|not JSON"):
         read_calibration_file(p)
     p.write_text("[1, 2]")
     with pytest.raises(CalibrationError, match="must be an object"):

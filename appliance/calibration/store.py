@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from appliance.calibration.fit import Calibration, CalibrationError, RigidPart
+from appliance.config.schema import read_text_file
 from appliance.config.statedir import remove_strays, store_lock
 from appliance.frames import Frames, FramesError
 from firmware_io.runtime.atomic import PREVIOUS_SUFFIX, atomic_write
@@ -189,16 +190,8 @@ def from_json(doc: Any) -> Calibration:
 
 def read_calibration_file(path: str | os.PathLike[str]) -> Calibration:
     p = Path(path)
-    try:
-        size = p.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise CalibrationError(f"{p}: {size} bytes, more than a calibration file can be "
-                                   f"({MAX_FILE_BYTES})")
-        text = p.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise CalibrationError(f"{p}: no calibration stored; run the calibration first") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{p}: cannot read the calibration: {exc}") from exc
+    text = read_text_file(p, max_bytes=MAX_FILE_BYTES, what="calibration file", error=CalibrationError,
+                          missing="no calibration stored; run the calibration first")
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:

@@ -13,11 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import errno
 import math
+import os
 import re
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -286,27 +289,41 @@ def declared_keys(cls: type, table_path: str = "") -> list[KeyInfo]:
     return out
 
 
+def read_text_file(path: str | os.PathLike[str], *, max_bytes: int, what: str,
+                   error: Callable[[str], Exception], missing: str | None = None) -> str:
+    """The whole text of a small UTF-8 file (a profile, a calibration, a users file). Any problem raises
+    error("<path>: <what was wrong>"): no such file (`missing`, if given), not a regular file (a FIFO or a
+    device would block the read for ever), more than max_bytes, not UTF-8, or unreadable."""
+    p = Path(path)
+    try:
+        if not p.is_file():
+            if not p.exists():
+                raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), str(p))
+            raise error(f"{p}: cannot read {what}: not a regular file")
+        size = p.stat().st_size
+        if size > max_bytes:
+            raise error(f"{p}: {size} bytes is too large for a {what} (at most {max_bytes})")
+        return p.read_bytes().decode("utf-8")
+    except FileNotFoundError as exc:
+        if missing is not None:
+            raise error(f"{p}: {missing}") from None
+        raise error(f"{p}: cannot read {what}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise error(f"{p}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+    except OSError as exc:
+        raise error(f"{p}: cannot read {what}: {exc.strerror or exc}") from exc
+
+
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Parse one TOML file; I/O and syntax errors become ProfileError naming the file (and line)."""
     p = Path(path)
+    text = read_text_file(p, max_bytes=MAX_PROFILE_BYTES, what="profile", error=ProfileError)
     try:
-        # A FIFO or a device would block the read for ever; a profile is a small regular file.
-        if not p.is_file():
-            raise ProfileError(f"{p}: cannot read profile: " + ("not a regular file" if p.exists() else
-                                                                "No such file or directory"))
-        if p.stat().st_size > MAX_PROFILE_BYTES:
-            raise ProfileError(f"{p}: {p.stat().st_size} bytes is too large for a profile (at most "
-                               f"{MAX_PROFILE_BYTES})")
-        with p.open("rb") as fh:
-            return tomllib.load(fh)
+        return tomllib.loads(text)
     except RecursionError as exc:
         raise ProfileError(f"{p}: malformed TOML: nested too deeply") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(f"{p}: malformed TOML: {exc}") from exc
-    except UnicodeDecodeError as exc:
-        raise ProfileError(f"{p}: not UTF-8 text: {exc}") from exc
-    except OSError as exc:
-        raise ProfileError(f"{p}: cannot read profile: {exc.strerror or exc}") from exc
 
 
 def load_toml(path: str | Path, cls: type[T]) -> T:

@@ -127,6 +127,19 @@ def footprint_moments(mask: np.ndarray, pitch_mm: float) -> tuple[float, float, 
     return float(area), float(cx), float(cy), float(4.0 * math.sqrt(lam[0])), float(4.0 * math.sqrt(lam[1]))
 
 
+def _acquire_each(cam: SimRanger, belt: Belt, t_end: float, seed: int, n_placed: int, what: str) -> list:
+    """The items the acquisition makes of the first t_end s of camera profiles and encoder samples, one
+    for each of the n_placed items on the belt (RuntimeError naming `what` otherwise)."""
+    batches = cam.profiles_between(T0_S, T0_S + t_end)
+    samples = encoder_samples(belt, T0_S - 0.05, T0_S + t_end + 0.1, seed=seed)
+    items, stats = offline_acquire(merged_events(samples, batches), cam.geometry,
+                                   latency_floor_s=cam.model.latency_min_s)
+    if len(items) != n_placed:
+        raise RuntimeError(f"{what}: expected {n_placed} items, the acquisition gave {len(items)} "
+                           f"(stats {stats})")
+    return items
+
+
 def bench_geometry(seed: int = 0) -> list[dict]:
     speed = 150.0
     belt = Belt(T0_S, speed, variation=0.2, seed=seed)
@@ -139,13 +152,7 @@ def bench_geometry(seed: int = 0) -> list[dict]:
         _stop_belt_under(belt, p.x_b_mm, T0_S, 0.4, speed)
     cam = SimRanger(world, seed=seed, t_ref_s=T0_S)
     t_end = float(np.searchsorted(np.asarray(belt.position_mm(T0_S + np.arange(0, 30, 1e-3))), 340.0)) * 1e-3
-    batches = cam.profiles_between(T0_S, T0_S + t_end)
-    samples = encoder_samples(belt, T0_S - 0.05, T0_S + t_end + 0.1, seed=seed)
-    items, stats = offline_acquire(merged_events(samples, batches), cam.geometry,
-                                   latency_floor_s=cam.model.latency_min_s)
-    if len(items) != len(placed):
-        raise RuntimeError(f"geometry bench: expected {len(placed)} items, the acquisition gave {len(items)} "
-                           f"(stats {stats})")
+    items = _acquire_each(cam, belt, t_end, seed, len(placed), "geometry bench")
     out = []
     for p, raw in zip(placed, items, strict=True):
         rep = repair_scan(raw)
@@ -292,13 +299,7 @@ def measure_tall(cases: list[tuple[str, Item, float]], seed: int = 0, *, variati
     x_end = placed[-1].x_b_mm + 80.0
     t = T0_S + np.arange(0.0, 4.0 * x_end / speed, 1e-3)
     t_end = float(t[min(int(np.searchsorted(np.asarray(belt.position_mm(t)), x_end)), t.size - 1)]) - T0_S
-    batches = cam.profiles_between(T0_S, T0_S + t_end)
-    samples = encoder_samples(belt, T0_S - 0.05, T0_S + t_end + 0.1, seed=seed)
-    items, stats = offline_acquire(merged_events(samples, batches), cam.geometry,
-                                   latency_floor_s=cam.model.latency_min_s)
-    if len(items) != len(placed):
-        raise RuntimeError(f"tall-items bench: expected {len(placed)} items, the acquisition gave "
-                           f"{len(items)} (stats {stats})")
+    items = _acquire_each(cam, belt, t_end, seed, len(placed), "tall-items bench")
     out = []
     for (label, item, theta), p, raw in zip(cases, placed, items, strict=True):
         thick = nominal_thickness_mm(item)

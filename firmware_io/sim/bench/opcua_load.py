@@ -68,18 +68,16 @@ class Phase:
                 "notifications_per_s": round(self.notifications / self.wall_s, 1)}
 
 
-class Plant:
-    """The synthetic loop: 500 Hz wake-ups (measured), a counted product every 100 ms, a hold every 1 s."""
+class LagProbe:
+    """A 500 Hz task on the loop it runs on: how late each wake-up is (lags_s); tick() runs at each."""
 
-    def __init__(self, machine: PackMLMachine) -> None:
-        self.machine = machine
-        self.counters = CellCounters(product="A")
+    def __init__(self) -> None:
         self.lags_s: list[float] = []
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         deadline = loop.time()
-        next_count, next_hold = deadline, deadline + HOLD_EVERY_S
+        self.start(deadline)
         while True:
             deadline += PERIOD_S
             await asyncio.sleep(max(0.0, deadline - loop.time()))
@@ -87,18 +85,40 @@ class Plant:
             self.lags_s.append(max(0.0, now - deadline))
             if now - deadline > 10 * PERIOD_S:
                 deadline = now  # a stall: measure from here on rather than replay missed periods
-            if now >= next_count:
-                next_count += COUNT_PERIOD_S
-                self.counters = replace(self.counters, processed_total=self.counters.processed_total + 1)
-            if now >= next_hold:
-                next_hold += HOLD_EVERY_S
-                m = self.machine
-                if m.state is State.EXECUTE:
-                    m.command(Command.HOLD, source="bench")
-                    m.complete(State.HOLDING)
-                elif m.state is State.HELD:
-                    m.command(Command.UNHOLD, source="bench")
-                    m.complete(State.UNHOLDING)
+            self.tick(now)
+
+    def start(self, now: float) -> None:
+        """Before the first wake-up (loop time `now`)."""
+
+    def tick(self, now: float) -> None:
+        """At each wake-up (loop time `now`)."""
+
+
+class Plant(LagProbe):
+    """The synthetic loop: 500 Hz wake-ups (measured), a counted product every 100 ms, a hold every 1 s."""
+
+    def __init__(self, machine: PackMLMachine) -> None:
+        super().__init__()
+        self.machine = machine
+        self.counters = CellCounters(product="A")
+        self.next_count = self.next_hold = 0.0
+
+    def start(self, now: float) -> None:
+        self.next_count, self.next_hold = now, now + HOLD_EVERY_S
+
+    def tick(self, now: float) -> None:
+        if now >= self.next_count:
+            self.next_count += COUNT_PERIOD_S
+            self.counters = replace(self.counters, processed_total=self.counters.processed_total + 1)
+        if now >= self.next_hold:
+            self.next_hold += HOLD_EVERY_S
+            m = self.machine
+            if m.state is State.EXECUTE:
+                m.command(Command.HOLD, source="bench")
+                m.complete(State.HOLDING)
+            elif m.state is State.HELD:
+                m.command(Command.UNHOLD, source="bench")
+                m.complete(State.UNHOLDING)
 
 
 def _free_port() -> int:
@@ -167,24 +187,6 @@ async def _with_clients(url: str, args: argparse.Namespace, certs: tuple[Path, P
 
 
 # ---- the real daemon ----------------------------------------------------------------------------------
-
-
-class LagProbe:
-    """A 500 Hz task on the daemon's loop: how late each wake-up is."""
-
-    def __init__(self) -> None:
-        self.lags_s: list[float] = []
-
-    async def run(self) -> None:
-        loop = asyncio.get_running_loop()
-        deadline = loop.time()
-        while True:
-            deadline += PERIOD_S
-            await asyncio.sleep(max(0.0, deadline - loop.time()))
-            now = loop.time()
-            self.lags_s.append(max(0.0, now - deadline))
-            if now - deadline > 10 * PERIOD_S:
-                deadline = now
 
 
 def _daemon_cell(tmp: Path, port: int) -> Path:

@@ -35,19 +35,11 @@ import numba
 import numpy as np
 
 from appliance.matching.api import angle_error_deg
-from appliance.scanfile import Scan
 from appliance.teaching.planner import Planner, plan, warm_up
 from appliance.teaching.teach import teach
+from firmware_io.sim.bench.teach_scenarios import on, scan_of, size_ratio
 from firmware_io.sim.plant import items
-from firmware_io.sim.plant.belt import Belt
-from firmware_io.sim.plant.world import World
 
-PITCH_MM = 0.5
-WINDOW_MM = (0.0, 239.5, 0.0, 249.5)    # belt-frame window = scan frame (x_min = y_min = 0)
-NOISE_MM = 0.12
-DROPOUT_FRAC = 0.002
-DARK_DROPOUT_FRAC = 0.5
-WALL_SEEN_FRAC = 0.7                    # of a transparent wall's top edge, caught by the sensor
 CENTRE_MM = (120.0, 125.0)
 PLACE_SPREAD_MM = 6.0
 LOADING_TURN_DEG = 30.0
@@ -66,43 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 
 
-def _scan_of(placements, seed: int) -> Scan:
-    """Render (item, x, y, theta) in stacking order with noise and dropouts, as an unrepaired scan."""
-    w = World(Belt(0.0))
-    for item, x, y, th in placements:
-        w.place(item, x, y, th)
-    r = w.render(*WINDOW_MM, PITCH_MM)
-    rng = np.random.default_rng(seed)
-    h = np.array(r.opaque_mm, dtype=np.float32)
-    walls = r.height_mm > r.opaque_mm + 1.0
-    h[walls] = np.where(rng.random(np.count_nonzero(walls)) < WALL_SEEN_FRAC, r.height_mm[walls], np.nan)
-    h = h + rng.normal(0.0, NOISE_MM, h.shape).astype(np.float32)
-    h[rng.random(h.shape) < DROPOUT_FRAC] = np.nan
-    h[(r.material == items.Material.DARK) & (rng.random(h.shape) < DARK_DROPOUT_FRAC)] = np.nan
-    return Scan(h.astype(np.float32), PITCH_MM, PITCH_MM,
-                {"frame": "scanner", "repaired": False, "belt_x0_mm": 0.0})
-
-
-def _on(sub_pose, local, scale=(1.0, 1.0)):
-    """A component's belt pose from its pose (u, v, angle) in the substrate's coordinates."""
-    x0, y0, th0 = sub_pose
-    u, v, a = local
-    c, s = math.cos(math.radians(th0)), math.sin(math.radians(th0))
-    uu, vv = u * scale[0], v * scale[1]
-    return x0 + c * uu - s * vv, y0 + s * uu + c * vv, th0 + a
-
-
 def _pose(rng, turn_deg: float, about_deg: float = 0.0):
     return (CENTRE_MM[0] + rng.uniform(-PLACE_SPREAD_MM, PLACE_SPREAD_MM),
             CENTRE_MM[1] + rng.uniform(-PLACE_SPREAD_MM, PLACE_SPREAD_MM),
             about_deg + rng.uniform(-turn_deg, turn_deg))
-
-
-def _ratio(a: items.Item, b: items.Item) -> tuple[float, float]:
-    pa, pb = a.params, b.params
-    if "size_u_mm" in pa:
-        return pb["size_u_mm"] / pa["size_u_mm"], pb["size_v_mm"] / pa["size_v_mm"]
-    return 1.0, 1.0
 
 
 @dataclass
@@ -141,8 +100,8 @@ def _product(name: str, rng: np.random.Generator, artificial: bool, seed: int) -
 
 def _scene(pr: Product, pose, n: int, substrate: items.Item, scale=(1.0, 1.0)):
     out = [(substrate, *pose)]
-    out += [(it, *_on(pose, loc, scale)) for it, loc in pr.base]
-    out += [(pr.components[k], *_on(pose, pr.locals_[k], scale)) for k in range(n)]
+    out += [(it, *on(pose, loc, scale)) for it, loc in pr.base]
+    out += [(pr.components[k], *on(pose, pr.locals_[k], scale)) for k in range(n)]
     return out
 
 
@@ -154,16 +113,16 @@ def _case(name: str, seed: int, artificial: bool, n_items: int):
     turn = RESEAT_TURN_DEG if artificial else 180.0
     poses = [_pose(rng, turn) for _ in range(n + 1)]
     comp_pose = (60.0, 60.0, rng.uniform(-180, 180))
-    sub = _scan_of(_scene(pr, poses[0], 0, pr.substrate), 1)
-    stages = [_scan_of(_scene(pr, poses[k], k, pr.substrate), 10 + k) for k in range(1, n + 1)]
-    template = teach(f"bench-{name}", sub, stages, _scan_of([(pr.comp_item, *comp_pose)], 3))
+    sub = scan_of(_scene(pr, poses[0], 0, pr.substrate), 1)
+    stages = [scan_of(_scene(pr, poses[k], k, pr.substrate), 10 + k) for k in range(1, n + 1)]
+    template = teach(f"bench-{name}", sub, stages, scan_of([(pr.comp_item, *comp_pose)], 3))
     news = []
     for j in range(n_items):
         new_sub = pr.new_substrate(rng)
-        scale = _ratio(pr.substrate, new_sub) if pr.scaled else (1.0, 1.0)
+        scale = size_ratio(pr.substrate, new_sub) if pr.scaled else (1.0, 1.0)
         pose = _pose(rng, LOADING_TURN_DEG, poses[0][2])
-        scan = _scan_of(_scene(pr, pose, 0, new_sub, scale), 100 + j)
-        truth = [_on(pose, pr.locals_[k], scale) for k in range(n)]
+        scan = scan_of(_scene(pr, pose, 0, new_sub, scale), 100 + j)
+        truth = [on(pose, pr.locals_[k], scale) for k in range(n)]
         news.append((scan, [(x, y, th - comp_pose[2]) for x, y, th in truth]))
     return template, news
 

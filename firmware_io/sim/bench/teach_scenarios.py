@@ -24,30 +24,19 @@ from appliance.teaching.teach import teach
 from firmware_io.sim.plant import items
 from firmware_io.sim.plant.belt import Belt
 from firmware_io.sim.plant.world import World
+from firmware_io.sim.trial.inspection import noisy_scan
 
 PITCH = 0.5
 WINDOW = (0.0, 239.5, 0.0, 249.5)    # belt-frame window = scan frame (x_min = y_min = 0)
-NOISE_MM = 0.12
-DROPOUT_FRAC = 0.002
-DARK_DROPOUT = 0.5
 
 
 def scan_of(placements, seed: int) -> Scan:
-    """Render (item, x, y, theta) in stacking order with noise and dropouts, as an unrepaired scan."""
+    """Render (item, x, y, theta) in stacking order with noise and dropouts, as an unrepaired scan (the
+    trial's simulated scanner: transparent walls seen at their top edge, noise, gaps)."""
     w = World(Belt(0.0))
     for item, x, y, th in placements:
         w.place(item, x, y, th)
-    r = w.render(*WINDOW, PITCH)
-    rng = np.random.default_rng(seed)
-    h = np.array(r.opaque_mm, dtype=np.float32)
-    # A transparent wall is seen where the sensor catches it: here, where its top edge is.
-    walls = (r.height_mm > r.opaque_mm + 1.0)
-    h[walls] = np.where(rng.random(np.count_nonzero(walls)) < 0.7, r.height_mm[walls], np.nan)
-    h = h + rng.normal(0.0, NOISE_MM, h.shape).astype(np.float32)
-    h[rng.random(h.shape) < DROPOUT_FRAC] = np.nan
-    h[(r.material == items.Material.DARK) & (rng.random(h.shape) < DARK_DROPOUT)] = np.nan
-    meta = {"frame": "scanner", "repaired": False, "belt_x0_mm": 0.0}
-    return Scan(h.astype(np.float32), PITCH, PITCH, meta)
+    return noisy_scan(w, WINDOW, PITCH, np.random.default_rng(seed))
 
 
 def on(sub_pose, local, scale=(1.0, 1.0)):
@@ -109,7 +98,8 @@ def run(sc: Scenario, method: str = "improved") -> Outcome:
     return Outcome(errs, angs, syms, t1 - t0, t3 - t2)
 
 
-def _ratio(a: items.Item, b: items.Item) -> tuple[float, float]:
+def size_ratio(a: items.Item, b: items.Item) -> tuple[float, float]:
+    """How much larger b is than a along u and v (1, 1 for items without a size)."""
     pa, pb = a.params, b.params
     if "size_u_mm" in pa:
         return pb["size_u_mm"] / pa["size_u_mm"], pb["size_v_mm"] / pa["size_v_mm"]
@@ -137,7 +127,7 @@ def product_a(seed: int, artificial: bool = False) -> Scenario:
     locals_ = [(25.0, 22.0, 0.0), (-24.0, 20.0, 0.0), (0.0, -25.0, 0.0)]
     teach_poses = _poses(rng, 4, turn_deg=RESEAT_TURN_DEG if artificial else 180.0)
     new_pose = _poses(rng, 1, turn_deg=LOADING_TURN_DEG, about_deg=teach_poses[0][2])[0]
-    return Scenario(bread, new_bread, _ratio(bread, new_bread), [], cukes, locals_,
+    return Scenario(bread, new_bread, size_ratio(bread, new_bread), [], cukes, locals_,
                     items.cucumber_slice(rng, artificial=artificial), teach_poses, new_pose,
                     (60.0, 60.0, rng.uniform(-180, 180)))
 
@@ -150,7 +140,7 @@ def product_b(seed: int, artificial: bool = False) -> Scenario:
             for loc in ((25.0, 22.0, 0.0), (-24.0, 20.0, 0.0), (0.0, -25.0, 0.0))]
     sausages = [items.sausage_slice(rng, artificial=artificial) for _ in range(2)]
     locals_ = [(10.0, 5.0, 40.0), (-15.0, -15.0, -60.0)]
-    return Scenario(bread, new_bread, _ratio(bread, new_bread), base, sausages, locals_,
+    return Scenario(bread, new_bread, size_ratio(bread, new_bread), base, sausages, locals_,
                     items.sausage_slice(rng, artificial=artificial), _poses(rng, 3), _poses(rng, 1)[0],
                     (60.0, 60.0, rng.uniform(-180, 180)))
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import time
 
 import pytest
@@ -11,7 +12,15 @@ import pytest_asyncio
 from firmware_io.errors import DeviceInitError, DeviceOperationError, DeviceTimeoutError
 from firmware_io.robot import link as link_mod
 from firmware_io.robot import protocol as P
-from firmware_io.robot.base import MotionResult, Move, PickResult, PlaceResult, RobotStatus
+from firmware_io.robot.base import (
+    MotionResult,
+    Move,
+    PendingHandle,
+    PickResult,
+    PlaceResult,
+    RobotPose,
+    RobotStatus,
+)
 from firmware_io.robot.errors import (
     NoVacuumError,
     OutOfReachError,
@@ -198,6 +207,26 @@ async def test_window_caps_unacknowledged_frames(peer_link):
         peer.on_frame(f)
     results = await asyncio.wait_for(asyncio.gather(*(h.result() for h in handles)), 3.0)
     assert [r.seq for r in results] == list(range(8)) and peer.executed == list(range(8))
+
+
+@pytest.mark.asyncio
+async def test_a_pending_handle_resolves_once_and_an_unawaited_failure_is_quiet(caplog):
+    h = PendingHandle(Move(1.0, 2.0, 3.0, 4.0))
+    assert (h.seq, h.ahead_s, h.done()) == (None, None, False)
+    h.accept(0.25)
+    await asyncio.wait_for(h.accepted(), 1.0)
+    result = MotionResult(3, RobotPose(1.0, 2.0, 3.0, 4.0))
+    h.finish(result)
+    h.fail(DeviceOperationError("too late"))  # an outcome, once given, stays
+    assert h.done() and h.ahead_s == 0.25 and await h.result() is result
+    lost = PendingHandle(Move(0.0, 0.0, 0.0, 0.0))
+    lost.fail(DeviceOperationError("link down"))
+    with pytest.raises(DeviceOperationError, match="link down"):
+        await lost.accepted()  # never ACKed: accepted() fails as result() does
+    PendingHandle(Move(0.0, 0.0, 0.0, 0.0)).fail(DeviceOperationError("nobody awaits this"))
+    gc.collect()
+    await asyncio.sleep(0)
+    assert "never retrieved" not in caplog.text
 
 
 @pytest.mark.asyncio

@@ -273,6 +273,19 @@ def test_bad_settings_are_refused_naming_them(name):
         RecordSettings(**{name: 0})
 
 
+def test_the_writer_and_a_reader_keep_a_small_page_cache(store):
+    for i in range(20):
+        store.submit(entry(i))
+    assert store.flush(10.0)
+    assert schema.CACHE_KIB < 2000  # below SQLite's default, which fills as the file grows
+    assert store._conn.execute("PRAGMA cache_size").fetchone()[0] == -schema.CACHE_KIB
+    reader = schema.open_for_reading(store.path)
+    try:
+        assert reader.execute("PRAGMA cache_size").fetchone()[0] == -schema.CACHE_KIB
+    finally:
+        reader.close()
+
+
 # ---- corrupt, foreign and newer files, migrations --------------------------------------------------------
 
 def _moved(tmp_path: Path) -> list[Path]:

@@ -16,7 +16,8 @@ transaction with the version update (SQLite's DDL is transactional: a migration 
 version whole). A database newer than SCHEMA_VERSION is refused in one line naming the file, never touched.
 
 Opening to write (:func:`open_for_writing`): WAL journal, synchronous=FULL (a commit is on the flash when it
-returns, power loss included), incremental auto-vacuum (so retention can give deleted pages back to the file
+returns, power loss included), a page cache of CACHE_KIB (readers' too: memory bounded whatever the file's
+size), incremental auto-vacuum (so retention can give deleted pages back to the file
 system). A file that is not a SQLite database, fails ``PRAGMA quick_check`` or holds tables that are not these
 is moved aside as ``records.sqlite3.corrupt-<UTC time>`` (with its -wal and -shm), logged, and a fresh
 database is started: production goes on, and the damaged file is kept for whoever wants to look at it.
@@ -49,6 +50,10 @@ SQLITE_MAGIC = b"SQLite format 3\x00"
 BUSY_TIMEOUT_MS = 5_000  # another connection's write lock: wait this long before a write fails
 JOURNAL_SIZE_LIMIT_BYTES = 8 * 1024 * 1024  # the -wal is truncated to this after a checkpoint
 AUTO_VACUUM_INCREMENTAL = 2
+# Page cache of each connection. SQLite's default (2000 KiB) fills as the file grows, about a day of
+# production, and stays: resident memory the daemon never gives back. The writer appends and deletes the
+# oldest, readers read the newest rows: a few dozen pages are all either touches, the rest is the OS's cache.
+CACHE_KIB = 256
 
 _OUTCOME_SQL = ", ".join(f"'{o}'" for o in OUTCOMES)
 
@@ -169,6 +174,7 @@ def move_aside(path: Path, reason: str, *, now_s: Callable[[], float] = time.tim
 def _connect_rw(path: Path) -> sqlite3.Connection:
     conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
     conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+    conn.execute(f"PRAGMA cache_size = -{CACHE_KIB}")
     return conn
 
 
@@ -248,6 +254,7 @@ def open_for_reading(path: Path) -> sqlite3.Connection:
     try:
         conn = sqlite3.connect(uri, uri=True, isolation_level=None)
         conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+        conn.execute(f"PRAGMA cache_size = -{CACHE_KIB}")
         version = _check(conn, path, quick_check=False)
     except _Unusable as exc:
         raise RecordsError(f"{path}: not a usable records database: {exc}") from exc

@@ -1,5 +1,5 @@
 # The daemon recovers from device faults: the belt drive (fault reset, heartbeat trip, lost commands), the
-# robot controller's restart.
+# robot controller's restart, a jammed panel button, belt that passed the laser unscanned.
 from __future__ import annotations
 
 import asyncio
@@ -9,25 +9,37 @@ import types
 import uuid
 from collections.abc import Callable
 
+import can
+import numpy as np
 import pytest
 
+from appliance.daemon import device_tasks
 from appliance.daemon.device_tasks import (
+    AcquisitionTask,
     BeltStartError,
     BeltTask,
+    BeltTracker,
     DeviceTaskError,
     DeviceTimeouts,
     MotionTask,
+    PanelTask,
 )
 from appliance.daemon.supervisor import Heartbeats
 from appliance.frames import Frames
+from appliance.leds import Indication
+from appliance.scanfile import Scan
 from firmware_io.conveyor.can_drive import CanConveyorDrive, CanDriveConfig
 from firmware_io.conveyor.cia402 import DriveState
+from firmware_io.encoder.base import EncoderSample
+from firmware_io.panel.dio_frames import Button
+from firmware_io.panel.driver import PanelDriver, PanelEventKind
 from firmware_io.robot.link import RobotLink
 from firmware_io.runtime import clock
 from firmware_io.sim.plant.belt import Belt
 from firmware_io.sim.plant.conveyor import SimConveyorDrive
 from firmware_io.sim.plant.conveyor_node import SimConveyorNode
 from firmware_io.sim.plant.items import cucumber_slice
+from firmware_io.sim.plant.panel_node import SimPanelNode
 from firmware_io.sim.plant.robot import SimRobot
 from firmware_io.sim.plant.world import World
 
@@ -98,9 +110,9 @@ async def test_a_fault_that_will_not_reset_ends_in_a_bounded_number_of_attempts(
     async with cell(command_timeout_s=0.3) as (node, _drive, belt):
         await belt.forward()
         node.inject_fault(0x4310, resettable=False)  # over-temperature: the cause stays
-        with pytest.raises(BeltStartError, match=r"could not be run at 120 mm/s in 4 attempts: .*0x4310"):
+        with pytest.raises(BeltStartError, match=r"could not be run at 120 mm/s in 6 attempts: .*0x4310"):
             await asyncio.wait_for(belt.run(), WAIT_S)
-        assert node.stats["fault_resets_refused"] == belt.START_ATTEMPTS == 4
+        assert node.stats["fault_resets_refused"] == belt.START_ATTEMPTS == 6
         assert node.state is DriveState.FAULT
 
 
@@ -183,3 +195,156 @@ async def test_a_restarted_robot_controller_ends_the_motion_run_and_the_next_run
         await asyncio.gather(run, return_exceptions=True)
     finally:
         await sim.close()
+
+
+# ---- a jammed panel button ---------------------------------------------------------------------------
+
+
+@pytest.mark.asyncio
+async def test_a_jammed_teach_button_is_named_once_and_ignored_until_released() -> None:
+    ch = f"panel-{uuid.uuid4().hex[:8]}"
+    node = SimPanelNode(ch, 20, seed=7)
+    await node.start()
+    bus = can.Bus(interface="virtual", channel=ch)
+    driver = PanelDriver(bus, 20, long_press_s=0.2, heartbeat_timeout_s=1.0, start_timeout_s=2.0)
+    devices = types.SimpleNamespace(panel=lambda: driver)
+    panel = PanelTask(devices, Heartbeats(), lambda: Indication.ASSEMBLING)  # type: ignore[arg-type]
+    panel.stuck_s = 0.6
+    stuck: list[tuple[Button, float]] = []
+    panel.on_stuck = lambda button, held_s: stuck.append((button, held_s))
+    run = asyncio.get_running_loop().create_task(panel.run())
+    try:
+        await until(lambda: driver.inputs_known, "panel up")
+        await node.hold(Button.TEACH)
+        await until(lambda: bool(stuck), "the jam named")
+        assert stuck[0][0] is Button.TEACH and stuck[0][1] >= 0.6 and panel.stuck == {Button.TEACH}
+        await asyncio.sleep(0.3)
+        assert len(stuck) == 1  # named once per jam
+        await node.release(Button.TEACH)
+        await until(lambda: not panel.stuck, "released")
+        await node.press(0.05, Button.TEACH)  # an ordinary press counts again
+        await asyncio.sleep(0.2)
+        kinds = []
+        while not panel.events.empty():
+            kinds.append(panel.events.get_nowait().kind)
+        # the jam's own long press went on (it was not known to be a jam yet), its release did not
+        assert kinds == [PanelEventKind.PRESS, PanelEventKind.LONG_PRESS, PanelEventKind.PRESS,
+                         PanelEventKind.SHORT_RELEASE]
+    finally:
+        run.cancel()
+        await asyncio.gather(run, return_exceptions=True)
+        bus.shutdown()
+        await node.stop()
+
+
+# ---- belt that passed the laser while the camera was out ---------------------------------------------
+
+
+class _Belt100:
+    """A belt at 100 mm/s from 0 at t0, on the host clock; the encoder reports it at 40 ticks/mm."""
+
+    def __init__(self) -> None:
+        self.t0_s = clock.now_s()
+
+    def mm(self) -> float:
+        return 100.0 * (clock.now_s() - self.t0_s)
+
+
+class _FakeEncoder:
+    def __init__(self, belt: _Belt100) -> None:
+        self.belt, self.active_faults, self.stats, self.last_extrapolated_count = belt, set(), {}, None
+
+    async def start(self) -> None: ...
+
+    async def stop(self) -> None: ...
+
+    def samples(self, *, raise_faults: bool):
+        belt = self.belt
+
+        class _Stream:
+            def __aiter__(self):
+                return self
+
+            async def __anext__(self):
+                await asyncio.sleep(0.01)
+                return EncoderSample(clock.now_s(), round(40.0 * belt.mm()))
+
+            def close(self) -> None: ...
+
+        return _Stream()
+
+
+class _FakeCamera:
+    """Batches every 20 ms except while silent; the belt positions at which an item scan ends come from
+    ``emit_at_mm`` (the fake acquire hands one on there)."""
+
+    geometry = None
+
+    def __init__(self) -> None:
+        self.silent = False
+
+    async def start(self) -> None: ...
+
+    async def stop(self) -> None: ...
+
+    async def batches(self):
+        while True:
+            await asyncio.sleep(0.02)
+            if not self.silent:
+                yield object()
+
+
+def _fake_acquire(scan_at_mm: list[float], tracker: BeltTracker):
+    async def acquire(encoder_samples, batches, geometry, out, **kw):
+        async def enc() -> None:
+            async for _ in encoder_samples:
+                pass
+
+        reader = asyncio.get_running_loop().create_task(enc())
+        try:
+            async for _ in batches:
+                latest = tracker.latest
+                if scan_at_mm and latest is not None and latest[1] / 40.0 >= scan_at_mm[0]:
+                    end_mm = scan_at_mm.pop(0)
+                    await out.put(Scan(np.zeros((200, 10), np.float32), 0.5, 1.4,
+                                       {"belt_x0_mm": end_mm - 100.0}))
+        finally:
+            reader.cancel()
+
+    return acquire
+
+
+@pytest.mark.asyncio
+async def test_belt_that_passed_the_laser_between_two_acquisition_runs_is_named_as_not_scanned(
+        monkeypatch) -> None:
+    belt, camera = _Belt100(), _FakeCamera()
+    tracker = BeltTracker(40.0)
+    monkeypatch.setattr(device_tasks, "acquire", _fake_acquire([30.0], tracker))
+    devices = types.SimpleNamespace(encoder=lambda: _FakeEncoder(belt), camera=lambda: camera,
+                                    cell=types.SimpleNamespace(encoder=types.SimpleNamespace(ticks_per_mm=40.0)))
+    scans: asyncio.Queue[Scan] = asyncio.Queue(8)
+    acq = AcquisitionTask(devices, scans, Heartbeats(), tracker,  # type: ignore[arg-type]
+                          timeouts=DeviceTimeouts(encoder_silent_s=1.0, camera_silent_s=0.3))
+    spans: list[tuple[float, float, str]] = []
+    acq.on_not_scanned = lambda a, b, why: spans.append((a, b, why))
+    first = asyncio.get_running_loop().create_task(acq.run())
+    await until(lambda: not scans.empty(), "the first item scan handed on")
+    camera.silent = True  # the camera goes quiet: the run ends after camera_silent_s
+    with pytest.raises(DeviceTaskError, match="no camera profiles"):
+        await asyncio.wait_for(first, WAIT_S)
+    assert spans == []
+    await asyncio.sleep(0.2)  # the supervisor's back-off: the belt runs on, unscanned
+    camera.silent = False
+    second = asyncio.get_running_loop().create_task(acq.run())
+    try:
+        await until(lambda: bool(spans), "the span not scanned named")
+        (from_mm, to_mm, why), here_mm = spans[0], belt.mm()
+        assert from_mm == pytest.approx(30.0)  # where the last whole item scan ended
+        assert 30.0 + 0.3 * 100 < to_mm <= here_mm  # at least the silence and the back-off later
+        assert "no camera profiles" in why
+        assert acq.spans_not_scanned == 1 and acq.mm_not_scanned == pytest.approx(to_mm - from_mm)
+        await asyncio.sleep(0.1)
+        assert len(spans) == 1  # once per outage
+    finally:
+        second.cancel()
+        await asyncio.gather(second, return_exceptions=True)

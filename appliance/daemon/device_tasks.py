@@ -62,7 +62,11 @@ COUNT_SYNC_WAIT_S = 3.0  # at most this long for the first count-offset reading 
 TRACKER_KEEP = 4096  # encoder samples kept by the BeltTracker (8 s at a 2 ms cycle)
 SPEED_WINDOW_S = 0.2  # belt speed estimated over this much encoder history
 PANEL_EVENT_QUEUE = 32
+# A button held this long is jammed: a deliberate long press (cell [panel] long_press_s) is released well
+# before. It is named once (panel_button_stuck) and its presses are not passed on until it is released.
+PANEL_STUCK_S = 5.0
 REARM_TIMEOUT_S = 5.0  # a re-arm request must be served by a running acquisition within this
+MAX_NOT_SCANNED_MM = 20_000.0  # a longer span between two runs means the count was re-based: not reported
 
 
 class DeviceTaskError(DaemonError):
@@ -151,6 +155,16 @@ class AcquisitionTask:
         self.runs = 0
         self.rearms = 0
         self.late_checks_skipped = 0  # silence checks skipped because the monitor woke late
+        # Belt not scanned across a failed run: from the end of the last item scan handed on (else the first
+        # row position of that run) to where the next run's first profiles are.
+        self.on_not_scanned: Callable[[float, float, str], None] | None = None
+        self.spans_not_scanned = 0
+        self.mm_not_scanned = 0.0
+        self._scanned_to_mm: float | None = None
+        self._run_first_mm: float | None = None
+        self._gap_from_mm: float | None = None  # set while a new run has not yet seen its first batch
+        self._gap_reason = ""
+        self._ended_reason = ""  # why the previous run ended
         self._encoder: CanEncoder | None = None  # the latest run's encoder driver (for its counters)
 
     async def rearm(self) -> None:
@@ -170,7 +184,7 @@ class AcquisitionTask:
         self._stream = encoder.samples(raise_faults=False)
         return asyncio.get_running_loop().create_task(
             acquire(self._encoder_tap(self._stream),
-                    self._camera_tap(camera.batches()), camera.geometry, self.scans,
+                    self._camera_tap(camera.batches()), camera.geometry, _ScanTap(self),  # type: ignore[arg-type]
                     ticks_per_mm=self.devices.cell.encoder.ticks_per_mm, stats=self.stats),
             name="acquisition.acquire")
 
@@ -183,7 +197,40 @@ class AcquisitionTask:
     async def _camera_tap(self, batches: AsyncIterator[ProfileBatch]) -> AsyncIterator[ProfileBatch]:
         async for b in batches:
             self._last_batch_s = clock.monotonic_s()
+            if self._run_first_mm is None or self._gap_from_mm is not None:
+                self._first_batch()
             yield b
+
+    def _belt_mm(self) -> float | None:
+        latest = self.tracker.latest
+        return None if latest is None else latest[1] / self.tracker.ticks_per_mm
+
+    def _first_batch(self) -> None:
+        """The run's first camera batch: where its rows start; the span no run scanned, when one ended."""
+        here_mm = self._belt_mm()
+        if here_mm is None:
+            return
+        if self._run_first_mm is None:
+            self._run_first_mm = here_mm
+        from_mm, self._gap_from_mm = self._gap_from_mm, None
+        if from_mm is None or not 0.0 < here_mm - from_mm <= MAX_NOT_SCANNED_MM:
+            return  # nothing passed unscanned, or the count was re-based meanwhile (no common base)
+        self.spans_not_scanned += 1
+        self.mm_not_scanned += here_mm - from_mm
+        log.error("acquisition.not_scanned", from_mm=round(from_mm, 1), to_mm=round(here_mm, 1),
+                  length_mm=round(here_mm - from_mm, 1), reason=self._gap_reason,
+                  spans=self.spans_not_scanned,
+                  action="whatever lay on this span passed the laser without a whole scan: it is not "
+                         "assembled (diverted at the reject gate where the cell has one)")
+        if self.on_not_scanned is not None:
+            try:
+                self.on_not_scanned(from_mm, here_mm, self._gap_reason)
+            except Exception as exc:  # the daemon's reaction must not stop the acquisition
+                log.error("acquisition.not_scanned_hook_failed", error=repr(exc))
+
+    def scan_handed_on(self, scan: Scan) -> None:
+        end_mm = float(scan.meta.get("belt_x0_mm", 0.0)) + scan.shape[0] * scan.x_pitch_mm
+        self._scanned_to_mm = end_mm if self._scanned_to_mm is None else max(self._scanned_to_mm, end_mm)
 
     @property
     def encoder_stats(self) -> dict[str, int]:
@@ -197,6 +244,13 @@ class AcquisitionTask:
 
     async def run(self) -> None:
         self.runs += 1
+        if self.runs > 1 and self._run_first_mm is not None:
+            # The previous run failed (or was restarted): what it did not hand on as a whole scan and what
+            # passed before this run's first profiles was not scanned (reported at this run's first batch).
+            starts = [x for x in (self._scanned_to_mm, self._run_first_mm) if x is not None]
+            self._gap_from_mm = max(starts)
+            self._gap_reason = self._ended_reason or "the acquisition restarted"
+        self._run_first_mm = None
         encoder = self.devices.encoder()
         self._encoder = encoder
         camera = self.devices.camera()
@@ -243,6 +297,10 @@ class AcquisitionTask:
                 if cam_silent_s > clock.watchdog_s(self.timeouts.camera_silent_s):
                     raise DeviceTaskError("camera", f"no camera profiles for {cam_silent_s:.1f} s")
                 self.heartbeats.beat("acquisition")
+        except BaseException as exc:
+            self._ended_reason = f"the acquisition run ended: {exc}" if str(exc) else \
+                f"the acquisition run ended ({type(exc).__name__})"
+            raise
         finally:
             self.heartbeats.forget("acquisition")
             if acq is not None:
@@ -256,6 +314,17 @@ class AcquisitionTask:
                 await camera.stop()
             with contextlib.suppress(Exception):
                 await encoder.stop()
+
+
+class _ScanTap:
+    """The acquisition's output as acquire() sees it: notes where each item scan handed on ends."""
+
+    def __init__(self, task: AcquisitionTask) -> None:
+        self._task = task
+
+    async def put(self, scan: Scan) -> None:
+        await self._task.scans.put(scan)
+        self._task.scan_handed_on(scan)
 
 
 # ---- motion ----------------------------------------------------------------------------------------------
@@ -405,10 +474,47 @@ class PanelTask:
         self.driver: PanelDriver | None = None
         self.events: asyncio.Queue[PanelEvent] = asyncio.Queue(PANEL_EVENT_QUEUE)
         self.runs = 0
+        self.stuck_s = PANEL_STUCK_S
+        # Called once per jam with the button and how long it has been held (the daemon cancels a teaching
+        # session the jam started, so assembly goes on).
+        self.on_stuck: Callable[[Any, float], None] | None = None
+        self._held: dict[Any, float] = {}  # button -> host time of its press (the event's)
+        self.stuck: set[Any] = set()  # buttons named stuck, until released
 
     def show(self, indication: Indication) -> None:
         if self.driver is not None and self.driver.fault is None:
             self.driver.set_leds(display_for(indication))
+
+    def _track(self, event: PanelEvent) -> bool:
+        """Note presses and releases; False for an event of a button named stuck (not passed on)."""
+        button = event.button
+        if event.kind is PanelEventKind.PRESS:
+            self._held[button] = event.t_s
+        elif event.kind in (PanelEventKind.SHORT_RELEASE, PanelEventKind.LONG_RELEASE):
+            self._held.pop(button, None)
+            if button in self.stuck:
+                self.stuck.discard(button)
+                log.warning("panel_button_released", button=getattr(button, "name", str(button)),
+                            held_s=round(event.duration_s, 2), note="it was named stuck; presses count again")
+                return False
+        return button not in self.stuck
+
+    def _check_stuck(self) -> None:
+        now = clock.now_s()
+        for button, t_press_s in list(self._held.items()):
+            held_s = now - t_press_s
+            if button in self.stuck or held_s < self.stuck_s:
+                continue
+            self.stuck.add(button)
+            log.error("panel_button_stuck", button=getattr(button, "name", str(button)),
+                      held_s=round(held_s, 2), limit_s=self.stuck_s,
+                      action="its presses are ignored until it is released; a teaching session it started "
+                             "is cancelled")
+            if self.on_stuck is not None:
+                try:
+                    self.on_stuck(button, held_s)
+                except Exception as exc:  # the daemon's reaction must not take the panel down
+                    log.error("panel_stuck_hook_failed", error=repr(exc))
 
     def _put(self, event: PanelEvent) -> None:
         if self.events.full():  # overflow: the oldest press is the least relevant
@@ -423,6 +529,8 @@ class PanelTask:
         except DeviceError as exc:
             raise DeviceTaskError("panel", f"panel did not start: {exc}") from exc
         self.driver = driver
+        self._held.clear()  # a new run: the node's contacts are read afresh
+        self.stuck.clear()
         try:
             self.show(self.indication())
             while True:
@@ -435,7 +543,9 @@ class PanelTask:
                 if event is not None:
                     if event.kind is PanelEventKind.FAULT:
                         raise DeviceTaskError("panel", f"panel lost: {event.detail}")
-                    self._put(event)
+                    if self._track(event):
+                        self._put(event)
+                self._check_stuck()
                 self.heartbeats.beat("panel")
         finally:
             self.driver = None
@@ -448,7 +558,7 @@ class PanelTask:
 
 
 BELT_CHECK_PERIOD_S = 0.1  # the drive's last reported state is looked at this often
-BELT_START_ATTEMPTS = 4  # commands (each after a fault reset when the drive is in FAULT) before a safe stop
+BELT_START_ATTEMPTS = 6  # commands (each after a fault reset when the drive is in FAULT) before a safe stop
 BELT_RETRY_INITIAL_S = 0.5  # back-off before the second attempt, doubling up to BELT_RETRY_MAX_S
 BELT_RETRY_FACTOR = 2.0
 BELT_RETRY_MAX_S = 4.0

@@ -313,11 +313,16 @@ class Assembler:
             deadline = self._pick_ahead_deadline_s(record, scan)
             if (queue is not None and self.reject_pose is not None and self.first_dispenser is not None
                     and deadline is not None):
-                ticket = await queue.put_pick(record.item_index, deadline_s=deadline,
-                                              reject_pose=self.reject_pose, dispenser=self.first_dispenser)
-                record.t_pick_queued_s = clock.now_s()
-                self.stats.picks_ahead += 1
-                self._keep_latency(record)
+                try:
+                    ticket = await queue.put_pick(record.item_index, deadline_s=deadline,
+                                                  reject_pose=self.reject_pose,
+                                                  dispenser=self.first_dispenser)
+                except MotionQueueClosed:
+                    queue = None  # the robot's run ended (restart): this item is not assembled, and says so
+                else:
+                    record.t_pick_queued_s = clock.now_s()
+                    self.stats.picks_ahead += 1
+                    self._keep_latency(record)
             await self._plan_and_queue(record, planning, queue, ticket)
         except BaseException:
             planning.cancel()  # the thread finishes on its own; nobody waits for its result
@@ -359,7 +364,7 @@ class Assembler:
         self.stats.planned += 1
         if queue is None:
             record.error = "the robot is not ready (no motion queue)"
-            log.warning("assembly.no_motion", item=record.item_index)
+            log.warning("assembly.no_motion", item=record.item_index, reason=record.error)
             return
         try:
             record.jobs = self.jobs_for(record, record.plan.placements)
@@ -377,9 +382,17 @@ class Assembler:
             if not (k == 0 and ticket is not None and ticket.place(job)):
                 try:
                     await queue.put(job, reject_pose=self.reject_pose)
-                except (MotionQueueClosed, asyncio.CancelledError) as exc:
+                except MotionQueueClosed as exc:
+                    # The queue was stopped under this item (the robot's run ended: link lost, controller
+                    # restarted; or the daemon stops): what it has gets its outcomes, the rest never runs.
+                    record.jobs = record.jobs[:k]
+                    record.error = f"not assembled: {exc}"
+                    log.warning("assembly.no_motion", item=record.item_index, queued=k,
+                                reason=f"the motion queue stopped: {exc}")
+                    return
+                except asyncio.CancelledError:
                     record.jobs = record.jobs[:k]  # what the queue has; the rest was never queued
-                    record.error = f"not assembled: {exc or 'the assembly was stopped'}"
+                    record.error = "not assembled: the assembly was stopped"
                     raise
                 except ApplianceError as exc:  # a kind the motion queue has no grasp for
                     record.jobs = record.jobs[:k]

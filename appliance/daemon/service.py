@@ -157,11 +157,14 @@ class Service:
                                     host_rebases=lambda: self.acquisition.encoder_stats.get("rebases", 0),
                                     host_epoch=lambda: self.acquisition.runs,
                                     host_rebase_count=lambda: self.acquisition.last_extrapolated_count)
+        self.acquisition.on_not_scanned = self._not_scanned
         self.motion = MotionTask(self.devices, self.heartbeats, lambda: self.frames,
                                  timeouts=self.options.timeouts, grasp=lambda: self.grasp,
                                  grasps=lambda: self.grasps, count_sync=self.count_sync)
         self.panel = PanelTask(self.devices, self.heartbeats, lambda: self.indication) \
             if self.devices.has_panel else None
+        if self.panel is not None:
+            self.panel.on_stuck = self._button_stuck
         self.indication = Indication.STARTING
         self.status_text = "starting"
         self.assembling = asyncio.Event()
@@ -490,6 +493,15 @@ class Service:
     def teach_scan_timeout_s(self) -> float | None:
         return self.options.teach_scan_timeout_s
 
+    def _button_stuck(self, button: Any, held_s: float) -> None:
+        """A jammed button (PanelTask named it): a teaching session its long press started is cancelled,
+        so the flow goes idle and assembly of the old template resumes."""
+        self.supervisor.record_fault(Fault("panel", "button_stuck", f"{getattr(button, 'name', button)} held "
+                                           f"{held_s:.1f} s", clock.now_s()))
+        if self.teachflow is not None:
+            self.teachflow.cancel(f"the {getattr(button, 'name', button)} button is stuck (held "
+                                  f"{held_s:.1f} s)")
+
     def teaching_started(self) -> None:
         self.assembling.clear()
 
@@ -567,20 +579,34 @@ class Service:
 
     def _incomplete(self, entry: ProductEntry, record: Any) -> None:
         """An incomplete product (logged and counted by the production log, marked in its record): the
-        reject gate, where the cell has one, is out while the product's span passes its line (times from
-        the belt tracker, as the jobs' deadlines are)."""
+        reject gate, where the cell has one, is out while the product's span passes its line."""
+        self._divert(record.belt_x0_mm, record.belt_x0_mm + record.length_mm, entry.incomplete_reason,
+                     item=entry.item_index)
+
+    def _not_scanned(self, from_mm: float, to_mm: float, reason: str) -> None:
+        """Belt that passed the laser while no acquisition ran (AcquisitionTask logged and counted it):
+        whatever lay there goes to the reject gate, and the fault goes to the product records."""
+        self.supervisor.record_fault(Fault("acquisition", "not_scanned",
+                                           f"belt {from_mm:.0f}..{to_mm:.0f} mm not scanned: {reason}",
+                                           clock.now_s()))
+        self._divert(from_mm, to_mm, f"not scanned: {reason}", item=None)
+
+    def _divert(self, lead_x_mm: float, tail_x_mm: float, reason: str, *, item: int | None) -> None:
+        """The reject gate, where the cell has one, out while the belt span [lead, tail] (belt mm) passes its
+        line (times from the belt tracker, as the jobs' deadlines are)."""
         gate = self.options.reject_gate
         if gate is None:
             return
+        span = {"item": item} if item is not None else {"from_mm": round(lead_x_mm, 1),
+                                                        "to_mm": round(tail_x_mm, 1)}
         latest = self.tracker.latest
         speed = self.tracker.speed_mm_s()
         if latest is None or speed < MIN_SPEED_MM_S:
             speed = self.cell.belt.speed_mm_s
         if latest is None:
-            log.error("production.not_diverted", item=entry.item_index, reason="no encoder position")
+            log.error("production.not_diverted", **span, reason="no encoder position")
             return
         t_count_s, count = latest
-        lead_x_mm, tail_x_mm = record.belt_x0_mm, record.belt_x0_mm + record.length_mm
 
         def at_gate_s(x_belt_mm: float, u_mm: float) -> float:
             return deadline_s(self.frames, x_belt_mm, count=count, t_count_s=t_count_s, speed_mm_s=speed,
@@ -590,16 +616,17 @@ class Service:
         t_off_s = at_gate_s(tail_x_mm, gate.u_mm + gate.margin_mm)
         now = clock.now_s()
         if t_off_s <= now:
-            log.error("production.not_diverted", item=entry.item_index, reason=entry.incomplete_reason,
+            log.error("production.not_diverted", **span, reason=reason,
                       note=f"it passed the reject gate {now - t_off_s:.1f} s before its outcome was known; "
-                           "it is marked in its record only")
+                           "it is marked in its record only" if item is not None else
+                           f"it passed the reject gate {now - t_off_s:.1f} s before the outage was known")
             return
         loop = asyncio.get_running_loop()
         loop.call_later(max(0.0, t_on_s - now), self._gate, gate, +1)
         loop.call_later(t_off_s - now, self._gate, gate, -1)
         self._gate_pending += 1
-        log.warning("production.divert", item=entry.item_index, in_s=round(max(0.0, t_on_s - now), 2),
-                    for_s=round(t_off_s - max(t_on_s, now), 2), reason=entry.incomplete_reason)
+        log.warning("production.divert", **span, in_s=round(max(0.0, t_on_s - now), 2),
+                    for_s=round(t_off_s - max(t_on_s, now), 2), reason=reason)
 
     def _panel_reject_gate(self, out: bool) -> None:
         """The cell profile's reject gate: the panel node's auxiliary output AUX_REJECT_GATE_BIT."""

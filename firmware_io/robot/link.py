@@ -77,6 +77,9 @@ class RobotLink(Robot):
         self._decoder = P.LineDecoder()
         self._writer: asyncio.StreamWriter | None = None
         self._table = RequestTable()
+        # The table's queues (never rebound), as firmware_io.sim.bench.soak samples them (stats(): lengths).
+        t = self._table
+        self._backlog, self._inflight, self._retired = t.backlog, t.inflight, t.retired
         # PING seq -> (its PONG's future, the sent mark then, host time it was sent)
         self._pings: dict[int, tuple[asyncio.Future[dict[str, str]], int, float]] = {}
         # Called with every PONG that carries the controller's encoder count (the host's count sync).
@@ -152,19 +155,6 @@ class RobotLink(Robot):
     @property
     def malformed_replies(self) -> int:
         return self._table.malformed_replies
-
-    # The request table's queues as firmware_io.sim.bench.soak samples them (stats() has their lengths).
-    @property
-    def _backlog(self) -> Any:
-        return self._table.backlog
-
-    @property
-    def _inflight(self) -> Any:
-        return self._table.inflight
-
-    @property
-    def _retired(self) -> Any:
-        return self._table.retired
 
     async def _connect_once(self) -> asyncio.Task[None]:
         path = self._port()

@@ -1,0 +1,154 @@
+# Two daemons on the simulated line: station 1 assembles A, station 2 adds B's sausages to what it made.
+"""One process, one SimLine (one belt, one encoder node, one virtual bus), two Services, each with its own
+state directory and OPC UA server. Station 1 resumes from a stored calibration, template A and practice;
+station 2 (no drive of its own, so nothing it could calibrate or learn itself) from a stored calibration,
+a template of B taught offline on a finished A, its grasp and practice. Substrates are fed at station 1;
+the test reads both servers with asyncua clients and checks each daemon's records, and against the line's
+truth that every bread station 1 let through carries its three cucumbers and station 2's two sausages, and
+any bread station 1's reject gate diverted never got a sausage.
+
+Station 2's encoder driver brings the shared node up once when it starts (the driver has no listen-only
+mode): station 1 sees the node leave OPERATIONAL and re-starts it, before any substrate is fed."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import daemon_sim
+import numpy as np
+import pytest
+from asyncua import Client
+
+from appliance.config.profiles import load_cell_profile, load_product_profile
+from appliance.daemon.device_tasks import DeviceTimeouts
+from appliance.daemon.service import Service, ServiceOptions
+from appliance.frames import ComponentGrasp, wrap_deg
+from appliance.plant_io.packml import State
+from appliance.teaching.store import TemplateStore
+from appliance.teaching.teach import teach
+from firmware_io.sim.bench import teach_scenarios as teaching_sim
+from firmware_io.sim.plant.line import SimLine, station_profiles
+
+ROBOT_SPEED = 4.0
+BELT_MM_S = 150.0  # faster than the profile's, so a product crosses the 1.75 m between the stations sooner
+SPACING_MM = 1750.0
+PRODUCTS = 2
+WAIT_S = 60.0
+FAST_TIMEOUTS = DeviceTimeouts(encoder_silent_s=0.5, camera_silent_s=1.0, robot_outage_s=1.0)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def until(predicate, what: str, timeout_s: float = WAIT_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.05)
+
+
+def store_station_2(cell, state_dir: Path, seed: int = 5) -> None:
+    """Calibration (the arm's true mount at its own laser), template B taught offline on bread carrying
+    A's three cucumbers where template A puts them, its grasp and a passed practice."""
+    state_dir.mkdir(parents=True, exist_ok=True)
+    daemon_sim.store_calibration(cell, state_dir)
+    sc = teaching_sim.product_b(seed)
+    sc.teach_poses = [(120.0, 125.0, 0.0)] * len(sc.teach_poses)
+
+    def scene(pose, n):
+        out = [(sc.substrate, *pose)]
+        out += [(item, *teaching_sim.on(pose, local)) for item, local in sc.base]
+        out += [(sc.components[k], *teaching_sim.on(pose, sc.locals_[k])) for k in range(n)]
+        return out
+
+    n = len(sc.components)
+    sub = teaching_sim.scan_of(scene(sc.teach_poses[0], 0), 1)
+    stages = [teaching_sim.scan_of(scene(sc.teach_poses[k], k), 10 + k) for k in range(1, n + 1)]
+    comp = teaching_sim.scan_of([(sc.comp_item, 60.0, 60.0, daemon_sim.COMPONENT_SCAN_THETA_DEG)], 3)
+    TemplateStore(state_dir).save(teach("B", sub, stages, comp))
+    yaw_deg = wrap_deg(daemon_sim.COMPONENT_SCAN_THETA_DEG - cell.robot.mount_yaw_deg)
+    grasp = ComponentGrasp((0.0, 0.0), yaw_deg)
+    (state_dir / "grasp_B.json").write_text(json.dumps(grasp.to_json()))
+    doc = {"shots": 3, "mean_error_mm": 1.0, "max_error_mm": 1.5, "errors_mm": [1.0] * 3, "symmetry": 2,
+           "product": "B"}
+    (state_dir / "target_practice.json").write_text(json.dumps(doc))
+
+
+def on_bread(part, bread) -> bool:
+    x0, x1, y0, y1 = bread.bbox_b_mm()
+    x, y = part.footprint_centroid_b_mm()
+    return x0 <= x <= x1 and y0 <= y <= y1
+
+
+@pytest.mark.asyncio
+async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
+    ports = (free_port(), free_port())
+    cell = load_cell_profile(daemon_sim.write_cell_profile(tmp_path, belt__speed_mm_s=str(BELT_MM_S)))
+    cell = replace(cell, opcua=replace(cell.opcua, enabled=True, host="127.0.0.1", port=ports[0],
+                                       publish_period_s=0.05))
+    _, cell2 = station_profiles(cell)
+    cell2 = replace(cell2, opcua=replace(cell2.opcua, port=ports[1], server_name="station2"))
+    a, b = (load_product_profile(daemon_sim.PROFILES / f"product_{x}.toml") for x in "AB")
+    dirs = (tmp_path / "station1", tmp_path / "station2")
+    daemon_sim.store_all(cell, dirs[0])
+    store_station_2(cell2, dirs[1])
+    async with SimLine(cell, a, b, speed_factor=ROBOT_SPEED, spacing_mm=SPACING_MM) as line:
+        s1, s2 = line.stations
+        services = [Service(c, p, st.endpoints, options=ServiceOptions(state_dir=d, timeouts=FAST_TIMEOUTS))
+                    for c, p, st, d in zip((cell, cell2), (a, b), line.stations, dirs, strict=True)]
+        runs: list[asyncio.Task[int]] = []
+        try:
+            for svc in services:  # one at a time: each brings the shared encoder up once
+                runs.append(asyncio.create_task(svc.run()))
+                await until(lambda s=svc: s.assembling.is_set(), "assembling")
+            for _ in range(PRODUCTS):
+                line.feeder.feed_one()
+                await asyncio.sleep(2.0)
+
+            def diverted() -> int:
+                fed = {f.placed.id for f in line.feeder.fed}
+                return len({d.placed.id for d in s1.reject_gate.diverted} & fed)
+
+            await until(lambda: services[0].production.stats.products >= PRODUCTS, "station 1's products")
+            await until(lambda: services[1].production.stats.products >= PRODUCTS - diverted(),
+                        "station 2's products")
+            await asyncio.sleep(0.5)
+            async with Client(f"opc.tcp://127.0.0.1:{ports[0]}") as c1, \
+                    Client(f"opc.tcp://127.0.0.1:{ports[1]}") as c2:
+                for client in (c1, c2):
+                    assert await client.get_node("ns=2;s=Status.StateCurrent").read_value() == State.EXECUTE
+                labels = [await c.get_node("ns=2;s=Status.Parameter.Product").read_value() for c in (c1, c2)]
+                assert labels == ["A", "B"]
+                latest = json.loads(await c2.get_node("ns=2;s=Records.Latest").read_value())
+                assert [p["product"] for p in latest] == ["B"] * (PRODUCTS - diverted())
+                assert all(len(p["components"]) == 2 for p in latest)
+        finally:
+            for svc in services[::-1]:
+                svc.request_stop("test")
+            codes = [await asyncio.wait_for(r, WAIT_S) for r in runs]
+        assert codes == [0] * len(runs)
+        stats = [svc.production.stats for svc in services]
+        assert stats[0].products == PRODUCTS and stats[1].products == PRODUCTS - diverted()
+        assert stats[0].incomplete == diverted()  # station 1 diverts exactly what it left incomplete
+        # The line's truth: station 1's cucumbers and station 2's sausages on the breads fed.
+        rejected = {d.placed.id for d in s1.reject_gate.diverted}
+        cucumbers, sausages = s1.robot.placed, s2.robot.placed
+        assert {p.item.kind for p in sausages} == {"sausage_slice"} and len(sausages) >= 2
+        for fed in line.feeder.fed:
+            bread = fed.placed
+            n_sau = sum(on_bread(p, bread) for p in sausages)
+            if bread.id in rejected:
+                assert n_sau == 0, f"bread {bread.id}: diverted at station 1, yet {n_sau} sausages on it"
+            else:
+                n_cuc = sum(on_bread(p, bread) for p in cucumbers)
+                assert (n_cuc, n_sau) == (3, 2), f"bread {bread.id}: {n_cuc} cucumbers, {n_sau} sausages"
+        assert np.isfinite([p.x_b_mm for p in sausages]).all()

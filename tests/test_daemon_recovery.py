@@ -31,6 +31,7 @@ from appliance.scanfile import Scan
 from firmware_io.conveyor.can_drive import CanConveyorDrive, CanDriveConfig
 from firmware_io.conveyor.cia402 import DriveState
 from firmware_io.encoder.base import EncoderSample
+from firmware_io.errors import DeviceTimeoutError
 from firmware_io.panel.dio_frames import Button
 from firmware_io.panel.driver import PanelDriver, PanelEventKind
 from firmware_io.robot.link import RobotLink
@@ -348,3 +349,47 @@ async def test_belt_that_passed_the_laser_between_two_acquisition_runs_is_named_
     finally:
         second.cancel()
         await asyncio.gather(second, return_exceptions=True)
+
+
+class _LateDrive:
+    """A drive whose answers come later than its configured timeout: a command succeeds only once the
+    caller waits at least ``needed`` times as long."""
+
+    status = None
+
+    def __init__(self, needed: float) -> None:
+        self.needed, self.timeout_factor, self.factors, self.commanded_mm_s = needed, 1.0, [], 0.0
+
+    def set_timeout_factor(self, factor: float) -> None:
+        self.timeout_factor = factor
+
+    async def set_speed(self, speed_mm_s: float) -> None:
+        self.factors.append(self.timeout_factor)
+        if self.timeout_factor < self.needed:
+            raise DeviceTimeoutError("no SDO answer for 6060h:0 within the timeout")
+        self.commanded_mm_s = speed_mm_s
+
+
+@pytest.mark.asyncio
+async def test_answers_late_under_load_are_waited_for_longer_at_each_attempt() -> None:
+    drive = _LateDrive(needed=4.0)
+    belt = FastBelt(types.SimpleNamespace(conveyor=drive), SPEED_MM_S, wanted=lambda: True)
+    await belt.forward("start-up")
+    assert drive.factors == [1.0, 2.0, 4.0] and drive.commanded_mm_s == SPEED_MM_S
+    assert drive.timeout_factor == 1.0  # the configured timeout again once started
+    never = _LateDrive(needed=100.0)
+    belt = FastBelt(types.SimpleNamespace(conveyor=never), SPEED_MM_S, wanted=lambda: True)
+    with pytest.raises(BeltStartError, match="in 6 attempts: no SDO answer"):
+        await belt.forward("start-up")
+    assert never.factors == [1.0, 2.0, 4.0, 8.0, 8.0, 8.0] and never.timeout_factor == 1.0  # bounded
+
+
+def test_the_drive_timeout_factor_stretches_the_configured_timeout_and_restores_it() -> None:
+    drive = CanConveyorDrive(CanDriveConfig("x", "virtual", NODE_ID, command_timeout_s=0.2))
+    drive.set_timeout_factor(4.0)
+    assert drive.link.config.command_timeout_s == pytest.approx(0.8) and drive.timeout_factor == 4.0
+    drive.set_timeout_factor(1.0)
+    assert drive.link.config.command_timeout_s == pytest.approx(0.2)
+    for bad in (0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="timeout factor"):
+            drive.set_timeout_factor(bad)

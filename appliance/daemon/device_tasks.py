@@ -45,7 +45,7 @@ from appliance.scanfile import Scan
 from firmware_io.camera.base import ProfileBatch
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.encoder.driver import CanEncoder
-from firmware_io.errors import DeviceError
+from firmware_io.errors import DeviceError, DeviceTimeoutError
 from firmware_io.panel.driver import PanelDriver, PanelEvent, PanelEventKind
 from firmware_io.robot.base import RobotStatus
 from firmware_io.robot.link import RobotLink
@@ -562,6 +562,7 @@ BELT_START_ATTEMPTS = 6  # commands (each after a fault reset when the drive is 
 BELT_RETRY_INITIAL_S = 0.5  # back-off before the second attempt, doubling up to BELT_RETRY_MAX_S
 BELT_RETRY_FACTOR = 2.0
 BELT_RETRY_MAX_S = 4.0
+BELT_MAX_TIMEOUT_FACTOR = 8.0  # the drive's command timeout doubles after each timed-out attempt, up to this
 
 
 class BeltStartError(DaemonError):
@@ -623,25 +624,36 @@ class BeltTask:
         conveyor = self.devices.conveyor
         if conveyor is None:
             return
+        stretch = getattr(conveyor, "set_timeout_factor", None)
         async with self._lock:
             delay_s = self.RETRY_INITIAL_S
+            factor = 1.0
             last: Exception | None = None
-            for attempt in range(1, self.START_ATTEMPTS + 1):
-                try:
-                    await self._reset_if_faulted(conveyor, what)
-                    await conveyor.set_speed(self.speed_mm_s)
-                    if attempt > 1:
-                        log.info("conveyor.started_after_retry", what=what, attempt=attempt)
-                    return
-                except DeviceError as exc:
-                    last = exc
-                    self.attempts_failed += 1
-                    if attempt == self.START_ATTEMPTS:
-                        break
-                    log.warning("conveyor.command_failed", what=what, attempt=attempt,
-                                attempts=self.START_ATTEMPTS, error=str(exc), retry_in_s=round(delay_s, 3))
-                    await asyncio.sleep(clock.watchdog_s(delay_s))
-                    delay_s = min(delay_s * BELT_RETRY_FACTOR, self.RETRY_MAX_S)
+            try:
+                for attempt in range(1, self.START_ATTEMPTS + 1):
+                    try:
+                        await self._reset_if_faulted(conveyor, what)
+                        await conveyor.set_speed(self.speed_mm_s)
+                        if attempt > 1:
+                            log.info("conveyor.started_after_retry", what=what, attempt=attempt)
+                        return
+                    except DeviceError as exc:
+                        last = exc
+                        self.attempts_failed += 1
+                        if attempt == self.START_ATTEMPTS:
+                            break
+                        if isinstance(exc, DeviceTimeoutError) and stretch is not None:
+                            # Late answers under host load: wait longer for them at the next attempt.
+                            factor = min(factor * 2.0, BELT_MAX_TIMEOUT_FACTOR)
+                            stretch(factor)
+                        log.warning("conveyor.command_failed", what=what, attempt=attempt,
+                                    attempts=self.START_ATTEMPTS, error=str(exc),
+                                    retry_in_s=round(delay_s, 3), timeout_factor=factor)
+                        await asyncio.sleep(clock.watchdog_s(delay_s))
+                        delay_s = min(delay_s * BELT_RETRY_FACTOR, self.RETRY_MAX_S)
+            finally:
+                if stretch is not None and factor != 1.0:
+                    stretch(1.0)
             raise BeltStartError(f"conveyor: {what}: the belt could not be run at {self.speed_mm_s:g} mm/s "
                                  f"in {self.START_ATTEMPTS} attempts: {last}")
 

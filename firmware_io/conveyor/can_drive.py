@@ -80,6 +80,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
+import math
 
 import structlog
 
@@ -113,6 +115,7 @@ class CanConveyorDrive(ConveyorDrive):
         if not isinstance(config, CanDriveConfig):
             raise TypeError(f"CanConveyorDrive takes a CanDriveConfig, got {type(config).__name__}")
         self.link = DriveLink(config)
+        self._configured = config  # what command_timeout_s returns to (set_timeout_factor)
         self.supervision = HeartbeatSupervision(self.link)
         self.bring_up = BringUp(self.link, self.supervision)
         self._command_lock = asyncio.Lock()
@@ -173,6 +176,19 @@ class CanConveyorDrive(ConveyorDrive):
     def host_heartbeat_running(self) -> bool:
         """The host's heartbeat producer is running (bus open, host_node_id set)."""
         return self.supervision.running
+
+    @property
+    def timeout_factor(self) -> float:
+        return self.link.config.command_timeout_s / self._configured.command_timeout_s
+
+    def set_timeout_factor(self, factor: float) -> None:
+        """Stretch command_timeout_s to ``factor`` (>= 1) times the configured one for the commands that
+        follow: a caller that retries after a timeout under host load (answers late, not lost) waits longer
+        at each attempt; 1 restores the configured timeout."""
+        if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor >= 1.0):
+            raise ValueError(f"{self.link.name}: timeout factor {factor!r} must be finite and >= 1")
+        base = self._configured
+        self.link.config = dataclasses.replace(base, command_timeout_s=base.command_timeout_s * factor)
 
     async def set_speed(self, speed_mm_s: float) -> None:
         link = self.link

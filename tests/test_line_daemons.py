@@ -5,7 +5,12 @@ station 2 (no drive of its own, so nothing it could calibrate or learn itself) f
 a template of B taught offline on a finished A, its grasp and practice. Substrates are fed at station 1;
 the test reads both servers with asyncua clients and checks each daemon's records, and against the line's
 truth that every bread station 1 let through carries its three cucumbers and station 2's two sausages, and
-any bread station 1's reject gate diverted never got a sausage.
+any bread station 1's reject gate diverted never got a sausage. Station 2's sausages are scored from the
+truth as the trial scores one station (firmware_io.sim.trial.scoring: position and rotation error against
+the taught layout mapped onto each bread, Table 1's score), and the figures printed.
+
+The same run measures the line for the report: LINE_PRODUCTS=20 pytest -s tests/test_line_daemons.py
+(compare `appliance trial --product B --test i`).
 
 Station 2's encoder driver brings the shared node up once when it starts (the driver has no listen-only
 mode): station 1 sees the node leave OPERATIONAL and re-starts it, before any substrate is fed."""
@@ -14,6 +19,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
+import os
 import socket
 import time
 from dataclasses import replace
@@ -31,14 +38,20 @@ from appliance.frames import ComponentGrasp, wrap_deg
 from appliance.plant_io.packml import State
 from appliance.teaching.store import TemplateStore
 from appliance.teaching.teach import teach
+from firmware_io.runtime import clock
 from firmware_io.sim.bench import teach_scenarios as teaching_sim
 from firmware_io.sim.plant.line import SimLine, station_profiles
+from firmware_io.sim.plant.world import compose_pose
+from firmware_io.sim.trial.run import _assign
+from firmware_io.sim.trial.scoring import ComponentOutcome, TargetPose, score_assembly
 
 ROBOT_SPEED = 4.0
 BELT_MM_S = 150.0  # faster than the profile's, so a product crosses the 1.75 m between the stations sooner
 SPACING_MM = 1750.0
-PRODUCTS = 2
-WAIT_S = 60.0
+PAST_ARM_2_MM = SPACING_MM + 1550.0  # beyond station 2's arm (its reach ends 1490 mm past its laser)
+PRODUCTS = int(os.environ.get("LINE_PRODUCTS", "2"))
+FEED_INTERVAL_S = 2.0
+WAIT_S = 60.0 + 3.0 * PRODUCTS
 FAST_TIMEOUTS = DeviceTimeouts(encoder_silent_s=0.5, camera_silent_s=1.0, robot_outage_s=1.0)
 
 
@@ -56,9 +69,10 @@ async def until(predicate, what: str, timeout_s: float = WAIT_S) -> None:
         await asyncio.sleep(0.05)
 
 
-def store_station_2(cell, state_dir: Path, seed: int = 5) -> None:
+def store_station_2(cell, state_dir: Path, seed: int = 5) -> teaching_sim.Scenario:
     """Calibration (the arm's true mount at its own laser), template B taught offline on bread carrying
-    A's three cucumbers where template A puts them, its grasp and a passed practice."""
+    A's three cucumbers where template A puts them, its grasp and a passed practice; the scenario taught
+    (its bread and the sausages' layout on it are the truth station 2's products are scored against)."""
     state_dir.mkdir(parents=True, exist_ok=True)
     daemon_sim.store_calibration(cell, state_dir)
     sc = teaching_sim.product_b(seed)
@@ -81,6 +95,20 @@ def store_station_2(cell, state_dir: Path, seed: int = 5) -> None:
     doc = {"shots": 3, "mean_error_mm": 1.0, "max_error_mm": 1.5, "errors_mm": [1.0] * 3, "symmetry": 2,
            "product": "B"}
     (state_dir / "target_practice.json").write_text(json.dumps(doc))
+    return sc
+
+
+def score_b(world, fed, sausages, cucumbers, sc: teaching_sim.Scenario):
+    """Station 2's two sausages on one bread, scored from a snapshot of the world around it."""
+    bread = fed.placed
+    taught, new = sc.substrate.params, bread.item.params
+    su, sv = new["size_u_mm"] / taught["size_u_mm"], new["size_v_mm"] / taught["size_v_mm"]
+    targets = [TargetPose(*compose_pose((bread.x_b_mm, bread.y_b_mm, bread.theta_deg), (u * su, v * sv, a)))
+               for u, v, a in sc.locals_]
+    on_it = [p for p in sausages if on_bread(p, bread)]
+    chosen = _assign(on_it, targets)
+    outcomes = [ComponentOutcome(c, t) for c, t in zip(chosen, targets, strict=True)]
+    return score_assembly(world, bread, outcomes, neighbours=[p for p in cucumbers if on_bread(p, bread)])
 
 
 def on_bread(part, bread) -> bool:
@@ -100,7 +128,7 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
     a, b = (load_product_profile(daemon_sim.PROFILES / f"product_{x}.toml") for x in "AB")
     dirs = (tmp_path / "station1", tmp_path / "station2")
     daemon_sim.store_all(cell, dirs[0])
-    store_station_2(cell2, dirs[1])
+    scenario = store_station_2(cell2, dirs[1])
     async with SimLine(cell, a, b, speed_factor=ROBOT_SPEED, spacing_mm=SPACING_MM) as line:
         s1, s2 = line.stations
         services = [Service(c, p, st.endpoints, options=ServiceOptions(state_dir=d, timeouts=FAST_TIMEOUTS))
@@ -112,16 +140,29 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
                 await until(lambda s=svc: s.assembling.is_set(), "assembling")
             for _ in range(PRODUCTS):
                 line.feeder.feed_one()
-                await asyncio.sleep(2.0)
+                await asyncio.sleep(FEED_INTERVAL_S)
 
-            def diverted() -> int:
-                fed = {f.placed.id for f in line.feeder.fed}
-                return len({d.placed.id for d in s1.reject_gate.diverted} & fed)
+            def rejected() -> set[int]:  # breads station 1's gate pushed off
+                return {d.placed.id for d in s1.reject_gate.diverted}
 
-            await until(lambda: services[0].production.stats.products >= PRODUCTS, "station 1's products")
-            await until(lambda: services[1].production.stats.products >= PRODUCTS - diverted(),
-                        "station 2's products")
-            await asyncio.sleep(0.5)
+            def past_station_2() -> bool:  # every bread beyond station 2's arm, its jobs' outcomes known
+                p_mm = float(line.world.belt.position_mm(clock.now_s()))
+                beyond = all(f.placed.id in rejected() or p_mm - f.placed.bbox_b_mm()[1] > PAST_ARM_2_MM
+                             for f in line.feeder.fed)
+                return beyond and not any(svc.production.open_products for svc in services)
+
+            await until(past_station_2, "every bread past station 2's arm")
+            # What station 2 made, as it is now (before the belt carries it out of the world).
+            scored = []
+            for fed in line.feeder.fed:
+                if fed.placed.id not in rejected():
+                    x0, x1, _, _ = fed.placed.bbox_b_mm()
+                    snap = line.world.snapshot(x0 - 20.0, x1 + 20.0)
+                    try:
+                        scored.append(await asyncio.to_thread(score_b, snap, fed, list(s2.robot.placed),
+                                                              list(s1.robot.placed), scenario))
+                    finally:
+                        snap.close()
             async with Client(f"opc.tcp://127.0.0.1:{ports[0]}") as c1, \
                     Client(f"opc.tcp://127.0.0.1:{ports[1]}") as c2:
                 for client in (c1, c2):
@@ -129,7 +170,7 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
                 labels = [await c.get_node("ns=2;s=Status.Parameter.Product").read_value() for c in (c1, c2)]
                 assert labels == ["A", "B"]
                 latest = json.loads(await c2.get_node("ns=2;s=Records.Latest").read_value())
-                assert [p["product"] for p in latest] == ["B"] * (PRODUCTS - diverted())
+                assert [p["product"] for p in latest] == ["B"] * services[1].production.stats.products
                 assert all(len(p["components"]) == 2 for p in latest)
         finally:
             for svc in services[::-1]:
@@ -137,18 +178,31 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
             codes = [await asyncio.wait_for(r, WAIT_S) for r in runs]
         assert codes == [0] * len(runs)
         stats = [svc.production.stats for svc in services]
-        assert stats[0].products == PRODUCTS and stats[1].products == PRODUCTS - diverted()
-        assert stats[0].incomplete == diverted()  # station 1 diverts exactly what it left incomplete
-        # The line's truth: station 1's cucumbers and station 2's sausages on the breads fed.
-        rejected = {d.placed.id for d in s1.reject_gate.diverted}
+        # The line's truth against what each daemon recorded: station 1 diverted exactly the breads it left
+        # incomplete, and none of them got a sausage; station 2's complete products are exactly the breads
+        # that carry two sausages (on three cucumbers); the rest station 2 marked (its gate diverts them).
         cucumbers, sausages = s1.robot.placed, s2.robot.placed
-        assert {p.item.kind for p in sausages} == {"sausage_slice"} and len(sausages) >= 2
+        assert {p.item.kind for p in sausages} <= {"sausage_slice"}
+        whole = 0
         for fed in line.feeder.fed:
             bread = fed.placed
+            n_cuc = sum(on_bread(p, bread) for p in cucumbers)
             n_sau = sum(on_bread(p, bread) for p in sausages)
-            if bread.id in rejected:
+            if bread.id in rejected():
                 assert n_sau == 0, f"bread {bread.id}: diverted at station 1, yet {n_sau} sausages on it"
-            else:
-                n_cuc = sum(on_bread(p, bread) for p in cucumbers)
-                assert (n_cuc, n_sau) == (3, 2), f"bread {bread.id}: {n_cuc} cucumbers, {n_sau} sausages"
-        assert np.isfinite([p.x_b_mm for p in sausages]).all()
+            elif n_sau == 2:
+                assert n_cuc == 3, f"bread {bread.id}: B on {n_cuc} cucumbers"
+                whole += 1
+        assert stats[0].incomplete == len(rejected() & {f.placed.id for f in line.feeder.fed})
+        assert stats[1].complete == whole >= 1
+        results = [r for a in scored for r in a.results if r.pos_err_mm is not None]
+        pos = [r.pos_err_mm for r in results]
+        rot = [r.rot_err_deg for r in results if r.rot_err_deg is not None]
+        scores = [r.score for a in scored for r in a.results]
+        hist = [scores.count(k) for k in range(9)]
+        print(f"\nline B ({len(scored)} products through station 1, {whole} whole, station 1 diverted "
+              f"{len(rejected())}): position mean {np.mean(pos):.2f} max {np.max(pos):.2f} mm, rotation mean "
+              f"{np.mean(rot):.2f} max {np.max(rot):.2f} deg, scores 0..8 {hist}, "
+              f">=6 {np.mean(np.array(scores) >= 6):.1%}")
+        assert all(math.isfinite(e) for e in pos + rot) and len(pos) >= 2 * whole
+        assert np.median(pos) < 5.0  # the sausages went to their taught places, not just onto the bread

@@ -6,6 +6,7 @@ import argparse
 import tracemalloc
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from firmware_io.sim.bench import soak
@@ -102,3 +103,43 @@ def test_tracemalloc_names_the_project_line_behind_a_library_allocation():
                                         "/repo/appliance/records/model.py:42")
     ours = tracemalloc.Traceback((("/repo/appliance/daemon/pipeline.py", 308),))
     assert soak.where_allocated(ours) == "/repo/appliance/daemon/pipeline.py:308"
+
+
+def soak_with(samples: list[tuple[float, float, int]], warmup_h: float = 0.5) -> soak.Soak:
+    """A Soak whose samples are (t_h, RSS floor MB, product records held), plus the drain's sample."""
+    s = soak.Soak(argparse.Namespace(seed=1, profile_sampling=False, warmup_hours=warmup_h),
+                  state_dir=None)  # type: ignore[arg-type]
+    for t_h, floor_mb, records in [*samples, samples[-1]]:
+        s.samples.append({"t_h": t_h, "rss_floor_mb": floor_mb,
+                          "bounded": {"product_records": records, "belt_tracker_samples": soak.TRACKER_KEEP,
+                                      "latencies_kept": records}})
+    return s
+
+
+def filling(leak_mb_per_h: float) -> list[tuple[float, float, int]]:
+    """Product records filling to their bound at 3 h (1 MB an hour meanwhile), then turning over; a leak
+    on top all along; the floor's scatter of +-0.3 MB."""
+    out = []
+    for k in range(49):
+        t_h = k / 6.0
+        records = min(soak.RECORDS_KEPT, round(soak.RECORDS_KEPT * t_h / 3.0))
+        out.append((t_h, 250.0 + min(t_h, 3.0) + leak_mb_per_h * t_h + 0.3 * (-1) ** k, records))
+    return out
+
+
+@pytest.mark.parametrize("leak_mb_per_h", [0.0, 0.6])
+def test_the_floor_growth_after_the_bounded_histories_filled_is_the_leak_alone(leak_mb_per_h):
+    f = soak_with(filling(leak_mb_per_h))._floor_figures()
+    assert f["bounded_full_at_h"]["product_records"] == pytest.approx(3.0)
+    # After the warm-up the fill and the leak together; after the fill, only what grows without a bound.
+    assert f["rss_floor_growth_mb_per_h"] > leak_mb_per_h + 0.15
+    assert f["rss_floor_growth_after_full_mb_per_h"] == pytest.approx(leak_mb_per_h, abs=0.1)
+    assert 0 < f["rss_floor_growth_after_full_se_mb_per_h"] < 0.1
+    assert f["rss_floor_after_full_samples"] == 31  # 3 h to 8 h, every 10 min
+
+
+def test_no_growth_after_the_fill_is_claimed_when_a_history_never_filled():
+    f = soak_with([(k / 6.0, 250.0 + k, 10 * k) for k in range(12)])._floor_figures()
+    assert f["bounded_full_at_h"]["product_records"] is None
+    assert np.isnan(f["rss_floor_growth_after_full_mb_per_h"]) and f["rss_floor_after_full_samples"] == 0
+    assert f["rss_floor_growth_mb_per_h"] == pytest.approx(6.0)

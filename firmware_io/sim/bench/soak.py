@@ -63,7 +63,8 @@ import numpy as np
 from appliance import logs
 from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import CellProfile, load_cell_profile, load_product_profile
-from appliance.daemon.pipeline import ProductRecord
+from appliance.daemon.device_tasks import TRACKER_KEEP
+from appliance.daemon.pipeline import LATENCIES_KEPT, RECORDS_KEPT, ProductRecord
 from appliance.daemon.service import Service, ServiceOptions
 from appliance.teaching.store import TemplateStore
 from firmware_io.runtime import clock
@@ -72,6 +73,7 @@ from firmware_io.sim.bench.plant import (
     arena_note,
     memory_mb,
     process_cpu_s,
+    rss_mb,
     run_as_the_unit,
 )
 from firmware_io.sim.plant.cell import SimCell
@@ -87,6 +89,8 @@ DEFAULT_INTERVAL_S = demo_run.FEED_INTERVAL_S
 DEFAULT_SAMPLE_MIN = 10.0  # simulated minutes between samples
 DEFAULT_WARMUP_H = 1.0  # simulated hours before the RSS growth is measured
 TARGET_RSS_GROWTH_MB_PER_H = 1.0
+# The daemon's histories that fill to a fixed bound and then only turn over (queue_lengths names, bounds).
+BOUNDED_HISTORIES = {"product_records": RECORDS_KEPT, "belt_tracker_samples": TRACKER_KEEP}
 QUEUE_LOOK_S = 0.5  # simulated seconds between looks at the queue lengths
 POLL_S = 5.0  # simulated seconds between looks at the daemon's state while waiting for a sample
 ASSEMBLING_TIMEOUT_S = 180.0
@@ -452,12 +456,22 @@ class LagHistogram:
 
 def growth_mb_per_h(series: list[tuple[float, float]]) -> float:
     """Least-squares slope of (simulated hours, MB) samples (NaN with fewer than 3)."""
+    return growth_and_error(series)[0]
+
+
+def growth_and_error(series: list[tuple[float, float]]) -> tuple[float, float]:
+    """Least-squares slope of (simulated hours, MB) samples and its standard error (from the residuals:
+    how far the samples' scatter lets the slope be known); NaN with fewer than 3 samples."""
     if len(series) < 3:
-        return math.nan
+        return math.nan, math.nan
     t = np.array([a for a, _ in series])
     y = np.array([b for _, b in series])
     var = float(((t - t.mean()) ** 2).sum())
-    return float(((t - t.mean()) * (y - y.mean())).sum() / var) if var > 0 else math.nan
+    if var <= 0:
+        return math.nan, math.nan
+    slope = float(((t - t.mean()) * (y - y.mean())).sum() / var)
+    resid = y - y.mean() - slope * (t - t.mean())
+    return slope, float(math.sqrt(float((resid ** 2).sum()) / (len(t) - 2) / var))
 
 
 def where_allocated(tb: tracemalloc.Traceback) -> str:
@@ -492,6 +506,8 @@ class Soak:
         self.looks: deque[tuple[float, ...]] = deque(maxlen=LOOKS_KEPT)
         self._lags_seen: list[float] | None = None
         self._lags_from = 0
+        self.t0_plant_s = 0.0
+        self.rss_floor_mb = math.inf  # the lowest RSS seen at the looks since the last sample
 
     async def _look_at_queues(self, svc: Service, sim: SimCell) -> None:
         while True:
@@ -509,8 +525,9 @@ class Soak:
             self._lags_seen, self._lags_from = lags, 0
         new = lags[self._lags_from:]
         self._lags_from = len(lags)
+        self.rss_floor_mb = min(self.rss_floor_mb, rss_mb())
         acq = svc.acq_stats
-        self.looks.append((clock.monotonic_s(), max(new) if new else 0.0, sim.camera.overflow_batches,
+        self.looks.append((clock.now_s(), max(new) if new else 0.0, sim.camera.overflow_batches,
                            *(getattr(acq, k) for k in LOOK_COUNTERS)))
 
     def around(self, t0_s: float, t1_s: float) -> dict[str, Any]:
@@ -528,22 +545,27 @@ class Soak:
         self.plans.add(r)
         self.match.scanned(r)
 
-    def _settle(self, t0_s: float, *, all_: bool = False) -> None:
-        self.match.settle(clock.monotonic_s(), t0_s, all_=all_,
+    def _settle(self, *, all_: bool = False) -> None:
+        """In the plant's time (clock.now_s(), its truth records' clock), from the feeder's start."""
+        self.match.settle(clock.now_s(), self.t0_plant_s, all_=all_,
                           around=lambda t_s: self.around(t_s - FED_BEFORE_S, t_s + SETTLE_S))
 
     def _sample(self, svc: Service, sim: SimCell, t0_s: float, wall0_s: float, cpu0_s: float) -> dict:
         self.plant.update(sim, self.args.keep_plant_records, self.match)
-        self._settle(t0_s)
+        self._settle()
         mem = memory_mb()
         c = counters(svc, sim, self.plans, self.plant)
         s = {"t_h": round((clock.monotonic_s() - t0_s) / 3600.0, 4),
              "wall_s": round(time.perf_counter() - wall0_s, 1),
              "cpu_s": round(process_cpu_s() - cpu0_s, 1),
              "rss_mb": round(mem["VmRSS"], 2), "rss_anon_mb": round(mem["RssAnon"], 2),
+             "rss_floor_mb": round(min(self.rss_floor_mb, mem["VmRSS"]), 2),
+             "bounded": {k: v for k, v in queue_lengths(svc, sim).items()
+                         if k in BOUNDED_HISTORIES or k == "latencies_kept"},
              **handles(), "loop_lag": self.lags.fold(self.lag), "counters": c,
              "checks_failed": [x for x in consistency(c, final=False, in_flight_max=self.in_flight_max)
                                if not x["ok"]]}
+        self.rss_floor_mb = math.inf
         self.samples.append(s)
         print(f"soak {s['t_h']:5.2f} h (wall {s['wall_s']:.0f} s): RSS {s['rss_mb']:.1f} MB, fds {s['fds']}, "
               f"tasks {s['asyncio_tasks']}, threads {s['native_threads']}, products "
@@ -590,6 +612,7 @@ class Soak:
             looker = loop.create_task(self._look_at_queues(svc, sim), name="soak-queues")
             sim.feeder.start(args.interval)
             t0, wall0, cpu0 = clock.monotonic_s(), time.perf_counter(), process_cpu_s()
+            self.t0_plant_s = clock.now_s()
             end_s = t0 + args.hours * 3600.0
             sample_s = args.sample_min * 60.0
             self._sample(svc, sim, t0, wall0, cpu0)
@@ -611,7 +634,7 @@ class Soak:
                 await sim.feeder.stop()
                 drain_s = await self._drain(svc, sim)
                 self.plant.update(sim, keep_all=True, match=self.match)
-                self._settle(t0, all_=True)
+                self._settle(all_=True)
                 last = self._sample(svc, sim, t0, wall0, cpu0)
                 final = consistency(last["counters"], final=True, in_flight_max=self.in_flight_max)
                 top = self._tracemalloc_top()
@@ -625,6 +648,32 @@ class Soak:
         handles_after = handles()
         return self._figures(last, final, top, drain_s, error, exit_code,
                              {"daemon_stopped": handles_daemon_stopped, "plant_closed": handles_after})
+
+    def _floor_figures(self) -> dict[str, Any]:
+        """The RSS floor (the lowest RSS between two samples: the process's retained memory with the least
+        of its transient working set, scans and renders, on top) and its growth: after the warm-up, and
+        after every bounded history was full (from then on a bounded structure only turns over, so what
+        still grows is retained without a bound), each with its standard error."""
+        args, on_clock = self.args, self.samples[:-1]  # the drain's sample is not on the clock
+        full_h: dict[str, float | None] = {}
+        for name, bound in BOUNDED_HISTORIES.items():
+            full_h[name] = next((s["t_h"] for s in on_clock if s["bounded"].get(name, 0) >= bound), None)
+        floor = [(s["t_h"], s["rss_floor_mb"]) for s in on_clock[1:]]  # the first has no window
+        warm = [(t, v) for t, v in floor if t >= args.warmup_hours - 1e-6]
+        g, e = growth_and_error(warm)
+        all_full = None if None in full_h.values() else max(args.warmup_hours, *full_h.values())
+        after = [] if all_full is None else [(t, v) for t, v in floor if t >= all_full - 1e-6]
+        g_full, e_full = growth_and_error(after)
+        last = on_clock[-1]["bounded"] if on_clock else {}
+        return {
+            "rss_floor_series_mb": [[t, v] for t, v in floor],
+            "rss_floor_growth_mb_per_h": round(g, 3), "rss_floor_growth_se_mb_per_h": round(e, 3),
+            "bounded_full_at_h": full_h,
+            "bounded_last": {**last, "latencies_bound": LATENCIES_KEPT},
+            "rss_floor_growth_after_full_mb_per_h": round(g_full, 3),
+            "rss_floor_growth_after_full_se_mb_per_h": round(e_full, 3),
+            "rss_floor_after_full_samples": len(after),
+        }
 
     def _tracemalloc_top(self) -> list[str]:
         if not self.args.tracemalloc:
@@ -664,6 +713,7 @@ class Soak:
                 [(s["t_h"], s["rss_anon_mb"]) for s in self.samples[:-1]
                  if s["t_h"] >= args.warmup_hours - 1e-6]), 3),
             "rss_growth_target_mb_per_h": TARGET_RSS_GROWTH_MB_PER_H,
+            **self._floor_figures(),
             "rss_series_mb": [[s["t_h"], s["rss_mb"]] for s in self.samples],
             "queue_max": self.queue_max,
             "handles_first": {k: first[k] for k in keys},
@@ -701,6 +751,19 @@ def print_figures(f: dict[str, Any]) -> None:
           f"{f['rss_growth_second_half_mb_per_h']:+.3f}, anonymous {f['rss_anon_growth_mb_per_h']:+.3f} "
           f"({f['malloc_arenas']})")
     print("  RSS (h, MB): " + " ".join(f"{t:.2f}:{v:.1f}" for t, v in f["rss_series_mb"]))
+    full = f["bounded_full_at_h"]
+    after = f["rss_floor_growth_after_full_mb_per_h"]
+    when = {k: "never" if v is None else f"{v:.2f} h" for k, v in full.items()}
+    print(f"RSS floor (the lowest RSS between samples): growth after {f['warmup_h']:g} h "
+          f"{f['rss_floor_growth_mb_per_h']:+.3f} +- {f['rss_floor_growth_se_mb_per_h']:.3f} MB per "
+          f"simulated hour; bounded histories full at " + ", ".join(f"{k} {v}" for k, v in when.items())
+          + (f"; growth after that {after:+.3f} +- {f['rss_floor_growth_after_full_se_mb_per_h']:.3f} over "
+             f"{f['rss_floor_after_full_samples']} samples (target <= {target:g}: "
+             f"{ok(after <= target) if math.isfinite(after) else 'not measured'})"
+             if None not in full.values() else "; growth after they are full: not measured (run longer)"))
+    b = f["bounded_last"]
+    print(f"  latencies kept {b.get('latencies_kept', 0)} of {b['latencies_bound']} (two floats a product)")
+    print("  RSS floor (h, MB): " + " ".join(f"{t:.2f}:{v:.1f}" for t, v in f["rss_floor_series_mb"]))
     print("queue max: " + ", ".join(f"{k} {v:g}" for k, v in f["queue_max"].items()))
     h0, h1, around = f["handles_first"], f["handles_last"], f["handles"]
     print("handles first -> last sample: " + ", ".join(f"{k} {h0[k]} -> {h1[k]}" for k in h0)

@@ -121,13 +121,10 @@ def read_scan(path: str | os.PathLike[str]) -> Scan:
     p = Path(path)
     try:
         arrays = load_npz(p, max_file_bytes=MAX_SCAN_FILE_BYTES, default_max_elements=MAX_META_ARRAY_ELEMENTS,
-                          max_elements={"range_mm": MAX_SCAN_PIXELS})
+                          max_elements={"range_mm": MAX_SCAN_PIXELS}, required=REQUIRED_KEYS)
     except NpzProblem as exc:
         what = "no such scan file" if exc.kind == "missing" else str(exc)
         raise ScanFileError(f"{p}: {what}") from exc
-    missing = [k for k in REQUIRED_KEYS if k not in arrays]
-    if missing:
-        raise ScanFileError(f"{p}: missing key(s) {', '.join(missing)}; found {sorted(arrays)}")
     problem = _check_arrays(arrays["range_mm"], arrays["x_pitch_mm"], arrays["y_pitch_mm"])
     if problem:
         raise ScanFileError(f"{p}: {problem}")

@@ -106,13 +106,10 @@ def load_recording(path: str | os.PathLike[str]) -> tuple[CameraGeometry, list[P
     p = Path(path)
     try:
         arrays = load_npz(p, max_file_bytes=MAX_FILE_BYTES, default_max_elements=MAX_PROFILES,
-                          max_elements={"counts": MAX_COUNT_ELEMENTS})
+                          max_elements={"counts": MAX_COUNT_ELEMENTS}, required=(*SCALAR_KEYS, *ARRAY_KEYS))
     except NpzProblem as exc:
         what = "cannot open recording: no such file" if exc.kind == "missing" else str(exc)
         raise ReplayFileError(f"{p}: {what}") from exc
-    missing = [k for k in (*SCALAR_KEYS, *ARRAY_KEYS) if k not in arrays]
-    if missing:
-        raise ReplayFileError(f"{p}: missing key(s) {', '.join(missing)}; found {sorted(arrays)}")
     return _validate(p, arrays)
 
 

@@ -15,7 +15,7 @@ import os
 import stat
 import zipfile
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -48,8 +48,10 @@ def member_shape(npz: np.lib.npyio.NpzFile, key: str) -> tuple[int, ...] | None:
 
 
 def load_npz(path: str | os.PathLike[str], *, max_file_bytes: int, default_max_elements: int,
-             max_elements: Mapping[str, int] | None = None) -> dict[str, np.ndarray]:
-    """Every member of the archive as an array; raises NpzProblem for anything unsafe or damaged."""
+             max_elements: Mapping[str, int] | None = None,
+             required: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Every member of the archive as an array; raises NpzProblem for anything unsafe or damaged, or for a
+    `required` member that is not there (kind "keys")."""
     p = Path(path)
     limits = max_elements or {}
     try:
@@ -75,7 +77,7 @@ def load_npz(path: str | os.PathLike[str], *, max_file_bytes: int, default_max_e
                 if shape is not None and int(np.prod(shape, dtype=np.int64)) > limit:
                     raise NpzProblem("member_too_big",
                                      f"key {key!r} has shape {shape}, more than {limit} elements")
-            return {key: npz[key] for key in npz.files}
+            arrays = {key: npz[key] for key in npz.files}
     except NpzProblem:
         raise
     except ValueError as exc:
@@ -83,6 +85,10 @@ def load_npz(path: str | os.PathLike[str], *, max_file_bytes: int, default_max_e
         raise NpzProblem("refused", f"refused: {exc}") from exc
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError) as exc:
         raise NpzProblem("damaged", f"not a readable .npz archive ({type(exc).__name__}: {exc})") from exc
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise NpzProblem("keys", f"missing key(s) {', '.join(missing)}; found {sorted(arrays)}")
+    return arrays
 
 
 def _check_members(npz: np.lib.npyio.NpzFile, limits: Mapping[str, int], default_max_elements: int) -> None:

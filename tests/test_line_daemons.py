@@ -48,10 +48,11 @@ from firmware_io.sim.trial.scoring import ComponentOutcome, TargetPose, score_as
 ROBOT_SPEED = 4.0
 BELT_MM_S = 150.0  # faster than the profile's, so a product crosses the 1.75 m between the stations sooner
 SPACING_MM = 1750.0
-PAST_ARM_2_MM = SPACING_MM + 1550.0  # beyond station 2's arm (its reach ends 1490 mm past its laser)
+PAST_ARM_2_MM = SPACING_MM + 1400.0  # past station 2's arm, before its gate (as the trial: PRODUCT_DONE_U_MM)
 PRODUCTS = int(os.environ.get("LINE_PRODUCTS", "2"))
 FEED_INTERVAL_S = 2.0
 WAIT_S = 60.0 + 3.0 * PRODUCTS
+SNAPSHOT_MARGIN_MM = 100.0
 FAST_TIMEOUTS = DeviceTimeouts(encoder_silent_s=0.5, camera_silent_s=1.0, robot_outage_s=1.0)
 
 
@@ -145,24 +146,30 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
             def rejected() -> set[int]:  # breads station 1's gate pushed off
                 return {d.placed.id for d in s1.reject_gate.diverted}
 
-            def past_station_2() -> bool:  # every bread beyond station 2's arm, its jobs' outcomes known
-                p_mm = float(line.world.belt.position_mm(clock.now_s()))
-                beyond = all(f.placed.id in rejected() or p_mm - f.placed.bbox_b_mm()[1] > PAST_ARM_2_MM
-                             for f in line.feeder.fed)
-                return beyond and not any(svc.production.open_products for svc in services)
+            # Each bread is scored as it leaves station 2's arm (a snapshot of the world around it: the belt
+            # carries it out of the world soon after); the run ends when every bread is scored or diverted
+            # and both daemons know every job's outcome.
+            scored: dict[int, object] = {}
 
-            await until(past_station_2, "every bread past station 2's arm")
-            # What station 2 made, as it is now (before the belt carries it out of the world).
-            scored = []
-            for fed in line.feeder.fed:
-                if fed.placed.id not in rejected():
+            async def score_what_left_station_2() -> bool:
+                p_mm = float(line.world.belt.position_mm(clock.now_s()))
+                for fed in line.feeder.fed:
                     x0, x1, _, _ = fed.placed.bbox_b_mm()
-                    snap = line.world.snapshot(x0 - 20.0, x1 + 20.0)
+                    if fed.index in scored or fed.placed.id in rejected() or p_mm - x1 <= PAST_ARM_2_MM:
+                        continue
+                    snap = line.world.snapshot(x0 - SNAPSHOT_MARGIN_MM, x1 + SNAPSHOT_MARGIN_MM)
                     try:
-                        scored.append(await asyncio.to_thread(score_b, snap, fed, list(s2.robot.placed),
-                                                              list(s1.robot.placed), scenario))
+                        scored[fed.index] = await asyncio.to_thread(
+                            score_b, snap, fed, list(s2.robot.placed), list(s1.robot.placed), scenario)
                     finally:
                         snap.close()
+                done = all(f.index in scored or f.placed.id in rejected() for f in line.feeder.fed)
+                return done and not any(svc.production.open_products for svc in services)
+
+            deadline = time.monotonic() + WAIT_S
+            while not await score_what_left_station_2():
+                assert time.monotonic() < deadline, "timed out waiting for every bread past station 2"
+                await asyncio.sleep(0.05)
             async with Client(f"opc.tcp://127.0.0.1:{ports[0]}") as c1, \
                     Client(f"opc.tcp://127.0.0.1:{ports[1]}") as c2:
                 for client in (c1, c2):
@@ -195,10 +202,10 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
                 whole += 1
         assert stats[0].incomplete == len(rejected() & {f.placed.id for f in line.feeder.fed})
         assert stats[1].complete == whole >= 1
-        results = [r for a in scored for r in a.results if r.pos_err_mm is not None]
+        results = [r for a in scored.values() for r in a.results if r.pos_err_mm is not None]
         pos = [r.pos_err_mm for r in results]
         rot = [r.rot_err_deg for r in results if r.rot_err_deg is not None]
-        scores = [r.score for a in scored for r in a.results]
+        scores = [r.score for a in scored.values() for r in a.results]
         hist = [scores.count(k) for k in range(9)]
         print(f"\nline B ({len(scored)} products through station 1, {whole} whole, station 1 diverted "
               f"{len(rejected())}): position mean {np.mean(pos):.2f} max {np.max(pos):.2f} mm, rotation mean "

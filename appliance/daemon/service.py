@@ -27,6 +27,12 @@ Scans: one router reads the acquisition's queue; a procedure that waits for a sc
 learning, calibration) gets it, otherwise the scan is assembled (or dropped with a log line when the cell is
 not assembling).
 
+Recovery without a restart: the belt task (device_tasks.BeltTask) resets a drive fault or a trip of the
+drive's heartbeat supervision and runs the belt again while assembling (bounded attempts, then a safe stop
+naming the error); a restarted robot controller ends the motion run, so the next one homes it; belt that
+passed the laser while no acquisition ran is named (acquisition.not_scanned) and diverted at the reject
+gate; a jammed button is named and a teaching session it started is cancelled.
+
 Stop (SIGTERM, request_stop): STOPPING=1, no new jobs, the motions in hand finish, devices close, run()
 returns 0. A fault the supervisor cannot recover is a SAFE STOP (see supervisor.py); run() then waits for
 the stop request and returns 0 as well (systemd's watchdog, no longer fed, restarts the service), unless

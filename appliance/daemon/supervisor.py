@@ -20,6 +20,11 @@ not marked keep_in_safe_stop is cancelled, and the fault is logged. The daemon s
 panel keeps showing the fault; the systemd watchdog is no longer fed, so systemd restarts the service)
 until it is told to stop.
 
+Fault history: ``faults`` and ``backoffs`` keep the FAULT_HISTORY most recent task failures and restart
+back-offs (a device that keeps failing for days must not grow the daemon); ``fault_counts`` and
+``restart_counts`` count every one by task. A task that recovers from a fault by itself (the belt's drive
+fault reset) records it with ``record_fault``, so the product records of the products it touched name it.
+
 Heartbeats: tasks call ``heartbeats.beat(name)`` while they are alive and well; ``run_watchdog`` sends
 systemd's WATCHDOG=1 on an absolute-deadline schedule only while the named heartbeats are fresh.
 """

@@ -17,6 +17,7 @@ import numpy as np
 from appliance.matching.api import angle_error_deg
 from appliance.scanfile import Scan
 from appliance.teaching.planner import Plan
+from firmware_io.sim.bench.teach_scenarios import on
 from firmware_io.sim.plant import item_shapes as S
 from firmware_io.sim.plant import items
 from firmware_io.sim.plant.belt import Belt
@@ -91,14 +92,6 @@ def olive_half(rng) -> items.Item:
     rho = np.clip(1 - (u / a) ** 2 - (v / b) ** 2, 0, 1)
     edge = -S.ellipse_sdf(u, v, a, b)
     return _item("olive_half", edge, 1.6 + 4.4 * np.sqrt(rho), symmetry=2)
-
-
-def on(sub_pose, local, scale=(1.0, 1.0)):
-    x0, y0, th0 = sub_pose
-    u, v, a = local
-    c, s = math.cos(math.radians(th0)), math.sin(math.radians(th0))
-    uu, vv = u * scale[0], v * scale[1]
-    return x0 + c * uu - s * vv, y0 + s * uu + c * vv, th0 + a
 
 
 def scan_of(placements, seed: int, *, paper: bool = True) -> Scan:

@@ -33,12 +33,7 @@ POSE = RobotPose(0.0, 0.0, 100.0, 0.0)
 FAR_S = math.inf  # a deadline nobody reaches in a test
 
 
-class FakeHandle(PendingHandle):
-    """The fake controller's handle: the link's own (tests/test_reject_bin.py fails `_res` directly)."""
-
-    @property
-    def _res(self) -> asyncio.Future[MotionResult]:
-        return self._result
+FakeHandle = PendingHandle  # the fake controller hands out the link's own command handle
 
 
 class FakeRobot(Robot):

@@ -59,7 +59,8 @@ def test_declared_shape_is_checked_before_decompression(tmp_path):
 def test_required_members_are_named_when_missing(tmp_path):
     p = tmp_path / "a.npz"
     np.savez(p, a=np.zeros(3), b=np.ones(2))
-    assert set(load_npz(p, max_file_bytes=1 << 20, default_max_elements=10, required=("a", "b"))) == {"a", "b"}
+    arrays = load_npz(p, max_file_bytes=1 << 20, default_max_elements=10, required=("a", "b"))
+    assert set(arrays) == {"a", "b"}
     with pytest.raises(NpzProblem, match=r"missing key\(s\) c, d; found \['a', 'b'\]") as info:
         load_npz(p, max_file_bytes=1 << 20, default_max_elements=10, required=("a", "c", "d"))
     assert info.value.kind == "keys"

@@ -172,8 +172,8 @@ class LinkFailingRobot(FakeRobot):
         if isinstance(h.command, PlaceTrack) and not self.link_failed:
             self.link_failed = True
             self.closed = self.then_closed
-            h._res.set_exception(DeviceOperationError("robot link down with PLACE_TRACK outstanding: it may "
-                                                      "or may not have run"))
+            h.fail(DeviceOperationError("robot link down with PLACE_TRACK outstanding: "
+                                        "it may or may not have run"))
             return
         super()._finish(h)
 

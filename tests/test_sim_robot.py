@@ -610,7 +610,8 @@ async def test_link_refuses_absurd_commands_at_submit_and_reads_the_sim_replies(
             with pytest.raises(RobotFrameError):
                 link.submit(command)
         assert (await asyncio.wait_for(link.move(400.0, 0.0, 50.0, 0.0), 3.0)).pose.x_mm == 400.0
-        assert robot.naks == [] and link.malformed_replies == 0 and link.stray_replies == 0
+        stats = link.stats()
+        assert robot.naks == [] and stats.malformed_replies == 0 and stats.stray_replies == 0
     finally:
         await link.close()
         await robot.close()

@@ -50,12 +50,12 @@ from typing import Any
 import numpy as np
 
 from appliance import logs
-from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import CellProfile, ProductProfile, load_cell_profile, load_product_profile
 from appliance.errors import ApplianceError
 from appliance.teaching.store import TemplateStore
 from firmware_io.runtime import clock
 from firmware_io.sim.bench import fault_kinds
+from firmware_io.sim.bench.common import add_state_dir_argument, ensure_taught_state, is_taught
 from firmware_io.sim.bench.daemon import _cell_profile_for
 from firmware_io.sim.bench.fault_kinds import KINDS, FaultKind
 from firmware_io.sim.commands.plant import (
@@ -95,9 +95,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="+", metavar="KIND", default=None,
                    help=f"run only these fault kinds (known: {', '.join(KINDS)})")
     p.add_argument("--seed", type=int, default=1, help="seeds the plant and the moment of each fault")
-    p.add_argument("--state-dir", type=Path, default=None,
-                   help="a calibrated, taught state directory (product A) to copy for each run; default: "
-                        "made first by the demo in a temporary directory")
+    add_state_dir_argument(p, help="a calibrated, taught state directory (product A) to copy for each run; "
+                                   "default: made first by the demo in a temporary directory")
     p.add_argument("--interval", type=float, default=DEFAULT_INTERVAL_S,
                    help=f"seconds between substrates (default {DEFAULT_INTERVAL_S:g})")
 
@@ -567,19 +566,13 @@ def defects(results: list[dict[str, Any]]) -> list[str]:
 
 def prepare_state(seed: int) -> Path:
     state_dir = Path(tempfile.mkdtemp(prefix="appliance-faults-state-")) / "state"
-    print(f"preparing {state_dir}: calibrating and teaching product A (not part of the figures)...",
-          file=sys.stderr)
-    prep = argparse.Namespace(products=1, seed=seed, state_dir=state_dir, interval=10.0, robot_speed=None,
-                              log=False)
-    with contextlib.redirect_stdout(sys.stderr):  # stdout is the report's (--json)
-        status = demo_run.run(prep)
-    if status != 0:
+    if not ensure_taught_state(state_dir, seed):
         raise FaultBenchError("the demo could not prepare a calibrated and taught state")
     return state_dir
 
 
 def check_state(state_dir: Path) -> None:
-    if not (CalibrationStore(state_dir).exists() and TemplateStore(state_dir).exists(demo_run.DEMO_PRODUCT)):
+    if not is_taught(state_dir):
         raise FaultBenchError(f"--state-dir {state_dir}: no calibration or no template of product "
                               f"{demo_run.DEMO_PRODUCT}")
 

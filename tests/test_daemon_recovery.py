@@ -31,7 +31,7 @@ from appliance.scanfile import Scan
 from firmware_io.conveyor.can_drive import CanConveyorDrive, CanDriveConfig
 from firmware_io.conveyor.cia402 import DriveState
 from firmware_io.encoder.base import EncoderSample
-from firmware_io.errors import DeviceTimeoutError
+from firmware_io.errors import DeviceError, DeviceTimeoutError
 from firmware_io.panel.dio_frames import Button
 from firmware_io.panel.driver import PanelDriver, PanelEventKind
 from firmware_io.robot.link import RobotLink
@@ -111,8 +111,10 @@ async def test_a_fault_that_will_not_reset_ends_in_a_bounded_number_of_attempts(
     async with cell(command_timeout_s=0.3) as (node, _drive, belt):
         await belt.forward()
         node.inject_fault(0x4310, resettable=False)  # over-temperature: the cause stays
-        with pytest.raises(BeltStartError, match=r"could not be run at 120 mm/s in 6 attempts: .*0x4310"):
+        with pytest.raises(BeltStartError,
+                           match=r"could not be run at 120 mm/s in 6 attempts: .*0x4310") as info:
             await asyncio.wait_for(belt.run(), WAIT_S)
+        assert isinstance(info.value, DeviceError) and info.value.kind == "conveyor"  # the safe stop's kind
         assert node.stats["fault_resets_refused"] == belt.START_ATTEMPTS == 6
         assert node.state is DriveState.FAULT
 

@@ -45,7 +45,7 @@ from appliance.scanfile import Scan
 from firmware_io.camera.base import ProfileBatch
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.encoder.driver import CanEncoder
-from firmware_io.errors import DeviceError, DeviceTimeoutError
+from firmware_io.errors import DeviceError, DeviceOperationError, DeviceTimeoutError
 from firmware_io.panel.driver import PanelDriver, PanelEvent, PanelEventKind
 from firmware_io.robot.base import RobotStatus
 from firmware_io.robot.link import RobotLink
@@ -565,8 +565,9 @@ BELT_RETRY_MAX_S = 4.0
 BELT_MAX_TIMEOUT_FACTOR = 8.0  # the drive's command timeout doubles after each timed-out attempt, up to this
 
 
-class BeltStartError(DaemonError):
-    """The belt could not be run forward within BELT_START_ATTEMPTS (the message names the last error)."""
+class BeltStartError(DaemonError, DeviceOperationError):
+    """The belt could not be run forward within BELT_START_ATTEMPTS (the message names the last error).
+    Also a device error: whoever handled the drive's own errors from a speed command handles this one."""
 
     kind = "conveyor"
 

@@ -33,7 +33,13 @@ import numpy as np
 from firmware_io.camera.base import CameraGeometry, ProfileBatch, RangeCamera, decode_counts, encode_heights
 from firmware_io.errors import CameraError
 from firmware_io.runtime import clock
-from firmware_io.sim.plant.ranger_optics import RangerOptics, SensorModel, uniforms_kernel
+from firmware_io.sim.plant.ranger_optics import (
+    RangerOptics,
+    SensorModel,
+    SurfaceWindow,
+    uniforms_kernel,
+    warm_up,
+)
 
 DEFAULT_N_COLS = 179
 DEFAULT_Y_PITCH_MM = 1.4  # the paper's resolution across the belt
@@ -212,12 +218,13 @@ class SimRanger(RangeCamera):
                 t_rx = s1 + latency_s
         return _Plan(b, ks, t_true, max(t_rx, last_rx_s))
 
-    def _measure(self, plan: _Plan, p_mm: np.ndarray | None = None) -> ProfileBatch:
+    def _measure(self, plan: _Plan, p_mm: np.ndarray | None = None,
+                 window: SurfaceWindow | None = None) -> ProfileBatch:
         """The planned batch's profiles: the world sampled at each profile's exposure time."""
         if p_mm is None:
             p_mm = self.world.belt.position_mm(plan.t_true_s)
         h_mm = self.optics.measure(p_mm, self.model, plan.ks - plan.b * self.batch_size, self.batch_size,
-                                   self._seed32(plan.b, 1))
+                                   self._seed32(plan.b, 1), window=window)
         counts = encode_heights(h_mm, self.geometry)
         t_cam = np.rint((self.clock_offset_s + plan.ks / self.rate_hz) / CAMERA_TICK_S) * CAMERA_TICK_S
         return ProfileBatch(seq=((self.seq_start + plan.ks) % SEQ_MODULUS).astype(np.uint32), t_cam_s=t_cam,
@@ -253,6 +260,7 @@ class SimRanger(RangeCamera):
         """Start the free-running stream on the wall clock (clock.now_s() is true time)."""
         if self._task is not None and not self._task.done():
             raise CameraError("SimRanger.start(): already running")
+        await asyncio.to_thread(warm_up)  # not at the first batch, on the event loop
         self._ensure_ref(clock.now_s())
         self._queue = asyncio.Queue(maxsize=self.queue_maxsize + 1)  # +1: room for the end marker
         self._task = asyncio.create_task(self._produce(), name="sim-ranger")
@@ -295,10 +303,13 @@ class SimRanger(RangeCamera):
                 # exposures, so an item placed meanwhile is seen as a real camera would see it.
                 await asyncio.sleep(max(plan.t_rx_s - clock.now_s(), 0.0))
                 p_mm = self.world.belt.position_mm(plan.t_true_s)
+                window = None
                 if self.optics.needs_render(p_mm):
-                    # A render takes tens of ms: keep it off the event loop (World is thread-safe).
-                    await asyncio.to_thread(self.optics.prepare, p_mm)
-                self._put(self._measure(plan, p_mm))
+                    # A render takes tens of ms: keep it off the event loop (World is thread-safe), and
+                    # measure on what it rendered, the world as it was 0-3 ms after the exposures, even if
+                    # the robot placed something meanwhile (rendering again here would be on the loop).
+                    window = await asyncio.to_thread(self.optics.prepare, p_mm)
+                self._put(self._measure(plan, p_mm, window))
                 self.delivered_batches += 1
         except asyncio.CancelledError:
             raise

@@ -208,6 +208,16 @@ def measure_kernel(rows, batch_row, n_batch, seed32, height_mm, opaque_mm, mater
     return out
 
 
+def warm_up() -> None:
+    """Compile the kernels (or load them from Numba's cache) on tiny inputs of the types a stream passes, so
+    that a stream's first batch does not compile them on the event loop (seconds, on a cold cache)."""
+    f = np.zeros((2, 2), np.float32)
+    shadow_horizon_kernel(f, 0.5, 35.0, True)
+    uniforms_kernel(1, 2)
+    measure_kernel(np.zeros(1), np.zeros(1, np.int64), 1, 1, f, f, np.zeros((2, 2), np.uint8), f, 0.5, True,
+                   0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.2, HORIZON_TOLERANCE_MM)
+
+
 @dataclass
 class SurfaceWindow:
     """The belt-fixed surface under the camera columns for belt positions [cover_lo_mm, cover_hi_mm].
@@ -225,6 +235,10 @@ class SurfaceWindow:
     opaque_mm: np.ndarray
     material: np.ndarray
     horizon_mm: np.ndarray
+    # Belt x of everything that can show in the covered span: the span and the shadow margin beside it. A
+    # change of the world elsewhere (the robot placing far downstream, the reaper) leaves this window valid.
+    span_lo_mm: float = -math.inf
+    span_hi_mm: float = math.inf
 
     def covers(self, version: int, x_lo_mm: float, x_hi_mm: float) -> bool:
         return version == self.version and self.cover_lo_mm <= x_lo_mm and x_hi_mm <= self.cover_hi_mm
@@ -250,22 +264,37 @@ class RangerOptics:
 
     def needs_render(self, p_mm: np.ndarray) -> bool:
         """Whether measuring at these belt positions would render the world first."""
-        w, p = self._window, np.asarray(p_mm)
-        return p.size > 0 and (w is None or not w.covers(int(self.world.version), float(p.min()),
-                                                           float(p.max())))
+        p = np.asarray(p_mm)
+        return p.size > 0 and self._valid(float(p.min()), float(p.max())) is None
 
-    def prepare(self, p_mm: np.ndarray) -> None:
-        """Render the window for these positions now (so that a caller can do it off its event loop)."""
+    def prepare(self, p_mm: np.ndarray) -> SurfaceWindow | None:
+        """Render the window for these positions now (so that a caller can do it off its event loop) and
+        return it, for measure(window=...); None for no positions."""
         p = np.asarray(p_mm, np.float64)
         if p.size:
-            self.window(float(p.min()), float(p.max()), bool(p[-1] >= p[0]))
+            return self.window(float(p.min()), float(p.max()), bool(p[-1] >= p[0]))
+        return None
+
+    def _valid(self, x_lo_mm: float, x_hi_mm: float) -> SurfaceWindow | None:
+        """The current window if it covers [x_lo_mm, x_hi_mm] and no change of the world since its render
+        touched what it shows (its version is brought up to date then)."""
+        w = self._window
+        if w is None or not (w.cover_lo_mm <= x_lo_mm and x_hi_mm <= w.cover_hi_mm):
+            return None
+        version = int(self.world.version)
+        if version != w.version:
+            changed_within = getattr(self.world, "changed_within", None)
+            if changed_within is None or changed_within(w.version, w.span_lo_mm, w.span_hi_mm):
+                return None
+            w.version = version
+        return w
 
     def window(self, x_lo_mm: float, x_hi_mm: float, forward: bool) -> SurfaceWindow:
         """A window covering belt positions [x_lo_mm, x_hi_mm], re-rendered only when needed."""
-        version = int(self.world.version)
-        w = self._window
-        if w is not None and w.covers(version, x_lo_mm, x_hi_mm):
+        w = self._valid(x_lo_mm, x_hi_mm)
+        if w is not None:
             return w
+        version = int(self.world.version)
         # x_b under the laser grows while the belt runs forward, so "ahead" is toward larger x_b then.
         if forward:
             cover_lo, cover_hi = x_lo_mm - WINDOW_BEHIND_MM, x_hi_mm + WINDOW_AHEAD_MM
@@ -318,21 +347,29 @@ class RangerOptics:
             material = np.ascontiguousarray(raster.material[:, cols], np.uint8)
             horizon = shadow_horizon_kernel(opaque, float(raster.pitch_mm), self.tilt_deg,
                                             self.camera_downstream)
+            # An item outside [cover - margin - pad, cover + margin + pad] neither lies in the covered span
+            # nor shades it (it would have to stand taller than the assumed height, which grows whenever a
+            # render sees more).
             return SurfaceWindow(version, cover_lo, cover_hi, float(raster.x0_mm), float(raster.pitch_mm),
-                                 height, opaque, material, horizon)
+                                 height, opaque, material, horizon, cover_lo - margin - pad,
+                                 cover_hi + margin + pad)
         raise ValueError(f"world surface reaches {self._assumed_height_mm:.0f} mm: not a plausible food item")
 
     def measure(self, p_mm: np.ndarray, model: SensorModel, batch_row: np.ndarray, n_batch: int,
-                seed32: int) -> np.ndarray:
+                seed32: int, *, window: SurfaceWindow | None = None) -> np.ndarray:
         """Heights float32 [n, n_cols] (NaN = no return) for profiles taken at belt positions p_mm.
 
         batch_row: each profile's row in its batch of n_batch; seed32 seeds the batch's random stream.
+        window: a window prepare() rendered for these positions (in a worker thread): the world as it was
+        then, however it changed since; None: the current window, rendered now if needed.
         """
         p = np.asarray(p_mm, np.float64)
         if p.size == 0:
             return np.zeros((0, self.y_cols_mm.size), np.float32)
         forward = bool(p[-1] >= p[0])
-        w = self.window(float(p.min()), float(p.max()), forward)
+        w = window
+        if w is None or not (w.cover_lo_mm <= float(p.min()) and float(p.max()) <= w.cover_hi_mm):
+            w = self.window(float(p.min()), float(p.max()), forward)
         rows = (p - w.x0_mm) / w.pitch_mm
         drop_per_row = w.pitch_mm / math.tan(math.radians(self.tilt_deg))
         return measure_kernel(rows, np.asarray(batch_row, np.int64), int(n_batch), int(seed32), w.height_mm,

@@ -1,9 +1,11 @@
 # The simulated cell's physical state: items placed on the belt, composed into a belt-frame surface raster.
 from __future__ import annotations
 
+import collections
 import math
 import threading
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -19,6 +21,7 @@ MAX_RENDER_PIXELS = 60_000_000
 # Neighbouring item pixels whose heights differ by more than this are a step (a wall, a crust edge), not a
 # slope: the render does not blend across it. Natural slopes change < 1 mm per 0.2 mm pixel.
 MAX_BLEND_STEP_MM = 3.0
+CHANGE_LOG = 256  # changes remembered for changed_within(): a reader further behind reads everything again
 
 
 class WorldError(DeviceError, ValueError):
@@ -39,6 +42,10 @@ class PlacedItem:
     x_b_mm: float
     y_b_mm: float
     theta_deg: float
+    # bbox_b_mm() once computed: the pose never changes, and the camera, the reaper and the trial ask for it
+    # many times a second for every item on the belt.
+    _bbox_b_mm: tuple[float, float, float, float] | None = field(default=None, init=False, repr=False,
+                                                                 compare=False)
 
     def to_belt_mm(self, uv_mm: np.ndarray) -> np.ndarray:
         """Local (u, v) points [n, 2] to belt-frame (x_b, y_b) points [n, 2]."""
@@ -77,15 +84,19 @@ class PlacedItem:
 
     def bbox_b_mm(self) -> tuple[float, float, float, float]:
         """(x_min, x_max, y_min, y_max) of the footprint in the belt frame (within one local pixel)."""
+        if self._bbox_b_mm is not None:
+            return self._bbox_b_mm
         pts = self.to_belt_mm(self.item.hull_uv_mm)
         c, s = abs(math.cos(math.radians(self.theta_deg))), abs(math.sin(math.radians(self.theta_deg)))
         pad = 0.5 * self.item.pitch_mm * (c + s)  # hull runs through pixel centres; pixels reach further
-        return (
+        box = (
             float(pts[:, 0].min() - pad),
             float(pts[:, 0].max() + pad),
             float(pts[:, 1].min() - pad),
             float(pts[:, 1].max() + pad),
         )
+        object.__setattr__(self, "_bbox_b_mm", box)  # frozen: a cache, not a change of state
+        return box
 
 
 @dataclass
@@ -210,6 +221,14 @@ class World:
         self._lock = threading.Lock()
         self._cache_key: tuple | None = None
         self._cache: SurfaceRaster | None = None
+        self._extent: tuple[int, tuple[float, float, float, float] | None] | None = None  # (version, extent)
+        # What each of the last CHANGE_LOG changes touched (the placed item before or after; None: all), so
+        # that a reader can tell whether a change since its copy lies where it looks (changed_within).
+        self._changes: collections.deque[tuple[int, tuple[PlacedItem, ...] | None]] = \
+            collections.deque(maxlen=CHANGE_LOG)
+        self._snapshots: weakref.WeakSet[World] = weakref.WeakSet()
+        self._held_items: list[Item] = []   # a snapshot's items retired from its source meanwhile
+        self._source: World | None = None
 
     # ---- changes --------------------------------------------------------------------------------------
 
@@ -224,7 +243,7 @@ class World:
             placed = PlacedItem(self._next_id, item, float(x_b_mm), float(y_b_mm), float(theta_deg))
             self._next_id += 1
             self._items[placed.id] = placed
-            self.version += 1
+            self._changed(placed)
         return placed
 
     def move(self, item_id: int, x_b_mm: float, y_b_mm: float, theta_deg: float) -> PlacedItem:
@@ -234,15 +253,14 @@ class World:
             old = self._get(item_id, "move")
             new = PlacedItem(old.id, old.item, float(x_b_mm), float(y_b_mm), float(theta_deg))
             self._items[item_id] = new
-            self.version += 1
+            self._changed(old, new)
         return new
 
     def remove(self, item_id: int) -> None:
         """Take an item off the belt; whatever rested on it now rests on what is beneath."""
         with self._lock:
-            self._get(item_id, "remove")
+            self._changed(self._get(item_id, "remove"))
             del self._items[item_id]
-            self.version += 1
 
     def retire(self, item_id: int) -> int:
         """An item has left the cell: take it off the belt and release its rasters (Item.release_rasters),
@@ -251,15 +269,86 @@ class World:
         with self._lock:
             placed = self._get(item_id, "retire")
             del self._items[item_id]
-            self.version += 1
-            still_placed = any(p.item is placed.item for p in self._items.values())
-        return 0 if still_placed else placed.item.release_rasters()
+            self._changed(placed)
+            if self._holds(placed.item):
+                return 0
+            for snap in list(self._snapshots):  # a snapshot still reads it: released when that one closes
+                if snap._holds(placed.item):
+                    snap._held_items.append(placed.item)
+                    return 0
+        return placed.item.release_rasters()
 
     def clear(self) -> None:
         """Remove every item."""
         with self._lock:
             self._items.clear()
-            self.version += 1
+            self._changed(None)
+
+    # ---- snapshots ------------------------------------------------------------------------------------
+
+    def snapshot(self, x_min_mm: float = -math.inf, x_max_mm: float = math.inf) -> World:
+        """A world of its own holding, under the same ids and in the same stacking order, the items whose
+        footprint meets belt x [x_min_mm, x_max_mm] now: the truth of one place at one moment, to read off the
+        event loop while this world goes on changing (a gate diverts a product, the reaper retires it).
+        Renders and footprints inside that span equal this world's at the moment of the snapshot. An item
+        retired from this world meanwhile keeps its rasters until the snapshot is closed (close())."""
+        span_ok = all(isinstance(v, int | float) and not math.isnan(v) for v in (x_min_mm, x_max_mm))
+        if not span_ok or x_max_mm < x_min_mm:
+            raise WorldError(f"snapshot: invalid span x [{x_min_mm!r}, {x_max_mm!r}] mm")
+        snap = World(self.belt)
+        snap._source = self
+        with self._lock:
+            items = list(self._items.values())
+            snap._next_id = self._next_id
+            self._snapshots.add(snap)
+        for p in items:
+            x0, x1, _, _ = p.bbox_b_mm()
+            if x0 <= x_max_mm and x1 >= x_min_mm:
+                snap._items[p.id] = p
+        return snap
+
+    def close(self) -> int:
+        """A snapshot is no longer read: release the rasters of its items that its source retired meanwhile
+        (unless the source or another open snapshot still holds them). Returns the bytes released."""
+        src, self._source = self._source, None
+        if src is None:
+            return 0
+        with src._lock:
+            src._snapshots.discard(self)
+            held, self._held_items = self._held_items, []
+            with self._lock:
+                self._items.clear()
+                self._changed(None)
+            free = [it for it in held if not src._holds(it) and not any(s._holds(it) for s in src._snapshots)]
+        return sum(it.release_rasters() for it in {id(it): it for it in free}.values())
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- what changed ---------------------------------------------------------------------------------
+
+    def changed_within(self, since_version: int, x_min_mm: float, x_max_mm: float) -> bool:
+        """Whether a change after since_version (a placement, a move, a removal) touched belt x
+        [x_min_mm, x_max_mm]; True also when there were too many changes to tell (more than CHANGE_LOG)."""
+        with self._lock:
+            if since_version == self.version:
+                return False
+            version, changes = self.version, list(self._changes)
+        if since_version > version or not changes or changes[0][0] > since_version + 1:
+            return True
+        for v, touched in changes:
+            if v <= since_version:
+                continue
+            if touched is None:
+                return True
+            for placed in touched:
+                x0, x1, _, _ = placed.bbox_b_mm()
+                if x0 <= x_max_mm and x1 >= x_min_mm:
+                    return True
+        return False
 
     # ---- queries --------------------------------------------------------------------------------------
 
@@ -322,18 +411,31 @@ class World:
 
     def extent_mm(self) -> tuple[float, float, float, float] | None:
         """(x_min, x_max, y_min, y_max) in the belt frame enclosing every item's footprint; None if empty."""
-        items = self.items
-        if not items:
-            return None
-        boxes = np.array([p.bbox_b_mm() for p in items])
-        return (
-            float(boxes[:, 0].min()),
-            float(boxes[:, 1].max()),
-            float(boxes[:, 2].min()),
-            float(boxes[:, 3].max()),
-        )
+        with self._lock:
+            version, items = self.version, list(self._items.values())
+            if self._extent is not None and self._extent[0] == version:
+                return self._extent[1]
+        extent = None
+        if items:
+            boxes = np.array([p.bbox_b_mm() for p in items])
+            extent = (
+                float(boxes[:, 0].min()),
+                float(boxes[:, 1].max()),
+                float(boxes[:, 2].min()),
+                float(boxes[:, 3].max()),
+            )
+        with self._lock:
+            self._extent = (version, extent)
+        return extent
 
     # ---- internals ------------------------------------------------------------------------------------
+
+    def _changed(self, *placed: PlacedItem | None) -> None:  # with self._lock held
+        self.version += 1
+        self._changes.append((self.version, None if None in placed else placed))
+
+    def _holds(self, item: Item) -> bool:
+        return any(p.item is item for p in self._items.values())
 
     def _get(self, item_id: int, what: str) -> PlacedItem:
         try:

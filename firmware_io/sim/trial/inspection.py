@@ -204,9 +204,12 @@ class InspectionStation:
         """Forget a product that will not be inspected (aborted); True if it was pending."""
         return self._pending.pop(key, None) is not None
 
-    def inspect(self, key: int, targets_b: Sequence[tuple[float, float, float]]) -> InspectionResult:
+    def inspect(self, key: int, targets_b: Sequence[tuple[float, float, float]], *,
+                world: World | None = None) -> InspectionResult:
         """Scan the finished product and score each of the appliance's intended placements (belt frame
-        x_b_mm, y_b_mm, theta_deg), one ScoreResult per target; a missing component is scored 0, missing."""
+        x_b_mm, y_b_mm, theta_deg), one ScoreResult per target; a missing component is scored 0, missing.
+        world: what is scanned (default the station's world; a World.snapshot of the product as it passed)."""
+        world = self.world if world is None else world
         rec = self._pending.get(key) if isinstance(key, int | np.integer) else None
         if rec is None:
             raise StationError(f"inspection station: no before scan for product {key!r} (never fed, already "
@@ -230,12 +233,12 @@ class InspectionStation:
             raise StationError(f"inspection station: product {key}: no targets to inspect")
         del self._pending[key]
         try:
-            self.world.get(rec.base.id)
+            world.get(rec.base.id)
         except DeviceError as exc:
             raise StationError(f"inspection station: product {key} left the world before its inspection: "
                                f"{exc}") from exc
         t0 = time.perf_counter()
-        after = noisy_scan(self.world, rec.window_b, self.pitch_mm, self._rng(key, 1))
+        after = noisy_scan(world, rec.window_b, self.pitch_mm, self._rng(key, 1))
         res = inspect_assembly(after, rec.before, targets, self.component, neighbours=rec.neighbours,
                                what=f"inspection of product {key}")
         self.last_inspect_s = time.perf_counter() - t0

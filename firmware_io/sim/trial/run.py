@@ -62,12 +62,13 @@ from firmware_io.sim.plant.teach_operator import (
     TeachReport,
     truth_in_substrate_scan,
 )
-from firmware_io.sim.plant.world import PlacedItem, Pose, compose_pose, vector_in_frame
+from firmware_io.sim.plant.world import PlacedItem, Pose, World, compose_pose, vector_in_frame
 from firmware_io.sim.trial.demo_run import wait_indication
 from firmware_io.sim.trial.inspection import inspection_summary, missing_count
 from firmware_io.sim.trial.pictures import component_crop, product_picture
 from firmware_io.sim.trial.scoring import ComponentOutcome, TargetPose, score_assembly
 from firmware_io.sim.trial.setups import MULTI_KIND_CELL, PAPER_ROWS, STAGE_KINDS, TrialSetup, make_setup
+from firmware_io.sim.trial.supply import SubstrateSupply
 
 log = structlog.get_logger(__name__)
 
@@ -80,6 +81,9 @@ PRODUCT_DONE_U_MM = 1400.0   # a substrate this far past the laser has left the 
 POLL_S = 0.25
 MATCH_SCAN_MM = 60.0         # a scan starting this close to a fed substrate's upstream edge is that substrate
 ON_SUBSTRATE_MARGIN_MM = 5.0
+# The truth a product is scored on is copied (World.snapshot) this far beyond its substrate when scoring
+# starts: past every scoring, inspection and picture window around it, which reach a few mm beyond.
+SCORING_SNAPSHOT_MARGIN_MM = 100.0
 # Seconds between substrates per component: the arm needs about 2.0 s per pick and place from the dispenser
 # beside the belt; the rest is room for a pick retry (no vacuum) without a late, skipped job.
 FEED_S_PER_COMPONENT = 2.6
@@ -236,6 +240,7 @@ class Trial:
         self._worst_seq = itertools.count()
         self.phase_s: dict[str, float] = {}
         self.lag = clock.LoopLagMonitor()
+        self._supply: SubstrateSupply | None = None
         self._t_phase = clock.monotonic_s()
         self.phase_cpu_s: dict[str, float] = {}
         self._cpu_phase = time.process_time()
@@ -259,8 +264,12 @@ class Trial:
             targets = 0 if CalibrationStore(self.state_dir).exists() else self.cell.calibration.targets
             makers = ({"make_components": self.setup.dispenser_makers()} if self.setup.multi_kind
                       else {"make_component": self.setup.component})
+            # Substrates are made ahead in a thread (tens of ms each, and their hulls a hundred more): the
+            # feeder on the loop takes finished ones.
+            supply = SubstrateSupply(self.setup.substrate, self.opts.seed)
+            self._supply = supply
             async with SimCell(self.cell, self.product, calibration_targets=targets,
-                               make_substrate=self.setup.substrate, nest=self.setup.nest, **makers) as sim:
+                               make_substrate=supply, nest=self.setup.nest, **makers) as sim:
                 svc = Service(self.cell, self.product, sim.endpoints,
                               options=ServiceOptions(state_dir=self.state_dir))
                 svc.on_record = lambda r: self._on_record(sim, r)
@@ -277,6 +286,8 @@ class Trial:
                     template = None
         finally:
             await self.lag.stop()
+            if self._supply is not None:
+                await asyncio.to_thread(self._supply.close)
         summary.update(wall_s=round(time.perf_counter() - wall0, 1),
                        cpu_s=round(time.process_time() - cpu0, 1), time_scale=self.opts.time_scale,
                        loop_lag=self.lag.summary(), phases_s=self.phase_s,
@@ -396,27 +407,35 @@ class Trial:
             if len(on_it) < self.product.component.count and not gone:
                 continue
             # Truth scoring, the inspection and the pictures take tenths of a second of CPU: off the loop,
-            # which paces the plant.
-            a.scoring = asyncio.get_running_loop().create_task(self._score_later(sim, a, on_it),
+            # which paces the plant. They read the product as it is now (a snapshot of the world around
+            # it): a product left incomplete is scored as it passes the arm's last reach, and the reject
+            # gate diverts it a couple of seconds later, while the scoring may still be running.
+            m = SCORING_SNAPSHOT_MARGIN_MM
+            snap = sim.world.snapshot(x0 - m, x1 + m)
+            a.scoring = asyncio.get_running_loop().create_task(self._score_later(snap, a, on_it),
                                                                name=f"trial-score-{a.index}")
 
-    async def _score_later(self, sim: SimCell, a: Assembly, on_it: list[PlacedItem]) -> None:
-        if a.before is not None:
-            await a.before
-        await asyncio.to_thread(self._score, sim, a, on_it)
+    async def _score_later(self, world: World, a: Assembly, on_it: list[PlacedItem]) -> None:
+        try:
+            if a.before is not None:
+                await a.before
+            await asyncio.to_thread(self._score, world, a, on_it)
+        finally:
+            world.close()
 
-    def _score(self, sim: SimCell, a: Assembly, on_it: list[PlacedItem]) -> None:
+    def _score(self, world: World, a: Assembly, on_it: list[PlacedItem]) -> None:
         t0 = time.perf_counter()
         try:
-            self._score_product(sim, a, on_it)
+            self._score_product(world, a, on_it)
         finally:
             self.scoring_wall_s += time.perf_counter() - t0
 
-    def _score_product(self, sim: SimCell, a: Assembly, on_it: list[PlacedItem]) -> None:
+    def _score_product(self, world: World, a: Assembly, on_it: list[PlacedItem]) -> None:
+        """Score one product on a snapshot of the world around it (World.snapshot)."""
         targets = self._targets(a.fed)
         chosen = _assign(on_it, targets, list(self.setup.stage_items) if self.setup.multi_kind else None)
         outcomes = [ComponentOutcome(c, t) for c, t in zip(chosen, targets, strict=True)]
-        scored = score_assembly(sim.world, a.fed.placed, outcomes, neighbours=a.fed.layers)
+        scored = score_assembly(world, a.fed.placed, outcomes, neighbours=a.fed.layers)
         like = next((c for c in chosen if c is not None), None)
         for k, (c, t, r) in enumerate(zip(chosen, targets, scored.results, strict=True)):
             if c is None:
@@ -425,17 +444,17 @@ class Trial:
             comp = Component(a.index, k + 1, c, t, r.score, r.reasons[0] if r.reasons else "", r.status,
                              r.pos_err_mm, r.rot_err_deg)
             if self.opts.pictures and self._enters_worst(comp):
-                comp.picture = component_crop(sim.world, f"product {a.index}, component {k + 1}",
+                comp.picture = component_crop(world, f"product {a.index}, component {k + 1}",
                                               a.fed.placed, c, t, like,
                                               caption=f"score {r.score}: {comp.reason}")
             a.components.append(comp)
         if self.opts.pictures and a.index <= SAMPLE_PICTURES:
-            a.picture = product_picture(sim.world, f"product {a.index}", a.fed.placed, chosen, targets,
+            a.picture = product_picture(world, f"product {a.index}", a.fed.placed, chosen, targets,
                                         caption="scores " + ", ".join(str(c.score) for c in a.components))
         if self.inspection is not None:
             if a.record is not None and a.record.plan is not None:
                 try:
-                    a.inspection = self.inspection.inspect(a.index, self._planned_b(a))
+                    a.inspection = self.inspection.inspect(a.index, self._planned_b(a), world=world)
                 except ApplianceError as exc:  # counted as not inspected in the row
                     log.warning("trial.inspection_failed", product=a.index, error=str(exc))
             else:

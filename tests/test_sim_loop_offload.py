@@ -1,0 +1,217 @@
+# The simulated plant's heavy work stays off the event loop: substrates, their truth, the camera's renders.
+"""The trial runs the daemon and the simulated cell on one event loop at several times real time, so a
+callback that computes for a tenth of a second delays every device and the daemon by half a cell second.
+
+The probe measures the CPU time the loop's own thread spends in each callback (time.thread_time), not wall
+time: it is not inflated by other processes on a busy machine, and a thread holding the GIL meanwhile does
+not count either. Each test also shows the probe catching the same work done on the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import asyncio.events
+import contextlib
+import time
+
+import numpy as np
+import pytest
+
+from firmware_io.sim.plant.belt import Belt
+from firmware_io.sim.plant.cell import SubstrateFeeder
+from firmware_io.sim.plant.items import bread_slice, cucumber_slice
+from firmware_io.sim.plant.ranger import SimRanger
+from firmware_io.sim.plant.ranger_optics import SensorModel
+from firmware_io.sim.plant.world import World
+from firmware_io.sim.trial.setups import make_setup
+from firmware_io.sim.trial.supply import SUMMARIES, SubstrateSupply
+
+SPEED_MM_S = 100.0
+LOOP_CPU_BOUND_S = 0.030  # the longest callback allowed on the loop's thread, CPU seconds
+
+
+@contextlib.contextmanager
+def loop_cpu_probe():
+    """Yields a list that gets, for every loop callback run meanwhile, its CPU seconds on the loop thread."""
+    cpu: list[float] = []
+    orig = asyncio.events.Handle._run
+
+    def timed(handle):
+        c0 = time.thread_time()
+        try:
+            return orig(handle)
+        finally:
+            cpu.append(time.thread_time() - c0)
+
+    asyncio.events.Handle._run = timed
+    try:
+        yield cpu
+    finally:
+        asyncio.events.Handle._run = orig
+
+
+async def _feed(world: World, make, count: int, interval_s: float) -> SubstrateFeeder:
+    feeder = SubstrateFeeder(world, make, SPEED_MM_S, seed=3)
+    feeder.start(interval_s, count)
+    while len(feeder.fed) < count:
+        await asyncio.sleep(0.01)
+    await feeder.stop()
+    for fed in feeder.fed:  # what the camera, the reaper and the trial ask of every fed substrate
+        fed.placed.bbox_b_mm()
+    world.extent_mm()
+    return feeder
+
+
+@pytest.mark.asyncio
+async def test_substrates_are_made_off_the_loop() -> None:
+    setup = make_setup("C", "iii", 1)  # a salad container: the costliest substrate of the trial
+    supply = SubstrateSupply(setup.substrate, seed=1)
+    try:
+        await asyncio.to_thread(supply._ahead[0].result)  # made while the cell calibrates, in a trial
+        world = World(Belt(time.time(), SPEED_MM_S))
+        with loop_cpu_probe() as cpu:
+            feeder = await _feed(world, supply, 3, 0.05)
+        assert max(cpu) < LOOP_CPU_BOUND_S, f"longest loop callback {1e3 * max(cpu):.0f} ms CPU"
+        for fed in feeder.fed:
+            assert all(name in fed.placed.item.__dict__ for name in SUMMARIES)  # computed in the thread
+    finally:
+        supply.close()
+    # The same substrates made by the feeder on the loop: the probe sees each one.
+    world = World(Belt(time.time(), SPEED_MM_S))
+    with loop_cpu_probe() as cpu:
+        await _feed(world, setup.substrate, 2, 0.05)
+    assert max(cpu) > 2 * LOOP_CPU_BOUND_S
+
+
+def test_supply_is_the_same_however_it_is_paced() -> None:
+    setup = make_setup("A", "iii", 4)
+    with SubstrateSupply(setup.substrate, seed=4, ahead=1) as slow, \
+            SubstrateSupply(setup.substrate, seed=4, ahead=3) as fast:
+        rng = np.random.default_rng(0)
+        a = [slow(rng).base for _ in range(3)]
+        b = [fast(None).base for _ in range(3)]
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.height_mm, y.height_mm) and x.params == y.params
+    assert not np.array_equal(a[0].height_mm.shape, a[1].height_mm.shape) or \
+        not np.array_equal(a[0].height_mm, a[1].height_mm)
+    with pytest.raises(RuntimeError, match="after close"):
+        slow(None)
+
+
+def test_snapshot_keeps_a_product_the_world_diverts_and_retires() -> None:
+    world = World(Belt(0.0, SPEED_MM_S))
+    rng = np.random.default_rng(5)
+    bread = world.place(bread_slice(rng), 300.0, 0.0, 10.0)
+    cuc = world.place(cucumber_slice(rng), 310.0, 5.0, 0.0)
+    far = world.place(cucumber_slice(rng), 900.0, 0.0, 0.0)
+    window = (200.0, 420.0, -80.0, 80.0, 0.5)
+    before = world.render(*window).height_mm.copy()
+    snap = world.snapshot(150.0, 450.0)
+    assert [p.id for p in snap.items] == [bread.id, cuc.id]  # same ids, same stacking order
+    world.remove(cuc.id)        # the gate diverts it
+    world.retire(bread.id)      # the reaper retires it: its rasters stay while the snapshot reads them
+    assert not bread.item.released
+    assert np.array_equal(snap.render(*window).height_mm, before)
+    assert snap.footprint(bread.id, 200.0, 420.0, -80.0, 80.0, 0.5).any()
+    assert snap.close() > 0 and bread.item.released  # retired meanwhile: released now
+    assert not cuc.item.released  # removed, not retired: not the snapshot's to release
+    assert world.get(far.id) is far and snap.close() == 0
+
+
+def test_changed_within_tells_near_from_far_changes() -> None:
+    world = World(Belt(0.0, SPEED_MM_S))
+    rng = np.random.default_rng(6)
+    v0 = world.version
+    assert not world.changed_within(v0, 0.0, 100.0)
+    far = world.place(cucumber_slice(rng), 1000.0, 0.0, 0.0)
+    assert not world.changed_within(v0, 0.0, 100.0)
+    world.move(far.id, 60.0, 0.0, 0.0)  # moved into the span
+    assert world.changed_within(v0, 0.0, 100.0) and world.changed_within(v0 + 1, 0.0, 100.0)
+    v1 = world.version
+    world.remove(far.id)  # leaving the span is a change in it too
+    assert world.changed_within(v1, 0.0, 100.0)
+    v2 = world.version
+    world.clear()
+    assert world.changed_within(v2, 5000.0, 6000.0)  # clear touches everything
+    v3 = world.version
+    part = cucumber_slice(rng)
+    for k in range(300):  # more changes than the log keeps: a reader that far behind reads again
+        world.place(part, 5000.0 + k, 0.0, 0.0)
+    assert world.changed_within(v3, 0.0, 100.0)
+
+
+async def _stream_with_robot(cam: SimRanger, world: World, duration_s: float, x_place_mm: float) -> int:
+    """Stream while a robot keeps placing a part at belt x x_place_mm; returns the batches received."""
+    got = 0
+
+    async def reader():
+        nonlocal got
+        async for _ in cam.batches():
+            got += 1
+
+    async def robot():
+        rng = np.random.default_rng(8)
+        part = cucumber_slice(rng)
+        placed = None
+        while True:
+            if placed is not None:
+                world.remove(placed.id)
+            placed = world.place(part, x_place_mm, 0.0, 0.0)
+            await asyncio.sleep(0.02)
+
+    await cam.start()
+    tasks = [asyncio.create_task(reader()), asyncio.create_task(robot())]
+    await asyncio.sleep(duration_s)
+    tasks[1].cancel()
+    await cam.stop()
+    await asyncio.wait_for(tasks[0], timeout=5.0)
+    with contextlib.suppress(asyncio.CancelledError):
+        await tasks[1]
+    return got
+
+
+@pytest.mark.asyncio
+async def test_camera_renders_off_the_loop_and_only_for_changes_it_can_see() -> None:
+    t0 = time.time()
+    world = World(Belt(t0 - 2.0, SPEED_MM_S))  # belt x under the laser is about 200 mm now
+    rng = np.random.default_rng(9)
+    for k in range(4):
+        world.place(bread_slice(rng), 150.0 + 110.0 * k, 0.0, 5.0 * k)
+    for p in world.items:
+        p.bbox_b_mm()  # as the trial's supply leaves them: their hulls already known
+    SimRanger(world).profiles_between(t0, t0 + 0.05)  # the kernels compiled (or loaded from Numba's cache)
+    cam = SimRanger(world, rate_hz=500.0, batch_size=25, model=SensorModel())
+    with loop_cpu_probe() as cpu:
+        got = await _stream_with_robot(cam, world, 1.0, x_place_mm=-800.0)  # far downstream of the laser
+    assert got >= 15
+    assert cam.optics.renders <= 3  # the window moving on with the belt, not the robot's 50 changes
+    assert max(cpu) < LOOP_CPU_BOUND_S, f"longest loop callback {1e3 * max(cpu):.0f} ms CPU"
+
+
+def test_a_far_change_leaves_the_measurement_as_a_fresh_render_gives_it() -> None:
+    world = World(Belt(0.0, SPEED_MM_S))
+    rng = np.random.default_rng(10)
+    world.place(bread_slice(rng), 100.0, 0.0, 0.0)
+    part = cucumber_slice(rng)
+    world.place(part, -600.0, 0.0, 0.0)  # far downstream, already there: the items' extent stays as it is
+
+    def camera() -> SimRanger:
+        return SimRanger(world, rate_hz=500.0, batch_size=25, seed=2, t_ref_s=0.0, clock_offset_s=1.0)
+
+    cam = camera()
+    assert cam.profiles_between(0.8, 0.9) and cam.optics.renders == 1
+    world.place(part, -500.0, 0.0, 0.0)  # the robot places a part far from what the camera looks at
+    kept = cam.profiles_between(0.9, 1.0)
+    assert cam.optics.renders == 1
+    fresh = camera()
+    fresh.profiles_between(0.8, 0.9)  # its window rendered from the same place, after the change
+    again = fresh.profiles_between(0.9, 1.0)
+    assert fresh.optics.renders == 1 and len(kept) == len(again) > 0
+    for a, b in zip(kept, again, strict=True):
+        assert np.array_equal(a.range_mm, b.range_mm, equal_nan=True)
+    # A part placed where the camera looks is seen: the window is rendered again, the part shows.
+    x_mm = float(world.belt.position_mm(1.05))
+    world.place(part, x_mm, 0.0, 0.0)
+    near = cam.profiles_between(1.0, 1.1)
+    assert cam.optics.renders == 2
+    assert np.nanmax(np.concatenate([b.range_mm for b in near])) > 2.0

@@ -107,7 +107,7 @@ def test_natural_sizes_vary_within_the_stated_band(kind):
         assert abs((v1 - v0) - (av1 - av0) * sv / nv) < 0.03 * sv + 2.0
     assert min(scales) >= ZOO_SCALE[0] - 1e-9 and max(scales) <= ZOO_SCALE[1] + 1e-9
     assert max(scales) - min(scales) > 0.05          # it does vary
-    assert all(abs(r - 1.0) <= 2.02 * ZOO_ANISOTROPY for r in anisos)
+    assert all(abs(r - 1.0) <= 2 * ZOO_ANISOTROPY / (1 - ZOO_ANISOTROPY) + 1e-9 for r in anisos)
     assert max(abs(r - 1.0) for r in anisos) > 0.005
 
 

@@ -6,7 +6,7 @@ to 3 % between its two axes (ZOO_SCALE, ZOO_ANISOTROPY), an outline perturbed by
 its own relief and texture. Every artificial item is the rigid control version: nominal size, flat top(s),
 MATTE, no randomness. ``params`` holds the drawn dimensions (size_u_mm, size_v_mm for every item: the truth
 that maps a layout onto a differently sized substrate) and ``symmetry_ideal``, the rotational order of the
-nominal shape (0 round, 1, 2, 4), which the symmetry code of Item (0/1/2 only) cannot always say.
+nominal shape (0 round, 1, 2, 4, 6), which the symmetry code of Item (0/1/2 only) cannot always say.
 """
 
 from __future__ import annotations
@@ -216,6 +216,77 @@ def lunch_box(rng: np.random.Generator, *, artificial: bool = False,
     return _tray("lunch_box", _check_pitch(pitch_mm), 160.0, 110.0, 35.0)
 
 
+def hex_cracker(rng: np.random.Generator, *, artificial: bool = False,
+                pitch_mm: float = DEFAULT_PITCH_MM) -> Item:
+    """A puffed rice cracker, a regular hexagon 96 mm across its corners, 7 mm thick, corners rounded 4 mm,
+    a puffed surface (grains +-0.4 mm), a low dome, browned DARK grains; nominally six-fold. Artificial:
+    the same hexagon, flat 7 mm."""
+    p = _check_pitch(pitch_mm)
+    r_corner_mm = 48.0
+    angles = np.radians(np.arange(6) * 60.0)
+    if artificial:
+        su = sv = 2 * r_corner_mm
+        r = 4.0
+    else:
+        su, sv = natural_size(rng, 2 * r_corner_mm, 2 * r_corner_mm)
+        r = 4.0 * rng.uniform(0.7, 1.3)
+    verts = np.stack([0.5 * su * np.cos(angles), 0.5 * sv * np.sin(angles)], axis=1)
+    u, v = S.grid(0.5 * su + 2, 0.5 * sv + 2, p)
+    sdf = S.convex_polygon_sdf(u, v, S.inset_convex_polygon(verts, r)) - r
+    params: dict[str, Any] = {"size_u_mm": su, "size_v_mm": sv, "corner_mm": r, "symmetry_ideal": 6}
+    if artificial:
+        return _artificial_slab("hex_cracker", p, -sdf, 7.0, symmetry=2, params=params)
+    d_edge = S.outline_offset(u, v, S.fourier_outline(rng, rng.uniform(0.3, 0.8), 2, 7)) - sdf
+    shape = d_edge.shape
+    t = 7.0 * rng.uniform(0.9, 1.1)
+    dome = rng.uniform(0.3, 1.2)
+    height = t + dome * S.smoothstep(d_edge / 30.0)
+    height = height + 0.4 * np.clip(S.smooth_noise(rng, shape, p, 2.0), -2, 2)
+    height = height * S.edge_round(d_edge, 2.0, 0.5)
+    mat = np.full(shape, Material.MATTE, np.uint8)
+    mat[S.smooth_noise(rng, shape, p, 3.0) > 1.6] = Material.DARK
+    params.update(thickness_mm=t, dome_mm=dome)
+    return _finish("hex_cracker", p, d_edge, height.astype(np.float32), mat, symmetry=2, artificial=False,
+                   params=params)
+
+
+def bagel(rng: np.random.Generator, *, artificial: bool = False, pitch_mm: float = DEFAULT_PITCH_MM) -> Item:
+    """A bagel lying flat: a ring 105 mm across with a 32 mm hole, 28 mm high, its top rounded like a torus,
+    GLOSSY baked crust, sesame seeds (+-0.5 mm bumps); the hole sits off centre by up to 3 mm and both
+    outlines wander. Artificial: a flat ring 105 / 32 mm, 26 mm high."""
+    p = _check_pitch(pitch_mm)
+    outer_mm, inner_mm, high_mm = 105.0, 32.0, 28.0
+    if artificial:
+        u, v = S.grid(outer_mm / 2, outer_mm / 2, p)
+        rho = np.sqrt(u * u + v * v)
+        d_edge = np.minimum(outer_mm / 2 - rho, rho - inner_mm / 2)
+        params = {"size_u_mm": outer_mm, "size_v_mm": outer_mm, "hole_mm": inner_mm, "symmetry_ideal": 0}
+        return _artificial_slab("bagel", p, d_edge, 26.0, symmetry=0, params=params)
+    su, sv = natural_size(rng, outer_mm, outer_mm)
+    a, b = su / 2, sv / 2
+    u, v = S.grid(a + 3, b + 3, p)
+    d_out = (S.outline_offset(u, v, S.fourier_outline(rng, rng.uniform(0.8, 2.0), 2, 6))
+             - S.ellipse_sdf(u, v, a, b))
+    off = rng.uniform(-3.0, 3.0, 2)
+    hole_r = 0.5 * inner_mm * rng.uniform(0.85, 1.15)
+    uh, vh = u - off[0], v - off[1]
+    d_in = S.ellipse_sdf(uh, vh, hole_r, hole_r) - S.outline_offset(uh, vh, S.fourier_outline(rng, 1.0, 2, 5))
+    d_edge = np.minimum(d_out, d_in)
+    shape = d_edge.shape
+    h = high_mm * rng.uniform(0.9, 1.1)
+    # Across the ring a rounded profile: the ring's half width from the two outline distances.
+    half = 0.5 * np.maximum(d_out + d_in, 1e-3)
+    x = np.clip(1.0 - np.abs(d_out - d_in) / (2.0 * half), 0.0, 1.0)
+    height = h * np.maximum(np.sqrt(x * (2.0 - x)), 0.3)
+    height = height + 0.5 * np.clip(S.smooth_noise(rng, shape, p, 1.2) - 1.0, 0, 2)
+    height = height + 0.6 * np.clip(S.smooth_noise(rng, shape, p, 20.0), -2, 2)
+    mat = np.full(shape, Material.MATTE, np.uint8)
+    mat[_glossy_spots(rng, shape, p, 6.0, 0.7)] = Material.GLOSSY
+    params = {"size_u_mm": su, "size_v_mm": sv, "hole_mm": 2 * hole_r, "thickness_mm": h, "symmetry_ideal": 0}
+    return _finish("bagel", p, d_edge, height.astype(np.float32), mat, symmetry=0, artificial=False,
+                   params=params)
+
+
 # ---- components ---------------------------------------------------------------------------------------
 
 
@@ -394,6 +465,75 @@ def ham_slice(rng: np.random.Generator, *, artificial: bool = False,
                   wave_mm=0.15, symmetry_ideal=4, glossy_sigma=1.0)
 
 
+def basil_leaf(rng: np.random.Generator, *, artificial: bool = False,
+               pitch_mm: float = DEFAULT_PITCH_MM) -> Item:
+    """A basil leaf, 34 x 20 mm, an oval drawn out to a point at +u with the stalk's stub at -u, 1.2 mm thin
+    but cupped (its middle up to 2 mm higher than its rim), a wrinkled GLOSSY surface; unique orientation.
+    Artificial: the same outline, flat 3 mm."""
+    p = _check_pitch(pitch_mm)
+    nu, nv = 34.0, 20.0
+    su, sv = (nu, nv) if artificial else natural_size(rng, nu, nv)
+    a, b = su / 2, sv / 2
+    u, v = S.grid(a + 5, b + 1, p)
+    # Narrower towards the tip: the half width shrinks along +u.
+    taper = 1.0 - 0.55 * np.clip(u / a, 0.0, 1.0) ** 1.5
+    sdf = S.ellipse_sdf(u, v / taper, a, b) * np.minimum(taper, 1.0)
+    stalk = S.rounded_rect_sdf(u + a + 2.0, v, 3.0, 1.0, 0.9)
+    sdf = np.minimum(sdf, stalk)
+    params: dict[str, Any] = {"size_u_mm": su, "size_v_mm": sv, "symmetry_ideal": 1}
+    if artificial:
+        return _artificial_slab("basil_leaf", p, -sdf, 3.0, symmetry=1, params=params)
+    d_edge = S.outline_offset(u, v, S.fourier_outline(rng, rng.uniform(0.2, 0.6), 3, 8)) - sdf
+    shape = d_edge.shape
+    t = 1.2 * rng.uniform(0.85, 1.15)
+    cup = rng.uniform(1.0, 2.0)
+    rho2 = np.clip((u / a) ** 2 + (v / (b * taper)) ** 2, 0.0, 1.0)
+    height = t + cup * (1.0 - rho2)
+    height = height + 0.25 * np.clip(S.smooth_noise(rng, shape, p, 2.5), -2, 2)
+    mat = np.full(shape, Material.MATTE, np.uint8)
+    mat[_glossy_spots(rng, shape, p, 3.0, 1.0)] = Material.GLOSSY
+    params.update(thickness_mm=t, cup_mm=cup)
+    return _finish("basil_leaf", p, d_edge, height.astype(np.float32), mat, symmetry=1, artificial=False,
+                   params=params)
+
+
+def salmon_fold(rng: np.random.Generator, *, artificial: bool = False,
+                pitch_mm: float = DEFAULT_PITCH_MM) -> Item:
+    """A folded piece of smoked salmon, 46 x 22 mm, torn: one end up to 30 % wider than the other, its
+    outline wandering by up to 1.2 mm, with two or three folds across it (ridges up to 4 mm over a 1.5 mm
+    sheet), wet GLOSSY patches; no symmetry. Artificial: a rounded 46 x 22 mm strip, flat 3 mm."""
+    p = _check_pitch(pitch_mm)
+    nu, nv = 46.0, 22.0
+    if artificial:
+        u, v = S.grid(nu / 2, nv / 2, p)
+        params = {"size_u_mm": nu, "size_v_mm": nv, "symmetry_ideal": 2}
+        return _artificial_slab("salmon_fold", p, -S.rounded_rect_sdf(u, v, nu / 2, nv / 2, 5.0), 3.0,
+                                symmetry=2, params=params)
+    su, sv = natural_size(rng, nu, nv)
+    u, v = S.grid(su / 2 + 3, sv / 2 + 3, p)
+    # Torn: one end wider than the other (sv across the wide end), and a wandering outline.
+    w = rng.uniform(0.1, 0.3)
+    widen = 1.0 + w * np.clip(u / (su / 2), -1, 1)
+    sdf = S.rounded_rect_sdf(u, v / widen, su / 2, sv / (2 * (1 + w)), rng.uniform(3.0, 7.0))
+    d_edge = S.outline_offset(u, v, S.fourier_outline(rng, rng.uniform(0.6, 1.2), 2, 7)) - sdf
+    shape = d_edge.shape
+    t = 1.5 * rng.uniform(0.85, 1.15)
+    height = np.full(shape, t, np.float32)
+    for _ in range(int(rng.integers(2, 4))):
+        c = rng.uniform(-0.35, 0.35) * su
+        w = rng.uniform(2.5, 5.0)
+        tilt = rng.uniform(-0.3, 0.3)
+        ridge = rng.uniform(1.5, 4.0)
+        height = height + ridge * np.exp(-(((u - c - tilt * v) / w) ** 2))
+    height = height + 0.2 * np.clip(S.smooth_noise(rng, shape, p, 4.0), -2, 2)
+    height = height * S.edge_round(d_edge, 1.5, 0.6)
+    mat = np.full(shape, Material.MATTE, np.uint8)
+    mat[_glossy_spots(rng, shape, p, 5.0, 0.6)] = Material.GLOSSY
+    params = {"size_u_mm": su, "size_v_mm": sv, "thickness_mm": t, "symmetry_ideal": 1}
+    return _finish("salmon_fold", p, d_edge, height.astype(np.float32), mat, symmetry=1, artificial=False,
+                   params=params)
+
+
 ZOO_GENERATORS = {
     "pizza_base": pizza_base,
     "round_cracker": round_cracker,
@@ -411,4 +551,8 @@ ZOO_GENERATORS = {
     "fish_fillet": fish_fillet,
     "cheese_slice": cheese_slice,
     "ham_slice": ham_slice,
+    "hex_cracker": hex_cracker,
+    "bagel": bagel,
+    "basil_leaf": basil_leaf,
+    "salmon_fold": salmon_fold,
 }

@@ -79,19 +79,23 @@ def test_the_context_of_a_window_is_the_worst_lag_and_what_the_acquisition_count
     args = argparse.Namespace(seed=1, profile_sampling=False)
     s = soak.Soak(args, state_dir=None)  # type: ignore[arg-type]
     acq = SimpleNamespace(**{k: 0 for k in soak.LOOK_COUNTERS})
-    svc = SimpleNamespace(acq_stats=acq)
-    sim = SimpleNamespace(camera=SimpleNamespace(overflow_batches=0))
+    tracker = SimpleNamespace(latest=None, ticks_per_mm=40.0)
+    svc = SimpleNamespace(acq_stats=acq, tracker=tracker)
+    sim = SimpleNamespace(camera=SimpleNamespace(overflow_batches=0),
+                          belt=SimpleNamespace(position_mm=lambda t_s: 500.0))
     s._look_at_acquisition(svc, sim)
     s.lag.lags_wall_s.extend([0.002, 0.250, 0.010])
     acq.profiles_unpaired, acq.gaps, sim.camera.overflow_batches = 40, 1, 2
     s._look_at_acquisition(svc, sim)
     s.lag.lags_wall_s = [0.001]  # folded by a sample: a new list
+    tracker.latest = (0.0, 40 * 380)  # the daemon's newest position 120 mm behind the belt's
     s._look_at_acquisition(svc, sim)
     assert [round(x[1], 3) for x in s.looks] == [0.0, 0.25, 0.001]
     t0, t1 = s.looks[0][0], s.looks[-1][0]
     got = s.around(t0, t1)
     assert got["lag_max_wall_ms"] == 250.0 and got["profiles_unpaired"] == 40 and got["gaps"] == 1
     assert got["camera_overflow_batches"] == 2 and got["items_dropped"] == 0
+    assert got["encoder_behind_max_mm"] == 120.0 and got["rows_behind_max_mm"] is None
     assert s.around(t1 + 1.0, t1 + 2.0) == {}
 
 

@@ -104,7 +104,7 @@ FED_BEFORE_S = 5.0  # an unscanned substrate's context starts this long before i
 SCANS_KEPT = 4_096  # scanned items' belt spans kept for matching (minutes of production)
 UNSCANNED_KEPT = 50  # substrates that no scan covers, listed in full (the rest only counted)
 LOOKS_KEPT = int(2 * SETTLE_S / QUEUE_LOOK_S) + 8  # recent looks at lag and acquisition counters
-LOOK_COUNTERS = ("profiles_in", "profiles_unpaired", "profiles_dropped", "gaps", "rows_missing",
+LOOK_COUNTERS = ("profiles_in", "profiles_unpaired", "profiles_dropped", "gaps", "rows_out", "rows_missing",
                  "items_out", "items_dropped", "items_discarded", "items_truncated", "clock_resets",
                  "encoder_rejected", "encoder_samples")
 TRACEMALLOC_TOP = 15
@@ -173,7 +173,11 @@ def handles() -> dict[str, int]:
 def _acquire_locals(svc: Service) -> dict[str, Any]:
     """The running acquire() coroutine's locals (its resampler and the items waiting for the scan queue):
     read, never changed."""
-    for task in asyncio.all_tasks():
+    try:
+        tasks = asyncio.all_tasks()
+    except RuntimeError:  # no running loop
+        return {}
+    for task in tasks:
         if task.get_name() == "acquisition.acquire" and not task.done():
             frame = getattr(task.get_coro(), "cr_frame", None)
             if frame is not None:
@@ -527,8 +531,15 @@ class Soak:
         self._lags_from = len(lags)
         self.rss_floor_mb = min(self.rss_floor_mb, rss_mb())
         acq = svc.acq_stats
-        self.looks.append((clock.now_s(), max(new) if new else 0.0, sim.camera.overflow_batches,
-                           *(getattr(acq, k) for k in LOOK_COUNTERS)))
+        now = clock.now_s()
+        belt_mm = float(sim.belt.position_mm(now))  # truth: the belt under the laser now
+        latest = svc.tracker.latest
+        encoder_behind_mm = math.nan if latest is None else belt_mm - latest[1] / svc.tracker.ticks_per_mm
+        res = _acquire_locals(svc).get("res")
+        rows_behind_mm = (belt_mm - res.next_row * res.pitch_mm if res is not None and res._started
+                          else math.nan)
+        self.looks.append((now, max(new) if new else 0.0, sim.camera.overflow_batches,
+                           *(getattr(acq, k) for k in LOOK_COUNTERS), encoder_behind_mm, rows_behind_mm))
 
     def around(self, t0_s: float, t1_s: float) -> dict[str, Any]:
         """The worst loop lag and what the acquisition counted between t0_s and t1_s (simulated)."""
@@ -539,6 +550,11 @@ class Soak:
         out = {"lag_max_wall_ms": round(1000 * max(x[1] for x in inside), 1),
                "camera_overflow_batches": last[2] - first[2]}
         out.update({k: last[3 + i] - first[3 + i] for i, k in enumerate(LOOK_COUNTERS)})
+        # How far the daemon's newest encoder position and the acquisition's newest row were behind the belt
+        # under the laser (truth), at most: a stalled reader or resampler shows here, not in the counters.
+        for name, k in (("encoder_behind_max_mm", -2), ("rows_behind_max_mm", -1)):
+            v = [x[k] for x in inside if math.isfinite(x[k])]
+            out[name] = round(max(v), 1) if v else None
         return out
 
     def _on_record(self, r: ProductRecord) -> None:
@@ -568,9 +584,11 @@ class Soak:
         self.rss_floor_mb = math.inf
         self.samples.append(s)
         print(f"soak {s['t_h']:5.2f} h (wall {s['wall_s']:.0f} s): RSS {s['rss_mb']:.1f} MB, fds {s['fds']}, "
-              f"tasks {s['asyncio_tasks']}, threads {s['native_threads']}, products "
-              f"{c['products_planned']}, placed {c['placed']}, skipped late {c['skipped_late']}, faults "
-              f"{c['faults']}, lag p99 {s['loop_lag']['p99_ms']} ms"
+              f"tasks {s['asyncio_tasks']}, threads {s['native_threads']}, fed {c['truth_substrates_fed']}, "
+              f"scanned {c['items_scanned']} (dropped {c['items_dropped_by_acquisition']}, discarded "
+              f"{c['items_discarded_by_acquisition']}, gaps {c['acquisition_gaps']}), products "
+              f"{c['products_planned']}, placed {c['placed']}, skipped late {c['skipped_late']}, in flight "
+              f"{c['in_flight']}, faults {c['faults']}, lag p99 {s['loop_lag']['p99_ms']} ms"
               + (f", CHECKS FAILED {[x['check'] for x in s['checks_failed']]}" if s["checks_failed"] else ""),
               file=sys.stderr, flush=True)
         return s

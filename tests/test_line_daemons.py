@@ -36,6 +36,7 @@ from appliance.daemon.device_tasks import DeviceTimeouts
 from appliance.daemon.service import Service, ServiceOptions
 from appliance.frames import ComponentGrasp, wrap_deg
 from appliance.plant_io.packml import State
+from appliance.plant_io.records_feed import DEFAULT_SLOTS
 from appliance.teaching.store import TemplateStore
 from appliance.teaching.teach import teach
 from firmware_io.runtime import clock
@@ -112,6 +113,13 @@ def score_b(world, fed, sausages, cucumbers, sc: teaching_sim.Scenario):
     return score_assembly(world, bread, outcomes, neighbours=[p for p in cucumbers if on_bread(p, bread)])
 
 
+def score_and_close(snap, *args):
+    try:
+        return score_b(snap, *args)
+    finally:
+        snap.close()
+
+
 def on_bread(part, bread) -> bool:
     x0, x1, y0, y1 = bread.bbox_b_mm()
     x, y = part.footprint_centroid_b_mm()
@@ -125,7 +133,10 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
     cell = replace(cell, opcua=replace(cell.opcua, enabled=True, host="127.0.0.1", port=ports[0],
                                        publish_period_s=0.05))
     _, cell2 = station_profiles(cell)
-    cell2 = replace(cell2, opcua=replace(cell2.opcua, port=ports[1], server_name="station2"))
+    # Station 2's own gate is off here so that whatever it made stays on the belt to be scored; station 1's
+    # gate is the line's policy under test.
+    cell2 = replace(cell2, opcua=replace(cell2.opcua, port=ports[1], server_name="station2"),
+                    reject_gate=replace(cell2.reject_gate, enabled=False))
     a, b = (load_product_profile(daemon_sim.PROFILES / f"product_{x}.toml") for x in "AB")
     dirs = (tmp_path / "station1", tmp_path / "station2")
     daemon_sim.store_all(cell, dirs[0])
@@ -139,9 +150,7 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
             for svc in services:  # one at a time: each brings the shared encoder up once
                 runs.append(asyncio.create_task(svc.run()))
                 await until(lambda s=svc: s.assembling.is_set(), "assembling")
-            for _ in range(PRODUCTS):
-                line.feeder.feed_one()
-                await asyncio.sleep(FEED_INTERVAL_S)
+            line.feeder.start(FEED_INTERVAL_S, PRODUCTS)  # while the breads already fed are followed
 
             def rejected() -> set[int]:  # breads station 1's gate pushed off
                 return {d.placed.id for d in s1.reject_gate.diverted}
@@ -149,27 +158,25 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
             # Each bread is scored as it leaves station 2's arm (a snapshot of the world around it: the belt
             # carries it out of the world soon after); the run ends when every bread is scored or diverted
             # and both daemons know every job's outcome.
-            scored: dict[int, object] = {}
+            scored: dict[int, asyncio.Task] = {}
 
-            async def score_what_left_station_2() -> bool:
+            def score_what_left_station_2() -> bool:
+                """Snapshot each bread leaving station 2 at once, score it in a thread (scoring takes a
+                while on a busy host, and the belt does not wait)."""
                 p_mm = float(line.world.belt.position_mm(clock.now_s()))
                 for fed in line.feeder.fed:
                     x0, x1, _, _ = fed.placed.bbox_b_mm()
                     if fed.index in scored or fed.placed.id in rejected() or p_mm - x1 <= PAST_ARM_2_MM:
                         continue
                     snap = line.world.snapshot(x0 - SNAPSHOT_MARGIN_MM, x1 + SNAPSHOT_MARGIN_MM)
-                    try:
-                        scored[fed.index] = await asyncio.to_thread(
-                            score_b, snap, fed, list(s2.robot.placed), list(s1.robot.placed), scenario)
-                    finally:
-                        snap.close()
-                done = all(f.index in scored or f.placed.id in rejected() for f in line.feeder.fed)
+                    scored[fed.index] = asyncio.create_task(asyncio.to_thread(
+                        score_and_close, snap, fed, list(s2.robot.placed), list(s1.robot.placed), scenario))
+                done = len(line.feeder.fed) == PRODUCTS and all(
+                    f.index in scored or f.placed.id in rejected() for f in line.feeder.fed)
                 return done and not any(svc.production.open_products for svc in services)
 
-            deadline = time.monotonic() + WAIT_S
-            while not await score_what_left_station_2():
-                assert time.monotonic() < deadline, "timed out waiting for every bread past station 2"
-                await asyncio.sleep(0.05)
+            await until(score_what_left_station_2, "every bread past station 2's arm")
+            scores_of = {k: await t for k, t in scored.items()}
             async with Client(f"opc.tcp://127.0.0.1:{ports[0]}") as c1, \
                     Client(f"opc.tcp://127.0.0.1:{ports[1]}") as c2:
                 for client in (c1, c2):
@@ -177,7 +184,8 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
                 labels = [await c.get_node("ns=2;s=Status.Parameter.Product").read_value() for c in (c1, c2)]
                 assert labels == ["A", "B"]
                 latest = json.loads(await c2.get_node("ns=2;s=Records.Latest").read_value())
-                assert [p["product"] for p in latest] == ["B"] * services[1].production.stats.products
+                shown = min(services[1].production.stats.products, DEFAULT_SLOTS)  # the newest of them
+                assert [p["product"] for p in latest] == ["B"] * shown
                 assert all(len(p["components"]) == 2 for p in latest)
         finally:
             for svc in services[::-1]:
@@ -187,7 +195,7 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
         stats = [svc.production.stats for svc in services]
         # The line's truth against what each daemon recorded: station 1 diverted exactly the breads it left
         # incomplete, and none of them got a sausage; station 2's complete products are exactly the breads
-        # that carry two sausages (on three cucumbers); the rest station 2 marked (its gate diverts them).
+        # that carry two sausages (on three cucumbers); the rest station 2 marked incomplete.
         cucumbers, sausages = s1.robot.placed, s2.robot.placed
         assert {p.item.kind for p in sausages} <= {"sausage_slice"}
         whole = 0
@@ -202,10 +210,10 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
                 whole += 1
         assert stats[0].incomplete == len(rejected() & {f.placed.id for f in line.feeder.fed})
         assert stats[1].complete == whole >= 1
-        results = [r for a in scored.values() for r in a.results if r.pos_err_mm is not None]
+        results = [r for a in scores_of.values() for r in a.results if r.pos_err_mm is not None]
         pos = [r.pos_err_mm for r in results]
         rot = [r.rot_err_deg for r in results if r.rot_err_deg is not None]
-        scores = [r.score for a in scored.values() for r in a.results]
+        scores = [r.score for a in scores_of.values() for r in a.results]
         hist = [scores.count(k) for k in range(9)]
         print(f"\nline B ({len(scored)} products through station 1, {whole} whole, station 1 diverted "
               f"{len(rejected())}): position mean {np.mean(pos):.2f} max {np.max(pos):.2f} mm, rotation mean "

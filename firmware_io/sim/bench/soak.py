@@ -76,7 +76,7 @@ from firmware_io.sim.bench.plant import (
     rss_mb,
     run_as_the_unit,
 )
-from firmware_io.sim.plant.cell import SimCell
+from firmware_io.sim.plant.cell import CLEAR_DOWNSTREAM_MM, SimCell
 from firmware_io.sim.trial import demo_run
 from firmware_io.sim.trial import run as trial_run
 
@@ -512,6 +512,7 @@ class Soak:
         self._lags_from = 0
         self.t0_plant_s = 0.0
         self.rss_floor_mb = math.inf  # the lowest RSS seen at the looks since the last sample
+        self.behind_max_mm: dict[str, float] = {}  # the daemon's newest encoder position / row, at most
 
     async def _look_at_queues(self, svc: Service, sim: SimCell) -> None:
         while True:
@@ -538,6 +539,9 @@ class Soak:
         res = _acquire_locals(svc).get("res")
         rows_behind_mm = (belt_mm - res.next_row * res.pitch_mm if res is not None and res._started
                           else math.nan)
+        for name, v in (("encoder", encoder_behind_mm), ("rows", rows_behind_mm)):
+            if math.isfinite(v) and v > self.behind_max_mm.get(name, -math.inf):
+                self.behind_max_mm[name] = v
         self.looks.append((now, max(new) if new else 0.0, sim.camera.overflow_batches,
                            *(getattr(acq, k) for k in LOOK_COUNTERS), encoder_behind_mm, rows_behind_mm))
 
@@ -583,7 +587,9 @@ class Soak:
                                if not x["ok"]]}
         self.rss_floor_mb = math.inf
         self.samples.append(s)
-        print(f"soak {s['t_h']:5.2f} h (wall {s['wall_s']:.0f} s): RSS {s['rss_mb']:.1f} MB, fds {s['fds']}, "
+        print(f"soak {s['t_h']:5.2f} h (wall {s['wall_s']:.0f} s): RSS {s['rss_mb']:.1f} MB (floor "
+              f"{s['rss_floor_mb']:.1f}, product records {s['bounded'].get('product_records', 0)}), "
+              f"fds {s['fds']}, "
               f"tasks {s['asyncio_tasks']}, threads {s['native_threads']}, fed {c['truth_substrates_fed']}, "
               f"scanned {c['items_scanned']} (dropped {c['items_dropped_by_acquisition']}, discarded "
               f"{c['items_discarded_by_acquisition']}, gaps {c['acquisition_gaps']}), products "
@@ -749,6 +755,8 @@ class Soak:
             "drain_s": round(drain_s, 1),
             "plant_records_trimmed": self.plant.trimmed,
             "substrates": self.match.summary(),
+            "behind_belt_max_mm": {k: round(v, 1) for k, v in self.behind_max_mm.items()},
+            "plant_clears_downstream_mm": CLEAR_DOWNSTREAM_MM,
             "daemon_exit_code": exit_code,
             "error": error,
             "malloc_arenas": arena_note(),
@@ -805,6 +813,12 @@ def print_figures(f: dict[str, Any]) -> None:
           f"than one substrate")
     for u in m["unscanned_first"]:
         print("  not scanned: " + ", ".join(f"{k} {v}" for k, v in u.items() if v))
+    behind = f["behind_belt_max_mm"]
+    enc_mm, rows_mm = behind.get("encoder", math.nan), behind.get("rows", math.nan)
+    print(f"  behind the belt under the laser, at most: the daemon's newest encoder position {enc_mm:.0f} "
+          f"mm, the acquisition's newest row {rows_mm:.0f} mm (the plant retires items "
+          f"{f['plant_clears_downstream_mm']:g} mm past the laser: a camera later than that images a belt "
+          f"they have left)")
     lag = f["loop_lag"]
     print(f"loop lag: p50 {lag['p50_wall_ms']:g} ms, p99 {lag['p99_wall_ms']:g} ms, max "
           f"{lag['max_wall_ms']:g} ms wall (p99 {lag['p99_cell_ms']:g} ms of cell time); jobs skipped late "

@@ -36,9 +36,10 @@ def test_a_substrate_no_scan_covers_is_listed_and_one_scan_over_two_is_counted()
                  fed(4, 30.0, 2300.0, 2450.0)]))
     m.scanned(scan(1, 90.0, 180.0))  # the first, with its margins
     m.scanned(scan(2, 2090.0, 370.0))  # the third and the fourth as one item
-    m.settle(1000.0, 0.0, around=lambda t_s: {"fed_at": t_s, "gaps": 0})
+    m.settle(1000.0, 0.0, around=lambda t_s: {"fed_at": t_s, "gaps": 0, "rows_missing": 0})
     s = m.summary()
     assert s["matched"] == 3 and s["unscanned"] == 1 and s["merged_scans"] == 1 and s["pending"] == 0
+    assert s["unscanned_near_gap"] == 0  # nothing the daemon counted covers it
     (lost,) = s["unscanned_first"]
     assert lost["index"] == 2 and lost["x_mm"] == [1100.0, 1260.0]
     assert lost["t_fed_h"] == pytest.approx(10.0 / 3600.0, abs=1e-4) and lost["fed_at"] == 10.0
@@ -50,8 +51,9 @@ def test_substrates_wait_until_they_settle_or_the_run_ends():
     m.scanned(scan(1, 90.0, 180.0))
     m.settle(soak.SETTLE_S + 50.0, 0.0, around=no_context)  # the second was fed 70 s ago: not judged yet
     assert m.summary()["matched"] == 1 and m.summary()["unscanned"] == 0 and m.summary()["pending"] == 1
-    m.settle(soak.SETTLE_S + 60.0, 0.0, around=no_context, all_=True)
+    m.settle(soak.SETTLE_S + 60.0, 0.0, around=lambda t_s: {"gaps": 1, "rows_missing": 240}, all_=True)
     assert m.summary()["unscanned"] == 1 and m.summary()["pending"] == 0
+    assert m.summary()["unscanned_near_gap"] == 1  # a gap was counted as it passed
     m.fed(plant([fed(1, 0.0, 100.0, 260.0), fed(2, 100.0, 1100.0, 1260.0)]))  # seen before: not again
     assert m.summary()["pending"] == 0
 

@@ -285,6 +285,7 @@ class SubstrateMatch:
         self.unscanned = 0
         self.unscanned_first: list[dict[str, Any]] = []
         self.merged_scans = 0  # scans whose span held more than one fed substrate
+        self.unscanned_near_gap = 0  # unscanned, with rows marked missing around their passage
         self._hits: dict[int, int] = {}  # item_index -> substrates it covered (for the scans kept)
 
     def scanned(self, r: ProductRecord) -> None:
@@ -320,13 +321,19 @@ class SubstrateMatch:
                         self.merged_scans += 1
                 continue
             self.unscanned += 1
+            context = around(t_s)
+            # Rows the acquisition marked missing near its passage: the substrate may lie in that gap (a
+            # gap counts once however many substrates it hides); none: nothing the daemon counted covers it.
+            if context.get("rows_missing", 0) > 0:
+                self.unscanned_near_gap += 1
             if len(self.unscanned_first) < UNSCANNED_KEPT:
                 self.unscanned_first.append({"index": index, "t_fed_h": round((t_s - t0_s) / 3600.0, 4),
-                                             "x_mm": [round(x_lo, 1), round(x_hi, 1)], **around(t_s)})
+                                             "x_mm": [round(x_lo, 1), round(x_hi, 1)], **context})
         self.pending = keep
 
     def summary(self) -> dict[str, Any]:
-        return {"matched": self.matched, "unscanned": self.unscanned, "merged_scans": self.merged_scans,
+        return {"matched": self.matched, "unscanned": self.unscanned,
+                "unscanned_near_gap": self.unscanned_near_gap, "merged_scans": self.merged_scans,
                 "pending": len(self.pending), "unscanned_first": self.unscanned_first}
 
 
@@ -808,7 +815,8 @@ def print_figures(f: dict[str, Any]) -> None:
         print(f"  at {s['t_h']:.2f} h: " + "; ".join(x["detail"] for x in s["failed"]))
     m = f["substrates"]
     print(f"substrates fed against the scans' belt spans: {m['matched']} covered by a scan, {m['unscanned']} "
-          f"by none (the acquisition dropped {c['items_dropped_by_acquisition']} and discarded "
+          f"by none ({m['unscanned_near_gap']} with a gap counted around their passage; the acquisition "
+          f"dropped {c['items_dropped_by_acquisition']} and discarded "
           f"{c['items_discarded_by_acquisition']} as too small), {m['merged_scans']} scans covering more "
           f"than one substrate")
     for u in m["unscanned_first"]:

@@ -116,6 +116,10 @@ def test_snapshot_keeps_a_product_the_world_diverts_and_retires() -> None:
     assert snap.close() > 0 and bread.item.released  # retired meanwhile: released now
     assert not cuc.item.released  # removed, not retired: not the snapshot's to release
     assert world.get(far.id) is far and snap.close() == 0
+    # Taken when the gate already had part of the product: what it took is kept as it lay.
+    late = world.snapshot(150.0, 450.0, keep=[cuc])
+    assert [p.id for p in late.items] == [cuc.id] and late.kept_gone == 1
+    late.close()
 
 
 def test_changed_within_tells_near_from_far_changes() -> None:

@@ -5,6 +5,7 @@ import collections
 import math
 import threading
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numba
@@ -229,6 +230,7 @@ class World:
         self._snapshots: weakref.WeakSet[World] = weakref.WeakSet()
         self._held_items: list[Item] = []   # a snapshot's items retired from its source meanwhile
         self._source: World | None = None
+        self.kept_gone = 0  # a snapshot's items that had already left its source (snapshot(keep=...))
 
     # ---- changes --------------------------------------------------------------------------------------
 
@@ -286,12 +288,16 @@ class World:
 
     # ---- snapshots ------------------------------------------------------------------------------------
 
-    def snapshot(self, x_min_mm: float = -math.inf, x_max_mm: float = math.inf) -> World:
+    def snapshot(self, x_min_mm: float = -math.inf, x_max_mm: float = math.inf, *,
+                 keep: Sequence[PlacedItem] = ()) -> World:
         """A world of its own holding, under the same ids and in the same stacking order, the items whose
         footprint meets belt x [x_min_mm, x_max_mm] now: the truth of one place at one moment, to read off the
         event loop while this world goes on changing (a gate diverts a product, the reaper retires it).
         Renders and footprints inside that span equal this world's at the moment of the snapshot. An item
-        retired from this world meanwhile keeps its rasters until the snapshot is closed (close())."""
+        retired from this world meanwhile keeps its rasters until the snapshot is closed (close()).
+
+        keep: placed items the snapshot holds even if they already left this world (taken off whole by a
+        gate: as they lay before), unless their rasters were released; ``snapshot.kept_gone`` counts them."""
         span_ok = all(isinstance(v, int | float) and not math.isnan(v) for v in (x_min_mm, x_max_mm))
         if not span_ok or x_max_mm < x_min_mm:
             raise WorldError(f"snapshot: invalid span x [{x_min_mm!r}, {x_max_mm!r}] mm")
@@ -305,6 +311,12 @@ class World:
             x0, x1, _, _ = p.bbox_b_mm()
             if x0 <= x_max_mm and x1 >= x_min_mm:
                 snap._items[p.id] = p
+        gone = [p for p in keep if p.id not in snap._items and not p.item.released]
+        if gone:
+            # ids grow with placement and a move keeps an item's place: id order is the stacking order
+            merged = sorted([*snap._items.values(), *gone], key=lambda p: p.id)
+            snap._items = {p.id: p for p in merged}
+        snap.kept_gone = len(gone)
         return snap
 
     def close(self) -> int:

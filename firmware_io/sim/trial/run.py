@@ -232,6 +232,7 @@ class Trial:
         self.teach_report: TeachReport | None = None
         self.assemblies: dict[int, Assembly] = {}
         self.unmatched_records = 0
+        self.scored_after_leaving = 0  # products whose items had left the belt when scoring began
         self.scoring_wall_s = 0.0  # spent scoring, inspecting and picturing (in threads)
         # The WORST_CROPS worst components so far (a min-heap on badness: the least bad on top), so that a
         # crop is rendered only for a component that enters it, and dropped when it is pushed out.
@@ -408,10 +409,14 @@ class Trial:
                 continue
             # Truth scoring, the inspection and the pictures take tenths of a second of CPU: off the loop,
             # which paces the plant. They read the product as it is now (a snapshot of the world around
-            # it): a product left incomplete is scored as it passes the arm's last reach, and the reject
-            # gate diverts it a couple of seconds later, while the scoring may still be running.
+            # it), since the world goes on: a product left incomplete is scored once its upstream edge has
+            # passed the arm's last reach, and by then the reject gate may be taking it off the belt from
+            # its downstream edge (a salad container is 180 mm long; the gate stands 200 mm further on).
+            # Its items already taken off are scored as they lay.
             m = SCORING_SNAPSHOT_MARGIN_MM
-            snap = sim.world.snapshot(x0 - m, x1 + m)
+            snap = sim.world.snapshot(x0 - m, x1 + m, keep=[fed.placed, *fed.layers, *on_it])
+            if snap.kept_gone:
+                self.scored_after_leaving += 1
             a.scoring = asyncio.get_running_loop().create_task(self._score_later(snap, a, on_it),
                                                                name=f"trial-score-{a.index}")
 
@@ -556,6 +561,7 @@ class Trial:
             "target_practice_mean_mm": practice.get("mean_error_mm"),
             "calibration_rms_mm": cal.get("rms_mm"),
             "unmatched_scans": self.unmatched_records,
+            "scored_after_leaving": self.scored_after_leaving,
             "scoring_s": round(self.scoring_wall_s, 1),
             "acquisition": {k: v for k, v in dataclasses.asdict(svc.acq_stats).items() if k != "extra"},
             "camera": {"dropped_profiles": sim.camera.dropped_profiles,

@@ -395,3 +395,31 @@ def test_the_drive_timeout_factor_stretches_the_configured_timeout_and_restores_
     for bad in (0.5, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="timeout factor"):
             drive.set_timeout_factor(bad)
+
+
+@pytest.mark.asyncio
+async def test_at_start_up_a_drive_that_answers_only_after_a_while_is_waited_for_within_a_bound() -> None:
+    class Booting(_LateDrive):
+        def __init__(self, answers_at_call: int) -> None:
+            super().__init__(needed=1.0)
+            self.answers_at_call = answers_at_call
+
+        async def set_speed(self, speed_mm_s: float) -> None:
+            self.factors.append(self.timeout_factor)
+            if len(self.factors) < self.answers_at_call:
+                raise DeviceTimeoutError("no SDO answer for 6060h:0 (the drive is still booting)")
+            self.commanded_mm_s = speed_mm_s
+
+    booting = Booting(answers_at_call=10)  # more than START_ATTEMPTS
+    belt = FastBelt(types.SimpleNamespace(conveyor=booting), SPEED_MM_S, wanted=lambda: True)
+    with pytest.raises(BeltStartError, match=r"in 6 attempts: no SDO answer"):
+        await belt.forward("restart")  # a restart keeps its bound of attempts
+    booting.factors.clear()
+    await belt.forward("start-up", within_s=2.0)
+    assert len(booting.factors) == 10 and booting.commanded_mm_s == SPEED_MM_S
+    never = Booting(answers_at_call=10**6)
+    belt = FastBelt(types.SimpleNamespace(conveyor=never), SPEED_MM_S, wanted=lambda: True)
+    t0 = time.monotonic()
+    with pytest.raises(BeltStartError, match=r"attempts \(within 0.5 s\): no SDO answer"):
+        await belt.forward("start-up", within_s=0.5)
+    assert time.monotonic() - t0 < 0.5 + 1.0  # bounded by within_s (and one more attempt)

@@ -562,6 +562,7 @@ BELT_START_ATTEMPTS = 6  # commands (each after a fault reset when the drive is 
 BELT_RETRY_INITIAL_S = 0.5  # back-off before the second attempt, doubling up to BELT_RETRY_MAX_S
 BELT_RETRY_FACTOR = 2.0
 BELT_RETRY_MAX_S = 4.0
+BELT_STARTUP_WITHIN_S = 60.0  # at start-up the attempts go on this long (a drive still booting answers late)
 BELT_MAX_TIMEOUT_FACTOR = 8.0  # the drive's command timeout doubles after each timed-out attempt, up to this
 
 
@@ -620,18 +621,23 @@ class BeltTask:
             return f"the drive left OPERATION_ENABLED ({status}{why})"
         return None
 
-    async def forward(self, what: str = "belt forward") -> None:
-        """The production speed, with bounded attempts (see the class doc); BeltStartError at the end."""
+    async def forward(self, what: str = "belt forward", *, within_s: float | None = None) -> None:
+        """The production speed, with bounded attempts (see the class doc); BeltStartError at the end.
+        ``within_s``: attempts go on past START_ATTEMPTS for that long (at start-up: a drive still booting,
+        or one on a bus its host cannot serve yet, answers late for a while)."""
         conveyor = self.devices.conveyor
         if conveyor is None:
             return
         stretch = getattr(conveyor, "set_timeout_factor", None)
+        until_s = None if within_s is None else clock.monotonic_s() + clock.watchdog_s(within_s)
         async with self._lock:
             delay_s = self.RETRY_INITIAL_S
             factor = 1.0
             last: Exception | None = None
+            attempt = 0
             try:
-                for attempt in range(1, self.START_ATTEMPTS + 1):
+                while True:
+                    attempt += 1
                     try:
                         await self._reset_if_faulted(conveyor, what)
                         await conveyor.set_speed(self.speed_mm_s)
@@ -641,22 +647,25 @@ class BeltTask:
                     except DeviceError as exc:
                         last = exc
                         self.attempts_failed += 1
-                        if attempt == self.START_ATTEMPTS:
+                        more = attempt < self.START_ATTEMPTS or (
+                            until_s is not None and clock.monotonic_s() + clock.watchdog_s(delay_s) < until_s)
+                        if not more:
                             break
                         if isinstance(exc, DeviceTimeoutError) and stretch is not None:
                             # Late answers under host load: wait longer for them at the next attempt.
                             factor = min(factor * 2.0, BELT_MAX_TIMEOUT_FACTOR)
                             stretch(factor)
                         log.warning("conveyor.command_failed", what=what, attempt=attempt,
-                                    attempts=self.START_ATTEMPTS, error=str(exc),
+                                    attempts=self.START_ATTEMPTS, within_s=within_s, error=str(exc),
                                     retry_in_s=round(delay_s, 3), timeout_factor=factor)
                         await asyncio.sleep(clock.watchdog_s(delay_s))
                         delay_s = min(delay_s * BELT_RETRY_FACTOR, self.RETRY_MAX_S)
             finally:
                 if stretch is not None and factor != 1.0:
                     stretch(1.0)
+            within = "" if within_s is None else f" (within {within_s:g} s)"
             raise BeltStartError(f"conveyor: {what}: the belt could not be run at {self.speed_mm_s:g} mm/s "
-                                 f"in {self.START_ATTEMPTS} attempts: {last}")
+                                 f"in {attempt} attempts{within}: {last}")
 
     @staticmethod
     async def _reset_if_faulted(conveyor: Any, what: str) -> None:

@@ -56,6 +56,7 @@ from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import DEFAULT_KIND, CellProfile, ProductProfile
 from appliance.daemon import warmup
 from appliance.daemon.device_tasks import (
+    BELT_STARTUP_WITHIN_S,
     AcquisitionTask,
     BeltTask,
     BeltTracker,
@@ -467,7 +468,7 @@ class Service:
             await self._run_calibration()
         await self.motion.configure_belt()
         self.motion.replace_frames()
-        await self.belt_forward()
+        await self.belt.forward("start-up", within_s=BELT_STARTUP_WITHIN_S)
         self.practice = self.load_practice()
         if self.load_template():
             if self.practice is None:

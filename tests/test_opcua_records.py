@@ -36,7 +36,8 @@ def free_port() -> int:
 
 def product(item: int, *, dropped: bool = False, t_unix_s: float = 1_767_000_000.0) -> ProductEntry:
     return ProductEntry(
-        t_unix_s=t_unix_s + item, product="A", template_sha256=SHA_A, item_index=item, belt_x0_mm=100.0 * item,
+        t_unix_s=t_unix_s + item, product="A", template_sha256=SHA_A, item_index=item,
+        belt_x0_mm=100.0 * item,
         components=(ComponentEntry(1, "tomato", "placed", x_mm=10.5, y_mm=-3.25, theta_deg=12.0),
                     ComponentEntry(2, "cheese", "dropped" if dropped else "placed", "vacuum lost" if dropped
                                    else "", x_mm=-8.0, y_mm=4.0, theta_deg=-30.0)),
@@ -89,7 +90,7 @@ def test_the_tag_values_of_no_products_are_empty_slots():
     assert set(values) == set(record_tags(2))
     assert values["Records.LastId"] == 0 and values["Records.Latest"] == "[]"
     assert values["Records.Slot01.Id"] == 0 and values["Records.Slot01.Time"] == EMPTY_TIME
-    with pytest.raises(RecordsError, match="slots must be 1..100"):
+    with pytest.raises(RecordsError, match=r"slots must be 1\.\.100"):
         RecordsFeed(database=None, slots=0)  # type: ignore[arg-type]
 
 
@@ -137,7 +138,7 @@ async def test_products_appear_newest_first_as_the_database_holds_them(rig):
 
 @module_loop
 async def test_no_client_can_write_a_record(rig):
-    store, feed, server = rig
+    server = rig[2]
     anonymous = Client(server.endpoint_url)
     operator = Client(server.endpoint_url)
     operator.set_user("operator")

@@ -149,3 +149,11 @@ def test_no_growth_after_the_fill_is_claimed_when_a_history_never_filled():
     assert f["bounded_full_at_h"]["product_records"] is None
     assert np.isnan(f["rss_floor_growth_after_full_mb_per_h"]) and f["rss_floor_after_full_samples"] == 0
     assert f["rss_floor_growth_mb_per_h"] == pytest.approx(6.0)
+
+
+def test_retained_memory_counts_what_the_root_alone_holds():
+    shared = np.zeros(250_000, np.float64)  # 2 MB the records only point at
+    records = [{"plan": np.ones(12_500, np.float64), "template": shared} for _ in range(4)]  # 0.1 MB each
+    alone = soak.retained_mb(records, shared=(shared,))
+    assert 0.4 <= alone < 0.45
+    assert soak.retained_mb(records) > alone + 1.9  # without the shared one marked, it is counted once

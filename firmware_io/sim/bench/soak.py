@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -52,6 +53,7 @@ import tempfile
 import threading
 import time
 import tracemalloc
+import types
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -485,6 +487,31 @@ def growth_and_error(series: list[tuple[float, float]]) -> tuple[float, float]:
     return slope, float(math.sqrt(float((resid ** 2).sum()) / (len(t) - 2) / var))
 
 
+def retained_mb(root: object, shared: tuple[object, ...] = ()) -> float:
+    """Memory held by ``root`` and what it alone reaches (sys.getsizeof: an array's counts the buffer it
+    owns); objects reachable from ``shared`` (the template, the planner, the profiles: not the root's to
+    hold), modules, classes and functions are not counted."""
+    skip = (types.ModuleType, type, types.FunctionType, types.BuiltinFunctionType, types.MethodType)
+    seen: set[int] = set()
+    stack = list(shared)
+    while stack:  # mark what is shared
+        obj = stack.pop()
+        if id(obj) in seen or isinstance(obj, skip):
+            continue
+        seen.add(id(obj))
+        stack.extend(gc.get_referents(obj))
+    total = 0
+    stack = [root]
+    while stack:
+        obj = stack.pop()
+        if id(obj) in seen or isinstance(obj, skip):
+            continue
+        seen.add(id(obj))
+        total += sys.getsizeof(obj)  # an array's includes the buffer it owns
+        stack.extend(gc.get_referents(obj))
+    return total / 1e6
+
+
 def where_allocated(tb: tracemalloc.Traceback) -> str:
     """The allocating line, and the innermost line of the project's own code that led to it (the line in a
     library or the standard library alone rarely says whose structure grows)."""
@@ -520,6 +547,7 @@ class Soak:
         self.t0_plant_s = 0.0
         self.rss_floor_mb = math.inf  # the lowest RSS seen at the looks since the last sample
         self.behind_max_mm: dict[str, float] = {}  # the daemon's newest encoder position / row, at most
+        self.records_mb: dict[str, float] = {}
 
     async def _look_at_queues(self, svc: Service, sim: SimCell) -> None:
         while True:
@@ -669,6 +697,7 @@ class Soak:
                 last = self._sample(svc, sim, t0, wall0, cpu0)
                 final = consistency(last["counters"], final=True, in_flight_max=self.in_flight_max)
                 top = self._tracemalloc_top()
+                self.records_mb = self._records_mb(svc)
             finally:
                 looker.cancel()
                 await asyncio.gather(looker, return_exceptions=True)
@@ -679,6 +708,16 @@ class Soak:
         handles_after = handles()
         return self._figures(last, final, top, drain_s, error, exit_code,
                              {"daemon_stopped": handles_daemon_stopped, "plant_closed": handles_after})
+
+    def _records_mb(self, svc: Service) -> dict[str, float]:
+        """What the daemon's in-memory product records hold (a bounded fill: RECORDS_KEPT of them)."""
+        a = svc.assembler
+        if a is None or not a.records:
+            return {}
+        mb = retained_mb(a.records, shared=(a.template, a.planner, a.cell, a.product, a.frames, a.tracker))
+        n = len(a.records)
+        return {"records": n, "mb": round(mb, 3), "kb_each": round(1000 * mb / n, 2),
+                "mb_when_full": round(mb * RECORDS_KEPT / n, 2)}
 
     def _floor_figures(self) -> dict[str, Any]:
         """The RSS floor (the lowest RSS between two samples: the process's retained memory with the least
@@ -764,6 +803,7 @@ class Soak:
             "substrates": self.match.summary(),
             "behind_belt_max_mm": {k: round(v, 1) for k, v in self.behind_max_mm.items()},
             "plant_clears_downstream_mm": CLEAR_DOWNSTREAM_MM,
+            "product_records_held": self.records_mb,
             "daemon_exit_code": exit_code,
             "error": error,
             "malloc_arenas": arena_note(),
@@ -794,7 +834,11 @@ def print_figures(f: dict[str, Any]) -> None:
              f"{f['rss_floor_after_full_samples']} samples (target <= {target:g}: "
              f"{ok(after <= target) if math.isfinite(after) else 'not measured'})"
              if None not in full.values() else "; growth after they are full: not measured (run longer)"))
-    b = f["bounded_last"]
+    b, held = f["bounded_last"], f["product_records_held"]
+    if held:
+        print(f"  product records held at the end: {held['records']}, {held['mb']:.2f} MB "
+              f"({held['kb_each']:.2f} kB each: {held['mb_when_full']:.2f} MB when all {RECORDS_KEPT} are "
+              "held)")
     print(f"  latencies kept {b.get('latencies_kept', 0)} of {b['latencies_bound']} (two floats a product)")
     print("  RSS floor (h, MB): " + " ".join(f"{t:.2f}:{v:.1f}" for t, v in f["rss_floor_series_mb"]))
     print("queue max: " + ", ".join(f"{k} {v:g}" for k, v in f["queue_max"].items()))

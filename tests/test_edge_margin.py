@@ -259,8 +259,9 @@ def test_prepared_substrate_edge_equals_a_transform_of_every_crop():
             kind = "on" if want.min() == em.FAR_PX else "off" if want.max() == -em.FAR_PX else "across"
             kinds.add(kind)
             if kind == "across":
-                # OpenCV's float32 transform varies in its last bit with the buffer's alignment, call to call
-                np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+                # OpenCV's float32 transform varies in its last bits with the buffer's alignment, call to call
+                # (two ulps of a 120-pixel distance are 1.5e-5)
+                np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-5)
             else:
                 np.testing.assert_array_equal(got, want)
         for policy in (POLICY, EdgeMargin(margin_mm=0.5, max_shift_mm=3.0)):

@@ -310,7 +310,7 @@ def _fake_acquire(scan_at_mm: list[float], tracker: BeltTracker):
                 if scan_at_mm and latest is not None and latest[1] / 40.0 >= scan_at_mm[0]:
                     end_mm = scan_at_mm.pop(0)
                     await out.put(Scan(np.zeros((200, 10), np.float32), 0.5, 1.4,
-                                       {"belt_x0_mm": end_mm - 100.0}))
+                                       {"belt_x0_mm": end_mm - 100.0, "item_index": 1}))  # each run's first
         finally:
             reader.cancel()
 
@@ -322,7 +322,7 @@ async def test_belt_that_passed_the_laser_between_two_acquisition_runs_is_named_
         monkeypatch) -> None:
     belt, camera = _Belt100(), _FakeCamera()
     tracker = BeltTracker(40.0)
-    monkeypatch.setattr(device_tasks, "acquire", _fake_acquire([30.0], tracker))
+    monkeypatch.setattr(device_tasks, "acquire", _fake_acquire([30.0, 250.0], tracker))
     devices = types.SimpleNamespace(encoder=lambda: _FakeEncoder(belt), camera=lambda: camera,
                                     cell=types.SimpleNamespace(encoder=types.SimpleNamespace(ticks_per_mm=40.0)))
     scans: asyncio.Queue[Scan] = asyncio.Queue(8)
@@ -346,8 +346,10 @@ async def test_belt_that_passed_the_laser_between_two_acquisition_runs_is_named_
         assert 30.0 + 0.3 * 100 < to_mm <= here_mm  # at least the silence and the back-off later
         assert "no camera profiles" in why
         assert acq.spans_not_scanned == 1 and acq.mm_not_scanned == pytest.approx(to_mm - from_mm)
-        await asyncio.sleep(0.1)
+        await until(lambda: scans.qsize() == 2, "the second run's first item scan handed on")
         assert len(spans) == 1  # once per outage
+        # each acquire() run numbers its items from 1: the daemon's numbers go on across runs
+        assert [scans.get_nowait().meta["item_index"] for _ in range(2)] == [1, 2]
     finally:
         second.cancel()
         await asyncio.gather(second, return_exceptions=True)

@@ -32,6 +32,7 @@ from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import structlog
 
 from appliance.daemon.devices import DeviceFactory
@@ -159,6 +160,7 @@ class AcquisitionTask:
         # row position of that run) to where the next run's first profiles are.
         self.on_not_scanned: Callable[[float, float, str], None] | None = None
         self.spans_not_scanned = 0
+        self.items_numbered = 0  # the highest item index handed on (unique across acquisition runs)
         self.mm_not_scanned = 0.0
         self._scanned_to_mm: float | None = None
         self._run_first_mm: float | None = None
@@ -317,14 +319,23 @@ class AcquisitionTask:
 
 
 class _ScanTap:
-    """The acquisition's output as acquire() sees it: notes where each item scan handed on ends."""
+    """The acquisition's output as acquire() sees it: numbers each item scan for the daemon's life and notes
+    where it ends. acquire() numbers the items of its own run from 1; a restarted run (camera or encoder
+    lost) would reuse the numbers its jobs and production records go by, so its numbers continue past
+    the highest one handed on before."""
 
     def __init__(self, task: AcquisitionTask) -> None:
         self._task = task
+        self._base = task.items_numbered  # this acquire() run's items come after every earlier one
 
     async def put(self, scan: Scan) -> None:
-        await self._task.scans.put(scan)
-        self._task.scan_handed_on(scan)
+        task = self._task
+        own = scan.meta.get("item_index")
+        if isinstance(own, (int, np.integer)):
+            scan.meta["item_index"] = index = self._base + int(own)
+            task.items_numbered = max(task.items_numbered, index)
+        await task.scans.put(scan)
+        task.scan_handed_on(scan)
 
 
 # ---- motion ----------------------------------------------------------------------------------------------

@@ -129,6 +129,7 @@ def test_changed_within_tells_near_from_far_changes() -> None:
     assert not world.changed_within(v0, 0.0, 100.0)
     far = world.place(cucumber_slice(rng), 1000.0, 0.0, 0.0)
     assert not world.changed_within(v0, 0.0, 100.0)
+    assert "hull_uv_mm" not in far.item.__dict__  # told without the item's hull (it would be on the loop)
     world.move(far.id, 60.0, 0.0, 0.0)  # moved into the span
     assert world.changed_within(v0, 0.0, 100.0) and world.changed_within(v0 + 1, 0.0, 100.0)
     v1 = world.version

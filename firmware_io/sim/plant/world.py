@@ -56,6 +56,19 @@ class PlacedItem:
             (c * q[:, 0] - s * q[:, 1] + self.x_b_mm, s * q[:, 0] + c * q[:, 1] + self.y_b_mm)
         )
 
+    def x_reach_b_mm(self) -> tuple[float, float]:
+        """(x_min, x_max) in the belt frame that the item's raster cannot reach beyond: its bounding box's
+        when known, else the circle around its origin through the raster's farthest corner (no hull computed,
+        so that a caller on the event loop never pays for one)."""
+        if self._bbox_b_mm is not None or self.item.height_mm is None:
+            x0, x1, _, _ = self.bbox_b_mm()
+            return x0, x1
+        nu, nv = self.item.height_mm.shape
+        pitch = self.item.pitch_mm
+        u0, v0 = self.item.origin_uv_mm
+        r = math.hypot(max(abs(u0 - pitch), abs(u0 + nu * pitch)), max(abs(v0 - pitch), abs(v0 + nv * pitch)))
+        return self.x_b_mm - r, self.x_b_mm + r
+
     def footprint_centroid_b_mm(self) -> tuple[float, float]:
         """True footprint centroid in the belt frame (the pose's position up to rounding)."""
         x, y = self.to_belt_mm(np.array(self.item.centroid_uv_mm))[0]
@@ -308,7 +321,7 @@ class World:
             snap._next_id = self._next_id
             self._snapshots.add(snap)
         for p in items:
-            x0, x1, _, _ = p.bbox_b_mm()
+            x0, x1 = p.x_reach_b_mm()  # a few items more than the span's: the same render inside it
             if x0 <= x_max_mm and x1 >= x_min_mm:
                 snap._items[p.id] = p
         gone = [p for p in keep if p.id not in snap._items and not p.item.released]
@@ -357,7 +370,7 @@ class World:
             if touched is None:
                 return True
             for placed in touched:
-                x0, x1, _, _ = placed.bbox_b_mm()
+                x0, x1 = placed.x_reach_b_mm()
                 if x0 <= x_max_mm and x1 >= x_min_mm:
                     return True
         return False

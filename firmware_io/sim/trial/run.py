@@ -68,7 +68,7 @@ from firmware_io.sim.trial.inspection import inspection_summary, missing_count
 from firmware_io.sim.trial.pictures import component_crop, product_picture
 from firmware_io.sim.trial.scoring import ComponentOutcome, TargetPose, score_assembly
 from firmware_io.sim.trial.setups import MULTI_KIND_CELL, PAPER_ROWS, STAGE_KINDS, TrialSetup, make_setup
-from firmware_io.sim.trial.supply import SubstrateSupply
+from firmware_io.sim.trial.supply import SubstrateSupply, finished
 
 log = structlog.get_logger(__name__)
 
@@ -343,7 +343,8 @@ class Trial:
     async def _teach(self, sim: SimCell, svc: Service) -> None:
         if sim.panel_node is None:
             raise TrialError("the trial teaches through the panel, and the cell has none")
-        sub, comps, layout = self.setup.teach_example(self.rng)
+        # The example is made in a thread (a natural substrate is tens of ms, its truth summaries more).
+        sub, comps, layout = await asyncio.to_thread(self._teach_example)
         self.setup.remember_taught(sub)
         self.layout = layout
         op = TeachOperator(sim.world, sim.panel_node, long_press_s=self.cell.panel.long_press_s, rng=self.rng)
@@ -357,6 +358,12 @@ class Trial:
         if report.final is not Indication.TEACH_DONE:
             raise TrialError(f"teaching did not complete ({report.final.value}): {svc.status_text}")
         self.teach_report = report
+
+    def _teach_example(self) -> tuple[Any, list[Any], list[Pose]]:
+        sub, comps, layout = self.setup.teach_example(self.rng)
+        for item in (sub.base, *(la.item for la in sub.layers), *comps):
+            finished(item)
+        return sub, comps, layout
 
     def taught_errors(self, template: Any) -> list[dict[str, float]]:
         """How far each taught placement (the template's stage, in its bare-substrate scan) lies from where

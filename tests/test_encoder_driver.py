@@ -666,3 +666,112 @@ async def test_the_sim_node_is_a_cia301_slave_for_nmt_sdo_and_heartbeat() -> Non
     finally:
         await node.stop()
         host.shutdown()
+
+
+class BusWatch(can.Listener):
+    """Every frame a third party sees on the bus, by COB-ID (the virtual bus does not echo a sender's own)."""
+
+    def __init__(self, ch: str) -> None:
+        self.bus = can.Bus(channel=ch, interface="virtual")
+        self.cob_ids: list[int] = []
+        self.notifier = can.Notifier(self.bus, [self], 0.02)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.cob_ids.append(msg.arbitration_id)
+
+    def host_requests(self) -> int:
+        """NMT commands and SDO requests to the node: what only a host that brings it up sends."""
+        return sum(cob in (0, cia406.sdo_request_cob_id(NODE_ID)) for cob in self.cob_ids)
+
+    def close(self) -> None:
+        self.notifier.stop()
+        self.bus.shutdown()
+
+
+class FastListener(FastEncoder):
+    LISTEN_FIRST_POSITION_TIMEOUT_S = 0.3
+
+
+async def listener_on(ch: str, **kw) -> CanEncoder:
+    enc = FastListener(ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, listen_only=True,
+                       measuring_range=kw.pop("measuring_range", 2**16), stale_periods=25, **kw)
+    await enc.start()
+    return enc
+
+
+@pytest.mark.asyncio
+async def test_listen_only_reads_a_node_another_host_runs_without_sending_a_frame() -> None:
+    _belt, node, owner = await make_pair(node_kw={"measuring_range": 2**16, "heartbeat_ms": 20})
+    watch = BusWatch(owner.channel)
+    try:
+        listener = await listener_on(owner.channel)
+        try:
+            async with listener.samples() as mine, owner.samples() as theirs:
+                (seen, faults), (owned, owner_faults) = await asyncio.gather(collect(mine, 0.3),
+                                                                             collect(theirs, 0.3))
+            assert not faults and not owner_faults  # the owner's node kept running as it was
+            assert len(owned) > 50 and len(offsets_to_truth(node, owned)) == 1
+            assert len(seen) > 50 and len(offsets_to_truth(node, seen)) == 1  # the belt's counts, exactly
+            assert watch.host_requests() == 0 and listener.stats.bringups == 0
+            assert owner.stats.bringups == 1 and node.state is cia406.NmtState.OPERATIONAL
+        finally:
+            await listener.stop()
+    finally:
+        watch.close()
+        await close(node, owner)
+
+
+@pytest.mark.asyncio
+async def test_listen_only_waits_for_the_owner_to_restart_a_reset_node() -> None:
+    _belt, node, owner = await make_pair(node_kw={"measuring_range": 2**16, "heartbeat_ms": 20})
+    watch = BusWatch(owner.channel)
+    try:
+        listener = await listener_on(owner.channel)
+        try:
+            async with listener.samples() as stream:
+                samples, _ = await collect(stream, 0.1)
+                t_reset_s = time.time()
+                n_before = len(watch.cob_ids)
+                node.reset()  # the position value restarts at 0; the owner brings the node up again
+                more, faults = await collect(stream, 0.4)
+            assert [type(f) for f in faults] == [NodeResetFault]
+            assert "listen-only, waiting for the host that owns it" in str(faults[0])
+            assert owner.stats.bringups == 2 and listener.stats.bringups == 0
+            # The NMT commands on the bus since the reset are the owner's bring-up: pre-operational, start.
+            assert watch.cob_ids[n_before:].count(0) == 2
+            after = [s for s in samples + more if s.t_s >= t_reset_s]
+            before = [s for s in samples + more if s.t_s < t_reset_s]
+            assert len(after) > 50 and len(offsets_to_truth(node, after)) == 1
+            expected = before[-1].count + 100 * TICKS_PER_MM * (after[0].t_s - before[-1].t_s)
+            assert abs(after[0].count - expected) < 0.5 * TICKS_PER_MM  # re-based, no jump
+            assert listener.active_faults == frozenset() and listener.stats.rebases == 1
+        finally:
+            await listener.stop()
+    finally:
+        watch.close()
+        await close(node, owner)
+
+
+@pytest.mark.asyncio
+async def test_listen_only_start_says_the_owner_has_not_started_the_node() -> None:
+    ch = channel()
+    node = SimEncoderNode(StepBelt(time.time(), 100.0), ch, node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM,
+                          heartbeat_ms=20)
+    await node.start()
+    watch = BusWatch(ch)
+    try:
+        with pytest.raises(DeviceInitError, match=r"no TPDO1 position .* within 0\.3 s of listening "
+                                                  r"\(listen-only: the host that owns the node has not "
+                                                  r"started it; its heartbeat says PRE_OPERATIONAL\)"):
+            await listener_on(ch)
+        assert watch.host_requests() == 0 and node.state is cia406.NmtState.PRE_OPERATIONAL
+    finally:
+        watch.close()
+        await node.stop()
+
+
+def test_listen_only_needs_the_measuring_range() -> None:
+    with pytest.raises(ValueError, match="listen_only needs measuring_range"):
+        EncoderConfig("x", node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, listen_only=True)
+    with pytest.raises(ValueError, match="listen_only must be True or False, got 1"):
+        EncoderConfig("x", node_id=NODE_ID, ticks_per_mm=TICKS_PER_MM, listen_only=1, measuring_range=2**16)

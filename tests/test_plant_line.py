@@ -1,9 +1,9 @@
 # `appliance plant --stations 2`: both stations' wire profiles, and what the line refuses to start without.
 """The two wire profiles of a line: one bus and one encoder node, station 2 with its own panel node, robot
 pty, camera port, state directory, product (the one built on station 1's), OPC UA port and server name, no
-drive, and the encoder read without bringing it up. The line is refused, with the reason and nothing
-written, while the daemon's encoder driver cannot read a node another host runs, and while station 2's
-state directory lacks what its daemon cannot make without a drive."""
+drive, and the encoder read without bringing it up (a profile the daemon loads). The line is refused, with
+the reason and nothing written, while station 2's state directory lacks what its daemon cannot make without
+a drive."""
 
 from __future__ import annotations
 
@@ -19,10 +19,10 @@ from appliance.config.profiles import load_cell_profile
 from firmware_io.sim.commands.plant import (
     PlantError,
     check_line,
-    encoder_keys,
     line_wire_profiles,
     serve_line,
     station_path,
+    write_wire_profile,
 )
 from firmware_io.sim.plant.line import station_profiles
 
@@ -62,30 +62,36 @@ def test_the_two_wire_profiles_share_the_bus_and_encoder_and_keep_the_rest_apart
     assert one["cell"]["name"] != two["cell"]["name"]
 
 
-def test_the_line_is_refused_while_the_encoder_driver_cannot_listen_only(cell, tmp_path):
-    with pytest.raises(PlantError, match=r"no listen-only mode \(\[encoder\] listen_only\)"):
+def test_station_2s_wire_profile_loads_with_the_encoder_listen_only(cell, tmp_path):
+    _, second = station_profiles(cell)
+    _, two = line_wire_profiles(cell, second, ("A", "B"), channel="ff15::1", udp_port=40001,
+                                robot_ports=("/tmp/r1", "/tmp/r2"), camera_ports=(5001, 5002),
+                                state_dirs=(tmp_path / "s1", tmp_path / "s2"))
+    loaded = load_cell_profile(write_wire_profile(tmp_path / "two.toml", two))
+    assert loaded.encoder.listen_only and loaded.encoder.measuring_range == cell.sim.encoder_measuring_range
+    assert loaded.conveyor.backend == "none"
+
+
+def test_the_line_is_refused_without_station_2s_calibration_and_template(cell, tmp_path):
+    with pytest.raises(PlantError, match=r"must already hold a calibration"):
         asyncio.run(serve_line(cell, (None, None), tmp_path / "line.toml", tmp_path / "state",
                                feed_interval_s=1.0, stop=asyncio.Event()))
     assert not list(tmp_path.glob("line*.toml"))
-    if "listen_only" not in encoder_keys():
-        with pytest.raises(PlantError, match="listen-only"):
-            check_line(tmp_path / "state" / "station2", "B")
 
 
 def test_station_2_needs_what_its_daemon_cannot_make_without_a_drive(cell, tmp_path):
-    keys = encoder_keys() | {"listen_only"}
     state = tmp_path / "station2"
     with pytest.raises(PlantError, match="must already hold a calibration, a target practice, the "
                                          "template and grasp of B"):
-        check_line(state, "B", keys)
+        check_line(state, "B")
     state.mkdir()
     daemon_sim.store_calibration(cell, state)
     assert CalibrationStore(state).exists()
     (state / "target_practice.json").write_text("{}")
     with pytest.raises(PlantError, match=r"hold the template and grasp of B$"):
-        check_line(state, "B", keys)
+        check_line(state, "B")
     (state / "grasp_B.json").write_text("{}")
-    check_line(state, "B", keys)
+    check_line(state, "B")
 
 
 def test_the_command_says_why_it_will_not_run_a_line(cell, tmp_path):
@@ -93,5 +99,5 @@ def test_the_command_says_why_it_will_not_run_a_line(cell, tmp_path):
                           str(cell.source), "--write-cell", str(tmp_path / "line.toml")],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, out.stderr
-    assert "appliance plant: --stations 2:" in out.stderr and "listen-only" in out.stderr
+    assert "appliance plant: --stations 2:" in out.stderr and "must already hold a calibration" in out.stderr
     assert not list(tmp_path.glob("line*.toml"))

@@ -1,8 +1,9 @@
 # The simulated line of two stations: one belt and world seen from two lasers, station 1's rejects gone.
 """SimLine against its own truth: what passes station 1's laser passes station 2's `spacing_mm` of belt
 travel later and looks the same there (each camera with its own noise); what station 1's reject gate pushes
-off never reaches station 2; station 2's profile has its own panel node and no drive; a spacing inside
-station 1's reach or gate, or a product not built on station 1's, is refused."""
+off never reaches station 2; station 2's profile has its own panel node, no drive and reads the line's
+encoder listen-only; a spacing inside station 1's reach or gate, or a product not built on station 1's, is
+refused."""
 
 from __future__ import annotations
 
@@ -104,6 +105,8 @@ def test_station_profiles_and_the_spacing_and_products_refused(cell):
     first, second = station_profiles(cell)
     assert first is cell
     assert second.panel.node_id == cell.panel.node_id + 1 and second.conveyor.backend == "none"
+    assert not first.encoder.listen_only and second.encoder.listen_only  # station 1 brings the node up
+    assert second.encoder.measuring_range == cell.sim.encoder_measuring_range
     assert second.sim.seed != cell.sim.seed and second.robot == cell.robot
     with pytest.raises(LineError, match="past its arm's reach and its reject gate"):
         check_spacing(cell, cell.reject_gate.u_mm)

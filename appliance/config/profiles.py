@@ -96,6 +96,8 @@ class EncoderSection:
     heartbeat_timeout_ms: float = key(500.0, gt=0, le=60_000)
     heartbeat_producer_ms: int = key(100, ge=0, le=65_535, doc="written to 1017h; 0 = leave the node's")
     measuring_range: int = key(0, ge=0, le=2**32, doc="counts before wrap; 0 = read 6002h from the node")
+    listen_only: bool = key(False, doc="read a node another host brings up (a line's shared encoder): no "
+                                       "NMT, no SDO; needs measuring_range")
 
     def check(self) -> None:
         if self.heartbeat_producer_ms and self.heartbeat_timeout_ms < 2 * self.heartbeat_producer_ms:
@@ -103,6 +105,9 @@ class EncoderSection:
                           f"must be at least twice heartbeat_producer_ms ({2 * self.heartbeat_producer_ms})")
         if self.measuring_range == 1:
             raise Invalid("measuring_range", "must be 0 (read from the node) or at least 2")
+        if self.listen_only and not self.measuring_range:
+            raise Invalid("listen_only", "needs measuring_range > 0: a driver that only listens reads no "
+                                         "6002h from the node")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -315,6 +320,7 @@ class OpcUaSection:
     speed_window_s: float = key(60.0, ge=1, le=3600, doc="Status.CurMachSpeed: products per minute over this")
     command_timeout_s: float = key(5.0, ge=0.1, le=60, doc="a command the daemon has not answered by then is "
                                                            "refused")
+    records_slots: int = key(10, ge=1, le=100, doc="the newest products shown under Records")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -113,7 +113,7 @@ def opcua_config(cell: CellProfile, state_dir: Path) -> OpcUaConfig:
                                          else None),
                        server_name=o.server_name, namespace_uri=o.namespace_uri, own_thread=o.own_thread,
                        publish_period_s=o.publish_period_s, speed_window_s=o.speed_window_s,
-                       command_timeout_s=o.command_timeout_s)
+                       command_timeout_s=o.command_timeout_s, records_slots=o.records_slots)
 
 
 class PlantLink:

@@ -32,7 +32,8 @@ class EncoderConfig:
     stale_periods: cycles without a position before the stale fault. heartbeat_timeout_s: no heartbeat this
     long is the heartbeat fault; None: not supervised. heartbeat_producer_ms: written to the node's 1017h at
     bring-up; None: the node's own setting stays. measuring_range: the position value's modulus; None: read
-    6002h from the node.
+    6002h from the node. listen_only: read a node another host brings up and restarts (no NMT, no SDO from
+    this driver: either would stop the owner's positions); needs measuring_range, as it reads no 6002h.
     """
 
     channel: str
@@ -45,6 +46,7 @@ class EncoderConfig:
     heartbeat_timeout_s: float | None = DEFAULT_HEARTBEAT_TIMEOUT_S
     heartbeat_producer_ms: int | None = None
     measuring_range: int | None = None
+    listen_only: bool = False
     bus_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -67,6 +69,11 @@ class EncoderConfig:
         span = self.measuring_range
         if span is not None and not (_is_int(span) and 2 <= span <= MEASURING_RANGE_MAX):
             raise ValueError(f"measuring_range must be an integer 2..2**32 or None, got {span!r}")
+        if not isinstance(self.listen_only, bool):
+            raise ValueError(f"listen_only must be True or False, got {self.listen_only!r}")
+        if self.listen_only and span is None:
+            raise ValueError("listen_only needs measuring_range: a listening driver reads no 6002h from the "
+                             "node")
         set_(self, "bus_kwargs", MappingProxyType(dict(self.bus_kwargs)))
 
     @property

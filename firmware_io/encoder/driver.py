@@ -11,6 +11,15 @@ Configuration: EncoderConfig (config.py), validated once and frozen.
 Bring-up: NMT enter pre-operational -> SDO write 1017h (optional) and 6200h cyclic timer -> SDO read 6002h
 total measuring range (unless given) -> NMT start; start() returns once the first position has arrived.
 
+Listen-only (EncoderConfig.listen_only, with measuring_range given): the node is another host's, e.g. the
+line's one encoder that the station owning the belt brings up. The driver sends nothing at all (an NMT
+pre-operational or an SDO write would stop the positions under the owner, which would re-start the node in
+turn): its bring-up only prepares the unwrapping, start() returns at the first position the owner's node
+sends (within LISTEN_FIRST_POSITION_TIMEOUT_S), and after a node reset it raises the fault and waits for the
+owner to start the node again. Supervision, faults and re-basing are the same. A node's frames reach the
+bus in the order it sent them, so a position after its boot-up or pre-operational heartbeat is one the
+restarted node sent.
+
 Faults (EncoderFault subclasses in stream.py, re-exported here) are delivered in band: each `samples()`
 stream raises the fault at the point of the sample stream where it happened, and can be iterated again
 afterwards. Samples on both sides of a fault are still continuous counts, but the positions across the gap
@@ -23,9 +32,9 @@ The same faults are counted in `stats`, kept in `recent_faults`, and the conditi
 - stale:      no position for stale_periods * cycle_ms; cleared by the next position.
 - heartbeat:  no heartbeat for heartbeat_timeout_s; cleared by the next heartbeat.
 - node_reset: boot-up heartbeat, or the node left operational on its own; the driver re-runs the bring-up
-              (retrying every BRINGUP_RETRY_S) and re-bases the unwrapping so the count does not jump;
-              positions arriving before its NMT start are discarded (stats["positions_before_start"]).
-              Cleared by the first position after the restart.
+              (retrying every BRINGUP_RETRY_S; listen-only: waits for the owner's) and re-bases the
+              unwrapping so the count does not jump; positions arriving before its NMT start are discarded
+              (stats["positions_before_start"]). Cleared by the first position after the restart.
 - rx:         the notifier's reader thread died (bus raised in recv), or no frame at all arrived for
               RX_WATCHDOG_TIMEOUT_S of wall length (clock.watchdog_s; a hung reader cannot be told apart
               from a silent bus, and reopening a healthy bus costs only the frames missed meanwhile); the
@@ -98,6 +107,7 @@ class CanEncoder(NodeBus):
     SDO_TIMEOUT_S = 0.3  # per SDO request
     SDO_RETRIES = 2  # extra attempts after the first
     FIRST_POSITION_TIMEOUT_S = 1.0  # start(): from NMT start to the first TPDO1
+    LISTEN_FIRST_POSITION_TIMEOUT_S = 3.0  # start(), listen-only: the owner may be bringing the node up
     START_BRINGUP_ATTEMPTS = 2  # start(): bring-ups tried if the node reboots during the first one
     BRINGUP_RETRY_S = 0.2  # between failed node re-starts after a reset or reconnect
     RX_WATCHDOG_TIMEOUT_S = 1.0  # no frame of any kind for this long (wall length): receive path dead
@@ -207,19 +217,24 @@ class CanEncoder(NodeBus):
         self._running = True
         try:
             self._open_rx()
+            listen = self.config.listen_only
+            timeout_s = self.LISTEN_FIRST_POSITION_TIMEOUT_S if listen else self.FIRST_POSITION_TIMEOUT_S
             for attempt in range(1, self.START_BRINGUP_ATTEMPTS + 1):
                 self._bringup_invalidated = False
                 await self._bring_up()
                 try:
-                    await wait_within(self._first_position.wait(), self.FIRST_POSITION_TIMEOUT_S)
+                    await wait_within(self._first_position.wait(), timeout_s)
                     break
                 except TimeoutError as exc:
-                    if self._bringup_invalidated and attempt < self.START_BRINGUP_ATTEMPTS:
+                    if self._bringup_invalidated and attempt < self.START_BRINGUP_ATTEMPTS and not listen:
                         continue  # the node rebooted under us and lost the configuration: again
+                    node = self._node_state
+                    state = "no heartbeat" if node is None else f"its heartbeat says {node.name}"
+                    after = ("of listening (listen-only: the host that owns the node has not started it; "
+                             f"{state})") if listen else "of NMT start"
                     raise DeviceInitError(
                         f"encoder node {self.node_id} on {self.interface}:{self.channel}: no TPDO1 "
-                        f"position (COB-ID 0x{self._cob_tpdo1:03X}) within {self.FIRST_POSITION_TIMEOUT_S} s "
-                        "of NMT start"
+                        f"position (COB-ID 0x{self._cob_tpdo1:03X}) within {timeout_s} s {after}"
                     ) from exc
         except DeviceInitError:
             await self.stop()
@@ -234,7 +249,7 @@ class CanEncoder(NodeBus):
         self._last_heartbeat_t_s = max(self._last_heartbeat_t_s, clock.now_s())
         self._spawn(self._supervise())
         log.info("encoder.started", node_id=self.node_id, channel=self.channel, range=self.measuring_range,
-                 cycle_ms=self.config.cycle_ms)
+                 cycle_ms=self.config.cycle_ms, listen_only=self.config.listen_only)
 
     async def stop(self) -> None:
         """Stop supervision, close the bus, end every sample stream. Idempotent. The node is left running."""
@@ -279,6 +294,12 @@ class CanEncoder(NodeBus):
     async def _bring_up(self) -> None:
         self._expect_operational = False
         self._operational_confirmed = False
+        if self.config.listen_only:  # the owner brings the node up; its positions are taken as they come
+            if self._unwrapper is None:
+                assert self.measuring_range is not None  # EncoderConfig: listen_only needs measuring_range
+                self._unwrapper = Unwrapper(self.measuring_range)
+            self._expect_operational = True
+            return
         self._stats["bringups"] += 1
         self._send_nmt(cia301.NmtCommand.ENTER_PRE_OPERATIONAL)
         if self.config.heartbeat_producer_ms is not None:
@@ -309,7 +330,8 @@ class CanEncoder(NodeBus):
                 await asyncio.sleep(self.BRINGUP_RETRY_S)
                 continue
             if not self._bringup_invalidated:
-                log.info("encoder.node_restarted", node_id=self.node_id)
+                log.info("encoder.listening" if self.config.listen_only else "encoder.node_restarted",
+                         node_id=self.node_id)
                 return
 
     def _start_recovery(self) -> None:
@@ -434,10 +456,15 @@ class CanEncoder(NodeBus):
             self._node_reset(f"node left OPERATIONAL on its own ({was} -> {state.name})")
 
     def _node_reset(self, reason: str) -> None:
-        self._expect_operational = False
         self._operational_confirmed = False
         if self._unwrapper is not None:
             self._unwrapper.rebase()
+        if self.config.listen_only:
+            # Not ours to restart: the next position is the restarted node's (module doc), the re-base's.
+            self._raise_fault("node_reset", f"encoder node {self.node_id}: {reason}; listen-only, waiting "
+                              "for the host that owns it to start it again")
+            return
+        self._expect_operational = False
         self._raise_fault("node_reset", f"encoder node {self.node_id}: {reason}; re-starting it")
         self._start_recovery()
 

@@ -32,9 +32,9 @@ station's daemon has its own wire profile (--write-cell as a prefix: <stem>_stat
 <stem>_station2.toml), its own state directory (<state dir>/station1, <state dir>/station2), its own panel
 node and, with [opcua] enabled, its own OPC UA port (station 2: station 1's + 1) and server name.
 Station 2 has no drive of its own, so its daemon cannot run what carries parts back under its laser
-(calibration, target practice, component learning): its state directory must hold them already; and it
-must read the line's encoder without bringing the node up itself (the encoder driver's listen-only mode).
-What is missing is refused at start with the reason.
+(calibration, target practice, component learning): its state directory must hold them already, and what
+is missing is refused at start with the reason. Station 2 reads the line's encoder without bringing the node
+up ([encoder] listen_only in its wire profile): station 1's daemon brings it up and restarts it.
 """
 
 from __future__ import annotations
@@ -155,23 +155,9 @@ def line_wire_profiles(cell: CellProfile, second: CellProfile, labels: tuple[str
     return raws[0], raws[1]
 
 
-def encoder_keys() -> frozenset[str]:
-    """The [encoder] keys this appliance's cell profiles accept."""
-    from dataclasses import fields
-
-    from appliance.config.profiles import EncoderSection
-
-    return frozenset(f.name for f in fields(EncoderSection))
-
-
-def check_line(state_dir: Path, label: str, keys: frozenset[str] | None = None) -> None:
-    """What station 2's daemon needs from this appliance (`keys`: its [encoder] keys) and in its state
-    directory before the line runs (PlantError naming what is missing and why)."""
-    if "listen_only" not in (encoder_keys() if keys is None else keys):
-        raise PlantError("--stations 2: station 2's daemon would bring the line's one encoder up itself (NMT "
-                         "pre-operational, SDO writes, NMT start), stopping its positions under station 1 "
-                         "and making station 1 re-start it in turn; this appliance's encoder driver has no "
-                         "listen-only mode ([encoder] listen_only) to read a node another host runs")
+def check_line(state_dir: Path, label: str) -> None:
+    """What station 2's daemon needs in its state directory before the line runs (PlantError naming what
+    is missing and why)."""
     missing = []
     if not CalibrationStore(state_dir).exists():
         missing.append("a calibration")

@@ -15,7 +15,8 @@ it, so the next station spends neither parts nor cycle time on it, and nothing d
 it was rejected). ``spacing_mm`` must therefore be beyond station 1's gate and its arm's reach.
 
 Each station's cell profile is its own (station_profiles: station 2's panel has its own node id, no encoder
-node of its own to start, no drive); each station is run by its own daemon on its own wire profile.
+node of its own to start, the line's encoder read listen-only, no drive); each station is run by its own
+daemon on its own wire profile.
 
 line_operators: the people at the line: each teaches its station once when its panel asks (station 2 with
 a finished product A as the substrate: A's bread with A's components already on it), and station 1's feeds
@@ -57,12 +58,14 @@ class LineError(ValueError):
 
 def station_profiles(cell: CellProfile) -> tuple[CellProfile, CellProfile]:
     """Station 1's and station 2's cell profiles from one cell profile: station 2 has the same devices, its
-    panel node at the next node id, no conveyor drive (station 1 owns the belt's) and its own seed."""
+    panel node at the next node id, no conveyor drive (station 1 owns the belt's), the line's encoder read
+    listen-only (station 1 brings it up; its range is the node's data sheet value) and its own seed."""
     panel = replace(cell.panel, node_id=cell.panel.node_id + STATION2_PANEL_OFFSET)
     if panel.node_id > 127 or panel.node_id in (cell.encoder.node_id, cell.conveyor.node_id):
         raise LineError(f"{cell.source}: station 2's panel would be node {panel.node_id}, which is not free "
                         f"on the line's bus: give [panel] another node_id")
-    second = replace(cell, panel=panel, conveyor=replace(cell.conveyor, backend="none"),
+    encoder = replace(cell.encoder, listen_only=True, measuring_range=cell.sim.encoder_measuring_range)
+    second = replace(cell, panel=panel, conveyor=replace(cell.conveyor, backend="none"), encoder=encoder,
                      sim=replace(cell.sim, seed=cell.sim.seed + STATION2_SEED_OFFSET))
     return cell, second
 

@@ -51,6 +51,16 @@ A clear belt (:func:`clear_belt`)
     (seen: the grasp moved 1.3 mm, every later placement 1 mm off); one on top of it is matched to the
     merged footprint (tens of mm off) or not found at all ("nothing found within 40 mm").
 
+On a belt this station does not drive (``conveyor`` None: a station downstream on a line whose belt another
+station runs forward at line speed) nothing can be carried back: what the robot places must pass under the
+laser on the belt's own forward travel, so every point to place must lie upstream of the laser by
+FORWARD_ONLY_UPSTREAM_MM (:func:`check_forward_only`, before anything is picked: an arm whose reach ends
+downstream of its laser is refused with the reason). Scans are then collected from the first place on, each
+part is placed on the moving belt with the controller tracking it (the procedure sets the controller's BELT
+from the frames it knows, so the tool's point at release is known exactly: :func:`tracked_tool_xy`), a part
+that reached the laser before it was released is an error, and clearing the belt waits for the belt's own
+travel (:func:`ride_to`).
+
 ``next_scan`` is an async callable returning the next item Scan from acquisition; ``latest_sample`` returns
 the encoder's newest EncoderSample (e.g. ``lambda: encoder.latest``); counts are only taken from fresh
 samples. Host and controller read the same encoder, so its counts go into PlaceTrack as they are.
@@ -138,6 +148,9 @@ MIN_CLEARANCE_MM = 5.0  # a placed component with another footprint in its scan 
 #                          neighbour outside the scan still distorts it (seen: a shot 0.2 mm from a learning
 #                          sample that lay just past the laser, stretched 6 mm along the belt by the occlusion
 #                          repair, measured 1-2 mm off, matcher's residual 0.08): clear_belt prevents that
+FORWARD_ONLY_UPSTREAM_MM = TARGET_RADIUS_MM + UPSTREAM_CLEARANCE_MM  # no drive: place at least this far
+#                          upstream of the laser, so a part lies wholly upstream of it with a segment margin
+RIDE_MIN_SPEED_MM_S = 10.0  # no drive: a belt slower than this on average is not being run by its owner
 MERGED_AREA_RATIO = 1.6  # a footprint this many times the learned component's is two parts merged (closer
 #                          than the closing bridges, ~4 mm): clearance 0. Natural chicken strips differ by up
 #                          to 1.48 times in area, two merged are at least 1.68 times the larger
@@ -179,11 +192,67 @@ async def wait_standstill(latest: LatestSample, *, timeout_s: float = STOP_TIMEO
             raise ProcedureError(f"the belt did not stop within {timeout_s:g} s (count still changing)")
 
 
-async def travel_to(conveyor: ConveyorDrive, latest_sample: LatestSample, target_count: int,
+async def ride_to(latest_sample: LatestSample, target_count: int, ticks_per_mm: float, what: str) -> int:
+    """Wait until a belt this station does not drive has carried the encoder past target_count (forward);
+    returns the count then. ProcedureError when it would have to go backwards, or does not get there at
+    RIDE_MIN_SPEED_MM_S (+ TRAVEL_SLACK_S)."""
+    start = await _count(latest_sample)
+    if target_count < start:
+        raise ProcedureError(f"{what}: needs the belt {(start - target_count) / ticks_per_mm:.0f} mm "
+                             "backwards, and this station has no conveyor drive to reverse it")
+    dist_mm = (target_count - start) / ticks_per_mm
+    timeout_s = dist_mm / RIDE_MIN_SPEED_MM_S + TRAVEL_SLACK_S
+    t_end = clock.monotonic_s() + timeout_s
+    while (c := await _count(latest_sample)) < target_count:
+        if clock.monotonic_s() > t_end:
+            raise ProcedureError(f"{what}: the belt did not carry {dist_mm:.0f} mm within {timeout_s:.1f} s "
+                                 f"(count {c}, wanted {target_count}); this station has no drive of its own "
+                                 "and the belt runs only while the station driving it runs it")
+        await asyncio.sleep(POLL_S)
+    return c
+
+
+def check_forward_only(u_mm: Sequence[float], what: str) -> None:
+    """No drive: every point to place (u, mm downstream of the laser; negative upstream) must lie at least
+    FORWARD_ONLY_UPSTREAM_MM upstream of the laser, for the belt's forward travel to carry it under the
+    laser (ProcedureError naming the first that does not)."""
+    for k, u in enumerate(u_mm, 1):
+        if not u <= -FORWARD_ONLY_UPSTREAM_MM:
+            where = f"{u:.0f} mm downstream of" if u >= 0 else f"only {-u:.0f} mm upstream of"
+            raise ProcedureError(
+                f"{what} on a belt this station does not drive: what the robot places must pass under the "
+                f"laser on the belt's forward travel, so it must go at least {FORWARD_ONLY_UPSTREAM_MM:g} mm "
+                f"upstream of it, and point {k} lies {where} it (carrying it back needs the belt reversed, "
+                "which only a station with a conveyor drive can do)")
+
+
+def tracked_tool_xy(x_mm: float, y_mm: float, count: int, count_release: int,
+                    belt_args: tuple[float, float]) -> tuple[float, float]:
+    """Where the tool of a PlaceTrack commanded at (x_mm, y_mm) at `count` was when it released at
+    count_release: the controller follows the belt along its BELT direction by its ticks per mm
+    (belt_args, as Frames.set_belt_args gives them)."""
+    dir_deg, tpm = belt_args
+    d_mm = (count_release - count) / tpm
+    a = math.radians(dir_deg)
+    return x_mm + d_mm * math.cos(a), y_mm + d_mm * math.sin(a)
+
+
+def check_released_upstream(x_belt_mm: float, count_release: int, ticks_per_mm: float, what: str) -> None:
+    """No drive: the part released at belt point x_belt_mm must still lie wholly upstream of the laser."""
+    ahead_mm = x_belt_mm - count_release / ticks_per_mm
+    if ahead_mm < TARGET_RADIUS_MM:
+        raise ProcedureError(f"{what}: released only {ahead_mm:.0f} mm upstream of the laser (under "
+                             f"{TARGET_RADIUS_MM:g} mm): the belt carried it to the laser while it was "
+                             "placed; place further upstream or run the line slower")
+
+
+async def travel_to(conveyor: ConveyorDrive | None, latest_sample: LatestSample, target_count: int,
                     speed_mm_s: float,
                     ticks_per_mm: float, what: str) -> int:
     """Run the belt (forward if target_count is ahead, else backwards) until the encoder passes
-    target_count, then stop; returns the count at standstill."""
+    target_count, then stop; returns the count at standstill. No drive (None): ride_to."""
+    if conveyor is None:
+        return await ride_to(latest_sample, target_count, ticks_per_mm, what)
     start = await _count(latest_sample)
     forward = target_count > start
     dist_mm = abs(target_count - start) / ticks_per_mm
@@ -212,11 +281,12 @@ def clear_travel_mm(u_max_mm: float) -> float:
     return max(0.0, u_max_mm) + 2 * TARGET_RADIUS_MM + UPSTREAM_CLEARANCE_MM + CLEAR_GAP_MM
 
 
-async def clear_belt(conveyor: ConveyorDrive, latest_sample: LatestSample, ticks_per_mm: float, *,
+async def clear_belt(conveyor: ConveyorDrive | None, latest_sample: LatestSample, ticks_per_mm: float, *,
                      u_max_mm: float, what: str, speed_mm_s: float = SCAN_SPEED_MM_S) -> int:
     """Run the belt forward until whatever is downstream of the laser now (what an earlier procedure left:
     targets, learning samples, practice shots) is clear of components placed at most u_max_mm past the
-    laser and of their carry-back (see module doc); returns the count at standstill."""
+    laser and of their carry-back (see module doc); returns the count at standstill (no drive: when the
+    belt's own travel got there)."""
     start = await _count(latest_sample)
     target = start + math.ceil(clear_travel_mm(u_max_mm) * ticks_per_mm)
     log.info("calibration.clearing_belt", what=what, travel_mm=round(clear_travel_mm(u_max_mm), 1))
@@ -255,6 +325,50 @@ async def _collect_scans(next_scan: NextScan, sink: list[Scan]) -> None:
         sink.append(await next_scan())
 
 
+def _overlapping(scans: Sequence[Scan], x_lo: float, x_hi: float) -> list[Scan]:
+    keep = []
+    for s in scans:
+        x0 = float(s.meta.get("belt_x0_mm", math.nan))
+        x1 = x0 + s.shape[0] * s.x_pitch_mm
+        if x1 >= x_lo - TARGET_RADIUS_MM and x0 <= x_hi + TARGET_RADIUS_MM:
+            keep.append(s)
+    log.info("calibration.scanned", scans=len(scans), kept=len(keep), x_lo_mm=round(x_lo, 1),
+             x_hi_mm=round(x_hi, 1))
+    return keep
+
+
+class ForwardScans:
+    """No drive: the item scans from the first place on (the belt carries each part under the laser while
+    the next is placed). ``start()`` before placing, ``await finish(span)`` after."""
+
+    def __init__(self, next_scan: NextScan, latest_sample: LatestSample, ticks_per_mm: float) -> None:
+        self.next_scan, self.latest_sample, self.ticks_per_mm = next_scan, latest_sample, ticks_per_mm
+        self.scans: list[Scan] = []
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> ForwardScans:
+        self._task = asyncio.create_task(_collect_scans(self.next_scan, self.scans), name="calibration.scans")
+        return self
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    async def finish(self, x_belt_range_mm: tuple[float, float], what: str) -> list[Scan]:
+        """Wait for the belt to carry the span past the laser; the item scans overlapping it."""
+        x_lo, x_hi = x_belt_range_mm
+        try:
+            await ride_to(self.latest_sample, math.ceil((x_hi + FORWARD_PAST_MM) * self.ticks_per_mm),
+                          self.ticks_per_mm, f"{what}: scanning")
+            await asyncio.sleep(SCAN_SETTLE_S)
+        finally:
+            await self.close()
+        return _overlapping(self.scans, x_lo, x_hi)
+
+
 async def carry_back_and_scan(conveyor: ConveyorDrive, next_scan: NextScan, latest_sample: LatestSample, *,
                               x_belt_range_mm: tuple[float, float], ticks_per_mm: float,
                               rearm_scanner: Callable[[], Awaitable[None]] | None = None,
@@ -277,15 +391,7 @@ async def carry_back_and_scan(conveyor: ConveyorDrive, next_scan: NextScan, late
         collector.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await collector
-    keep = []
-    for s in scans:
-        x0 = float(s.meta.get("belt_x0_mm", math.nan))
-        x1 = x0 + s.shape[0] * s.x_pitch_mm
-        if x1 >= x_lo - TARGET_RADIUS_MM and x0 <= x_hi + TARGET_RADIUS_MM:
-            keep.append(s)
-    log.info("calibration.scanned", scans=len(scans), kept=len(keep), x_lo_mm=round(x_lo, 1),
-             x_hi_mm=round(x_hi, 1))
-    return keep
+    return _overlapping(scans, x_lo, x_hi)
 
 
 async def _pick(robot: Robot, what: str, dispenser: int = 0) -> None:
@@ -304,18 +410,25 @@ async def _pick(robot: Robot, what: str, dispenser: int = 0) -> None:
 async def _pick_and_place(robot: Robot, x_mm: float, y_mm: float, theta_deg: float, count: int,
                           what: str, dispenser: int = 0,
                           recount: Callable[[], Awaitable[int]] | None = None) -> int:
-    """Pick from dispenser ``dispenser`` and place at (x, y, theta) robot frame with the belt stopped; the
-    count at release. A drop in transit is retried with a new component. A place refused because the
-    controller's count is not synchronised with the host's (a new encoder driver, a controller restart: the
-    next PONG synchronises it) is retried, the part still held, with a fresh count from ``recount``, for up
-    to COUNT_SYNC_WAIT_S."""
+    """_place_counts' count at release (the belt stopped: the count it was commanded at is the same)."""
+    return (await _place_counts(robot, x_mm, y_mm, theta_deg, count, what, dispenser, recount))[1]
+
+
+async def _place_counts(robot: Robot, x_mm: float, y_mm: float, theta_deg: float, count: int,
+                        what: str, dispenser: int = 0,
+                        recount: Callable[[], Awaitable[int]] | None = None) -> tuple[int, int]:
+    """Pick from dispenser ``dispenser`` and place at (x, y, theta) robot frame at `count`; the count the
+    place was commanded at and the count at release. A drop in transit is retried with a new component. A
+    place refused because the controller's count is not synchronised with the host's (a new encoder
+    driver, a controller restart: the next PONG synchronises it) is retried, the part still held, with a
+    fresh count from ``recount``, for up to COUNT_SYNC_WAIT_S."""
     for attempt in range(1, MAX_PICK_ATTEMPTS + 1):
         await _pick(robot, what, dispenser)
         t_give_up = clock.monotonic_s() + clock.watchdog_s(COUNT_SYNC_WAIT_S)
         while True:
             try:
                 res = await robot.place(x_mm, y_mm, theta_deg, count)
-                return int(res.count)
+                return count, int(res.count)
             except CountSyncError as exc:
                 if recount is None or clock.monotonic_s() >= t_give_up:
                     raise ProcedureError(f"{what}: placing at ({x_mm:.1f}, {y_mm:.1f}) mm failed: {exc}") \
@@ -387,7 +500,7 @@ def target_tool_yaws(targets_robot_xy: Sequence[tuple[float, float]]) -> list[fl
     return best[1]
 
 
-async def calibrate(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, *,
+async def calibrate(robot: Robot, conveyor: ConveyorDrive | None, next_scan: NextScan, *,
                     targets_robot_xy: Sequence[tuple[float, float]], latest_sample: LatestSample,
                     ticks_per_mm: float,
                     guess: Frames, rearm_scanner: Callable[[], Awaitable[None]] | None = None,
@@ -396,37 +509,66 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, 
                     scan_speed_mm_s: float = SCAN_SPEED_MM_S, clear_belt_first: bool = True) -> Calibration:
     """Lay targets at targets_robot_xy (robot frame), scan them, fit (see module doc). Raises
     CalibrationError for a degenerate target set or a fit over max_residual_mm, ProcedureError when the
-    cell does not do what it should. clear_belt_first: run the belt clear of what lies downstream first."""
+    cell does not do what it should. clear_belt_first: run the belt clear of what lies downstream first.
+    conveyor None: a belt this station does not drive (module doc)."""
     points = np.asarray(targets_robot_xy, dtype=float)
     if points.ndim != 2 or points.shape[1] not in (2, 3) or len(points) < 3:
         raise CalibrationError(f"calibration: targets_robot_xy must be at least 3 (x, y) or (x, y, tool yaw "
                                f"deg) points, got shape {points.shape}")
     targets = points[:, :2]
     yaws = points[:, 2] if points.shape[1] == 3 else np.zeros(len(points))
+    u_targets = np.atleast_1d(guess.robot_to_conveyor(targets[:, 0], targets[:, 1])[0])
+    belt_args = guess.set_belt_args()
+    if conveyor is None:
+        check_forward_only([float(u) for u in u_targets], "calibration")
+        await robot.set_belt(*belt_args)  # the tool's point at release then follows from the counts
     if clear_belt_first:
-        u_max = float(np.max(guess.robot_to_conveyor(targets[:, 0], targets[:, 1])[0]))
-        await clear_belt(conveyor, latest_sample, ticks_per_mm, u_max_mm=u_max, what="calibration",
-                         speed_mm_s=scan_speed_mm_s)
-    await conveyor.stop()
-    count0 = await wait_standstill(latest_sample)
-    counts: list[int] = []
-    for k, ((x, y), yaw) in enumerate(zip(targets, yaws, strict=True), 1):
-        count = await _count(latest_sample)
-        counts.append(await _pick_and_place(robot, float(x), float(y), float(yaw), count,
-                                            f"calibration target {k}", recount=lambda: _count(latest_sample)))
-    predicted = np.array([guess.robot_to_belt(x, y, c) for (x, y), c in zip(targets, counts, strict=True)])
-    window = (float(predicted[:, 0].min()) - TARGET_RADIUS_MM,
-              float(predicted[:, 0].max()) + TARGET_RADIUS_MM)
-    scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
-                                      ticks_per_mm=ticks_per_mm, rearm_scanner=rearm_scanner,
-                                      reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
+        await clear_belt(conveyor, latest_sample, ticks_per_mm, u_max_mm=float(np.max(u_targets)),
+                         what="calibration", speed_mm_s=scan_speed_mm_s)
+    if conveyor is not None:
+        await conveyor.stop()
+        count0 = await wait_standstill(latest_sample)
+    else:
+        count0 = await _count(latest_sample)
+    forward = None if conveyor is not None else ForwardScans(next_scan, latest_sample, ticks_per_mm).start()
+    try:
+        counts: list[int] = []
+        released: list[tuple[float, float]] = []  # the tool at release (robot frame)
+        for k, ((x, y), yaw) in enumerate(zip(targets, yaws, strict=True), 1):
+            what = f"calibration target {k}"
+            c_cmd, c_rel = await _place_counts(robot, float(x), float(y), float(yaw),
+                                               await _count(latest_sample), what,
+                                               recount=lambda: _count(latest_sample))
+            counts.append(c_rel)
+            xy = (float(x), float(y))
+            if forward is not None:
+                xy = tracked_tool_xy(*xy, c_cmd, c_rel, belt_args)
+                check_released_upstream(float(guess.robot_to_belt(*xy, c_rel)[0]), c_rel, ticks_per_mm, what)
+            released.append(xy)
+        targets = np.array(released)
+        predicted = np.array([guess.robot_to_belt(x, y, c)
+                              for (x, y), c in zip(targets, counts, strict=True)])
+        window = (float(predicted[:, 0].min()) - TARGET_RADIUS_MM,
+                  float(predicted[:, 0].max()) + TARGET_RADIUS_MM)
+        if forward is not None:
+            scans = await forward.finish(window, "calibration")
+        else:
+            assert conveyor is not None
+            scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
+                                              ticks_per_mm=ticks_per_mm, rearm_scanner=rearm_scanner,
+                                              reverse_speed_mm_s=reverse_speed_mm_s,
+                                              scan_speed_mm_s=scan_speed_mm_s)
+    finally:
+        if forward is not None:
+            await forward.close()
     blobs = [b for s in scans for b in measure_blobs(s)]
     chosen = match_targets(predicted, blobs)
     meas = np.array([[blobs[j].x_belt_mm, blobs[j].y_s_mm] for j in chosen])
     uv = np.column_stack([np.asarray(counts, float) / ticks_per_mm - meas[:, 0], meas[:, 1]])
     cal = fit(uv, targets, ticks_per_mm=ticks_per_mm, model=model,
               tool_yaw_deg=yaws if points.shape[1] == 3 else None,
-              source={"procedure": "targets", "count_start": count0, "counts": counts,
+              source={"procedure": "targets" if conveyor is not None else "targets_forward_only",
+                      "count_start": count0, "counts": counts,
                       "blobs_mm2": [round(blobs[j].area_mm2, 1) for j in chosen], "scans": len(scans)})
     try:
         cal.frames.check_plausible()

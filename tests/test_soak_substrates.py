@@ -157,3 +157,15 @@ def test_retained_memory_counts_what_the_root_alone_holds():
     alone = soak.retained_mb(records, shared=(shared,))
     assert 0.4 <= alone < 0.45
     assert soak.retained_mb(records) > alone + 1.9  # without the shared one marked, it is counted once
+
+
+class _Held:
+    pass
+
+
+def test_the_census_shows_the_type_whose_live_objects_grew():
+    before = soak.census()
+    held = [_Held() for _ in range(5_000)]
+    growth = soak.census_growth(before, soak.census(), top=3)
+    assert any(line.endswith(")") and "(+5000) _Held (" in line for line in growth), growth
+    assert len(held) == 5_000

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import dataclasses
 import gc
 import json
@@ -131,6 +132,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tracemalloc", action="store_true",
                    help="trace Python allocations: the largest growth from the warm-up's end to the end "
                         "(slow)")
+    p.add_argument("--census", action="store_true",
+                   help="count the live objects by type at the warm-up's end and at the end (the gc's view, "
+                        "numpy arrays found through their holders) and report the largest growth")
     p.add_argument("--keep-plant-records", action="store_true",
                    help="keep every truth record of the plant (they grow with the run)")
     p.add_argument("--profile-sampling", action="store_true",
@@ -512,6 +516,36 @@ def retained_mb(root: object, shared: tuple[object, ...] = ()) -> float:
     return total / 1e6
 
 
+def census() -> dict[str, tuple[int, int]]:
+    """Live objects by type: (count, bytes by sys.getsizeof), the gc's tracked objects and the untracked
+    ones they hold directly (numpy arrays, strings, floats), each once."""
+    out: dict[str, list[int]] = {}
+    seen: set[int] = set()
+    tracked = gc.get_objects()
+    for obj in tracked:
+        for x in (obj, *gc.get_referents(obj)) if not isinstance(obj, types.FrameType) else (obj,):
+            if id(x) in seen:
+                continue
+            seen.add(id(x))
+            name = type(x).__qualname__
+            row = out.setdefault(name, [0, 0])
+            row[0] += 1
+            with contextlib.suppress(TypeError):  # an object whose __sizeof__ is broken
+                row[1] += sys.getsizeof(x)
+    del tracked
+    return {k: (v[0], v[1]) for k, v in out.items()}
+
+
+def census_growth(before: dict[str, tuple[int, int]], after: dict[str, tuple[int, int]],
+                  top: int = TRACEMALLOC_TOP) -> list[str]:
+    rows = []
+    for name, (n1, b1) in after.items():
+        n0, b0 = before.get(name, (0, 0))
+        rows.append((b1 - b0, n1 - n0, name, b1))
+    rows.sort(reverse=True)
+    return [f"{db / 1e6:+.3f} MB ({dn:+d}) {name} (now {b / 1e6:.2f} MB)" for db, dn, name, b in rows[:top]]
+
+
 def where_allocated(tb: tracemalloc.Traceback) -> str:
     """The allocating line, and the innermost line of the project's own code that led to it (the line in a
     library or the standard library alone rarely says whose structure grows)."""
@@ -548,6 +582,8 @@ class Soak:
         self.rss_floor_mb = math.inf  # the lowest RSS seen at the looks since the last sample
         self.behind_max_mm: dict[str, float] = {}  # the daemon's newest encoder position / row, at most
         self.records_mb: dict[str, float] = {}
+        self.census0: dict[str, tuple[int, int]] | None = None
+        self.census_top: list[str] = []
 
     async def _look_at_queues(self, svc: Service, sim: SimCell) -> None:
         while True:
@@ -687,9 +723,11 @@ class Soak:
                     if clock.monotonic_s() >= next_s:
                         self._sample(svc, sim, t0, wall0, cpu0)
                         next_s += sample_s
-                        if (args.tracemalloc and self.snap0 is None
-                                and clock.monotonic_s() - t0 >= args.warmup_hours * 3600.0):
+                        warm = clock.monotonic_s() - t0 >= args.warmup_hours * 3600.0
+                        if args.tracemalloc and self.snap0 is None and warm:
                             self.snap0 = tracemalloc.take_snapshot()
+                        if args.census and self.census0 is None and warm:
+                            self.census0 = census()
                 await sim.feeder.stop()
                 drain_s = await self._drain(svc, sim)
                 self.plant.update(sim, keep_all=True, match=self.match)
@@ -697,6 +735,8 @@ class Soak:
                 last = self._sample(svc, sim, t0, wall0, cpu0)
                 final = consistency(last["counters"], final=True, in_flight_max=self.in_flight_max)
                 top = self._tracemalloc_top()
+                if args.census and self.census0 is not None:
+                    self.census_top = census_growth(self.census0, census())
                 self.records_mb = self._records_mb(svc)
             finally:
                 looker.cancel()
@@ -808,6 +848,7 @@ class Soak:
             "error": error,
             "malloc_arenas": arena_note(),
             **({"tracemalloc_top_growth": top} if top else {}),
+            **({"census_top_growth": self.census_top} if self.census_top else {}),
         }
 
 
@@ -878,6 +919,8 @@ def print_figures(f: dict[str, Any]) -> None:
           f"{f['daemon_exit_code']}; plant records read and trimmed {f['plant_records_trimmed']}")
     for line in f.get("tracemalloc_top_growth", []):
         print(f"  tracemalloc growth: {line}")
+    for line in f.get("census_top_growth", []):
+        print(f"  live objects' growth: {line}")
 
 
 def run(args: argparse.Namespace) -> int:

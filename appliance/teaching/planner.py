@@ -50,6 +50,7 @@ from appliance.teaching.edge_margin import (
 )
 from appliance.teaching.edge_margin import warm_up as edge_warm_up
 from appliance.teaching.geometry import MaskCrop, warp_mask_local
+from appliance.teaching.half_turn import TurnDecision, keep_taught_half, taught_ambiguous
 from appliance.teaching.morph import FULL_BAND_DEG, Morph, morph_substrate, prepare_taught
 from appliance.teaching.registration import substrate_footprint
 from appliance.teaching.teach import to_system
@@ -81,6 +82,8 @@ class Placement:
     edge_clearance_mm: float = math.nan        # of the footprint as matched (negative: over the edge)
     edge_clearance_after_mm: float = math.nan  # as placed
     component: str = DEFAULT_KIND               # the kind to place (theta_deg is relative to its scan)
+    # A one-fold component's half-turn where the outline's fit did not keep it (half_turn.py); None: it did.
+    turn: TurnDecision | None = None
 
     @property
     def offset_from_mapped_mm(self) -> float:
@@ -103,6 +106,7 @@ class Placement:
                      "dy_mm": round(self.edge_dy_mm, 4), "shift_mm": round(self.edge_shift_mm, 4),
                      "clearance_mm": _finite_or_none(self.edge_clearance_mm),
                      "clearance_after_mm": _finite_or_none(self.edge_clearance_after_mm)},
+            "orientation": None if self.turn is None else self.turn.to_json(),
         }
 
 
@@ -257,6 +261,13 @@ class Planner:
                             unknown=unknown)
             except MatchError as exc:
                 raise MatchError(f"{what}: stage {k}: {exc}") from exc
+            turn = None
+            if model.symmetry == 1:
+                res, turn = keep_taught_half(model, res, mapped_theta, hole, unknown, pitch,
+                                             taught_ambiguous(template.source, k))
+                if turn is not None:
+                    log.info("plan_half_turn_kept", stage=k, matched_deg=round(turn.alternative_deg, 2),
+                             taught_half_deg=round(turn.taken_deg, 2))
             x_mm, y_mm, theta_deg = float(res.x_mm), float(res.y_mm), float(res.theta_deg)
             fit = self._edge_fit(k, x_mm, y_mm, theta_deg, new_edge, what)
             edge = {} if fit is None else {
@@ -268,7 +279,8 @@ class Planner:
                 scale=float(res.scale), residual_px=int(res.residual_px),
                 residual_frac=float(res.residual_frac), symmetry=int(model.symmetry),
                 mapped_x_mm=float(mapped_xy[0]), mapped_y_mm=float(mapped_xy[1]),
-                mapped_theta_deg=float(mapped_theta), method=method, component=stage.component, **edge))
+                mapped_theta_deg=float(mapped_theta), method=method, component=stage.component, turn=turn,
+                **edge))
         return Plan(template.product, tuple(placements), morph, self.edge_margin)
 
 

@@ -45,6 +45,7 @@ from appliance.scanfile import Scan
 from appliance.teaching.component import learn_component
 from appliance.teaching.difference import AREA_RATIO_LIMITS, stage_difference
 from appliance.teaching.geometry import Affine2D, bbox_slices, disc_kernel, warp_heights, warp_mask
+from appliance.teaching.half_turn import TurnDecision, component_heights, decide_half_turn
 from appliance.teaching.registration import CHANGE_DILATE_MM, register_rigid, substrate_footprint
 from appliance.teaching.template import (
     KIND_NAME_RE,
@@ -145,10 +146,11 @@ def teach(product: str, substrate: Scan, stages: Sequence[Scan], components: Sca
     if not stages:
         raise ImagingError("teaching needs at least one stage scan (the substrate with one component added)")
 
+    comp_mm = {kind: to_system(scan, pitch_mm, comp_names[kind]) for kind, scan in scans.items()}
     learned: dict[str, LearnedComponent] = {
-        kind: learn_component(to_system(scan, pitch_mm, comp_names[kind]), pitch_mm, symmetry=symmetry,
-                              what=comp_names[kind])
-        for kind, scan in scans.items()}
+        kind: learn_component(comp_mm[kind], pitch_mm, symmetry=symmetry, what=comp_names[kind])
+        for kind in scans}
+    comp_heights = {kind: component_heights(comp_mm[kind], c) for kind, c in learned.items()}
     models = {kind: c.model() for kind, c in learned.items()}
     areas = {kind: c.area_mm2 for kind, c in learned.items()}
     s0 = to_system(substrate, pitch_mm, sub_name)
@@ -160,6 +162,7 @@ def teach(product: str, substrate: Scan, stages: Sequence[Scan], components: Sca
     holes0: list[np.ndarray] = []
     diffs0: list[np.ndarray] = []
     fits = []
+    turns: list[TurnDecision | None] = []
     union0 = np.zeros(s0.shape, bool)
     unknowns0: list[np.ndarray] = []
     dilate = disc_kernel(round(CHANGE_DILATE_MM / pitch_mm))
@@ -185,6 +188,12 @@ def teach(product: str, substrate: Scan, stages: Sequence[Scan], components: Sca
         unknowns0.append(unknown0)
         union0 |= hole0
         kind, res = _fit_kind(models, areas, hole0, pitch_mm, method, what, unknown0)
+        turn = None
+        if models[kind].symmetry == 1:
+            res, turn = decide_half_turn(models[kind], res, hole0, diffs0[-1], *comp_heights[kind],
+                                         learned[kind].ref_xy_mm, pitch_mm,
+                                         unknown0 if unknown0.any() else None)
+        turns.append(turn)
         prev_reg = d.registration
         fits.append((kind, res, d.threshold_mm, d.noise_mm, StageRegistration(
             prev_reg.orientations, prev_reg.theta_deg, prev_reg.alternatives_deg,
@@ -206,6 +215,9 @@ def teach(product: str, substrate: Scan, stages: Sequence[Scan], components: Sca
     if len(learned) > 1 or first != DEFAULT_KIND:
         source["components"] = comp_names
         source["components_orientation_deg"] = {kind: c.orientation_deg for kind, c in learned.items()}
+    if any(turns):
+        # A one-fold component's half-turn as the heights decided it, by stage (1-based).
+        source["half_turns"] = {str(k): t.to_json() for k, t in enumerate(turns, 1) if t is not None}
     return Template(product=product, pitch_mm=float(pitch_mm),
                     substrate_mm=np.ascontiguousarray(s0[rows, cols], dtype=np.float32),
                     substrate_mask=np.ascontiguousarray(fp0[rows, cols]),

@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from firmware_io.encoder.base import EncoderSample
 from firmware_io.sim.plant.robot import RobotMount
 
 TPM = 40.0
-LINE_MM_S = 120.0  # the line's speed, set by the station that drives the belt
+LINE_MM_S = 180.0  # the line's speed, set by the station that drives the belt
 NEAR_MOUNT = RobotMount(gx_mm=-200.0, gy_mm=450.0, yaw_deg=180.0)  # 200 mm downstream of the laser
 
 
@@ -124,3 +125,42 @@ async def test_calibration_on_a_belt_someone_else_runs_forward_recovers_the_moun
     want = np.column_stack(truth.conveyor_to_robot(uv[:, 0], uv[:, 1]))
     assert np.linalg.norm(got - want, axis=1).max() < 1.0
     assert math.isfinite(travelled_mm) and travelled_mm > 300.0
+
+
+LEARN_GROUND = (330.0, 0.0)
+
+
+def _calibration(frames: Frames) -> SimpleNamespace:
+    """What target_practice reads of a Calibration: its frames."""
+    return SimpleNamespace(frames=frames)
+
+SHOTS_GROUND = ((300.0, -40.0, 0.0), (260.0, 40.0, 40.0), (220.0, 0.0, -65.0))
+
+
+@pytest.mark.asyncio
+async def test_component_learning_and_target_practice_on_a_belt_someone_else_runs_forward():
+    # The frames are the sim's true mount (a test fixture: the calibration above is what would make them);
+    # the components are artificial (identical, rigid), so the errors are the chain's.
+    async with Cell(["artificial"] * (1 + len(SHOTS_GROUND)), robot_kw={"mount": NEAR_MOUNT}) as cell:
+        m = cell.sim.mount
+        frames = Frames.from_mount(m.gx_mm, m.gy_mm, m.yaw_deg, y_col0_mm=cell.rig.y_col0_mm,
+                                   ticks_per_mm=TPM)
+        await cell.conveyor.set_speed(LINE_MM_S)
+        _, comp, grasp = await P.learn_component_grasp(
+            cell.link, None, cell.next_scan, frames, tool_xy_robot=robot_xy(*LEARN_GROUND),
+            tool_theta_deg=30.0, latest_sample=cell.latest_sample)
+        assert comp.symmetry == 2 and grasp.n_samples == 1
+        shots = [(*robot_xy(x, y), th) for x, y, th in SHOTS_GROUND]
+        report = await P.target_practice(cell.link, None, cell.next_scan, _calibration(frames), comp, grasp,
+                                         latest_sample=cell.latest_sample, shots=shots)
+        placed = cell.sim.placed[-len(shots):]
+        assert cell.rearms == 0
+    print(f"\nforward-only target practice: {report.summary()}")
+    assert len(report.shots) == len(shots) and report.max_error_mm < 1.0 and report.max_error_deg < 5.0
+    for shot, item in zip(report.shots, placed, strict=True):
+        # Truth: where the sim put the component, in the robot frame at the shot's (release) count.
+        ground = (item.x_b_mm - shot.count / TPM, item.y_b_mm)
+        true_xy = robot_xy(*ground)
+        assert math.dist(shot.measured_xy_robot, true_xy) < 0.8
+        assert math.dist(shot.commanded_xy_robot, true_xy) < 1.2
+        assert shot.tool is not None and shot.tool.count == shot.count

@@ -58,8 +58,9 @@ FORWARD_ONLY_UPSTREAM_MM (:func:`check_forward_only`, before anything is picked:
 downstream of its laser is refused with the reason). Scans are then collected from the first place on, each
 part is placed on the moving belt with the controller tracking it (the procedure sets the controller's BELT
 from the frames it knows, so the tool's point at release is known exactly: :func:`tracked_tool_xy`), a part
-that reached the laser before it was released is an error, and clearing the belt waits for the belt's own
-travel (:func:`ride_to`).
+that reached the laser before it was released is an error, and scanning waits for the belt's own travel
+(:func:`ride_to`). The belt need not be cleared first: what lies downstream of the laser never comes back
+under it. What lies upstream is the line's: the procedures run while nothing is fed down the line.
 
 ``next_scan`` is an async callable returning the next item Scan from acquisition; ``latest_sample`` returns
 the encoder's newest EncoderSample (e.g. ``lambda: encoder.latest``); counts are only taken from fresh
@@ -129,6 +130,7 @@ STOP_TIMEOUT_S = 5.0  # s for the belt to come to a standstill
 TRAVEL_TIMEOUT_FACTOR = 3.0  # a travel may take this times its nominal duration (+ TRAVEL_SLACK_S)
 TRAVEL_SLACK_S = 3.0
 SCAN_SETTLE_S = 0.5  # s after the forward travel for the last scans to come out of acquisition
+FORWARD_SCAN_WAIT_S = 3.0  # no drive: s more for a scan reaching the last part, if none has yet
 POLL_S = 0.005  # s between encoder polls while the belt travels
 ENCODER_FRESH_S = 0.1  # a sample older than this does not say where the belt is now
 ENCODER_WAIT_S = 2.0  # s to wait for a fresh sample before giving up
@@ -150,6 +152,7 @@ MIN_CLEARANCE_MM = 5.0  # a placed component with another footprint in its scan 
 #                          repair, measured 1-2 mm off, matcher's residual 0.08): clear_belt prevents that
 FORWARD_ONLY_UPSTREAM_MM = TARGET_RADIUS_MM + UPSTREAM_CLEARANCE_MM  # no drive: place at least this far
 #                          upstream of the laser, so a part lies wholly upstream of it with a segment margin
+FORWARD_SEPARATION_MM = 2 * TARGET_RADIUS_MM  # no drive: parts this far apart on the belt, at least
 RIDE_MIN_SPEED_MM_S = 10.0  # no drive: a belt slower than this on average is not being run by its owner
 MERGED_AREA_RATIO = 1.6  # a footprint this many times the learned component's is two parts merged (closer
 #                          than the closing bridges, ~4 mm): clearance 0. Natural chicken strips differ by up
@@ -235,6 +238,26 @@ def tracked_tool_xy(x_mm: float, y_mm: float, count: int, count_release: int,
     d_mm = (count_release - count) / tpm
     a = math.radians(dir_deg)
     return x_mm + d_mm * math.cos(a), y_mm + d_mm * math.sin(a)
+
+
+async def count_clear_of(placed_belt_mm: Sequence[tuple[float, float]], x_mm: float, y_mm: float,
+                         frames: Frames, latest_sample: LatestSample, what: str) -> int:
+    """No drive: a fresh count at which robot point (x_mm, y_mm) lies on belt that is at least
+    FORWARD_SEPARATION_MM from every part placed so far (belt points). Points fixed in the robot frame land
+    wherever the belt has got to, so two can land on one another; the belt's own travel moves the point
+    on past them (bounded: ProcedureError if it does not within the travel of two separations)."""
+    start = await _count(latest_sample)
+    limit = start + math.ceil(2 * (FORWARD_SEPARATION_MM + TARGET_RADIUS_MM) * frames.ticks_per_mm)
+    t_end = clock.monotonic_s() + 2 * FORWARD_SEPARATION_MM / RIDE_MIN_SPEED_MM_S + TRAVEL_SLACK_S
+    while True:
+        c = await _count(latest_sample)
+        x_b, y_s = frames.robot_to_belt(x_mm, y_mm, c)
+        if all(math.hypot(x_b - px, y_s - py) >= FORWARD_SEPARATION_MM for px, py in placed_belt_mm):
+            return c
+        if c > limit or clock.monotonic_s() > t_end:
+            raise ProcedureError(f"{what}: no belt free for it within {FORWARD_SEPARATION_MM:g} mm of the "
+                                 "parts placed before it (does the belt move?)")
+        await asyncio.sleep(POLL_S)
 
 
 def check_released_upstream(x_belt_mm: float, count_release: int, ticks_per_mm: float, what: str) -> None:
@@ -357,6 +380,10 @@ class ForwardScans:
                 await self._task
             self._task = None
 
+    def _reached(self, x_mm: float) -> bool:
+        return any(float(s.meta.get("belt_x0_mm", math.nan)) + s.shape[0] * s.x_pitch_mm >= x_mm
+                   for s in self.scans)
+
     async def finish(self, x_belt_range_mm: tuple[float, float], what: str) -> list[Scan]:
         """Wait for the belt to carry the span past the laser; the item scans overlapping it."""
         x_lo, x_hi = x_belt_range_mm
@@ -364,6 +391,10 @@ class ForwardScans:
             await ride_to(self.latest_sample, math.ceil((x_hi + FORWARD_PAST_MM) * self.ticks_per_mm),
                           self.ticks_per_mm, f"{what}: scanning")
             await asyncio.sleep(SCAN_SETTLE_S)
+            # A loaded host's acquisition may still hold the scan of the last part: wait for it, bounded.
+            t_end = clock.monotonic_s() + clock.watchdog_s(FORWARD_SCAN_WAIT_S)
+            while not self._reached(x_hi - TARGET_RADIUS_MM) and clock.monotonic_s() < t_end:
+                await asyncio.sleep(POLL_S * 10)
         finally:
             await self.close()
         return _overlapping(self.scans, x_lo, x_hi)
@@ -522,7 +553,7 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive | None, next_scan: Nex
     if conveyor is None:
         check_forward_only([float(u) for u in u_targets], "calibration")
         await robot.set_belt(*belt_args)  # the tool's point at release then follows from the counts
-    if clear_belt_first:
+    if clear_belt_first and conveyor is not None:  # no drive: what lies downstream never comes back
         await clear_belt(conveyor, latest_sample, ticks_per_mm, u_max_mm=float(np.max(u_targets)),
                          what="calibration", speed_mm_s=scan_speed_mm_s)
     if conveyor is not None:
@@ -536,8 +567,12 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive | None, next_scan: Nex
         released: list[tuple[float, float]] = []  # the tool at release (robot frame)
         for k, ((x, y), yaw) in enumerate(zip(targets, yaws, strict=True), 1):
             what = f"calibration target {k}"
-            c_cmd, c_rel = await _place_counts(robot, float(x), float(y), float(yaw),
-                                               await _count(latest_sample), what,
+            if forward is None:
+                count = await _count(latest_sample)
+            else:
+                laid = [tuple(guess.robot_to_belt(*xy, c)) for xy, c in zip(released, counts, strict=True)]
+                count = await count_clear_of(laid, float(x), float(y), guess, latest_sample, what)
+            c_cmd, c_rel = await _place_counts(robot, float(x), float(y), float(yaw), count, what,
                                                recount=lambda: _count(latest_sample))
             counts.append(c_rel)
             xy = (float(x), float(y))
@@ -582,7 +617,8 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive | None, next_scan: Nex
 
 # ---- component learning and target practice ------------------------------------------------------------
 
-async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan, frames: Frames, *,
+async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive | None, next_scan: NextScan,
+                                frames: Frames, *,
                                 tool_xy_robot: tuple[float, float], tool_theta_deg: float,
                                 latest_sample: LatestSample,
                                 rearm_scanner: Callable[[], Awaitable[None]] | None = None,
@@ -595,32 +631,58 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive, next_scan
     """Component learning with the robot: place `samples` components from dispenser ``dispenser`` (the PICK
     index of the station holding ``kind``, named in messages) at known tool poses (belt stopped; see module
     doc), scan them, learn the component from the first and the grasp from all. Returns (component scan,
-    component, grasp). clear_belt_first: run the belt clear of what lies downstream first."""
+    component, grasp). clear_belt_first: run the belt clear of what lies downstream first. conveyor None: a
+    belt this station does not drive (module doc)."""
     if not 1 <= samples <= MAX_GRASP_SAMPLES:
         raise ProcedureError(f"component learning: samples must be 1..{MAX_GRASP_SAMPLES}, got {samples}")
     if samples > 1 and not spacing_mm >= 2 * TARGET_RADIUS_MM:
         raise ProcedureError(f"component learning: spacing_mm must be at least {2 * TARGET_RADIUS_MM:g} "
                              f"(two component radii), got {spacing_mm}")
     u0, v0 = frames.robot_to_conveyor(*tool_xy_robot)
-    if clear_belt_first:
+    belt_args = frames.set_belt_args()
+    if conveyor is None:
+        check_forward_only([float(u0) - k * spacing_mm for k in range(samples)], "component learning")
+        await robot.set_belt(*belt_args)
+    if clear_belt_first and conveyor is not None:  # no drive: what lies downstream never comes back
         await clear_belt(conveyor, latest_sample, frames.ticks_per_mm, u_max_mm=float(u0),
                          what="component learning", speed_mm_s=scan_speed_mm_s)
-    await conveyor.stop()
-    await wait_standstill(latest_sample)
-    releases: list[tuple[ToolPose, float, float]] = []  # tool at release, belt point under the tool
-    for k in range(samples):
-        x, y = tool_xy_robot if k == 0 else frames.conveyor_to_robot(u0 - k * spacing_mm, v0)
-        what = f"component learning{'' if kind == 'component' else f' ({kind})'}" + (
-            f" (sample {k + 1} of {samples})" if samples > 1 else "")
-        count = await _pick_and_place(robot, float(x), float(y), tool_theta_deg, await _count(latest_sample),
-                                      what, dispenser, recount=lambda: _count(latest_sample))
-        x_belt, y_s = frames.robot_to_belt(x, y, count)
-        releases.append((ToolPose(float(x), float(y), tool_theta_deg, count), float(x_belt), float(y_s)))
-    xs = [r[1] for r in releases]
-    window = (min(xs) - TARGET_RADIUS_MM, max(xs) + TARGET_RADIUS_MM)
-    scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
-                                      ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
-                                      reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
+    if conveyor is not None:
+        await conveyor.stop()
+        await wait_standstill(latest_sample)
+    forward = (None if conveyor is not None
+               else ForwardScans(next_scan, latest_sample, frames.ticks_per_mm).start())
+    try:
+        releases: list[tuple[ToolPose, float, float]] = []  # tool at release, belt point under the tool
+        for k in range(samples):
+            x, y = tool_xy_robot if k == 0 else frames.conveyor_to_robot(u0 - k * spacing_mm, v0)
+            what = f"component learning{'' if kind == 'component' else f' ({kind})'}" + (
+                f" (sample {k + 1} of {samples})" if samples > 1 else "")
+            if forward is None:
+                count = await _count(latest_sample)
+            else:
+                count = await count_clear_of([(r[1], r[2]) for r in releases], float(x), float(y), frames,
+                                             latest_sample, what)
+            c_cmd, count = await _place_counts(robot, float(x), float(y), tool_theta_deg, count, what,
+                                               dispenser, recount=lambda: _count(latest_sample))
+            if forward is not None:
+                x, y = tracked_tool_xy(float(x), float(y), c_cmd, count, belt_args)
+            x_belt, y_s = frames.robot_to_belt(x, y, count)
+            if forward is not None:
+                check_released_upstream(float(x_belt), count, frames.ticks_per_mm, what)
+            releases.append((ToolPose(float(x), float(y), tool_theta_deg, count), float(x_belt), float(y_s)))
+        xs = [r[1] for r in releases]
+        window = (min(xs) - TARGET_RADIUS_MM, max(xs) + TARGET_RADIUS_MM)
+        if forward is not None:
+            scans = await forward.finish(window, "component learning")
+        else:
+            assert conveyor is not None
+            scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
+                                              ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
+                                              reverse_speed_mm_s=reverse_speed_mm_s,
+                                              scan_speed_mm_s=scan_speed_mm_s)
+    finally:
+        if forward is not None:
+            await forward.close()
     tool0, x_belt0, y_s0 = releases[0]
     scan = _nearest_scan(scans, x_belt0, "component learning")
     comp = learn_component(repair_scan(scan, system_pitch_mm=pitch_mm).range_mm, pitch_mm, symmetry=symmetry,
@@ -743,7 +805,7 @@ class TargetPracticeReport:
                 "errors_mm": [round(s.error_mm, 3) for s in self.shots], "symmetry": self.symmetry}
 
 
-async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: NextScan,
+async def target_practice(robot: Robot, conveyor: ConveyorDrive | None, next_scan: NextScan,
                           calibration: Calibration, component_model: LearnedComponent,
                           grasp: ComponentGrasp, *, latest_sample: LatestSample,
                           shots: Sequence[tuple[float, float, float]],
@@ -753,32 +815,62 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive, next_scan: Next
                           clear_belt_first: bool = True) -> TargetPracticeReport:
     """Place a component per shot (reference point to robot (x, y) with the belt stopped, turned theta_deg
     relative to the component scan), scan, find and map back; report the errors (see module doc).
-    clear_belt_first: run the belt clear of what lies downstream (the learning samples) first."""
+    clear_belt_first: run the belt clear of what lies downstream (the learning samples) first. conveyor None:
+    a belt this station does not drive (module doc); each shot's commanded point is then the belt point
+    it was commanded at, mapped into the robot frame at release as its measurement is."""
     if not shots:
         raise ProcedureError("target practice needs at least one shot")
     frames = calibration.frames
     pitch = pitch_mm or component_model.pitch_mm
     model = component_model.model()
-    if clear_belt_first:
-        u_max = max(float(frames.robot_to_conveyor(x_r, y_r)[0]) for x_r, y_r, _ in shots)
-        await clear_belt(conveyor, latest_sample, frames.ticks_per_mm, u_max_mm=u_max,
+    u_shots = [float(frames.robot_to_conveyor(x_r, y_r)[0]) for x_r, y_r, _ in shots]
+    belt_args = frames.set_belt_args()
+    if conveyor is None:
+        check_forward_only(u_shots, "target practice")
+        await robot.set_belt(*belt_args)
+    if clear_belt_first and conveyor is not None:  # no drive: what lies downstream never comes back
+        await clear_belt(conveyor, latest_sample, frames.ticks_per_mm, u_max_mm=max(u_shots),
                          what="target practice", speed_mm_s=scan_speed_mm_s)
-    await conveyor.stop()
-    await wait_standstill(latest_sample)
-    placed: list[tuple[float, float, float, int, float, ToolPose]] = []  # x_r, y_r, theta, count, X, tool
-    for k, (x_r, y_r, theta) in enumerate(shots, 1):
-        count = await _count(latest_sample)
-        x_belt, y_s = frames.robot_to_belt(x_r, y_r, count)
-        tool = place_pose(frames, grasp, (x_belt, y_s), 0.0, theta, count)
-        count = await _pick_and_place(robot, tool.x_mm, tool.y_mm, tool.theta_deg, count,
-                                      f"target practice shot {k}", recount=lambda: _count(latest_sample))
-        placed.append((x_r, y_r, theta, count, x_belt, tool))
-    xs = [p[4] for p in placed]
-    scans = await carry_back_and_scan(conveyor, next_scan, latest_sample,
-                                      x_belt_range_mm=(min(xs) - TARGET_RADIUS_MM,
-                                                       max(xs) + TARGET_RADIUS_MM),
-                                      ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
-                                      reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
+    if conveyor is not None:
+        await conveyor.stop()
+        await wait_standstill(latest_sample)
+    forward = (None if conveyor is not None
+               else ForwardScans(next_scan, latest_sample, frames.ticks_per_mm).start())
+    try:
+        placed: list[tuple[float, float, float, int, float, ToolPose]] = []  # x_r, y_r, theta, count, X, tool
+        for k, (x_r, y_r, theta) in enumerate(shots, 1):
+            what = f"target practice shot {k}"
+            if forward is None:
+                count = await _count(latest_sample)
+            else:
+                laid = [(p[4], float(frames.robot_to_belt(p[0], p[1], p[3])[1])) for p in placed]
+                count = await count_clear_of(laid, x_r, y_r, frames, latest_sample, what)
+            x_belt, y_s = frames.robot_to_belt(x_r, y_r, count)
+            tool = place_pose(frames, grasp, (x_belt, y_s), 0.0, theta, count)
+            c_cmd, count = await _place_counts(robot, tool.x_mm, tool.y_mm, tool.theta_deg, count, what,
+                                               recount=lambda: _count(latest_sample))
+            if forward is not None:
+                # The belt point the reference was commanded to (at c_cmd), and where it and the tool were in
+                # the robot frame at release: what the measurement, mapped at release, is compared with.
+                x_belt, y_s = frames.robot_to_belt(x_r, y_r, c_cmd)
+                check_released_upstream(float(x_belt), count, frames.ticks_per_mm, what)
+                x_r, y_r = (float(v) for v in frames.belt_to_robot(x_belt, y_s, count))
+                tool = ToolPose(*tracked_tool_xy(tool.x_mm, tool.y_mm, c_cmd, count, belt_args),
+                                tool.theta_deg, count)
+            placed.append((x_r, y_r, theta, count, x_belt, tool))
+        xs = [p[4] for p in placed]
+        window = (min(xs) - TARGET_RADIUS_MM, max(xs) + TARGET_RADIUS_MM)
+        if forward is not None:
+            scans = await forward.finish(window, "target practice")
+        else:
+            assert conveyor is not None
+            scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
+                                              ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
+                                              reverse_speed_mm_s=reverse_speed_mm_s,
+                                              scan_speed_mm_s=scan_speed_mm_s)
+    finally:
+        if forward is not None:
+            await forward.close()
     results = []
     for k, (x_r, y_r, theta, count, x_belt, tool) in enumerate(placed, 1):
         what = f"target practice shot {k}"
@@ -850,7 +942,7 @@ def _footprint_near(system: np.ndarray, pitch_mm: float, x_mm: float, y_mm: floa
 
 # ---- refining the grasp ---------------------------------------------------------------------------------
 
-async def clear_of_shots(conveyor: ConveyorDrive, latest_sample: LatestSample, frames: Frames,
+async def clear_of_shots(conveyor: ConveyorDrive | None, latest_sample: LatestSample, frames: Frames,
                          report: TargetPracticeReport, *, speed_mm_s: float = SCAN_SPEED_MM_S) -> int:
     """Run the belt forward until another round of the same shots, carried back and scanned, stays clear of
     this round's components (they are left on the belt): they must stay downstream of the laser even while

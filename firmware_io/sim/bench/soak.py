@@ -528,6 +528,9 @@ def census() -> dict[str, tuple[int, int]]:
                 continue
             seen.add(id(x))
             name = type(x).__qualname__
+            if isinstance(x, np.ndarray) and x is not obj:  # whose: the first holder found
+                holder = obj.get("__qualname__", "") if isinstance(obj, dict) else ""
+                name = f"ndarray held by {type(obj).__qualname__}{' ' + holder if holder else ''}"
             row = out.setdefault(name, [0, 0])
             row[0] += 1
             with contextlib.suppress(TypeError):  # an object whose __sizeof__ is broken

@@ -12,8 +12,8 @@ the taught layout mapped onto each bread, Table 1's score), and the figures prin
 The same run measures the line for the report: LINE_PRODUCTS=20 pytest -s tests/test_line_daemons.py
 (compare `appliance trial --product B --test i`).
 
-Station 2's encoder driver brings the shared node up once when it starts (the driver has no listen-only
-mode): station 1 sees the node leave OPERATIONAL and re-starts it, before any substrate is fed."""
+Station 2's profile reads the line's encoder listen-only (station_profiles): station 1's daemon brings the
+node up, so it is started first, and station 2's once station 1 assembles."""
 
 from __future__ import annotations
 
@@ -147,7 +147,7 @@ async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
                     for c, p, st, d in zip((cell, cell2), (a, b), line.stations, dirs, strict=True)]
         runs: list[asyncio.Task[int]] = []
         try:
-            for svc in services:  # one at a time: each brings the shared encoder up once
+            for svc in services:  # one at a time: station 1 brings the line's encoder up
                 runs.append(asyncio.create_task(svc.run()))
                 await until(lambda s=svc: s.assembling.is_set(), "assembling")
             line.feeder.start(FEED_INTERVAL_S, PRODUCTS)  # while the breads already fed are followed

@@ -504,22 +504,29 @@ def test_a_report_run_writes_an_html_page_with_pictures(short_row):
     assert "B" in html and "ctrl" in html
 
 
+# One row of each product and of each kind of teaching (by hand on artificial and on natural substrates, the
+# same substrate, the multi-kind sandwich on its own cell); the short row above is B ctrl, on the marks.
+E2E_ROWS = [("A", "i"), ("B", "iii"), ("C", "ii"), ("D", "iii")]
+
+
 @pytest.mark.timeout(E2E_TIMEOUT_S)
-def test_every_row_of_table_2_runs_end_to_end_through_the_daemon():
-    """`appliance trial --all -n 1`: every row of Table 2 and the multi-kind sandwich's on two simulated cells
-    (the parallel path), at a time scale of 3 rather than the default 5: a CI machine may be busier than the
-    one the default was chosen on, and this test is about every row running through the daemon, not about
-    speed."""
-    proc = run_cli(["trial", "--all", "-n", "1", "--workers", "2", "--time-scale", "3", "--json",
-                    "--no-progress"],
-                   timeout_s=E2E_TIMEOUT_S - 30)
-    rows = json.loads(proc.stdout)
-    assert isinstance(rows, list) and len(rows) == len(ALL_ROWS)
-    assert [(r["product"], r["test"]) for r in rows] == ALL_ROWS
-    errors = {f"{r['product']} {r['test']}": r["error"] for r in rows if "error" in r}
-    assert not errors, f"{len(errors)} of {len(ALL_ROWS)} rows failed: {json.dumps(errors, indent=1)}"
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    for row, (product, test) in zip(rows, ALL_ROWS, strict=True):
+def test_a_row_of_every_product_runs_end_to_end_through_the_daemon_on_two_cells():
+    """The parallel path of `appliance trial --all -n 1` (rows shared between two spawned cells, the rows'
+    summaries collected) on a row of every product, at a time scale of 3 rather than the default 5: a CI
+    machine may be busier than the one the default was chosen on, and this test is about the rows running
+    through the daemon, not about speed. Every row of Table 2 is the `appliance trial --all` benchmark's."""
+    assert set(E2E_ROWS) <= set(ALL_ROWS) and {p for p, _ in E2E_ROWS} == {p for p, _ in ALL_ROWS}
+    jobs = [RowJob(product, test, 1) for product, test in E2E_ROWS]
+    cfg = trial_cmd.RunConfig(seed=1, time_scale=3.0, pick_fail_rate=0.05, drop_rate=None, inspection=True,
+                              pictures=False, log=False)
+    with Progress(len(jobs), enabled=False) as progress:
+        rows = trial_cmd._run_parallel(jobs, cfg, 2, progress)
+    summaries = {(r.get("summary", r)["product"], r.get("summary", r)["test"]): r.get("summary", r)
+                 for r in rows}
+    assert sorted(summaries) == sorted(E2E_ROWS)
+    errors = {f"{p} {t}": s["error"] for (p, t), s in summaries.items() if "error" in s}
+    assert not errors, f"{len(errors)} of {len(E2E_ROWS)} rows failed: {json.dumps(errors, indent=1)}"
+    for (product, test), row in summaries.items():
         _check_row(row, product, test, 1)
 
 

@@ -231,3 +231,21 @@ def test_outline_shows_turn_for_a_slice_not_for_a_disc():
     square = (np.abs(ii - 100.0) <= 50.0) & (np.abs(jj - 100.0) <= 48.0)
     assert outline_shows_turn(square, PITCH)
     assert outline_shows_turn((np.abs(ii - 100.0) <= 60.0) & (np.abs(jj - 100.0) <= 40.0), PITCH)
+
+
+def test_a_tall_round_base_turns_by_its_relief_not_by_the_side_it_hides():
+    """The zoo's natural bagel (28 mm tall, its hole off the centre): the oblique camera does not see its far
+    side nor part of its hole, and where the seen surface ends is fixed in the camera's frame as the bagel
+    turns. Its bare scan registered onto the scan with the first salmon fold on it takes the true turn (the
+    silhouette left out of the turn's evidence; with it, 6.4 degrees off)."""
+    from appliance.teaching.teach import to_system
+    from firmware_io.sim.bench.zoo import scan_scene
+    from firmware_io.sim.plant.zoo import make_case
+
+    case = make_case("bagel_salmon", "natural", 0, 1)
+    bare, first = (to_system(scan_scene(case.teach_scene(k), 500 + k).scan, PITCH, f"scan {k}")
+                   for k in (0, 1))
+    reg = register_rigid(bare, first, PITCH)
+    truth = case.teach_poses[0][2] - case.teach_poses[1][2]
+    assert abs(wrap_deg(reg.theta_deg - truth)) <= 1.0, (reg.theta_deg, truth)
+    assert reg.residual_mm < 0.25, reg.residual_mm

@@ -69,6 +69,7 @@ PROBE_EDGE_MM = 0.7              # ... how far sampling moves an edge (half the 
 PROBE_DILATE_MM = 2.0            # ... and so do the pixels this close to it (both sides of an edge)
 OUTLINE_PROBE_RATIO = 3.0        # the outline is turned by PROBE_TURN_DEG and by this much less: where its
 OUTLINE_GROWTH = 2.0             # mismatch grows this many times from one to the other, it fixes the turn
+UNSEEN_REACH_MM = 2.0            # ... and none this close to a pixel the camera did not see (_near_unseen)
 MIN_TURN_EVIDENCE_MM2 = 40.0     # less such area than this, and the scans do not fix the turn
 TURN_SEARCH_DEG = 6.0            # the turn is searched this far either side of the ECC's on the evidence
 TURN_SEARCH_STEPS_DEG = (0.5, 0.1, 0.02)
@@ -272,6 +273,15 @@ def turn_evidence(heights: np.ndarray, footprint: np.ndarray, pitch_mm: float) -
     return cv2.dilate(shown, disc_kernel(round(PROBE_DILATE_MM / pitch_mm))).astype(bool)
 
 
+def _near_unseen(prep: _Prepared, pitch_mm: float) -> np.ndarray:
+    """The pixels within UNSEEN_REACH_MM of one the camera did not see, on the item or just beside it. A tall
+    item hides its far side from the oblique camera: where the seen surface ends there (the silhouette of its
+    top, the rim of a hole over the part of it left in shadow) is fixed in the camera's frame, not the item's,
+    and moves over the item as it turns, so it shows a turn that is not there."""
+    unseen = (~prep.valid).astype(np.uint8)
+    return cv2.dilate(unseen, disc_kernel(round(UNSEEN_REACH_MM / pitch_mm))).astype(bool)
+
+
 def outline_shows_turn(footprint: np.ndarray, pitch_mm: float) -> bool:
     """Whether a footprint's outline fixes its turn: its mismatch with itself turned about its centroid grows
     with the turn (a slice's corners sweep out area in proportion) instead of staying at the outline's
@@ -382,8 +392,9 @@ def register_rigid(fixed_mm: np.ndarray, moving_mm: np.ndarray, pitch_mm: float,
     # its relief's irregularities.
     evidence = None
     if not (outline_shows_turn(fixed.footprint, pitch_mm) and outline_shows_turn(moving.footprint, pitch_mm)):
-        evidence = (turn_evidence(fixed.heights, fixed.footprint, pitch_mm),
-                    turn_evidence(moving.heights, moving.footprint, pitch_mm) & ~m_excl)
+        evidence = (turn_evidence(fixed.heights, fixed.footprint, pitch_mm) & ~_near_unseen(fixed, pitch_mm),
+                    turn_evidence(moving.heights, moving.footprint, pitch_mm) & ~m_excl
+                    & ~_near_unseen(moving, pitch_mm))
 
     refined: list[tuple[float, Affine2D, float]] = []
     for cand in candidates:

@@ -112,7 +112,7 @@ async def test_a_fault_that_will_not_reset_ends_in_a_bounded_number_of_attempts(
         await belt.forward()
         node.inject_fault(0x4310, resettable=False)  # over-temperature: the cause stays
         with pytest.raises(BeltStartError,
-                           match=r"could not be run at 120 mm/s in 6 attempts: .*0x4310") as info:
+                           match=r"could not be run at 120 mm/s in 6 attempts .*0x4310") as info:
             await asyncio.wait_for(belt.run(), WAIT_S)
         assert isinstance(info.value, DeviceError) and info.value.kind == "conveyor"  # the safe stop's kind
         assert node.stats["fault_resets_refused"] == belt.START_ATTEMPTS == 6
@@ -425,3 +425,41 @@ async def test_at_start_up_a_drive_that_answers_only_after_a_while_is_waited_for
     with pytest.raises(BeltStartError, match=r"attempts \(within 0.5 s\): no SDO answer"):
         await belt.forward("start-up", within_s=0.5)
     assert time.monotonic() - t0 < 0.5 + 1.0  # bounded by within_s (and one more attempt)
+
+
+@pytest.mark.asyncio
+async def test_a_restart_waits_for_a_drive_that_answers_late_but_not_for_one_that_refuses() -> None:
+    class Belt2(FastBelt):
+        RESTART_WITHIN_S = 2.0
+
+    class Tripped(_LateDrive):
+        """Reports FAULT (a heartbeat trip); answers only from the tenth command on (the host starved)."""
+
+        def __init__(self, refuse: bool) -> None:
+            super().__init__(needed=1.0)
+            self.refuse, self.resets = refuse, 0
+            self.status = types.SimpleNamespace(state=DriveState.FAULT)
+            self.last_emcy_code = 0x8130
+
+        async def reset_fault(self) -> None:
+            self.resets += 1
+            if self.refuse:
+                raise DeviceError("reset_fault() not accepted: the fault's cause persists")
+            if self.resets < 10:
+                raise DeviceTimeoutError("reset_fault(): no SDO answer for 6041h:0")
+            self.status = types.SimpleNamespace(state=DriveState.OPERATION_ENABLED)
+
+    late = Tripped(refuse=False)
+    belt = Belt2(types.SimpleNamespace(conveyor=late), SPEED_MM_S, wanted=lambda: True)
+    watch = asyncio.get_running_loop().create_task(belt.run())
+    try:
+        await until(lambda: belt.restarts == 1, "restarted once the host answers again")
+        assert late.resets == 10 and late.commanded_mm_s == SPEED_MM_S  # past the 6 attempts
+    finally:
+        watch.cancel()
+        await asyncio.gather(watch, return_exceptions=True)
+    refusing = Tripped(refuse=True)
+    belt = Belt2(types.SimpleNamespace(conveyor=refusing), SPEED_MM_S, wanted=lambda: True)
+    with pytest.raises(BeltStartError, match=r"in 6 attempts.*not accepted"):
+        await asyncio.wait_for(belt.run(), WAIT_S)
+    assert refusing.resets == 6

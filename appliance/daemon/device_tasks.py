@@ -574,6 +574,9 @@ BELT_RETRY_INITIAL_S = 0.5  # back-off before the second attempt, doubling up to
 BELT_RETRY_FACTOR = 2.0
 BELT_RETRY_MAX_S = 4.0
 BELT_STARTUP_WITHIN_S = 60.0  # at start-up the attempts go on this long (a drive still booting answers late)
+# After a trip the attempts go on this long while the drive answers late: a heartbeat trip comes from a
+# starved host, and the host may stay starved for a while after it.
+BELT_RESTART_WITHIN_S = 30.0
 BELT_MAX_TIMEOUT_FACTOR = 8.0  # the drive's command timeout doubles after each timed-out attempt, up to this
 
 
@@ -599,6 +602,7 @@ class BeltTask:
     with the reason). A drive without a reported state (the simulated direct drive) is only commanded."""
 
     START_ATTEMPTS = BELT_START_ATTEMPTS
+    RESTART_WITHIN_S = BELT_RESTART_WITHIN_S
     RETRY_INITIAL_S = BELT_RETRY_INITIAL_S
     RETRY_MAX_S = BELT_RETRY_MAX_S
     CHECK_PERIOD_S = BELT_CHECK_PERIOD_S
@@ -634,8 +638,8 @@ class BeltTask:
 
     async def forward(self, what: str = "belt forward", *, within_s: float | None = None) -> None:
         """The production speed, with bounded attempts (see the class doc); BeltStartError at the end.
-        ``within_s``: attempts go on past START_ATTEMPTS for that long (at start-up: a drive still booting,
-        or one on a bus its host cannot serve yet, answers late for a while)."""
+        ``within_s``: attempts that time out go on past START_ATTEMPTS for that long (at start-up a drive
+        still booting, after a heartbeat trip a host still starved, answers late for a while)."""
         conveyor = self.devices.conveyor
         if conveyor is None:
             return
@@ -658,8 +662,12 @@ class BeltTask:
                     except DeviceError as exc:
                         last = exc
                         self.attempts_failed += 1
+                        # Past START_ATTEMPTS only while the drive does not answer in time (a host or bus
+                        # too loaded, a drive booting) and within_s lasts; a refusal (a fault reset not
+                        # accepted: its cause persists) keeps the bound of attempts.
                         more = attempt < self.START_ATTEMPTS or (
-                            until_s is not None and clock.monotonic_s() + clock.watchdog_s(delay_s) < until_s)
+                            until_s is not None and isinstance(exc, DeviceTimeoutError)
+                            and clock.monotonic_s() + clock.watchdog_s(delay_s) < until_s)
                         if not more:
                             break
                         if isinstance(exc, DeviceTimeoutError) and stretch is not None:
@@ -700,13 +708,14 @@ class BeltTask:
             if reason is None:
                 continue
             self.stops += 1
-            log.error("conveyor.belt_stopped", reason=reason, action="fault reset and restart, "
-                      f"at most {self.START_ATTEMPTS} attempts")
+            log.error("conveyor.belt_stopped", reason=reason,
+                      action=f"fault reset and restart, {self.START_ATTEMPTS} attempts (unanswered ones "
+                             f"for up to {self.RESTART_WITHIN_S:g} s)")
             if self.on_fault is not None:
                 self.on_fault("conveyor", reason)
             if self.on_stopped is not None:
                 self.on_stopped(reason)
             t0 = clock.monotonic_s()
-            await self.forward("restart after the belt stopped")
+            await self.forward("restart after the belt stopped", within_s=self.RESTART_WITHIN_S)
             self.restarts += 1
             log.warning("conveyor.belt_restarted", after_s=round(clock.monotonic_s() - t0, 3), reason=reason)

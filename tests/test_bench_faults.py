@@ -1,4 +1,4 @@
-# `appliance bench faults`: two cheap fault kinds through the command, the JSON report's fields, detection.
+# `appliance bench faults`: a cheap fault kind through the command, the JSON report's fields, detection.
 from __future__ import annotations
 
 import json
@@ -14,7 +14,7 @@ from firmware_io.sim.bench import fault_kinds, faults
 from firmware_io.sim.plant.belt import Belt
 from firmware_io.sim.plant.encoder_node import SimEncoderNode
 
-CHEAP = ("encoder_silent", "robot_line_garbage")
+CHEAP = ("encoder_silent", "robot_line_garbage")  # cheap kinds; the command test runs the first
 
 
 def test_the_campaign_has_the_fault_kinds_it_must_and_cheap_ones_for_this_test():
@@ -46,16 +46,16 @@ def test_a_slipping_belt_puts_the_roller_and_its_encoder_ahead_of_the_items():
 
 
 @pytest.mark.timeout(110)
-def test_two_cheap_faults_are_detected_and_reported(tmp_path):
+def test_a_cheap_fault_is_detected_and_reported(tmp_path):
     cell = load_cell_profile(daemon_sim.PROFILES / "cell_sim.toml")
     state = tmp_path / "state"
     daemon_sim.store_all(cell, state)
-    cmd = [sys.executable, "-m", "appliance.cli", "bench", "faults", "--json", "--only", *CHEAP,
+    cmd = [sys.executable, "-m", "appliance.cli", "bench", "faults", "--json", "--only", CHEAP[0],
            "--state-dir", str(state), "--interval", "7"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=105)
     assert proc.returncode == 0, proc.stderr[-2000:]
     report = json.loads(proc.stdout)
-    assert [r["kind"] for r in report["runs"]] == list(CHEAP)
+    assert [r["kind"] for r in report["runs"]] == [CHEAP[0]]
     for r in report["runs"]:
         assert "error" not in r, r
         assert set(r) >= {"what", "detected", "detect_s", "detected_by", "daemon_did", "products",

@@ -19,7 +19,8 @@ def fed(index: int, t_s: float, x_lo_mm: float, x_hi_mm: float) -> SimpleNamespa
 
 def plant(substrates: list[SimpleNamespace]) -> SimpleNamespace:
     robot = SimpleNamespace(placed=[], executed=[], picked_from=[], naks=[])
-    return SimpleNamespace(feeder=SimpleNamespace(fed=substrates), robot=robot)
+    gate = SimpleNamespace(diverted=[object() for _ in range(3 * soak.PLANT_RECORDS_KEPT)])
+    return SimpleNamespace(feeder=SimpleNamespace(fed=substrates), robot=robot, reject_gate=gate)
 
 
 def scan(item: int, x0_mm: float, length_mm: float) -> SimpleNamespace:
@@ -64,6 +65,8 @@ def test_every_substrate_is_matched_though_the_plant_records_are_trimmed():
     m, tally = soak.SubstrateMatch(), soak.PlantTally()
     tally.update(sim, keep_all=False, match=m)
     assert len(sim.feeder.fed) == soak.PLANT_RECORDS_KEPT and tally.fed == n
+    # the reject gate's diverted items (rasters and all) are trimmed too, and counted
+    assert len(sim.reject_gate.diverted) == soak.PLANT_RECORDS_KEPT and tally.diverted == n
     for k in range(1, n + 1):
         m.scanned(scan(k, 1000.0 * k - 10.0, 170.0))
     m.settle(1e6, 0.0, around=no_context)

@@ -258,14 +258,18 @@ class PlantTally:
     fed: int = 0
     placed: int = 0
     executed: int = 0
+    diverted: int = 0  # items the reject gate took off the belt
     trimmed: int = 0
     gone: dict[str, int] = field(default_factory=dict)  # records trimmed so far, per list
 
     def update(self, sim: SimCell, keep_all: bool, match: SubstrateMatch | None = None) -> None:
         if match is not None:
             match.fed(sim)
+        # The reject gate's diverted items keep their rasters (it takes them off the belt with World.remove,
+        # not retire): a few hundred kB per incomplete product, the plant's memory, not the daemon's.
         lists = {"fed": sim.feeder.fed, "placed": sim.robot.placed, "executed": sim.robot.executed,
-                 "picked_from": sim.robot.picked_from, "naks": sim.robot.naks}
+                 "picked_from": sim.robot.picked_from, "naks": sim.robot.naks,
+                 "diverted": sim.reject_gate.diverted}
         for name, lst in lists.items():
             if not keep_all and len(lst) > PLANT_RECORDS_KEPT:
                 n = len(lst) - PLANT_RECORDS_KEPT
@@ -275,6 +279,7 @@ class PlantTally:
         self.fed = self.gone.get("fed", 0) + len(sim.feeder.fed)
         self.placed = self.gone.get("placed", 0) + len(sim.robot.placed)
         self.executed = self.gone.get("executed", 0) + len(sim.robot.executed)
+        self.diverted = self.gone.get("diverted", 0) + len(sim.reject_gate.diverted)
 
 
 class SubstrateMatch:

@@ -433,7 +433,8 @@ async def test_a_restart_waits_for_a_drive_that_answers_late_but_not_for_one_tha
         RESTART_WITHIN_S = 2.0
 
     class Tripped(_LateDrive):
-        """Reports FAULT (a heartbeat trip); answers only from the tenth command on (the host starved)."""
+        """Reports FAULT (a heartbeat trip); resets only from the tenth try on (the host starved: first no
+        answer in time, then trips again on the heartbeat)."""
 
         def __init__(self, refuse: bool) -> None:
             super().__init__(needed=1.0)
@@ -445,8 +446,12 @@ async def test_a_restart_waits_for_a_drive_that_answers_late_but_not_for_one_tha
             self.resets += 1
             if self.refuse:
                 raise DeviceError("reset_fault() not accepted: the fault's cause persists")
-            if self.resets < 10:
+            if self.resets < 5:
                 raise DeviceTimeoutError("reset_fault(): no SDO answer for 6041h:0")
+            if self.resets < 10:  # reset, then tripped again: the host's heartbeat still comes late
+                error = DeviceError("in FAULT: the drive lost the host's heartbeat")
+                error.emcy_code = 0x8130  # type: ignore[attr-defined]
+                raise error
             self.status = types.SimpleNamespace(state=DriveState.OPERATION_ENABLED)
 
     late = Tripped(refuse=False)

@@ -44,6 +44,7 @@ from appliance.motion.count_sync import CountSync, CountSyncedRobot, interpolate
 from appliance.motion.queue import MotionQueue
 from appliance.scanfile import Scan
 from firmware_io.camera.base import ProfileBatch
+from firmware_io.canopen.cia301 import EMCY_HEARTBEAT
 from firmware_io.encoder.base import EncoderSample
 from firmware_io.encoder.driver import CanEncoder
 from firmware_io.errors import DeviceError, DeviceOperationError, DeviceTimeoutError
@@ -662,11 +663,11 @@ class BeltTask:
                     except DeviceError as exc:
                         last = exc
                         self.attempts_failed += 1
-                        # Past START_ATTEMPTS only while the drive does not answer in time (a host or bus
-                        # too loaded, a drive booting) and within_s lasts; a refusal (a fault reset not
-                        # accepted: its cause persists) keeps the bound of attempts.
+                        # Past START_ATTEMPTS only while within_s lasts and the failure is the host's
+                        # (an answer too late, a heartbeat trip again: a host or bus still too loaded, a
+                        # drive booting); a drive fault whose reset is refused keeps the bound of attempts.
                         more = attempt < self.START_ATTEMPTS or (
-                            until_s is not None and isinstance(exc, DeviceTimeoutError)
+                            until_s is not None and self._hosts_failure(exc)
                             and clock.monotonic_s() + clock.watchdog_s(delay_s) < until_s)
                         if not more:
                             break
@@ -685,6 +686,12 @@ class BeltTask:
             within = "" if within_s is None else f" (within {within_s:g} s)"
             raise BeltStartError(f"conveyor: {what}: the belt could not be run at {self.speed_mm_s:g} mm/s "
                                  f"in {attempt} attempts{within}: {last}")
+
+    @staticmethod
+    def _hosts_failure(exc: Exception) -> bool:
+        """A failure that says the host is slow, not the drive broken: no answer in time, or a drive that
+        tripped again on the host's heartbeat (EMCY 8130h)."""
+        return isinstance(exc, DeviceTimeoutError) or getattr(exc, "emcy_code", None) == EMCY_HEARTBEAT
 
     @staticmethod
     async def _reset_if_faulted(conveyor: Any, what: str) -> None:

@@ -83,10 +83,11 @@ def test_a_plan_keeps_the_taught_half_and_reports_the_turn_it_undid():
     _, fp = _leaf_scan(stalk_mm=0.0)
     model, _ = _model(fp)
     hole, _ = _scene(*_leaf_scan(0.0), 30.0)
+    # The outline's fit 2 degrees off the leaf's other half: turned back, then polished on the taught half.
     res, turn = keep_taught_half(model, _fit(-148.0), 28.0, hole, None, PITCH_MM)
-    assert angle_error_deg(res.theta_deg, 32.0, 1) < 1e-9, res
+    assert angle_error_deg(res.theta_deg, 30.0, 1) < 0.5, res
     assert turn is not None and turn.decided_by == "taught" and turn.alternative_deg == -148.0
-    assert res.residual_px < 0.05 * np.count_nonzero(hole)  # the exact mismatch at the turn taken
+    assert res.residual_px < 0.02 * np.count_nonzero(hole)  # the exact mismatch at the turn taken
     # A fit on the taught half stands, silently unless teaching found the half-turn ambiguous.
     res, turn = keep_taught_half(model, _fit(33.0), 28.0, hole, None, PITCH_MM)
     assert res.theta_deg == 33.0 and turn is None

@@ -287,3 +287,18 @@ def search(prob: Problem, theta0_deg: float | None = None) -> MatchResult:
     return prob.result(best.ti, best.tj, theta, best.scale, residual, evaluations, "improved",
                        time.perf_counter() - t_start, soft_cost=best.cost, starts=len(starts),
                        mid_factor=k_mid)
+
+
+def polish(prob: Problem, theta_deg: float, scale: float, x_mm: float, y_mm: float) -> MatchResult:
+    """Every refinement level from one given pose (hole image frame): the best fit near it, however well
+    another turn fits (a caller that knows which half-turn is right keeps it)."""
+    t_start = time.perf_counter()
+    s_lo, s_hi = 1.0 - prob.max_scale_change, 1.0 + prob.max_scale_change
+    oriented = fundamental_period_deg(prob.symmetry) > 0.0
+    st = _Start(math.inf, float(theta_deg), min(max(float(scale), s_lo), s_hi),
+                x_mm / prob.pitch_mm - prob.off_i, y_mm / prob.pitch_mm - prob.off_j)
+    full = _Level.full(prob)
+    _refine(full, st, range(len(ANGLE_BRACKETS_DEG)), s_lo, s_hi, oriented)
+    residual = prob.mismatch(math.radians(st.theta), st.scale, st.ti, st.tj)
+    return prob.result(st.ti, st.tj, st.theta if oriented else 0.0, st.scale, residual, full.n + 1,
+                       "improved", time.perf_counter() - t_start, soft_cost=st.cost)

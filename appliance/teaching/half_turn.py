@@ -23,7 +23,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from appliance.matching.api import ComponentModel, MatchResult, normalise_theta_deg
+from appliance.matching.api import DEFAULT_MAX_SCALE_CHANGE, ComponentModel, MatchResult, normalise_theta_deg
+from appliance.matching.improved_search import polish
 from appliance.matching.model import build_problem
 from appliance.teaching.geometry import (
     Affine2D,
@@ -147,5 +148,12 @@ def keep_taught_half(model: ComponentModel, res: MatchResult, mapped_theta_deg: 
             other_deg = normalise_theta_deg(res.theta_deg + 180.0, 1)
             return res, TurnDecision(res.theta_deg, other_deg, "taught", True)
         return res, None
-    back = _turned(model, res, hole, unknown, pitch_mm)
-    return back, TurnDecision(back.theta_deg, res.theta_deg, "taught", ambiguous)
+    turned = _turned(model, res, hole, unknown, pitch_mm)
+    # The outline's best fit on the taught half, from the half-turn of the fit it took.
+    prob = build_problem(model, hole, pitch_mm, DEFAULT_MAX_SCALE_CHANGE, unknown)
+    back = polish(prob, turned.theta_deg, turned.scale, turned.x_mm, turned.y_mm)
+    if (abs(wrap_deg(back.theta_deg - turned.theta_deg)) > QUARTER_TURN_DEG
+            or back.residual_px > turned.residual_px):
+        back = turned
+    return dataclasses.replace(back, method=res.method), TurnDecision(back.theta_deg, res.theta_deg, "taught",
+                                                                      ambiguous)

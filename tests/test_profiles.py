@@ -382,11 +382,12 @@ def test_the_drives_host_supervision_is_checked(tmp_path: Path, old: str, new: s
 
 
 def test_a_listen_only_encoder_needs_its_measuring_range(tmp_path: Path) -> None:
-    path = _edited(tmp_path, CELL_SIM, "measuring_range = 0 ", "listen_only = true\nmeasuring_range = 0 ")
+    path = _edited(tmp_path, CELL_SIM, "listen_only = false ", "listen_only = true ")
     assert _refusal(load_cell_profile, path).startswith(
         f"{path}: [encoder] listen_only = true needs measuring_range > 0: a driver that only listens reads "
         "no 6002h from the node")
-    path = _edited(tmp_path, CELL_SIM, "measuring_range = 0 ", "listen_only = true\nmeasuring_range = 4096 ")
+    path = _edited(tmp_path, _edited(tmp_path, CELL_SIM, "listen_only = false ", "listen_only = true "),
+                   "measuring_range = 0 ", "measuring_range = 4096 ")
     encoder = load_cell_profile(path).encoder
     assert (encoder.listen_only, encoder.measuring_range) == (True, 4096)
     assert load_cell_profile(CELL_SIM).encoder.listen_only is False
@@ -395,10 +396,10 @@ def test_a_listen_only_encoder_needs_its_measuring_range(tmp_path: Path) -> None
 def test_records_slots_is_checked_and_reaches_the_opcua_server(tmp_path: Path) -> None:
     from appliance.daemon.plant_link import opcua_config
 
-    old = "command_timeout_s = 5.0"
-    path = _edited(tmp_path, CELL_SIM, old, f"{old}\nrecords_slots = 0")
+    old = "records_slots = 10 "
+    path = _edited(tmp_path, CELL_SIM, old, "records_slots = 0 ")
     assert _refusal(load_cell_profile, path).startswith(f"{path}: [opcua] records_slots = 0 must be >= 1")
-    path = _edited(tmp_path, CELL_SIM, old, f"{old}\nrecords_slots = 25")
+    path = _edited(tmp_path, CELL_SIM, old, "records_slots = 25 ")
     cell = load_cell_profile(path)
     assert cell.opcua.records_slots == 25
     assert opcua_config(cell, tmp_path).records_slots == 25

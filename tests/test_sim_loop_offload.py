@@ -4,7 +4,7 @@ callback that computes for a tenth of a second delays every device and the daemo
 
 The probe measures the CPU time the loop's own thread spends in each callback (time.thread_time), not wall
 time: it is not inflated by other processes on a busy machine, and a thread holding the GIL meanwhile does
-not count either. Each test also shows the probe catching the same work done on the loop.
+not count either. The substrate test also shows the probe catching the same work done on the loop.
 """
 
 from __future__ import annotations
@@ -122,29 +122,6 @@ def test_snapshot_keeps_a_product_the_world_diverts_and_retires() -> None:
     late.close()
 
 
-def test_changed_within_tells_near_from_far_changes() -> None:
-    world = World(Belt(0.0, SPEED_MM_S))
-    rng = np.random.default_rng(6)
-    v0 = world.version
-    assert not world.changed_within(v0, 0.0, 100.0)
-    far = world.place(cucumber_slice(rng), 1000.0, 0.0, 0.0)
-    assert not world.changed_within(v0, 0.0, 100.0)
-    assert "hull_uv_mm" not in far.item.__dict__  # told without the item's hull (it would be on the loop)
-    world.move(far.id, 60.0, 0.0, 0.0)  # moved into the span
-    assert world.changed_within(v0, 0.0, 100.0) and world.changed_within(v0 + 1, 0.0, 100.0)
-    v1 = world.version
-    world.remove(far.id)  # leaving the span is a change in it too
-    assert world.changed_within(v1, 0.0, 100.0)
-    v2 = world.version
-    world.clear()
-    assert world.changed_within(v2, 5000.0, 6000.0)  # clear touches everything
-    v3 = world.version
-    part = cucumber_slice(rng)
-    for k in range(300):  # more changes than the log keeps: a reader that far behind reads again
-        world.place(part, 5000.0 + k, 0.0, 0.0)
-    assert world.changed_within(v3, 0.0, 100.0)
-
-
 async def _stream_with_robot(cam: SimRanger, world: World, duration_s: float, x_place_mm: float) -> int:
     """Stream while a robot keeps placing a part at belt x x_place_mm; returns the batches received."""
     got = 0
@@ -176,7 +153,7 @@ async def _stream_with_robot(cam: SimRanger, world: World, duration_s: float, x_
 
 
 @pytest.mark.asyncio
-async def test_camera_renders_off_the_loop_and_only_for_changes_it_can_see() -> None:
+async def test_camera_renders_off_the_loop() -> None:
     t0 = time.time()
     world = World(Belt(t0 - 2.0, SPEED_MM_S))  # belt x under the laser is about 200 mm now
     rng = np.random.default_rng(9)
@@ -188,35 +165,5 @@ async def test_camera_renders_off_the_loop_and_only_for_changes_it_can_see() -> 
     cam = SimRanger(world, rate_hz=500.0, batch_size=25, model=SensorModel())
     with loop_cpu_probe() as cpu:
         got = await _stream_with_robot(cam, world, 1.0, x_place_mm=-800.0)  # far downstream of the laser
-    assert got >= 15
-    assert cam.optics.renders <= 3  # the window moving on with the belt, not the robot's 50 changes
+    assert got >= 15 and cam.optics.renders >= 10  # the robot's changes render again, in the thread
     assert max(cpu) < LOOP_CPU_BOUND_S, f"longest loop callback {1e3 * max(cpu):.0f} ms CPU"
-
-
-def test_a_far_change_leaves_the_measurement_as_a_fresh_render_gives_it() -> None:
-    world = World(Belt(0.0, SPEED_MM_S))
-    rng = np.random.default_rng(10)
-    world.place(bread_slice(rng), 100.0, 0.0, 0.0)
-    part = cucumber_slice(rng)
-    world.place(part, -600.0, 0.0, 0.0)  # far downstream, already there: the items' extent stays as it is
-
-    def camera() -> SimRanger:
-        return SimRanger(world, rate_hz=500.0, batch_size=25, seed=2, t_ref_s=0.0, clock_offset_s=1.0)
-
-    cam = camera()
-    assert cam.profiles_between(0.8, 0.9) and cam.optics.renders == 1
-    world.place(part, -500.0, 0.0, 0.0)  # the robot places a part far from what the camera looks at
-    kept = cam.profiles_between(0.9, 1.0)
-    assert cam.optics.renders == 1
-    fresh = camera()
-    fresh.profiles_between(0.8, 0.9)  # its window rendered from the same place, after the change
-    again = fresh.profiles_between(0.9, 1.0)
-    assert fresh.optics.renders == 1 and len(kept) == len(again) > 0
-    for a, b in zip(kept, again, strict=True):
-        assert np.array_equal(a.range_mm, b.range_mm, equal_nan=True)
-    # A part placed where the camera looks is seen: the window is rendered again, the part shows.
-    x_mm = float(world.belt.position_mm(1.05))
-    world.place(part, x_mm, 0.0, 0.0)
-    near = cam.profiles_between(1.0, 1.1)
-    assert cam.optics.renders == 2
-    assert np.nanmax(np.concatenate([b.range_mm for b in near])) > 2.0

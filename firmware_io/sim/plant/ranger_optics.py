@@ -235,10 +235,6 @@ class SurfaceWindow:
     opaque_mm: np.ndarray
     material: np.ndarray
     horizon_mm: np.ndarray
-    # Belt x of everything that can show in the covered span: the span and the shadow margin beside it. A
-    # change of the world elsewhere (the robot placing far downstream, the reaper) leaves this window valid.
-    span_lo_mm: float = -math.inf
-    span_hi_mm: float = math.inf
 
     def covers(self, version: int, x_lo_mm: float, x_hi_mm: float) -> bool:
         return version == self.version and self.cover_lo_mm <= x_lo_mm and x_hi_mm <= self.cover_hi_mm
@@ -276,17 +272,10 @@ class RangerOptics:
         return None
 
     def _valid(self, x_lo_mm: float, x_hi_mm: float) -> SurfaceWindow | None:
-        """The current window if it covers [x_lo_mm, x_hi_mm] and no change of the world since its render
-        touched what it shows (its version is brought up to date then)."""
+        """The current window if it covers [x_lo_mm, x_hi_mm] and the world has not changed since."""
         w = self._window
-        if w is None or not (w.cover_lo_mm <= x_lo_mm and x_hi_mm <= w.cover_hi_mm):
+        if w is None or not w.covers(int(self.world.version), x_lo_mm, x_hi_mm):
             return None
-        version = int(self.world.version)
-        if version != w.version:
-            changed_within = getattr(self.world, "changed_within", None)
-            if changed_within is None or changed_within(w.version, w.span_lo_mm, w.span_hi_mm):
-                return None
-            w.version = version
         return w
 
     def window(self, x_lo_mm: float, x_hi_mm: float, forward: bool) -> SurfaceWindow:
@@ -347,12 +336,8 @@ class RangerOptics:
             material = np.ascontiguousarray(raster.material[:, cols], np.uint8)
             horizon = shadow_horizon_kernel(opaque, float(raster.pitch_mm), self.tilt_deg,
                                             self.camera_downstream)
-            # An item outside [cover - margin - pad, cover + margin + pad] neither lies in the covered span
-            # nor shades it (it would have to stand taller than the assumed height, which grows whenever a
-            # render sees more).
             return SurfaceWindow(version, cover_lo, cover_hi, float(raster.x0_mm), float(raster.pitch_mm),
-                                 height, opaque, material, horizon, cover_lo - margin - pad,
-                                 cover_hi + margin + pad)
+                                 height, opaque, material, horizon)
         raise ValueError(f"world surface reaches {self._assumed_height_mm:.0f} mm: not a plausible food item")
 
     def measure(self, p_mm: np.ndarray, model: SensorModel, batch_row: np.ndarray, n_batch: int,

@@ -1,7 +1,6 @@
 # The simulated cell's physical state: items placed on the belt, composed into a belt-frame surface raster.
 from __future__ import annotations
 
-import collections
 import math
 import threading
 import weakref
@@ -22,7 +21,6 @@ MAX_RENDER_PIXELS = 60_000_000
 # Neighbouring item pixels whose heights differ by more than this are a step (a wall, a crust edge), not a
 # slope: the render does not blend across it. Natural slopes change < 1 mm per 0.2 mm pixel.
 MAX_BLEND_STEP_MM = 3.0
-CHANGE_LOG = 256  # changes remembered for changed_within(): a reader further behind reads everything again
 
 
 class WorldError(DeviceError, ValueError):
@@ -236,10 +234,6 @@ class World:
         self._cache_key: tuple | None = None
         self._cache: SurfaceRaster | None = None
         self._extent: tuple[int, tuple[float, float, float, float] | None] | None = None  # (version, extent)
-        # What each of the last CHANGE_LOG changes touched (the placed item before or after; None: all), so
-        # that a reader can tell whether a change since its copy lies where it looks (changed_within).
-        self._changes: collections.deque[tuple[int, tuple[PlacedItem, ...] | None]] = \
-            collections.deque(maxlen=CHANGE_LOG)
         self._snapshots: weakref.WeakSet[World] = weakref.WeakSet()
         self._held_items: list[Item] = []   # a snapshot's items retired from its source meanwhile
         self._source: World | None = None
@@ -258,7 +252,7 @@ class World:
             placed = PlacedItem(self._next_id, item, float(x_b_mm), float(y_b_mm), float(theta_deg))
             self._next_id += 1
             self._items[placed.id] = placed
-            self._changed(placed)
+            self.version += 1
         return placed
 
     def move(self, item_id: int, x_b_mm: float, y_b_mm: float, theta_deg: float) -> PlacedItem:
@@ -268,14 +262,15 @@ class World:
             old = self._get(item_id, "move")
             new = PlacedItem(old.id, old.item, float(x_b_mm), float(y_b_mm), float(theta_deg))
             self._items[item_id] = new
-            self._changed(old, new)
+            self.version += 1
         return new
 
     def remove(self, item_id: int) -> None:
         """Take an item off the belt; whatever rested on it now rests on what is beneath."""
         with self._lock:
-            self._changed(self._get(item_id, "remove"))
+            self._get(item_id, "remove")
             del self._items[item_id]
+            self.version += 1
 
     def retire(self, item_id: int) -> int:
         """An item has left the cell: take it off the belt and release its rasters (Item.release_rasters),
@@ -284,7 +279,7 @@ class World:
         with self._lock:
             placed = self._get(item_id, "retire")
             del self._items[item_id]
-            self._changed(placed)
+            self.version += 1
             if self._holds(placed.item):
                 return 0
             for snap in list(self._snapshots):  # a snapshot still reads it: released when that one closes
@@ -297,7 +292,7 @@ class World:
         """Remove every item."""
         with self._lock:
             self._items.clear()
-            self._changed(None)
+            self.version += 1
 
     # ---- snapshots ------------------------------------------------------------------------------------
 
@@ -343,7 +338,7 @@ class World:
             held, self._held_items = self._held_items, []
             with self._lock:
                 self._items.clear()
-                self._changed(None)
+                self.version += 1
             free = [it for it in held if not src._holds(it) and not any(s._holds(it) for s in src._snapshots)]
         return sum(it.release_rasters() for it in {id(it): it for it in free}.values())
 
@@ -352,28 +347,6 @@ class World:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    # ---- what changed ---------------------------------------------------------------------------------
-
-    def changed_within(self, since_version: int, x_min_mm: float, x_max_mm: float) -> bool:
-        """Whether a change after since_version (a placement, a move, a removal) touched belt x
-        [x_min_mm, x_max_mm]; True also when there were too many changes to tell (more than CHANGE_LOG)."""
-        with self._lock:
-            if since_version == self.version:
-                return False
-            version, changes = self.version, list(self._changes)
-        if since_version > version or not changes or changes[0][0] > since_version + 1:
-            return True
-        for v, touched in changes:
-            if v <= since_version:
-                continue
-            if touched is None:
-                return True
-            for placed in touched:
-                x0, x1 = placed.x_reach_b_mm()
-                if x0 <= x_max_mm and x1 >= x_min_mm:
-                    return True
-        return False
 
     # ---- queries --------------------------------------------------------------------------------------
 
@@ -454,10 +427,6 @@ class World:
         return extent
 
     # ---- internals ------------------------------------------------------------------------------------
-
-    def _changed(self, *placed: PlacedItem | None) -> None:  # with self._lock held
-        self.version += 1
-        self._changes.append((self.version, None if None in placed else placed))
 
     def _holds(self, item: Item) -> bool:
         return any(p.item is item for p in self._items.values())

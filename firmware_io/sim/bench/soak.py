@@ -267,9 +267,10 @@ class PlantTally:
             match.fed(sim)
         # The reject gate's diverted items keep their rasters (it takes them off the belt with World.remove,
         # not retire): a few hundred kB per incomplete product, the plant's memory, not the daemon's.
+        gate = getattr(sim, "reject_gate", None)  # a plant without one diverts nothing
         lists = {"fed": sim.feeder.fed, "placed": sim.robot.placed, "executed": sim.robot.executed,
                  "picked_from": sim.robot.picked_from, "naks": sim.robot.naks,
-                 "diverted": sim.reject_gate.diverted}
+                 "diverted": gate.diverted if gate is not None else []}
         for name, lst in lists.items():
             if not keep_all and len(lst) > PLANT_RECORDS_KEPT:
                 n = len(lst) - PLANT_RECORDS_KEPT
@@ -279,7 +280,7 @@ class PlantTally:
         self.fed = self.gone.get("fed", 0) + len(sim.feeder.fed)
         self.placed = self.gone.get("placed", 0) + len(sim.robot.placed)
         self.executed = self.gone.get("executed", 0) + len(sim.robot.executed)
-        self.diverted = self.gone.get("diverted", 0) + len(sim.reject_gate.diverted)
+        self.diverted = self.gone.get("diverted", 0) + len(lists["diverted"])
 
 
 class SubstrateMatch:

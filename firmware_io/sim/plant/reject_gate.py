@@ -92,7 +92,7 @@ class SimRejectGate:
             x0, x1, _, _ = placed.bbox_b_mm()
             if x0 <= hi and x1 >= lo:
                 with contextlib.suppress(Exception):  # taken by someone else meanwhile
-                    self.world.remove(placed.id)
+                    self.world.retire(placed.id)  # off the cell: its rasters freed
                     gone.append(Diverted(t_s, placed))
         for d in gone:
             log.info("sim.reject_gate_diverted", item_id=d.placed.id, kind=d.placed.item.kind,

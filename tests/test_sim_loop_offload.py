@@ -120,6 +120,18 @@ def test_snapshot_keeps_a_product_the_world_diverts_and_retires() -> None:
     late = world.snapshot(150.0, 450.0, keep=[cuc])
     assert [p.id for p in late.items] == [cuc.id] and late.kept_gone == 1
     late.close()
+    # A product held from the start keeps the rasters of what the gate retires before its snapshot.
+    sub = world.place(bread_slice(rng), 600.0, 0.0, 0.0)
+    hold = world.holding([sub])
+    part = world.place(cucumber_slice(rng), 605.0, 0.0, 0.0)
+    hold.hold([part])
+    world.retire(sub.id)
+    world.retire(part.id)
+    assert not sub.item.released and not part.item.released
+    scoring = world.snapshot(500.0, 700.0, keep=[sub, part])
+    assert [p.id for p in scoring.items] == [sub.id, part.id] and scoring.kept_gone == 2
+    assert hold.close() == 0 and not sub.item.released  # the scoring snapshot reads them now
+    assert scoring.close() > 0 and sub.item.released and part.item.released
 
 
 async def _stream_with_robot(cam: SimRanger, world: World, duration_s: float, x_place_mm: float) -> int:

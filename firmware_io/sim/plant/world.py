@@ -339,8 +339,32 @@ class World:
             with self._lock:
                 self._items.clear()
                 self.version += 1
-            free = [it for it in held if not src._holds(it) and not any(s._holds(it) for s in src._snapshots)]
-        return sum(it.release_rasters() for it in {id(it): it for it in free}.values())
+            free = []
+            for it in {id(it): it for it in held}.values():
+                if src._holds(it):
+                    continue
+                other = next((s for s in src._snapshots if s._holds(it)), None)
+                if other is not None:
+                    other._held_items.append(it)  # released when that one closes
+                else:
+                    free.append(it)
+        return sum(it.release_rasters() for it in free)
+
+    def holding(self, placed: Sequence[PlacedItem]) -> World:
+        """A snapshot holding only these placed items (and those hold() adds): while it is open, the source
+        retiring them keeps their rasters, so that a later snapshot(keep=...) still finds them."""
+        snap = self.snapshot(math.inf, math.inf)
+        snap.hold(placed)
+        return snap
+
+    def hold(self, placed: Sequence[PlacedItem]) -> None:
+        """This snapshot also holds these placed items, as they lie now (see holding())."""
+        src = self._source
+        if src is None:
+            raise WorldError("hold: only an open snapshot holds items")
+        with src._lock:
+            items = {**self._items, **{p.id: p for p in placed if p.id not in self._items}}
+            self._items = dict(sorted(items.items()))  # id order is the stacking order
 
     def __enter__(self) -> World:
         return self

@@ -138,6 +138,7 @@ class Assembly:
     components: list[Component] = field(default_factory=list)
     done: bool = False
     scoring: asyncio.Task | None = None
+    hold: Any = None                  # World.holding() of its items until scoring takes its snapshot
     before: asyncio.Task | None = None  # the inspection's scan of the bare substrate
     inspection: Any = None            # the inspection's InspectionResult
     picture: Any = None               # trial_report.Picture of the product (the first SAMPLE_PICTURES)
@@ -287,6 +288,9 @@ class Trial:
                     template = None
         finally:
             await self.lag.stop()
+            for a in self.assemblies.values():  # products never scored
+                if a.hold is not None:
+                    a.hold.close()
             if self._supply is not None:
                 await asyncio.to_thread(self._supply.close)
         summary.update(wall_s=round(time.perf_counter() - wall0, 1),
@@ -402,6 +406,8 @@ class Trial:
             a = self.assemblies.setdefault(fed.index, Assembly(fed.index, fed))
             if a.done or a.scoring is not None:
                 continue
+            if a.hold is None:  # the reject gate retires what it diverts: keep the product's rasters
+                a.hold = sim.world.holding([fed.placed, *fed.layers])
             if self.inspection is not None and a.before is None:
                 # the bare substrate's scan, taken before the robot reaches it (in a thread: CPU)
                 a.before = asyncio.get_running_loop().create_task(
@@ -412,6 +418,7 @@ class Trial:
             on_it = [p for p in sim.robot.placed
                      if x0 - m <= p.x_b_mm <= x1 + m and y0 - m <= p.y_b_mm <= y1 + m]
             gone = p_now - x1 > PRODUCT_DONE_U_MM
+            a.hold.hold(on_it)
             if len(on_it) < self.product.component.count and not gone:
                 continue
             # Truth scoring, the inspection and the pictures take tenths of a second of CPU: off the loop,
@@ -424,6 +431,8 @@ class Trial:
             snap = sim.world.snapshot(x0 - m, x1 + m, keep=[fed.placed, *fed.layers, *on_it])
             if snap.kept_gone:
                 self.scored_after_leaving += 1
+            a.hold.close()
+            a.hold = None
             a.scoring = asyncio.get_running_loop().create_task(self._score_later(snap, a, on_it),
                                                                name=f"trial-score-{a.index}")
 

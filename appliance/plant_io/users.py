@@ -26,6 +26,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from appliance.config.schema import read_text_file
 from appliance.errors import ApplianceError
 from firmware_io.runtime.atomic import atomic_write
 
@@ -128,16 +129,7 @@ class UserStore:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> UserStore:
         p = Path(path)
-        try:
-            size = p.stat().st_size
-            if size > MAX_FILE_BYTES:
-                raise UsersFileError(f"{p}: {size} bytes is too large for a users file "
-                                     f"(at most {MAX_FILE_BYTES})")
-            text = p.read_text(encoding="utf-8")
-        except UnicodeDecodeError as exc:
-            raise UsersFileError(f"{p}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
-        except OSError as exc:
-            raise UsersFileError(f"{p}: cannot read the users file: {exc.strerror or exc}") from exc
+        text = read_text_file(p, max_bytes=MAX_FILE_BYTES, what="users file", error=UsersFileError)
         return cls(parse(text, str(p)), p)
 
 

@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from appliance.config.schema import read_text_file
 from appliance.errors import ApplianceError
 from appliance.imaging.render import (
     MmToPx,
@@ -221,17 +222,8 @@ def parse_plan_json(obj: Any, where: str) -> tuple[str, list[DrawnPlacement]]:
 def read_plan_json(path: str | Path) -> tuple[str, list[DrawnPlacement]]:
     """Read a plan printed by `appliance plan --json` (raises PlanFileError naming the file)."""
     p = Path(path)
-    try:
-        size = p.stat().st_size
-        if size > MAX_PLAN_JSON_BYTES:
-            raise PlanFileError(f"{p}: file is {size} bytes, more than the limit of {MAX_PLAN_JSON_BYTES}")
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise PlanFileError(f"{p}: no such plan file") from None
-    except UnicodeDecodeError as exc:
-        raise PlanFileError(f"{p}: not a plan: not UTF-8 text ({exc.reason})") from exc
-    except OSError as exc:
-        raise PlanFileError(f"{p}: cannot read plan: {exc.strerror or exc}") from exc
+    text = read_text_file(p, max_bytes=MAX_PLAN_JSON_BYTES, what="plan", error=PlanFileError,
+                          missing="no such plan file")
     try:
         obj = json.loads(text)
     except json.JSONDecodeError as exc:

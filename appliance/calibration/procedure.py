@@ -425,6 +425,20 @@ async def carry_back_and_scan(conveyor: ConveyorDrive, next_scan: NextScan, late
     return _overlapping(scans, x_lo, x_hi)
 
 
+async def scan_released(forward: ForwardScans | None, conveyor: ConveyorDrive | None, next_scan: NextScan,
+                        latest_sample: LatestSample, window: tuple[float, float], what: str, *,
+                        ticks_per_mm: float, rearm_scanner: Callable[[], Awaitable[None]] | None,
+                        reverse_speed_mm_s: float, scan_speed_mm_s: float) -> list[Scan]:
+    """The item scans over the belt span `window` of what a procedure just released: read as the belt carries
+    it on (`forward`: a belt another station drives), else carried back under the laser by `conveyor`."""
+    if forward is not None:
+        return await forward.finish(window, what)
+    assert conveyor is not None
+    return await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
+                                     ticks_per_mm=ticks_per_mm, rearm_scanner=rearm_scanner,
+                                     reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
+
+
 async def _pick(robot: Robot, what: str, dispenser: int = 0) -> None:
     for attempt in range(1, MAX_PICK_ATTEMPTS + 1):
         try:
@@ -585,14 +599,9 @@ async def calibrate(robot: Robot, conveyor: ConveyorDrive | None, next_scan: Nex
                               for (x, y), c in zip(targets, counts, strict=True)])
         window = (float(predicted[:, 0].min()) - TARGET_RADIUS_MM,
                   float(predicted[:, 0].max()) + TARGET_RADIUS_MM)
-        if forward is not None:
-            scans = await forward.finish(window, "calibration")
-        else:
-            assert conveyor is not None
-            scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
-                                              ticks_per_mm=ticks_per_mm, rearm_scanner=rearm_scanner,
-                                              reverse_speed_mm_s=reverse_speed_mm_s,
-                                              scan_speed_mm_s=scan_speed_mm_s)
+        scans = await scan_released(forward, conveyor, next_scan, latest_sample, window, "calibration",
+                                    ticks_per_mm=ticks_per_mm, rearm_scanner=rearm_scanner,
+                                    reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
     finally:
         if forward is not None:
             await forward.close()
@@ -672,14 +681,9 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive | None, ne
             releases.append((ToolPose(float(x), float(y), tool_theta_deg, count), float(x_belt), float(y_s)))
         xs = [r[1] for r in releases]
         window = (min(xs) - TARGET_RADIUS_MM, max(xs) + TARGET_RADIUS_MM)
-        if forward is not None:
-            scans = await forward.finish(window, "component learning")
-        else:
-            assert conveyor is not None
-            scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
-                                              ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
-                                              reverse_speed_mm_s=reverse_speed_mm_s,
-                                              scan_speed_mm_s=scan_speed_mm_s)
+        scans = await scan_released(forward, conveyor, next_scan, latest_sample, window, "component learning",
+                                    ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
+                                    reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
     finally:
         if forward is not None:
             await forward.close()
@@ -860,14 +864,9 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive | None, next_sca
             placed.append((x_r, y_r, theta, count, x_belt, tool))
         xs = [p[4] for p in placed]
         window = (min(xs) - TARGET_RADIUS_MM, max(xs) + TARGET_RADIUS_MM)
-        if forward is not None:
-            scans = await forward.finish(window, "target practice")
-        else:
-            assert conveyor is not None
-            scans = await carry_back_and_scan(conveyor, next_scan, latest_sample, x_belt_range_mm=window,
-                                              ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
-                                              reverse_speed_mm_s=reverse_speed_mm_s,
-                                              scan_speed_mm_s=scan_speed_mm_s)
+        scans = await scan_released(forward, conveyor, next_scan, latest_sample, window, "target practice",
+                                    ticks_per_mm=frames.ticks_per_mm, rearm_scanner=rearm_scanner,
+                                    reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
     finally:
         if forward is not None:
             await forward.close()

@@ -74,3 +74,11 @@ def test_a_cheap_fault_is_detected_and_reported(tmp_path):
     assert silent["daemon_did"].get("encoder.fault", 0) >= 1
     # The defects list is the report's own reading of the runs.
     assert report["defects"] == faults.defects(report["runs"])
+
+
+def test_a_span_the_daemon_names_as_unscanned_marks_the_substrates_it_overlaps():
+    subs = [faults.SubstrateTruth(i, x0, x0 + 100.0, -50.0, 50.0, 0.0)
+            for i, x0 in enumerate((0.0, 300.0, 600.0))]
+    events = [{"event": "acquisition.not_scanned", "_epoch": 0, "from_mm": 250.0, "to_mm": 320.0},
+              {"event": "acquisition.not_scanned", "_epoch": 0, "from_mm": "bad", "to_mm": 1.0}]
+    assert faults._marks(events, subs) == {1: ["acquisition.not_scanned"]}

@@ -17,7 +17,8 @@ Per run, from the daemon's log (JSON lines on its stdout) and the world's truth:
 - what the daemon did: its warning and error events from the injection to the recovery, by name;
 - products: every fed substrate's components on it (truth); an incomplete one is *marked* when the daemon's
   log names it (its scan ignored or dropped, its plan or jobs failed, a job skipped, dropped or failed:
-  matched to the substrate by the scan's belt position, or by its item number next to one that was),
+  matched to the substrate by the scan's belt position, or by its item number next to one that was, or a
+  belt span the daemon names as passed unscanned that overlaps it),
   else *lost unmarked*; components placed twice (more on a substrate than the product has, must be 0) and
   placements on no substrate;
 - recovery: from the injection to the completion of that first good product; the nominal time from a
@@ -84,6 +85,7 @@ MARKING_EVENTS = frozenset({
     "motion.pick_failed", "motion.job_abandoned", "motion.place_not_sent", "motion.pick_not_sent",
     "motion.part_discarded", "motion.part_left_on_gripper", "production.incomplete", "production.divert"})
 POSITION_MARKING_EVENTS = frozenset({"daemon.scan_ignored", "acquisition.item_dropped"})
+SPAN_MARKING_EVENTS = frozenset({"acquisition.not_scanned"})  # a belt span (from_mm, to_mm) nothing scanned
 
 
 class FaultBenchError(RuntimeError):
@@ -389,6 +391,13 @@ def _marks(events: list[dict[str, Any]], subs: list[SubstrateTruth]) -> dict[int
     for e in events:
         name, epoch = e.get("event"), e["_epoch"]
         item = e.get("item", e.get("item_id"))
+        if name in SPAN_MARKING_EVENTS:
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                a_mm, b_mm = float(e["from_mm"]), float(e["to_mm"])
+                for s in subs:
+                    if s.x1_mm >= a_mm and s.x0_mm <= b_mm:
+                        out.setdefault(s.index, []).append(str(name))
+            continue
         if name == "assembly.planned" or name in POSITION_MARKING_EVENTS:
             sub = by_position(e.get("belt_x0_mm"))
             if sub is None:

@@ -55,7 +55,7 @@ def test_the_two_wire_profiles_share_the_bus_and_encoder_and_keep_the_rest_apart
     assert (one["panel"]["node_id"], two["panel"]["node_id"]) == (cell.panel.node_id, cell.panel.node_id + 1)
     assert one["conveyor"]["backend"] == "can" and two["conveyor"]["backend"] == "none"
     assert "host_node_id" not in two["conveyor"]
-    assert "listen_only" not in one["encoder"] and two["encoder"]["listen_only"] is True
+    assert one["encoder"].get("listen_only", False) is False and two["encoder"]["listen_only"] is True
     assert two["encoder"]["measuring_range"] == cell.sim.encoder_measuring_range
     assert (one["opcua"]["port"], two["opcua"]["port"]) == (4850, 4851)
     assert one["opcua"]["server_name"] != two["opcua"]["server_name"]

@@ -159,6 +159,7 @@ class DeviceFactory:
                 heartbeat_timeout_s=e.heartbeat_timeout_ms / 1000.0,
                 heartbeat_producer_ms=e.heartbeat_producer_ms or None,
                 measuring_range=e.measuring_range or None,
+                listen_only=e.listen_only,
                 bus_kwargs={**self.cell.can.bus_kwargs, "can_filters": [
                     {"can_id": cob, "can_mask": 0x7FF}
                     for cob in (cia406.tpdo1_cob_id(e.node_id), cia406.heartbeat_cob_id(e.node_id),

@@ -322,14 +322,12 @@ class Service:
         return await self.next_scan(PROCEDURE_SCAN_WAIT_S)
 
     def robot_and_conveyor(self, what: str) -> tuple[Any, Any]:
-        """The robot (in the host's counts) and the conveyor drive for the procedure ``what``; a safe stop
-        when either is missing."""
+        """The robot (in the host's counts) and the conveyor drive for the procedure ``what``, None for a
+        station without a drive of its own (a line's downstream station): the procedures then work on the
+        belt as another station drives it forward, or refuse with the reason. A safe stop without a robot."""
         link, conveyor = self.motion.robot, self.devices.conveyor
         if link is None:
             raise SafeStopRequest(f"{what}: the robot link is not up", kind="robot")
-        if conveyor is None:
-            raise SafeStopRequest(f"{what} needs the conveyor drive (to carry what the robot placed back "
-                                  "under the scanner); this cell has none", kind="calibration")
         return link, conveyor
 
     async def belt_forward(self) -> None:

@@ -48,7 +48,8 @@ def test_a_short_soak_reports_every_figure(figures):
     for key in ("time_scale", "sim_h", "wall_s", "cpu_s", "samples", "rss_first_mb", "rss_last_mb",
                 "rss_growth_mb_per_h", "rss_series_mb", "queue_max", "handles_first", "handles_last",
                 "handles", "counters", "checks", "consistent", "loop_lag", "skipped_late_fraction",
-                "daemon_exit_code", "error"):
+                "daemon_exit_code", "error", "substrates", "behind_belt_max_mm",
+                "rss_floor_growth_after_full_mb_per_h"):
         assert key in f, key
     assert f["time_scale"] == TIME_SCALE and f["error"] == "" and f["daemon_exit_code"] == 0
     assert f["sim_h"] >= HOURS - 1e-3
@@ -70,6 +71,7 @@ def test_the_counters_add_up_and_match_the_plant(figures):
     assert all(x["ok"] for x in f["checks"])
     fed = HOURS * 3600 / INTERVAL_S
     assert c["truth_substrates_fed"] >= fed - 1 and c["items_scanned"] == c["truth_substrates_fed"]
+    assert f["substrates"]["unscanned"] == 0 and f["substrates"]["matched"] == c["truth_substrates_fed"]
     assert c["products_planned"] >= 0.9 * c["items_scanned"]
     assert c["placements_planned"] == 3 * c["products_planned"]  # product A: three slices each
     assert c["placed"] >= 0.5 * c["placements_planned"] and c["in_flight"] == 0  # a loaded host skips some

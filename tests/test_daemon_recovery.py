@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 
 from appliance.daemon import device_tasks
+from appliance.daemon.belt_task import BeltStartError, BeltTask
 from appliance.daemon.device_tasks import (
     AcquisitionTask,
-    BeltStartError,
-    BeltTask,
     BeltTracker,
     DeviceTaskError,
     DeviceTimeouts,

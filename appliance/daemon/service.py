@@ -27,7 +27,7 @@ Scans: one router reads the acquisition's queue; a procedure that waits for a sc
 learning, calibration) gets it, otherwise the scan is assembled (or dropped with a log line when the cell is
 not assembling).
 
-Recovery without a restart: the belt task (device_tasks.BeltTask) resets a drive fault or a trip of the
+Recovery without a restart: the belt task (belt_task.BeltTask) resets a drive fault or a trip of the
 drive's heartbeat supervision and runs the belt again while assembling (bounded attempts, then a safe stop
 naming the error); a restarted robot controller ends the motion run, so the next one homes it; belt that
 passed the laser while no acquisition ran is named (acquisition.not_scanned) and diverted at the reject
@@ -55,10 +55,9 @@ import structlog
 from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import DEFAULT_KIND, CellProfile, ProductProfile
 from appliance.daemon import warmup
+from appliance.daemon.belt_task import BELT_STARTUP_WITHIN_S, BeltTask
 from appliance.daemon.device_tasks import (
-    BELT_STARTUP_WITHIN_S,
     AcquisitionTask,
-    BeltTask,
     BeltTracker,
     DeviceTimeouts,
     MotionTask,

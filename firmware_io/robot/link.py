@@ -77,9 +77,6 @@ class RobotLink(Robot):
         self._decoder = P.LineDecoder()
         self._writer: asyncio.StreamWriter | None = None
         self._table = RequestTable()
-        # The table's queues (never rebound), as firmware_io.sim.bench.soak samples them (stats(): lengths).
-        t = self._table
-        self._backlog, self._inflight, self._retired = t.backlog, t.inflight, t.retired
         # PING seq -> (its PONG's future, the sent mark then, host time it was sent)
         self._pings: dict[int, tuple[asyncio.Future[dict[str, str]], int, float]] = {}
         # Called with every PONG that carries the controller's encoder count (the host's count sync).
@@ -146,15 +143,6 @@ class RobotLink(Robot):
             garbage_lines=d.garbage_lines, garbage_bytes=d.garbage_bytes, crc_errors=d.crc_errors,
             long_lines=d.long_lines, backlog=len(t.backlog), in_flight=len(t.inflight),
             retired=len(t.retired))
-
-    # Single counters as tests/test_sim_robot.py reads them (stats() has them all).
-    @property
-    def stray_replies(self) -> int:
-        return self._table.stray_replies
-
-    @property
-    def malformed_replies(self) -> int:
-        return self._table.malformed_replies
 
     async def _connect_once(self) -> asyncio.Task[None]:
         path = self._port()

@@ -64,13 +64,12 @@ from typing import Any
 import numpy as np
 
 from appliance import logs
-from appliance.calibration.store import CalibrationStore
 from appliance.config.profiles import CellProfile, load_cell_profile, load_product_profile
 from appliance.daemon.device_tasks import TRACKER_KEEP
 from appliance.daemon.pipeline import LATENCIES_KEPT, RECORDS_KEPT, ProductRecord
 from appliance.daemon.service import Service, ServiceOptions
-from appliance.teaching.store import TemplateStore
 from firmware_io.runtime import clock
+from firmware_io.sim.bench.common import add_state_dir_argument, ensure_taught_state
 from firmware_io.sim.bench.plant import (
     add_arena_argument,
     arena_note,
@@ -115,9 +114,7 @@ OUR_PACKAGES = (f"{os.sep}appliance{os.sep}", f"{os.sep}firmware_io{os.sep}")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--state-dir", type=Path, default=None,
-                   help="calibrated and taught state (e.g. from `appliance demo --state-dir`); default: "
-                        "calibrate and teach first in a temporary one")
+    add_state_dir_argument(p)
     p.add_argument("--hours", type=float, default=DEFAULT_HOURS,
                    help=f"simulated hours of assembly (default {DEFAULT_HOURS:g})")
     p.add_argument("--time-scale", type=float, default=DEFAULT_TIME_SCALE,
@@ -199,10 +196,10 @@ def queue_lengths(svc: Service, sim: SimCell) -> dict[str, float]:
     out["motion_ahead_s"] = round(q.ahead_s(), 3) if q is not None else 0.0
     out["motion_submitted_unfinished"] = len(q._tails) if q is not None else 0
     out["motion_watchers"] = len(q._watchers) if q is not None else 0
-    link = svc.motion.link
-    out["robot_link_backlog"] = len(link._backlog) if link is not None else 0
-    out["robot_link_in_flight"] = len(link._inflight) if link is not None else 0
-    out["robot_link_retired"] = len(link._retired) if link is not None else 0
+    link = svc.motion.link.stats() if svc.motion.link is not None else None
+    out["robot_link_backlog"] = link.backlog if link is not None else 0
+    out["robot_link_in_flight"] = link.in_flight if link is not None else 0
+    out["robot_link_retired"] = link.retired if link is not None else 0
     out["scan_queue"] = svc.scans.qsize()
     acq = _acquire_locals(svc)
     waiting, res = acq.get("waiting"), acq.get("res")
@@ -944,14 +941,8 @@ def run(args: argparse.Namespace) -> int:
     run_as_the_unit(args)
     logs.configure(level=50)
     state_dir = args.state_dir or Path(tempfile.mkdtemp(prefix="appliance-soak-")) / "state"
-    ready = CalibrationStore(state_dir).exists() and TemplateStore(state_dir).exists(demo_run.DEMO_PRODUCT)
-    if not ready:
-        print(f"preparing {state_dir}: calibrating and teaching product A (not part of the figures)...",
-              file=sys.stderr)
-        prep = argparse.Namespace(products=1, seed=args.seed, state_dir=state_dir, interval=10.0,
-                                  robot_speed=None, log=False)
-        if demo_run.run(prep) != 0:
-            return 1
+    if not ensure_taught_state(state_dir, args.seed):
+        return 1
     before = handles()
     f = clock.run(Soak(args, state_dir).run(), time_scale=args.time_scale)
     # Before the event loop was made and after it closed (its selector and executor threads gone with it).

@@ -421,6 +421,30 @@ async def test_realtime_full_queue_drops_oldest_and_counts():
 
 
 @pytest.mark.asyncio
+async def test_a_camera_task_late_beyond_its_queue_loses_batches_as_overflow_not_images_them_late():
+    """The camera exposes on time: when its own task runs late (a starved host), the batches beyond what its
+    host queue holds are lost and counted, a seq gap for the reader, rather than imaged late."""
+    cam = SimRanger(World(Belt(time.time())), rate_hz=1000.0, batch_size=10, queue_maxsize=4, model=_quiet())
+    await cam.start()
+    got = []
+
+    async def reader():
+        async for b in cam.batches():
+            got.append(b)
+
+    task = asyncio.create_task(reader())
+    await asyncio.sleep(0.1)
+    time.sleep(0.3)  # the loop blocked: about 30 batches' exposures pass with nobody producing them
+    await asyncio.sleep(0.1)
+    await cam.stop()
+    await asyncio.wait_for(task, timeout=2.0)
+    assert cam.overflow_batches >= 20
+    seq = np.concatenate([b.seq for b in got]).astype(np.int64)
+    steps = np.diff(seq)
+    assert steps.max() >= 200 and np.sum(steps != 1) <= 2  # one gap where the batches were lost
+
+
+@pytest.mark.asyncio
 async def test_realtime_failure_surfaces_as_camera_error():
     class Broken(World):
         def render(self, *a):

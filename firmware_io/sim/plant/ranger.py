@@ -15,7 +15,9 @@ matters when latency exceeds the batch period, is carried within one call or one
 Realtime mode: start() spawns a task that emits each batch at its t_rx_s on the wall clock into a bounded
 queue that batches() iterates. Queue overflow policy: when the consumer falls behind and `queue_maxsize`
 batches wait, the OLDEST waiting batch is discarded to make room and counted in `overflow_batches` (a
-camera's host buffer keeps the newest data); the consumer sees the loss as a seq gap.
+camera's host buffer keeps the newest data); the consumer sees the loss as a seq gap. The camera exposes on
+time whatever its host does: when the simulation's own task runs later than `queue_maxsize` batches (a
+starved host), the batches beyond that are lost and counted the same way, never imaged late.
 
 Offline mode: profiles_between(t_start_s, t_end_s) returns the same physics without sleeping.
 """
@@ -293,6 +295,15 @@ class SimRanger(RangeCamera):
             b = k // n_b
             last_rx_s = -math.inf
             while True:
+                # The camera exposes on time whatever its host does: batches this task is too late for
+                # beyond what the host queue holds are lost as overflow (a seq gap for the consumer), never
+                # imaged late of a belt that has moved on.
+                behind_b = self._k_at_or_after(clock.now_s()) // n_b - b
+                if behind_b > self.queue_maxsize:
+                    lost = behind_b - self.queue_maxsize
+                    self.overflow_batches += lost
+                    b += lost
+                    k = b * n_b
                 k_end = (b + 1) * n_b
                 plan = self._plan(b, k, k_end, last_rx_s)
                 k, b = k_end, b + 1

@@ -210,3 +210,15 @@ def test_items_are_immutable_and_validated() -> None:
         I.make_item("pizza", _rng(0))
 
 
+
+
+@pytest.mark.parametrize("make", [I.lettuce_container, I.bread_slice, I.cucumber_slice])
+def test_the_hull_from_row_ends_is_the_hull_of_every_footprint_pixel(make):
+    import cv2
+
+    item = make(np.random.default_rng(4))
+    a, b = np.nonzero(item.footprint)
+    ref = cv2.convexHull(np.column_stack((b, a)).astype(np.int32)).reshape(-1, 2)
+    ref_uv = np.column_stack((item.origin_uv_mm[0] + item.pitch_mm * ref[:, 1],
+                              item.origin_uv_mm[1] + item.pitch_mm * ref[:, 0]))
+    assert {tuple(p) for p in np.round(item.hull_uv_mm, 9)} == {tuple(p) for p in np.round(ref_uv, 9)}

@@ -213,9 +213,15 @@ class Item:
 
     @functools.cached_property
     def hull_uv_mm(self) -> np.ndarray:
-        """float64 [n, 2] convex hull of the footprint's pixel centres (for extents under rotation)."""
-        a, b = np.nonzero(self.footprint)
-        pts = np.column_stack((b, a)).astype(np.int32)
+        """float64 [n, 2] convex hull of the footprint's pixel centres (for extents under rotation). Only each
+        row's first and last pixel can be a vertex, so the hull is taken of those (a container's footprint
+        holds hundreds of thousands of pixels)."""
+        fp = self.footprint
+        rows = np.flatnonzero(fp.any(axis=1))
+        spans = fp[rows]
+        first = spans.argmax(axis=1)
+        last = fp.shape[1] - 1 - spans[:, ::-1].argmax(axis=1)
+        pts = np.column_stack((np.concatenate((first, last)), np.concatenate((rows, rows)))).astype(np.int32)
         hull = cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
         return np.column_stack(
             (

@@ -18,7 +18,7 @@ import os
 import tempfile
 import tty
 from collections import OrderedDict, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,8 +28,7 @@ import structlog
 
 from firmware_io.robot import protocol as P
 from firmware_io.robot.errors import RobotFrameError
-from firmware_io.runtime.clock import now_s
-from firmware_io.sim.plant.robot_arm import ArmGeometry, ReachError
+from firmware_io.sim.plant.robot_arm import ReachError
 from firmware_io.sim.plant.robot_cell import HOME_JOINTS, ArmCell, CommandFailed, RobotMount, SupplyStation
 
 __all__ = ["RobotMount", "SimRobot", "SupplyStation"]
@@ -72,28 +71,15 @@ class SimRobot(ArmCell):
         world: Any,
         make_component: Callable[[np.random.Generator], Any],
         *,
-        geometry: ArmGeometry | None = None,
-        mount: RobotMount | None = None,
-        supply: SupplyStation | None = None,
-        more_stations: Sequence[tuple[SupplyStation, Callable[[np.random.Generator], Any]]] = (),
-        speed_factor: float = 1.0,
-        pick_fail_rate: float = 0.0,
-        drop_rate: float = 0.0,
-        repeatability_mm: float = 0.1,
-        repeatability_deg: float = 0.05,
-        encoder_ticks_per_mm: float = 40.0,
-        belt_half_width_mm: float = 150.0,
         queue_slots: int = 4,
-        seed: int = 0,
         link_dir: str | os.PathLike[str] | None = None,
-        clock: Callable[[], float] = now_s,
+        **arm: Any,
     ) -> None:
-        super().__init__(world, make_component, geometry=geometry, mount=mount, supply=supply,
-                         more_stations=more_stations,
-                         speed_factor=speed_factor, pick_fail_rate=pick_fail_rate, drop_rate=drop_rate,
-                         repeatability_mm=repeatability_mm, repeatability_deg=repeatability_deg,
-                         encoder_ticks_per_mm=encoder_ticks_per_mm, belt_half_width_mm=belt_half_width_mm,
-                         seed=seed, clock=clock)
+        """`arm`: the arm, gripper and dispensers' keywords (ArmCell: geometry, mount, supply, more_stations,
+        speed_factor, pick_fail_rate, drop_rate, repeatability_mm/_deg, encoder_ticks_per_mm,
+        belt_half_width_mm, seed, clock); `queue_slots` the controller's command credits, `link_dir` where
+        its pseudo-terminal's link is made."""
+        super().__init__(world, make_component, **arm)
         if queue_slots < 1:
             raise ValueError(f"SimRobot queue_slots={queue_slots} must be >= 1")
         self.queue_slots = queue_slots

@@ -439,6 +439,27 @@ async def scan_released(forward: ForwardScans | None, conveyor: ConveyorDrive | 
                                      reverse_speed_mm_s=reverse_speed_mm_s, scan_speed_mm_s=scan_speed_mm_s)
 
 
+async def _belt_for_releases(robot: Robot, conveyor: ConveyorDrive | None, frames: Frames,
+                             latest_sample: LatestSample, next_scan: NextScan, u_release_mm: list[float],
+                             what: str, *, clear_belt_first: bool,
+                             scan_speed_mm_s: float) -> tuple[Any, ForwardScans | None]:
+    """Ready the belt for a procedure that releases parts at conveyor positions `u_release_mm`: with the
+    cell's own drive, cleared (when asked) and stopped; without one (a belt another station drives), the
+    releases checked to lie upstream of the laser, the robot told the belt, and the forward scans started.
+    Returns the belt arguments the robot tracks with and the forward scans (None with a drive)."""
+    belt_args = frames.set_belt_args()
+    if conveyor is None:
+        check_forward_only(u_release_mm, what)
+        await robot.set_belt(*belt_args)
+        return belt_args, ForwardScans(next_scan, latest_sample, frames.ticks_per_mm).start()
+    if clear_belt_first:
+        await clear_belt(conveyor, latest_sample, frames.ticks_per_mm, u_max_mm=max(u_release_mm), what=what,
+                         speed_mm_s=scan_speed_mm_s)
+    await conveyor.stop()
+    await wait_standstill(latest_sample)
+    return belt_args, None
+
+
 async def _pick(robot: Robot, what: str, dispenser: int = 0) -> None:
     for attempt in range(1, MAX_PICK_ATTEMPTS + 1):
         try:
@@ -648,18 +669,10 @@ async def learn_component_grasp(robot: Robot, conveyor: ConveyorDrive | None, ne
         raise ProcedureError(f"component learning: spacing_mm must be at least {2 * TARGET_RADIUS_MM:g} "
                              f"(two component radii), got {spacing_mm}")
     u0, v0 = frames.robot_to_conveyor(*tool_xy_robot)
-    belt_args = frames.set_belt_args()
-    if conveyor is None:
-        check_forward_only([float(u0) - k * spacing_mm for k in range(samples)], "component learning")
-        await robot.set_belt(*belt_args)
-    if clear_belt_first and conveyor is not None:  # no drive: what lies downstream never comes back
-        await clear_belt(conveyor, latest_sample, frames.ticks_per_mm, u_max_mm=float(u0),
-                         what="component learning", speed_mm_s=scan_speed_mm_s)
-    if conveyor is not None:
-        await conveyor.stop()
-        await wait_standstill(latest_sample)
-    forward = (None if conveyor is not None
-               else ForwardScans(next_scan, latest_sample, frames.ticks_per_mm).start())
+    u_releases = [float(u0) - k * spacing_mm for k in range(samples)]
+    belt_args, forward = await _belt_for_releases(
+        robot, conveyor, frames, latest_sample, next_scan, u_releases, "component learning",
+        clear_belt_first=clear_belt_first, scan_speed_mm_s=scan_speed_mm_s)
     try:
         releases: list[tuple[ToolPose, float, float]] = []  # tool at release, belt point under the tool
         for k in range(samples):
@@ -828,18 +841,9 @@ async def target_practice(robot: Robot, conveyor: ConveyorDrive | None, next_sca
     pitch = pitch_mm or component_model.pitch_mm
     model = component_model.model()
     u_shots = [float(frames.robot_to_conveyor(x_r, y_r)[0]) for x_r, y_r, _ in shots]
-    belt_args = frames.set_belt_args()
-    if conveyor is None:
-        check_forward_only(u_shots, "target practice")
-        await robot.set_belt(*belt_args)
-    if clear_belt_first and conveyor is not None:  # no drive: what lies downstream never comes back
-        await clear_belt(conveyor, latest_sample, frames.ticks_per_mm, u_max_mm=max(u_shots),
-                         what="target practice", speed_mm_s=scan_speed_mm_s)
-    if conveyor is not None:
-        await conveyor.stop()
-        await wait_standstill(latest_sample)
-    forward = (None if conveyor is not None
-               else ForwardScans(next_scan, latest_sample, frames.ticks_per_mm).start())
+    belt_args, forward = await _belt_for_releases(
+        robot, conveyor, frames, latest_sample, next_scan, u_shots, "target practice",
+        clear_belt_first=clear_belt_first, scan_speed_mm_s=scan_speed_mm_s)
     try:
         placed: list[tuple[float, float, float, int, float, ToolPose]] = []  # x_r, y_r, theta, count, X, tool
         for k, (x_r, y_r, theta) in enumerate(shots, 1):

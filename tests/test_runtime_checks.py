@@ -22,3 +22,19 @@ def test_anything_else_is_refused_naming_the_value(value: object) -> None:
     assert not is_positive(value)
     with pytest.raises(ValueError, match=r"^rate_hz must be a finite number > 0, got "):
         check_positive("rate_hz", value)
+
+
+def test_check_counters_names_the_field_that_is_not_a_count():
+    from dataclasses import dataclass
+
+    from firmware_io.runtime.checks import check_counters
+
+    @dataclass
+    class Stats:
+        frames: int = 0
+        drops: object = 0
+
+    check_counters("thing stats", Stats(3, 0))
+    for bad in (-1, 1.0, True, None):
+        with pytest.raises(ValueError, match=rf"thing stats: drops must be an integer >= 0, got {bad!r}"):
+            check_counters("thing stats", Stats(3, bad))

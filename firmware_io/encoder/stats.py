@@ -4,6 +4,8 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, fields
 
+from firmware_io.runtime.checks import check_counters
+
 # The unwrapping's counters (unwrap.Unwrapper): in the snapshot, not in the driver's own counting dict.
 UNWRAP_KEYS = ("wraps_forward", "wraps_backward", "rebases", "rebases_continued")
 
@@ -46,10 +48,7 @@ class EncoderStats(Mapping[str, int]):
     rebases_continued: int = 0  # of those, exact: the position value itself continued the count
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if type(value) is not int or value < 0:
-                raise ValueError(f"encoder stats: {f.name} must be an integer >= 0, got {value!r}")
+        check_counters("encoder stats", self)
 
     @classmethod
     def counters(cls) -> dict[str, int]:

@@ -1,7 +1,9 @@
 # The robot link's counters at one moment (RobotLink.stats()): a frozen, checked snapshot.
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
+
+from firmware_io.runtime.checks import check_counters
 
 
 @dataclass(frozen=True, slots=True)
@@ -30,10 +32,7 @@ class RobotLinkStats:
     retired: int = 0  # seqs of commands failed before their DONE/ERR, still remembered
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if type(value) is not int or value < 0:
-                raise ValueError(f"robot link stats: {f.name} must be an integer >= 0, got {value!r}")
+        check_counters("robot link stats", self)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)

@@ -172,3 +172,11 @@ def test_the_census_shows_the_type_whose_live_objects_grew():
     growth = soak.census_growth(before, soak.census(), top=3)
     assert any(line.endswith(")") and "(+5000) _Held (" in line for line in growth), growth
     assert len(held) == 5_000
+
+
+def test_the_census_counts_an_object_whose_every_attribute_raises():
+    import canopen
+
+    node = canopen.RemoteNode(5, None)  # its network is canopen's placeholder: any attribute raises
+    counted = soak.census()
+    assert counted["RemoteNode"][0] >= 1 and node.id == 5

@@ -525,14 +525,16 @@ def census() -> dict[str, tuple[int, int]]:
     out: dict[str, list[int]] = {}
     seen: set[int] = set()
     tracked = gc.get_objects()
+    # Types are read with type(), never isinstance(): isinstance falls back to the object's __class__, and a
+    # proxy may raise for any attribute (canopen's placeholder network does).
     for obj in tracked:
-        for x in (obj, *gc.get_referents(obj)) if not isinstance(obj, types.FrameType) else (obj,):
+        for x in (obj, *gc.get_referents(obj)) if type(obj) is not types.FrameType else (obj,):
             if id(x) in seen:
                 continue
             seen.add(id(x))
             name = type(x).__qualname__
-            if isinstance(x, np.ndarray) and x is not obj:  # whose: the first holder found
-                holder = obj.get("__qualname__", "") if isinstance(obj, dict) else ""
+            if issubclass(type(x), np.ndarray) and x is not obj:  # whose: the first holder found
+                holder = obj.get("__qualname__", "") if type(obj) is dict else ""
                 name = f"ndarray held by {type(obj).__qualname__}{' ' + holder if holder else ''}"
             row = out.setdefault(name, [0, 0])
             row[0] += 1

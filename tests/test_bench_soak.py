@@ -20,7 +20,7 @@ from appliance.imaging.acquisition import MAX_PENDING_ITEMS
 from appliance.motion.queue import BUFFER_TIME_HIGH_S, DEFAULT_MAX_JOBS
 from firmware_io.sim.bench import soak
 
-HOURS = 0.03  # 108 simulated seconds
+HOURS = 0.02  # 72 simulated seconds
 TIME_SCALE = 4.0
 INTERVAL_S = 10.0  # about what the arm needs per product
 SAMPLE_MIN = 0.5

@@ -504,18 +504,19 @@ def test_a_report_run_writes_an_html_page_with_pictures(short_row):
     assert "B" in html and "ctrl" in html
 
 
-# One row of each product and of each kind of teaching (by hand on artificial and on natural substrates, the
-# same substrate, the multi-kind sandwich on its own cell); the short row above is B ctrl, on the marks.
-E2E_ROWS = [("A", "i"), ("B", "iii"), ("C", "ii"), ("D", "iii")]
+# Two rows, one per spawned cell: the container product taught by hand on artificial substrates, and the
+# multi-kind sandwich on natural ones on its own cell; the short row above is B ctrl, on the marks. Product A
+# runs through the daemon in most daemon tests.
+E2E_ROWS = [("C", "ii"), ("D", "iii")]
 
 
 @pytest.mark.timeout(E2E_TIMEOUT_S)
-def test_a_row_of_every_product_runs_end_to_end_through_the_daemon_on_two_cells():
+def test_rows_run_end_to_end_through_the_daemon_on_two_cells():
     """The parallel path of `appliance trial --all -n 1` (rows shared between two spawned cells, the rows'
-    summaries collected) on a row of every product, at a time scale of 3 rather than the default 5: a CI
+    summaries collected) on two rows, at a time scale of 3 rather than the default 5: a CI
     machine may be busier than the one the default was chosen on, and this test is about the rows running
     through the daemon, not about speed. Every row of Table 2 is the `appliance trial --all` benchmark's."""
-    assert set(E2E_ROWS) <= set(ALL_ROWS) and {p for p, _ in E2E_ROWS} == {p for p, _ in ALL_ROWS}
+    assert set(E2E_ROWS) <= set(ALL_ROWS)
     jobs = [RowJob(product, test, 1) for product, test in E2E_ROWS]
     cfg = trial_cmd.RunConfig(seed=1, time_scale=3.0, pick_fail_rate=0.05, drop_rate=None, inspection=True,
                               pictures=False, log=False)

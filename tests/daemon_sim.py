@@ -13,8 +13,12 @@ Tests may read the simulation's truth; the daemon under test never does.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
+import socket
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -101,3 +105,19 @@ def store_all(cell: CellProfile, state_dir: Path, *, practice_mm: float = 1.0) -
     store_calibration(cell, state_dir)
     store_template_a(cell, state_dir)
     store_practice(state_dir, practice_mm)
+
+
+def free_port() -> int:
+    """A TCP port on the loopback that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def until(predicate: Callable[[], bool], what: str, timeout_s: float) -> None:
+    """Wait until predicate() is true, polling every 50 ms; AssertionError naming `what` after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.05)

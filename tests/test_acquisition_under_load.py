@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import math
 import subprocess
 import sys
 import time
@@ -12,19 +13,29 @@ import time
 import numpy as np
 import pytest
 
+from appliance.imaging.segment import SegmenterParams
 from firmware_io.sim.plant.items import make_item
 from firmware_io.sim.scan_rig import ScanRig
 
 SPEED_MM_S = 150.0
 
 
-def _on_belt(rows: np.ndarray) -> bool:
-    return bool((np.nan_to_num(rows) > 2.0).sum(axis=1).max() <= 2)  # speckle at most, no item
+def _on_belt(rows: np.ndarray, y_pitch_mm: float = 1.4) -> bool:
+    """No part of an item in these rows, by the segmenter's own measure: no run of pixels above its height
+    threshold as wide as its min_width_mm (isolated speckles, however many, are belt)."""
+    p = SegmenterParams()
+    min_run = math.ceil(p.min_width_mm / y_pitch_mm - 1e-9)
+    above = np.nan_to_num(rows) > p.height_threshold_mm
+    for row in above:
+        runs = np.diff(np.flatnonzero(np.diff(np.concatenate(([0], row.astype(np.int8), [0])))))[::2]
+        if runs.size and runs.max() >= min_run:
+            return False
+    return True
 
 
 def _complete(scan) -> bool:
     r = scan.range_mm
-    ends_on_belt = _on_belt(r[:3]) and _on_belt(r[-3:])
+    ends_on_belt = _on_belt(r[:3], scan.y_pitch_mm) and _on_belt(r[-3:], scan.y_pitch_mm)
     return not scan.meta["truncated"] and scan.meta["rows_missing"] == 0 and ends_on_belt
 
 

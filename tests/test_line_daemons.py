@@ -21,8 +21,6 @@ import asyncio
 import json
 import math
 import os
-import socket
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -57,18 +55,8 @@ SNAPSHOT_MARGIN_MM = 100.0
 FAST_TIMEOUTS = DeviceTimeouts(encoder_silent_s=0.5, camera_silent_s=1.0, robot_outage_s=1.0)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 async def until(predicate, what: str, timeout_s: float = WAIT_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.05)
+    await daemon_sim.until(predicate, what, timeout_s)
 
 
 def store_station_2(cell, state_dir: Path, seed: int = 5) -> teaching_sim.Scenario:
@@ -128,7 +116,7 @@ def on_bread(part, bread) -> bool:
 
 @pytest.mark.asyncio
 async def test_station_2_adds_b_to_what_station_1_made(tmp_path):
-    ports = (free_port(), free_port())
+    ports = (daemon_sim.free_port(), daemon_sim.free_port())
     cell = load_cell_profile(daemon_sim.write_cell_profile(tmp_path, belt__speed_mm_s=str(BELT_MM_S)))
     cell = replace(cell, opcua=replace(cell.opcua, enabled=True, host="127.0.0.1", port=ports[0],
                                        publish_period_s=0.05))
